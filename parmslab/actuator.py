@@ -71,8 +71,8 @@ class PixelCircuit:
     Examples
     --------
     >>> pc = ActuatorParams().circuit(56.25)          # one 7.5 x 7.5 mm pixel
-    >>> round(pc.tau_charge, 2), pc.R_s > 0
-    (1.32, True)
+    >>> round(pc.tau_charge, 2), round(pc.R_s, 1)
+    (1.31, 58.4)
     """
 
     R_s: float
@@ -261,7 +261,6 @@ def simulate(params: ActuatorParams, protocol: Sequence[Segment], area: float,
         Phi, gam = disc(driven)
         n = max(1, int(round(seg.duration / dt)))
         for _ in range(n):
-            i_now = (vin - v1) / pc.R_s if driven else 0.0
             x = Phi @ np.array([v1, v2]) + gam * vin
             v1, v2 = float(x[0]), float(x[1])
             target = params.rho * v1
@@ -272,7 +271,6 @@ def simulate(params: ActuatorParams, protocol: Sequence[Segment], area: float,
             t += dt
             ts.append(t)
             cur.append((vin - v1) / pc.R_s if driven else 0.0)
-            _ = i_now
             V1.append(v1)
             V2.append(v2)
             U.append((1 - params.rho) * v1 + s)
