@@ -1,0 +1,624 @@
+"""Forward and inverse MLP surrogates of the PARMS sheet (PyTorch).
+
+* :class:`ForwardMLP`: pixel voltages ``(B, rows, cols)`` V -> surface on the
+  ``n x n`` sampling grid: ``z`` ``(B, n, n)`` mm, the total displacement
+  ``|u|`` ``(B, n, n)`` mm, or the full displacement ``(B, n, n, 3)`` mm.
+* :class:`InverseMLP`: surface (``z``, ``|u|`` or ``(n, n, 3)`` displacement, mm)
+  -> pixel voltages ``(B, rows, cols)`` V.
+
+Input and output standardisation live inside the network (buffers of the torch
+module), so ``model.module(x)`` maps physical units to physical units and is
+differentiable end to end (the optimisation inverse of :mod:`parmslab.control`
+uses that). Files written by :meth:`save` carry the geometry, the sampling grid,
+the field, the normalisation, the training history, the dataset provenance and a
+format version; :func:`load_model` checks all of them.
+"""
+
+from __future__ import annotations
+
+import copy
+import datetime as _dt
+import math
+import os
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+import numpy as np
+import torch
+from numpy.typing import ArrayLike, NDArray
+from torch import nn
+
+from ..geometry import ArrayGeometry
+from .metrics import r2_score
+from .training import TrainConfig, TrainingHistory, train_network
+
+__all__ = [
+    "ForwardMLP", "InverseMLP", "load_model", "SurrogateMLP", "FORMAT_VERSION", "FIELDS",
+    "PAPER_FORWARD_HIDDEN", "PAPER_INVERSE_HIDDEN",
+]
+
+Array = NDArray[np.float64]
+
+#: Version of the file layout written by :meth:`SurrogateMLP.save`.
+FORMAT_VERSION = 1
+_FORMAT_TAG = "parmslab.models"
+
+#: Surface representations: z (n, n), total displacement |u| (n, n), displacement (n, n, 3).
+FIELDS = ("z", "total", "displacement")
+
+#: Hidden sizes of the paper's MLPs (main text, "Machine learning based model-free control").
+PAPER_FORWARD_HIDDEN = (73, 300, 580, 880, 1200)
+PAPER_INVERSE_HIDDEN = (901, 700, 550, 300, 180)
+
+_ACTIVATIONS: dict[str, type[nn.Module]] = {
+    "relu": nn.ReLU, "silu": nn.SiLU, "tanh": nn.Tanh, "gelu": nn.GELU, "elu": nn.ELU,
+}
+_GEOM_FIELDS = ("rows", "cols", "pixel", "gap", "margin", "pin")
+
+
+class StandardisedMLP(nn.Module):
+    """Fully connected network wrapped in input/output standardisation.
+
+    ``forward(x) = net((x - x_mean) / x_std) * y_std + y_mean``: physical units in
+    and out (V and mm). The four statistics are buffers, saved with the weights.
+    """
+
+    def __init__(self, n_in: int, n_out: int, hidden: Sequence[int], activation: str) -> None:
+        super().__init__()
+        act = _ACTIVATIONS[activation]
+        layers: list[nn.Module] = []
+        prev = n_in
+        for h in hidden:
+            layers += [nn.Linear(prev, int(h)), act()]
+            prev = int(h)
+        layers.append(nn.Linear(prev, n_out))
+        self.net = nn.Sequential(*layers)
+        self.register_buffer("x_mean", torch.zeros(n_in))
+        self.register_buffer("x_std", torch.ones(n_in))
+        self.register_buffer("y_mean", torch.zeros(n_out))
+        self.register_buffer("y_std", torch.ones(n_out))
+
+    def normalised(self, xs: torch.Tensor) -> torch.Tensor:
+        """The bare network on standardised input, standardised output."""
+        return self.net(xs)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:  # noqa: D102
+        return self.net((x - self.x_mean) / self.x_std) * self.y_std + self.y_mean
+
+
+def _check_hidden(hidden) -> tuple[int, ...]:
+    try:
+        h = tuple(int(v) for v in hidden)
+    except (TypeError, ValueError):
+        raise TypeError(f"hidden must be a sequence of positive integers, got {hidden!r}") from None
+    if any(v < 1 for v in h) or any(float(a) != float(b) for a, b in zip(h, hidden)):
+        raise ValueError(f"hidden sizes must be integers >= 1, got {hidden!r}")
+    return h
+
+
+def _geom_dict(g: ArrayGeometry) -> dict[str, float]:
+    return {k: getattr(g, k) for k in _GEOM_FIELDS}
+
+
+def _pick_device(device: str | torch.device | None) -> torch.device:
+    if device is None or str(device) == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(device)
+
+
+class SurrogateMLP:
+    """Common machinery of :class:`ForwardMLP` and :class:`InverseMLP` (not used directly).
+
+    Parameters
+    ----------
+    geometry : ArrayGeometry
+        The device (rows x cols pixels, sizes in mm).
+    n : int
+        Points per side of the sampling grid (``geometry.sampling_grid(n)``), >= 2.
+    field : {"z", "total", "displacement"}
+        Surface representation: z displacement (n, n) mm, total displacement
+        ``sqrt(ux^2 + uy^2 + uz^2)`` (n, n) mm, or the displacement (n, n, 3) mm.
+    hidden : sequence of int
+        Hidden layer widths.
+    activation : {"silu", "relu", "tanh", "gelu", "elu"}
+    lr : float
+        Adam(W) learning rate (standardised units), > 0.
+    weight_decay : float
+        AdamW decoupled weight decay, >= 0.
+    batch_size : int
+        Mini-batch size, >= 1.
+    max_epochs : int
+        Upper limit on epochs, >= 1.
+    patience : int
+        Early stopping: epochs without a validation improvement before stopping, >= 1.
+    val_fraction : float
+        Fraction of the training data held out for early stopping, in (0, 0.5].
+    vmin, vmax : float
+        Voltage window of the data, V.
+    seed : int
+        Seeds weight initialisation, the validation split and the shuffling.
+    device : str, optional
+        ``"cpu"``, ``"cuda"``, or ``"auto"`` (a GPU when present, else the CPU).
+    """
+
+    kind: str = ""
+    _arch = "ours"
+
+    def __init__(
+        self,
+        geometry: ArrayGeometry | None = None,
+        n: int = 20,
+        field: str = "z",
+        hidden: Sequence[int] = (512, 512, 512),
+        activation: str = "silu",
+        lr: float = 2e-3,
+        weight_decay: float = 1e-6,
+        batch_size: int = 64,
+        max_epochs: int = 2000,
+        patience: int = 100,
+        val_fraction: float = 0.1,
+        vmin: float = -1.0,
+        vmax: float = 1.0,
+        seed: int = 0,
+        device: str | None = "auto",
+    ) -> None:
+        if geometry is None:
+            geometry = ArrayGeometry()
+        if not isinstance(geometry, ArrayGeometry):
+            raise TypeError(f"geometry must be an ArrayGeometry, got {type(geometry).__name__}")
+        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 2:
+            raise ValueError(f"n must be an integer >= 2 (grid points per side), got {n!r}")
+        if field not in FIELDS:
+            raise ValueError(f"field must be one of {FIELDS}, got {field!r}")
+        if activation not in _ACTIVATIONS:
+            raise ValueError(f"activation must be one of {tuple(_ACTIVATIONS)}, got {activation!r}")
+        if not (float(vmin) < float(vmax)):
+            raise ValueError(f"vmin must be < vmax (V), got vmin={vmin!r}, vmax={vmax!r}")
+        self.geometry = geometry
+        self.n = int(n)
+        self.field = field
+        self.hidden = _check_hidden(hidden)
+        self.activation = activation
+        self.config = TrainConfig(lr=lr, weight_decay=weight_decay, batch_size=batch_size,
+                                  max_epochs=max_epochs, patience=patience,
+                                  val_fraction=val_fraction, seed=seed)
+        self.vmin, self.vmax = float(vmin), float(vmax)
+        self.seed = int(seed)
+        self.device = _pick_device(device)
+        torch.manual_seed(self.seed)
+        self.module = StandardisedMLP(self._in_dim, self._out_dim, self.hidden, activation)
+        self.history: TrainingHistory | None = None
+        self.metadata: dict[str, Any] = {}
+        self._f64: StandardisedMLP | None = None
+
+    # ---------------------------------------------------------------- sizes
+    @property
+    def n_voltages(self) -> int:
+        return self.geometry.rows * self.geometry.cols
+
+    @property
+    def surface_shape(self) -> tuple[int, ...]:
+        """Shape of one surface sample: (n, n) or (n, n, 3)."""
+        return (self.n, self.n, 3) if self.field == "displacement" else (self.n, self.n)
+
+    @property
+    def n_surface(self) -> int:
+        return int(np.prod(self.surface_shape))
+
+    @property
+    def trained(self) -> bool:
+        return self.history is not None
+
+    @property
+    def n_parameters(self) -> int:
+        return sum(p.numel() for p in self.module.parameters())
+
+    # ------------------------------------------------------- input checking
+    def _flatten(self, X: ArrayLike, sample_shape: tuple[int, ...], what: str) -> tuple[Array, bool]:
+        """Validate and flatten one sample or a batch; return (B, k) and single flag."""
+        if isinstance(X, torch.Tensor):
+            X = X.detach().cpu().numpy()
+        try:
+            a = np.asarray(X, dtype=float)
+        except (TypeError, ValueError):
+            raise TypeError(f"{what} must be an array of numbers") from None
+        k = int(np.prod(sample_shape))
+        if a.shape == sample_shape or a.shape == (k,):
+            single, a = True, a.reshape(1, k)
+        elif a.ndim >= 2 and (a.shape[1:] == sample_shape or a.shape[1:] == (k,)):
+            single, a = False, a.reshape(a.shape[0], k)
+        else:
+            raise ValueError(
+                f"{what} must have shape {sample_shape} or (B, {', '.join(map(str, sample_shape))}) "
+                f"(or flat {k} / (B, {k})) for this model's geometry, got {a.shape}")
+        if a.shape[0] == 0:
+            raise ValueError(f"{what} is an empty batch (shape {a.shape})")
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"{what} contains NaN or inf")
+        return a, single
+
+    def _check_volts(self, a: Array, what: str = "V") -> None:
+        lo, hi = float(a.min()), float(a.max())
+        tol = 1e-6
+        if lo < self.vmin - tol or hi > self.vmax + tol:
+            raise ValueError(f"{what} must lie in the model's voltage window [{self.vmin}, {self.vmax}] V, "
+                             f"got values in [{lo:.4g}, {hi:.4g}]")
+
+    def _inputs(self, X: ArrayLike) -> tuple[Array, bool]:
+        raise NotImplementedError
+
+    def _targets(self, Y: ArrayLike) -> tuple[Array, bool]:
+        raise NotImplementedError
+
+    def _shape_out(self, y: Array, single: bool) -> Array:
+        raise NotImplementedError
+
+    @property
+    def _in_dim(self) -> int:
+        raise NotImplementedError
+
+    @property
+    def _out_dim(self) -> int:
+        raise NotImplementedError
+
+    # -------------------------------------------------------------- training
+    def fit(
+        self,
+        X: ArrayLike,
+        Y: ArrayLike,
+        *,
+        X_val: ArrayLike | None = None,
+        Y_val: ArrayLike | None = None,
+        max_epochs: int | None = None,
+        progress: bool = True,
+        checkpoint: str | os.PathLike | None = None,
+        checkpoint_every: int = 10,
+        resume: bool = True,
+        callback: Callable[[int, TrainingHistory], Any] | None = None,
+        dataset: dict[str, Any] | None = None,
+    ) -> "SurrogateMLP":
+        """Train on ``(X, Y)`` with Adam(W), early stopping and optional checkpoints.
+
+        Parameters
+        ----------
+        X, Y : array_like
+            Inputs and targets, batches in this model's units (see the class).
+        X_val, Y_val : array_like, optional
+            Validation set for early stopping; by default ``val_fraction`` of
+            ``(X, Y)`` is held out (seeded).
+        max_epochs : int, optional
+            Overrides the configured limit for this call.
+        progress : bool
+            Show a ``tqdm.auto`` bar (notebook widget or terminal).
+        checkpoint : path, optional
+            File to save the training state to every ``checkpoint_every`` epochs (and
+            on interruption); with ``resume=True`` an existing checkpoint for the same
+            data and configuration is continued; one for other data is refused.
+        callback : callable, optional
+            ``callback(epoch, history)`` after each epoch (e.g. to stop a run: raise).
+        dataset : dict, optional
+            Provenance recorded in the metadata (file names, sample count, solver...).
+
+        Returns
+        -------
+        self
+        """
+        Xf, _ = self._inputs(X)
+        Yf, _ = self._targets(Y)
+        if Xf.shape[0] != Yf.shape[0]:
+            raise ValueError(f"X and Y must have the same number of samples, got {Xf.shape[0]} and {Yf.shape[0]}")
+        val = None
+        if (X_val is None) != (Y_val is None):
+            raise ValueError("give both X_val and Y_val, or neither")
+        if X_val is not None:
+            Xv, _ = self._inputs(X_val)
+            Yv, _ = self._targets(Y_val)
+            if Xv.shape[0] != Yv.shape[0]:
+                raise ValueError(f"X_val and Y_val must have the same number of samples, got {Xv.shape[0]} and {Yv.shape[0]}")
+            val = (Xv, Yv)
+        elif Xf.shape[0] < 4:
+            raise ValueError(f"need at least 4 training samples for a validation split, got {Xf.shape[0]}")
+        cfg = self.config if max_epochs is None else self.config.replace(max_epochs=int(max_epochs))
+        desc = f"{self.kind} {self.field}"
+        self.module, self.history = train_network(
+            self.module, Xf, Yf, val, cfg, device=self.device, progress=progress, desc=desc,
+            checkpoint=checkpoint, checkpoint_every=checkpoint_every, resume=resume,
+            callback=callback, signature=self._signature())
+        self._f64 = None
+        self.metadata.update({
+            "dataset": dict(dataset or {}),
+            # samples given for training (the study's "training-set size"), of which
+            # n_fit were fitted and n_val held out for early stopping
+            "n_train": int(Xf.shape[0] + (0 if val is None else val[0].shape[0])),
+            "n_fit": int(self.history.n_train),
+            "n_val": int(self.history.n_val),
+            "trained": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+        })
+        return self
+
+    def _signature(self) -> dict[str, Any]:
+        return {"kind": self.kind, "field": self.field, "n": self.n, "hidden": list(self.hidden),
+                "activation": self.activation, "geometry": _geom_dict(self.geometry)}
+
+    # ------------------------------------------------------------ prediction
+    def predict(self, X: ArrayLike, batch_size: int = 8192) -> Array:
+        """Evaluate the model (no gradients), float64 out; see the class for shapes."""
+        a, single = self._inputs(X)
+        m = self.module.to(self.device).eval()
+        outs = []
+        with torch.no_grad():
+            for s in range(0, a.shape[0], batch_size):
+                xb = torch.as_tensor(a[s:s + batch_size], dtype=torch.float32, device=self.device)
+                outs.append(m(xb).cpu().numpy().astype(np.float64))
+        return self._shape_out(np.concatenate(outs, axis=0), single)
+
+    def score(self, X: ArrayLike, Y: ArrayLike) -> float:
+        """R2 of ``predict(X)`` against ``Y``, averaged uniformly over the outputs."""
+        Yf, single = self._targets(Y)
+        if single:
+            raise ValueError("score needs a batch of at least 2 samples, got a single sample")
+        P = self.predict(X)
+        return r2_score(Yf, P.reshape(P.shape[0], -1))
+
+    def torch_module(self, dtype: torch.dtype = torch.float64) -> StandardisedMLP:
+        """A CPU copy of the network in ``dtype`` (cached for float64), for autograd use."""
+        if dtype == torch.float64 and self._f64 is not None:
+            return self._f64
+        m = copy.deepcopy(self.module).to("cpu", dtype).eval()
+        for p in m.parameters():
+            p.requires_grad_(False)
+        if dtype == torch.float64:
+            self._f64 = m
+        return m
+
+    # ------------------------------------------------------------- save/load
+    def save(self, path: str | os.PathLike, **extra: Any) -> Path:
+        """Write weights and metadata (format version, geometry, history, provenance).
+
+        Extra keyword arguments (JSON-like values) are stored in the metadata.
+        """
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        meta = dict(self.metadata)
+        meta.update(extra)
+        state = {k: v.detach().cpu().float().clone() for k, v in self.module.state_dict().items()}
+        blob = {
+            "format": _FORMAT_TAG,
+            "format_version": FORMAT_VERSION,
+            "kind": self.kind,
+            "arch": self._arch,
+            "geometry": _geom_dict(self.geometry),
+            "n": self.n,
+            "field": self.field,
+            "hidden": list(self.hidden),
+            "activation": self.activation,
+            "vmin": self.vmin,
+            "vmax": self.vmax,
+            "seed": self.seed,
+            "config": self.config.as_dict(),
+            "state_dict": state,
+            "normalisation": {k: state[k].tolist() for k in ("x_mean", "x_std", "y_mean", "y_std")},
+            "history": self.history.as_dict() if self.history is not None else None,
+            "metadata": meta,
+            "saved": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+            "torch": str(torch.__version__),
+        }
+        tmp = path.with_name(path.name + ".tmp")
+        torch.save(blob, tmp)
+        os.replace(tmp, path)
+        return path
+
+    @classmethod
+    def load(cls, path: str | os.PathLike, geometry: ArrayGeometry | None = None,
+             n: int | None = None, device: str | None = "auto") -> "SurrogateMLP":
+        """Read a file written by :meth:`save`; check its format, kind and geometry.
+
+        Parameters
+        ----------
+        path : path
+            The ``.pt`` file.
+        geometry : ArrayGeometry, optional
+            The device the caller works with: a file for another geometry is refused
+            with an error naming the differing field.
+        n : int, optional
+            Required sampling-grid size.
+        """
+        blob = _read_blob(path)
+        kind = blob.get("kind")
+        if cls is not SurrogateMLP and kind != cls.kind:
+            raise ValueError(f"{path}: holds a {kind!r} model, not a {cls.kind!r} model (use load_model)")
+        return _from_blob(blob, path, geometry, n, device)
+
+    def __repr__(self) -> str:
+        g = self.geometry
+        state = f"trained on {self.metadata.get('n_train')} samples" if self.trained else "untrained"
+        return (f"{type(self).__name__}({g.rows}x{g.cols} pixels -> {self.n}x{self.n} {self.field}, "
+                f"hidden={self.hidden}, {self.activation}, {state})")
+
+
+class ForwardMLP(SurrogateMLP):
+    """Pixel voltages -> surface: ``(B, rows, cols)`` V -> ``(B, n, n)`` mm.
+
+    Accepts one sample ``(rows, cols)`` (returns ``(n, n)``), a batch, or flat
+    ``rows * cols`` vectors. With ``field="displacement"`` the output is
+    ``(B, n, n, 3)`` mm (ux, uy, uz). All constructor parameters are those of
+    :class:`SurrogateMLP`; the defaults (3 x 512 SiLU, AdamW) are ours,
+    :meth:`paper` gives the paper's architecture.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> fwd = ForwardMLP(hidden=(32,), max_epochs=3)
+    >>> V = np.random.default_rng(0).uniform(-1, 1, (40, 6, 6))
+    >>> Z = np.broadcast_to(V.mean(axis=(1, 2))[:, None, None], (40, 20, 20))
+    >>> fwd.fit(V, Z, progress=False).predict(V[0]).shape
+    (20, 20)
+    """
+
+    kind = "forward"
+
+    @classmethod
+    def paper(cls, **kwargs: Any) -> "ForwardMLP":
+        """The paper's forward MLP: hidden (73, 300, 580, 880, 1200), ReLU, Adam lr 1e-3.
+
+        Table S2 (the paper's training parameters) is not available: ReLU, Adam with
+        learning rate 1e-3, batch 200 and no weight decay are our assumption (they are
+        scikit-learn ``MLPRegressor``'s defaults, which the paper's hidden-size notation
+        suggests). Keyword arguments override these.
+        """
+        kw = dict(hidden=PAPER_FORWARD_HIDDEN, activation="relu", lr=1e-3, weight_decay=0.0, batch_size=200)
+        kw.update(kwargs)
+        m = cls(**kw)
+        m._arch = "paper"
+        return m
+
+    @property
+    def _in_dim(self) -> int:
+        return self.n_voltages
+
+    @property
+    def _out_dim(self) -> int:
+        return self.n_surface
+
+    def _inputs(self, X):
+        a, single = self._flatten(X, self.geometry.shape, "V")
+        self._check_volts(a)
+        return a, single
+
+    def _targets(self, Y):
+        return self._flatten(Y, self.surface_shape, f"surface ({self.field})")
+
+    def _shape_out(self, y, single):
+        shp = self.surface_shape
+        return y.reshape(shp) if single else y.reshape((y.shape[0],) + shp)
+
+
+class InverseMLP(SurrogateMLP):
+    """Surface -> pixel voltages: ``(B, n, n)`` mm (or ``(B, n, n, 3)``) -> ``(B, rows, cols)`` V.
+
+    The predicted voltages are clipped to ``[vmin, vmax]``; the neighbour limit is
+    applied by :func:`parmslab.control.inverse`. Defaults (3 x 512 SiLU) are ours;
+    :meth:`paper` is the paper's architecture.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> inv = InverseMLP(hidden=(32,), max_epochs=3)
+    >>> Z = np.random.default_rng(0).normal(size=(40, 20, 20))
+    >>> V = np.tanh(Z[:, ::4, ::4][:, :6, :6])
+    >>> inv.fit(Z, V, progress=False).predict(Z[:2]).shape
+    (2, 6, 6)
+    """
+
+    kind = "inverse"
+
+    def __init__(self, *args: Any, hidden: Sequence[int] = (512, 512, 256), **kwargs: Any) -> None:
+        super().__init__(*args, hidden=hidden, **kwargs)
+
+    @classmethod
+    def paper(cls, **kwargs: Any) -> "InverseMLP":
+        """The paper's inverse MLP: hidden (901, 700, 550, 300, 180), ReLU, Adam lr 1e-3.
+
+        As for :meth:`ForwardMLP.paper`, the activation and optimiser settings are our
+        assumption (Table S2 is not available).
+        """
+        kw = dict(hidden=PAPER_INVERSE_HIDDEN, activation="relu", lr=1e-3, weight_decay=0.0, batch_size=200)
+        kw.update(kwargs)
+        m = cls(**kw)
+        m._arch = "paper"
+        return m
+
+    @property
+    def _in_dim(self) -> int:
+        return self.n_surface
+
+    @property
+    def _out_dim(self) -> int:
+        return self.n_voltages
+
+    def _inputs(self, X):
+        return self._flatten(X, self.surface_shape, f"surface ({self.field})")
+
+    def _targets(self, Y):
+        a, single = self._flatten(Y, self.geometry.shape, "V")
+        self._check_volts(a)
+        return a, single
+
+    def _shape_out(self, y, single):
+        y = np.clip(y, self.vmin, self.vmax)
+        shp = self.geometry.shape
+        return y.reshape(shp) if single else y.reshape((y.shape[0],) + shp)
+
+
+# ------------------------------------------------------------------ loading
+_KINDS: dict[str, type[SurrogateMLP]] = {"forward": ForwardMLP, "inverse": InverseMLP}
+
+
+def _read_blob(path) -> dict[str, Any]:
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"model file not found: {p}")
+    try:
+        blob = torch.load(p, map_location="cpu", weights_only=True)
+    except Exception as exc:  # a foreign or corrupt file
+        raise ValueError(f"{p}: not a parmslab model file ({type(exc).__name__}: {exc})") from None
+    if not isinstance(blob, dict) or blob.get("format") != _FORMAT_TAG:
+        raise ValueError(f"{p}: not a parmslab model file (format tag {blob.get('format') if isinstance(blob, dict) else None!r}, expected {_FORMAT_TAG!r})")
+    ver = blob.get("format_version")
+    if not isinstance(ver, int) or ver > FORMAT_VERSION or ver < 1:
+        raise ValueError(f"{p}: format version {ver!r} is not supported: this parmslab reads versions 1 to "
+                         f"{FORMAT_VERSION} (a newer file needs a newer parmslab)")
+    if blob.get("kind") not in _KINDS:
+        raise ValueError(f"{p}: unknown model kind {blob.get('kind')!r}, expected one of {tuple(_KINDS)}")
+    return blob
+
+
+def _from_blob(blob, path, geometry, n, device) -> SurrogateMLP:
+    gfile = blob["geometry"]
+    if geometry is not None:
+        if not isinstance(geometry, ArrayGeometry):
+            raise TypeError(f"geometry must be an ArrayGeometry, got {type(geometry).__name__}")
+        for k in _GEOM_FIELDS:
+            a, b = gfile[k], getattr(geometry, k)
+            if not math.isclose(float(a), float(b), rel_tol=1e-9, abs_tol=1e-12):
+                unit = "" if k in ("rows", "cols") else " mm"
+                raise ValueError(f"{path}: geometry mismatch: the model was trained for {k}={a}{unit}, "
+                                 f"the requested geometry has {k}={b}{unit}")
+    if n is not None and int(n) != int(blob["n"]):
+        raise ValueError(f"{path}: sampling grid mismatch: the model uses n={blob['n']}, requested n={n}")
+    g = ArrayGeometry(**{k: (int(gfile[k]) if k in ("rows", "cols") else float(gfile[k])) for k in _GEOM_FIELDS})
+    cls = _KINDS[blob["kind"]]
+    cfg = dict(blob.get("config") or {})
+    cfg.pop("extra", None)
+    model = cls(geometry=g, n=int(blob["n"]), field=blob["field"], hidden=tuple(blob["hidden"]),
+                activation=blob["activation"], vmin=blob["vmin"], vmax=blob["vmax"],
+                seed=int(blob.get("seed", 0)), device=device,
+                **{k: cfg[k] for k in ("lr", "weight_decay", "batch_size", "max_epochs", "patience",
+                                       "val_fraction") if k in cfg})
+    model._arch = blob.get("arch", "ours")
+    model.module.load_state_dict(blob["state_dict"])
+    model.module.eval()
+    if blob.get("history") is not None:
+        model.history = TrainingHistory.from_dict(blob["history"])
+    model.metadata = dict(blob.get("metadata") or {})
+    model.metadata.setdefault("file", str(path))
+    return model
+
+
+def load_model(path: str | os.PathLike, geometry: ArrayGeometry | None = None,
+               n: int | None = None, device: str | None = "auto") -> SurrogateMLP:
+    """Load a :class:`ForwardMLP` or :class:`InverseMLP` saved with ``save``.
+
+    Parameters
+    ----------
+    path : path
+        Model file (``.pt``), e.g. ``"data/models/forward.pt"``.
+    geometry : ArrayGeometry, optional
+        If given, the file must have been trained for this geometry (else ValueError
+        naming the field that differs).
+    n : int, optional
+        If given, the sampling-grid size the file must use.
+    device : str, optional
+        ``"auto"`` (GPU when present), ``"cpu"`` or ``"cuda"``.
+    """
+    return _from_blob(_read_blob(path), path, geometry, n, device)

@@ -1,0 +1,278 @@
+"""Training loop: standardisation, AdamW, plateau schedule, early stopping, checkpoints.
+
+The loop is deterministic for a given seed and thread count: the validation split
+comes from ``numpy.random.default_rng(seed)``, mini-batch shuffling from a
+``torch.Generator`` whose state is checkpointed, so a run interrupted and resumed
+from its last checkpoint ends exactly where an uninterrupted run ends.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import hashlib
+import json
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import torch
+from numpy.typing import NDArray
+from torch import nn
+
+__all__ = ["TrainConfig", "TrainingHistory", "train_network"]
+
+_CKPT_TAG = "parmslab.models.checkpoint"
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Optimiser and stopping settings (losses are MSE in standardised units).
+
+    Parameters
+    ----------
+    lr : float
+        AdamW learning rate, > 0.
+    weight_decay : float
+        Decoupled weight decay, >= 0.
+    batch_size : int
+        Mini-batch size, >= 1.
+    max_epochs : int
+        Epoch limit, >= 1.
+    patience : int
+        Epochs without validation improvement before stopping, >= 1; the learning
+        rate halves after ``max(2, patience // 4)`` such epochs.
+    val_fraction : float
+        Held-out fraction when no validation set is given, in (0, 0.5].
+    seed : int
+        Split and shuffling seed.
+    min_lr : float
+        Floor of the plateau schedule, >= 0.
+    """
+
+    lr: float = 2e-3
+    weight_decay: float = 1e-6
+    batch_size: int = 64
+    max_epochs: int = 2000
+    patience: int = 100
+    val_fraction: float = 0.1
+    seed: int = 0
+    min_lr: float = 1e-6
+
+    def __post_init__(self) -> None:
+        def num(name, lo, lo_open, hi=None):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) or not np.isfinite(v):
+                raise TypeError(f"{name} must be a finite number, got {v!r}")
+            bad = (v <= lo) if lo_open else (v < lo)
+            if bad or (hi is not None and v > hi):
+                rng = f"{'(' if lo_open else '['}{lo}, {hi if hi is not None else 'inf'}{']' if hi is not None else ')'}"
+                raise ValueError(f"{name} must be in {rng}, got {v!r}")
+        num("lr", 0, True)
+        num("weight_decay", 0, False)
+        num("val_fraction", 0, True, 0.5)
+        num("min_lr", 0, False)
+        for name in ("batch_size", "max_epochs", "patience"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
+                raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
+
+    def replace(self, **kw: Any) -> "TrainConfig":
+        return dataclasses.replace(self, **kw)
+
+    def as_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+@dataclass
+class TrainingHistory:
+    """What happened during training (losses are standardised MSE, dimensionless)."""
+
+    train_loss: list[float] = field(default_factory=list)
+    val_loss: list[float] = field(default_factory=list)
+    lr: list[float] = field(default_factory=list)
+    best_epoch: int = -1
+    best_val_loss: float = float("inf")
+    stopped_early: bool = False
+    seconds: float = 0.0
+    n_train: int = 0
+    n_val: int = 0
+    resumed_at: list[int] = field(default_factory=list)
+
+    @property
+    def epochs(self) -> int:
+        return len(self.train_loss)
+
+    def as_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "TrainingHistory":
+        names = {f.name for f in dataclasses.fields(cls)}
+        return cls(**{k: v for k, v in d.items() if k in names})
+
+
+def _stats(a: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    mu = a.mean(axis=0)
+    sd = a.std(axis=0)
+    scale = max(float(np.abs(a).max()), 1.0)
+    sd = np.where(sd > 1e-9 * scale, sd, 1.0)   # constant outputs (e.g. the pinned centre)
+    return mu, sd
+
+
+def _fingerprint(*arrays: NDArray[np.float64], extra: dict[str, Any]) -> str:
+    h = hashlib.sha1()
+    for a in arrays:
+        h.update(np.ascontiguousarray(a, dtype=np.float64).tobytes())
+        h.update(str(a.shape).encode())
+    h.update(json.dumps(extra, sort_keys=True, default=str).encode())
+    return h.hexdigest()
+
+
+def train_network(
+    module: nn.Module,
+    X: NDArray[np.float64],
+    Y: NDArray[np.float64],
+    val: tuple[NDArray[np.float64], NDArray[np.float64]] | None,
+    cfg: TrainConfig,
+    *,
+    device: torch.device | str = "cpu",
+    progress: bool = True,
+    desc: str = "training",
+    checkpoint: str | os.PathLike | None = None,
+    checkpoint_every: int = 10,
+    resume: bool = True,
+    callback: Callable[[int, TrainingHistory], Any] | None = None,
+    signature: dict[str, Any] | None = None,
+) -> tuple[nn.Module, TrainingHistory]:
+    """Fit a :class:`~parmslab.models.mlp.StandardisedMLP` on flat arrays.
+
+    Parameters
+    ----------
+    module : StandardisedMLP
+        Network whose buffers receive the normalisation of the training split.
+    X, Y : ndarray
+        ``(N, n_in)`` and ``(N, n_out)`` in physical units (V, mm).
+    val : (ndarray, ndarray) or None
+        Validation set; if None ``cfg.val_fraction`` of ``(X, Y)`` is held out.
+    cfg : TrainConfig
+    checkpoint : path, optional
+        Training state file, written every ``checkpoint_every`` epochs and when done.
+
+    Returns
+    -------
+    (module, history)
+        The module holds the weights of the best validation epoch.
+    """
+    from tqdm.auto import tqdm
+
+    if isinstance(checkpoint_every, bool) or not isinstance(checkpoint_every, (int, np.integer)) or checkpoint_every < 1:
+        raise ValueError(f"checkpoint_every must be an integer >= 1 (epochs), got {checkpoint_every!r}")
+    device = torch.device(device)
+    t0 = time.perf_counter()
+    if val is None:
+        rng = np.random.default_rng(cfg.seed)
+        perm = rng.permutation(X.shape[0])
+        n_val = max(1, int(round(cfg.val_fraction * X.shape[0])))
+        vi, ti = perm[:n_val], perm[n_val:]
+        Xt, Yt, Xv, Yv = X[ti], Y[ti], X[vi], Y[vi]
+    else:
+        Xt, Yt, (Xv, Yv) = X, Y, val
+    xm, xs = _stats(Xt)
+    ym, ys = _stats(Yt)
+    with torch.no_grad():
+        for name, v in (("x_mean", xm), ("x_std", xs), ("y_mean", ym), ("y_std", ys)):
+            getattr(module, name).copy_(torch.as_tensor(v, dtype=torch.float32))
+    module.to(device)
+
+    def std(a, m, s):
+        return torch.as_tensor((a - m) / s, dtype=torch.float32, device=device)
+
+    xt, yt, xv, yv = std(Xt, xm, xs), std(Yt, ym, ys), std(Xv, xm, xs), std(Yv, ym, ys)
+    opt = torch.optim.AdamW(module.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    sched = torch.optim.lr_scheduler.ReduceLROnPlateau(
+        opt, mode="min", factor=0.5, patience=max(2, cfg.patience // 4), min_lr=cfg.min_lr)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    hist = TrainingHistory(n_train=int(Xt.shape[0]), n_val=int(Xv.shape[0]))
+    best_state = copy.deepcopy(module.state_dict())
+    bad, start, finished = 0, 0, False
+    fp = _fingerprint(Xt, Yt, Xv, Yv, extra={"cfg": cfg.as_dict(), "sig": signature or {}})
+
+    ckpt = Path(checkpoint) if checkpoint is not None else None
+    if ckpt is not None and resume and ckpt.is_file():
+        st = torch.load(ckpt, map_location=device, weights_only=True)
+        if not isinstance(st, dict) or st.get("format") != _CKPT_TAG:
+            raise ValueError(f"{ckpt}: not a parmslab training checkpoint")
+        if st.get("fingerprint") != fp:
+            raise ValueError(f"{ckpt}: checkpoint belongs to other data or settings (fingerprint mismatch); "
+                             "delete it or pass resume=False to start over")
+        module.load_state_dict(st["module"])
+        opt.load_state_dict(st["optimizer"])
+        sched.load_state_dict(st["scheduler"])
+        gen.set_state(st["generator"])
+        best_state = st["best_state"]
+        bad, start, finished = st["bad"], st["epoch"], st["finished"]
+        hist = TrainingHistory.from_dict(st["history"])
+        hist.resumed_at.append(start)
+
+    def save_ckpt(epoch: int, done: bool) -> None:
+        if ckpt is None:
+            return
+        ckpt.parent.mkdir(parents=True, exist_ok=True)
+        tmp = ckpt.with_name(ckpt.name + ".tmp")
+        torch.save({"format": _CKPT_TAG, "fingerprint": fp, "epoch": epoch, "finished": done,
+                    "module": module.state_dict(), "optimizer": opt.state_dict(),
+                    "scheduler": sched.state_dict(), "generator": gen.get_state(),
+                    "best_state": best_state, "bad": bad, "history": hist.as_dict()}, tmp)
+        os.replace(tmp, ckpt)
+
+    ntr = xt.shape[0]
+    bs = min(cfg.batch_size, ntr)
+    seconds0 = hist.seconds
+    bar = tqdm(total=cfg.max_epochs, initial=start, desc=desc, disable=not progress, leave=False)
+    try:
+        epoch = start
+        while not finished and epoch < cfg.max_epochs:
+            module.train()
+            perm = torch.randperm(ntr, generator=gen).to(device)
+            total = 0.0
+            for s in range(0, ntr, bs):
+                idx = perm[s:s + bs]
+                opt.zero_grad(set_to_none=True)
+                loss = torch.mean((module.normalised(xt[idx]) - yt[idx]) ** 2)
+                loss.backward()
+                opt.step()
+                total += float(loss.detach()) * idx.numel()
+            module.eval()
+            with torch.no_grad():
+                vl = float(torch.mean((module.normalised(xv) - yv) ** 2))
+            hist.train_loss.append(total / ntr)
+            hist.val_loss.append(vl)
+            hist.lr.append(float(opt.param_groups[0]["lr"]))
+            if vl < hist.best_val_loss * (1 - 1e-4):
+                hist.best_val_loss, hist.best_epoch, bad = vl, epoch, 0
+                best_state = copy.deepcopy(module.state_dict())
+            else:
+                bad += 1
+            sched.step(vl)
+            epoch += 1
+            hist.seconds = seconds0 + time.perf_counter() - t0
+            if bad >= cfg.patience:
+                hist.stopped_early = True
+                finished = True
+            if epoch >= cfg.max_epochs:
+                finished = True
+            bar.update(1)
+            bar.set_postfix(train=f"{hist.train_loss[-1]:.3g}", val=f"{vl:.3g}", best=hist.best_epoch)
+            if finished or epoch % checkpoint_every == 0:
+                save_ckpt(epoch, finished)
+            if callback is not None:
+                callback(epoch, hist)
+    finally:
+        bar.close()
+    module.load_state_dict(best_state)
+    module.eval()
+    return module, hist

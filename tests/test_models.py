@@ -1,0 +1,216 @@
+"""Tests of parmslab.models: metrics, MLP fitting, shapes, save/load, checkpoints."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from parmslab import ArrayGeometry
+from parmslab.models import (FORMAT_VERSION, ForwardMLP, InverseMLP, TrainConfig, load_model, mse,
+                             r2_score)
+
+torch.set_num_threads(1)
+
+G = ArrayGeometry()
+
+
+def smooth_map(V: np.ndarray, n: int = 20, sigma: float = 9.0) -> np.ndarray:
+    """A known smooth nonlinear voltage -> surface map (Gaussian blur, then tanh), mm."""
+    X, Y = G.sampling_grid(n)
+    xc, yc = G.pixel_centres()
+    W = np.exp(-((X[..., None, None] - xc) ** 2 + (Y[..., None, None] - yc) ** 2) / (2 * sigma ** 2))
+    return 5.0 * np.tanh(np.einsum("xyij,bij->bxy", W, V) / 3.0)
+
+
+@pytest.fixture(scope="module")
+def data():
+    rng = np.random.default_rng(0)
+    V = rng.uniform(-1, 1, (1800, 6, 6))
+    return V, smooth_map(V)
+
+
+@pytest.fixture(scope="module")
+def trained(data):
+    V, Z = data
+    return ForwardMLP(hidden=(128, 128), max_epochs=60, patience=30, seed=1).fit(V[:1500], Z[:1500], progress=False)
+
+
+# ---------------------------------------------------------------- metrics
+def test_r2_matches_independent_formula():
+    rng = np.random.default_rng(3)
+    y = rng.normal(size=(50, 7)) * np.arange(1, 8)
+    p = y + rng.normal(scale=0.3, size=y.shape)
+    per = [1 - np.sum((y[:, k] - p[:, k]) ** 2) / np.sum((y[:, k] - y[:, k].mean()) ** 2) for k in range(7)]
+    assert r2_score(y, p) == pytest.approx(np.mean(per), rel=1e-12)
+    assert np.allclose(r2_score(y, p, multioutput="raw_values"), per)
+    var = y.var(axis=0)
+    assert r2_score(y, p, multioutput="variance_weighted") == pytest.approx(np.average(per, weights=var))
+    assert mse(y, p) == pytest.approx(np.mean((y - p) ** 2))
+    # constant outputs: exact prediction scores 1, anything else 0 (scikit-learn's convention)
+    c = np.ones((5, 2))
+    assert r2_score(c, c) == 1.0
+    assert r2_score(c, c + np.array([0.0, 0.1])) == 0.5
+    with pytest.raises(ValueError, match="same shape"):
+        r2_score(y, p[:, :3])
+    with pytest.raises(ValueError, match="NaN"):
+        r2_score(y, np.full_like(y, np.nan))
+
+
+# ------------------------------------------------------------- learning
+def test_forward_learns_smooth_map(trained, data):
+    V, Z = data
+    assert trained.score(V[1500:], Z[1500:]) > 0.99
+    # score is R2 of predict, uniformly averaged (independent computation)
+    P = trained.predict(V[1500:]).reshape(300, -1)
+    Y = Z[1500:].reshape(300, -1)
+    per = 1 - ((Y - P) ** 2).sum(0) / ((Y - Y.mean(0)) ** 2).sum(0)
+    assert trained.score(V[1500:], Z[1500:]) == pytest.approx(per.mean(), rel=1e-9)
+    h = trained.history
+    assert h.epochs == len(h.val_loss) == len(h.lr) and h.n_train + h.n_val == 1500
+    assert h.val_loss[h.best_epoch] == min(h.val_loss)
+
+
+def test_inverse_learns_inverse_of_smooth_map(data):
+    V, _ = data
+    Z = smooth_map(V, sigma=4.0)       # a well-conditioned (invertible) blur
+    inv = InverseMLP(hidden=(128, 128), max_epochs=60, patience=30).fit(Z[:1500], V[:1500], progress=False)
+    assert inv.score(Z[1500:], V[1500:]) > 0.98
+    P = inv.predict(Z[1500:])
+    assert P.shape == (300, 6, 6) and P.min() >= -1 and P.max() <= 1
+
+
+def test_shapes_single_flat_batch_and_displacement(trained, data):
+    V, _ = data
+    assert trained.predict(V[0]).shape == (20, 20)
+    assert np.allclose(trained.predict(V[0].ravel()), trained.predict(V[:1])[0])
+    assert trained.predict(V[:3].reshape(3, 36)).shape == (3, 20, 20)
+    torch_in = torch.as_tensor(V[:2])
+    assert trained.predict(torch_in).shape == (2, 20, 20)
+    U = np.stack([0.1 * smooth_map(V[:200]), -0.1 * smooth_map(V[:200]), smooth_map(V[:200])], axis=-1)
+    fd = ForwardMLP(field="displacement", hidden=(16,), max_epochs=2).fit(V[:200], U, progress=False)
+    assert fd.predict(V[:4]).shape == (4, 20, 20, 3) and fd.predict(V[0]).shape == (20, 20, 3)
+    idisp = InverseMLP(field="displacement", hidden=(16,), max_epochs=2).fit(U, V[:200], progress=False)
+    assert idisp.predict(U[0]).shape == (6, 6) and idisp.predict(U[:5].reshape(5, -1)).shape == (5, 6, 6)
+    g3 = ArrayGeometry(rows=3, cols=4)
+    f3 = ForwardMLP(geometry=g3, n=8, hidden=(8,))
+    assert f3.predict(np.zeros((3, 4))).shape == (8, 8)
+
+
+def test_bad_input_errors(trained, data):
+    V, Z = data
+    with pytest.raises(ValueError, match=r"shape \(6, 6\)"):
+        trained.predict(np.zeros((5, 5)))
+    with pytest.raises(ValueError, match="NaN"):
+        trained.predict(np.full((6, 6), np.nan))
+    with pytest.raises(ValueError, match=r"voltage window \[-1.0, 1.0\] V"):
+        trained.predict(np.full((6, 6), 2.0))
+    with pytest.raises(TypeError):
+        trained.predict("volts")
+    with pytest.raises(ValueError, match="same number of samples"):
+        ForwardMLP(hidden=(8,)).fit(V[:10], Z[:9], progress=False)
+    with pytest.raises(ValueError, match="field"):
+        ForwardMLP(field="xyz")
+    with pytest.raises(ValueError, match="n must be"):
+        InverseMLP(n=1)
+    with pytest.raises(ValueError, match="patience"):
+        TrainConfig(patience=0)
+    with pytest.raises(ValueError, match="lr"):
+        ForwardMLP(lr=-1.0)
+
+
+def test_paper_architectures():
+    f, i = ForwardMLP.paper(), InverseMLP.paper()
+    assert f.hidden == (73, 300, 580, 880, 1200) and i.hidden == (901, 700, 550, 300, 180)
+    lin = [m for m in f.module.net if isinstance(m, torch.nn.Linear)]
+    assert [m.in_features for m in lin] == [36, 73, 300, 580, 880, 1200] and lin[-1].out_features == 400
+    lin = [m for m in i.module.net if isinstance(m, torch.nn.Linear)]
+    assert lin[0].in_features == 400 and lin[-1].out_features == 36
+    assert ForwardMLP().hidden != f.hidden  # our defaults differ
+    assert ForwardMLP(device="cpu").device.type == "cpu"
+    if not torch.cuda.is_available():
+        assert ForwardMLP().device.type == "cpu"
+
+
+def test_early_stopping_restores_best(data):
+    rng = np.random.default_rng(5)
+    V = rng.uniform(-1, 1, (120, 6, 6))
+    noise = rng.normal(size=(120, 20, 20))           # nothing to learn: validation cannot improve long
+    m = ForwardMLP(hidden=(64,), max_epochs=500, patience=8, lr=5e-3)
+    m.fit(V[:100], noise[:100], X_val=V[100:], Y_val=noise[100:], progress=False)
+    h = m.history
+    assert h.stopped_early and h.epochs < 500 and h.epochs == h.best_epoch + 1 + 8
+    # the kept weights are those of the best validation epoch
+    mod = m.module
+    xv = (torch.as_tensor(V[100:].reshape(20, -1), dtype=torch.float32) - mod.x_mean) / mod.x_std
+    yv = (torch.as_tensor(noise[100:].reshape(20, -1), dtype=torch.float32) - mod.y_mean) / mod.y_std
+    with torch.no_grad():
+        assert float(torch.mean((mod.normalised(xv) - yv) ** 2)) == pytest.approx(h.best_val_loss, rel=1e-5)
+
+
+# ------------------------------------------------------------- save/load
+def test_save_load_round_trip(trained, data, tmp_path):
+    V, _ = data
+    p = trained.save(tmp_path / "f.pt", note="unit test")
+    m = load_model(p)
+    assert isinstance(m, ForwardMLP) and m.hidden == trained.hidden and m.field == "z"
+    assert np.array_equal(m.predict(V[:50]), trained.predict(V[:50]))
+    assert m.metadata["note"] == "unit test" and m.metadata["n_train"] == 1500
+    assert m.history.val_loss == trained.history.val_loss
+    assert ForwardMLP.load(p, geometry=ArrayGeometry(), n=20).geometry == G
+    blob = torch.load(p, weights_only=True)
+    assert blob["format_version"] == FORMAT_VERSION
+    assert len(blob["normalisation"]["y_std"]) == 400
+    assert blob["geometry"]["pixel"] == 7.5
+
+
+def test_load_mismatches(trained, tmp_path):
+    p = trained.save(tmp_path / "f.pt")
+    with pytest.raises(ValueError, match=r"geometry mismatch.*pixel=7.5 mm.*pixel=8.0 mm"):
+        load_model(p, geometry=ArrayGeometry(pixel=8.0))
+    with pytest.raises(ValueError, match=r"geometry mismatch.*rows=6.*rows=8"):
+        load_model(p, geometry=ArrayGeometry(rows=8))
+    with pytest.raises(ValueError, match="n=20, requested n=30"):
+        load_model(p, n=30)
+    with pytest.raises(ValueError, match="'forward' model, not a 'inverse'"):
+        InverseMLP.load(p)
+    blob = torch.load(p, weights_only=True)
+    blob["format_version"] = FORMAT_VERSION + 1
+    torch.save(blob, tmp_path / "new.pt")
+    with pytest.raises(ValueError, match=f"format version {FORMAT_VERSION + 1}.*newer"):
+        load_model(tmp_path / "new.pt")
+    (tmp_path / "junk.pt").write_bytes(b"not a model")
+    with pytest.raises(ValueError, match="not a parmslab model"):
+        load_model(tmp_path / "junk.pt")
+    with pytest.raises(FileNotFoundError):
+        load_model(tmp_path / "missing.pt")
+
+
+# ----------------------------------------------------------- checkpoints
+class _Interrupt(Exception):
+    pass
+
+
+def test_interrupted_training_resumes_to_the_same_end(data, tmp_path):
+    V, Z = data
+    X, Y = V[:300], Z[:300]
+    kw = dict(hidden=(32, 32), max_epochs=24, patience=1000, seed=7)
+    ref = ForwardMLP(**kw).fit(X, Y, progress=False)
+
+    ck = tmp_path / "run.ckpt"
+
+    def stop_at_13(epoch, hist):
+        if epoch == 13:
+            raise _Interrupt
+
+    with pytest.raises(_Interrupt):
+        ForwardMLP(**kw).fit(X, Y, progress=False, checkpoint=ck, checkpoint_every=5, callback=stop_at_13)
+    assert ck.is_file()
+    resumed = ForwardMLP(**kw).fit(X, Y, progress=False, checkpoint=ck, checkpoint_every=5)
+    assert resumed.history.resumed_at == [10]
+    assert resumed.history.val_loss == ref.history.val_loss
+    for (k, a), b in zip(ref.module.state_dict().items(), resumed.module.state_dict().values()):
+        assert torch.equal(a, b), k
+    # a checkpoint of other data is refused, not silently mixed in
+    with pytest.raises(ValueError, match="fingerprint mismatch"):
+        ForwardMLP(**kw).fit(X, Y + 1.0, progress=False, checkpoint=ck)
