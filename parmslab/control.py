@@ -1,0 +1,547 @@
+"""Inverse control: target surface -> pixel voltages (issue 5); closed loop later (issue 6).
+
+``inverse(target, method="mlp")`` evaluates the inverse MLP; ``method="optimise"``
+minimises the surface error through the differentiable forward MLP under the
+device constraints, warm-started from the inverse MLP:
+
+    minimise   mean_w (f(V) - target)^2         f = forward surrogate, z in mm
+    subject to vmin <= V_ij <= vmax              (V; default [-1, 1])
+               |V_a - V_b| <= neighbour_limit - margin   for edge-adjacent pixels a, b
+
+(the paper's neighbour limit is a strict ``|V_a - V_b| < 1 V``; the default margin of
+1 mV makes it hold strictly). The solver is SciPy's SLSQP with the gradient from
+torch autograd (float64); the objective is the mean squared error so the residual
+RMSE is its square root. Targets no voltage can make (letters, steps) are fine: the
+result is the best the surrogate can reach, with its residual.
+
+Sections: constraints (``neighbour_pairs``, ``check_constraints``,
+``project_voltages``), models (``default_models``), inverse (``inverse``).
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+import time
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from numpy.typing import ArrayLike, NDArray
+
+from .geometry import ArrayGeometry
+
+__all__ = [
+    "inverse", "InverseResult", "InverseVoltages", "ConstraintReport", "check_constraints",
+    "project_voltages", "neighbour_pairs", "default_models", "MODELS_DIR",
+]
+
+Array = NDArray[np.float64]
+Voltages = NDArray[np.float64]
+
+#: Where the shipped models live (override with the environment variable PARMSLAB_MODELS).
+MODELS_DIR = Path(os.environ.get("PARMSLAB_MODELS", Path(__file__).resolve().parent.parent / "data" / "models"))
+
+_METHODS = {"mlp": "mlp", "optimise": "optimise", "optimize": "optimise"}
+
+
+# =================================================================== constraints
+def neighbour_pairs(shape: tuple[int, int]) -> NDArray[np.int64]:
+    """Flat index pairs ``(a, b)`` of edge-adjacent pixels (row-major), shape (P, 2)."""
+    rows, cols = shape
+    k = np.arange(rows * cols).reshape(rows, cols)
+    h = np.stack([k[:, :-1].ravel(), k[:, 1:].ravel()], axis=1)
+    v = np.stack([k[:-1, :].ravel(), k[1:, :].ravel()], axis=1)
+    return np.concatenate([h, v], axis=0).astype(np.int64)
+
+
+@dataclass(frozen=True)
+class ConstraintReport:
+    """How a voltage array sits against the device constraints.
+
+    Attributes: window ``vmin``/``vmax`` (V), ``neighbour_limit`` (V, or None),
+    the array's ``v_min``/``v_max`` (V), the largest step between edge-adjacent
+    pixels ``max_neighbour_step`` (V), ``n_violations`` (bound or neighbour
+    violations beyond ``tol``) and ``satisfied``.
+    """
+
+    vmin: float
+    vmax: float
+    neighbour_limit: float | None
+    v_min: float
+    v_max: float
+    max_neighbour_step: float
+    n_violations: int
+    satisfied: bool
+    tol: float = 1e-9
+
+    def __str__(self) -> str:
+        lim = "none" if self.neighbour_limit is None else f"< {self.neighbour_limit:g} V"
+        return (f"V in [{self.v_min:+.3f}, {self.v_max:+.3f}] V (window [{self.vmin:g}, {self.vmax:g}]), "
+                f"max neighbour step {self.max_neighbour_step:.3f} V (limit {lim}): "
+                f"{'OK' if self.satisfied else f'{self.n_violations} violation(s)'}")
+
+
+def check_constraints(V: ArrayLike, vmin: float = -1.0, vmax: float = 1.0,
+                      neighbour_limit: float | None = 1.0, tol: float = 1e-9) -> ConstraintReport:
+    """Report bounds and the neighbour limit (strict ``<``) for one ``(rows, cols)`` array, V."""
+    a = np.asarray(V, dtype=float)
+    if a.ndim != 2:
+        raise ValueError(f"V must be a (rows, cols) array of volts, got shape {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError("V contains NaN or inf")
+    steps = np.abs(a.ravel()[neighbour_pairs(a.shape)].dot([1.0, -1.0])) if a.size > 1 else np.zeros(1)
+    nb = int(np.sum(a < vmin - tol) + np.sum(a > vmax + tol))
+    nn = 0 if neighbour_limit is None else int(np.sum(steps >= neighbour_limit))
+    return ConstraintReport(float(vmin), float(vmax), None if neighbour_limit is None else float(neighbour_limit),
+                            float(a.min()), float(a.max()), float(steps.max()) if steps.size else 0.0,
+                            nb + nn, nb + nn == 0, tol)
+
+
+def _pair_sets(shape: tuple[int, int]) -> list[NDArray[np.int64]]:
+    """Neighbour pairs split into 4 sets of disjoint pairs (even/odd, rows/columns)."""
+    rows, cols = shape
+    k = np.arange(rows * cols).reshape(rows, cols)
+    sets = []
+    for start in (0, 1):
+        a = k[:, start:cols - 1:2]
+        sets.append(np.stack([a.ravel(), k[:, start + 1::2][:, :a.shape[1]].ravel()], axis=1))
+        b = k[start:rows - 1:2, :]
+        sets.append(np.stack([b.ravel(), k[start + 1::2, :][:b.shape[0]].ravel()], axis=1))
+    return [s for s in sets if s.size]
+
+
+def project_voltages(V: ArrayLike, vmin: float = -1.0, vmax: float = 1.0,
+                     neighbour_limit: float | None = 1.0, margin: float = 1e-3,
+                     max_iter: int = 2000, tol: float = 1e-10) -> Voltages:
+    """Euclidean projection of ``V`` (V, (rows, cols) or (B, rows, cols)) onto the constraints.
+
+    The feasible set is the box ``[vmin, vmax]`` intersected with
+    ``|V_a - V_b| <= neighbour_limit - margin`` for edge-adjacent pixels. It is the
+    intersection of five sets with closed-form projections (the box, and four sets
+    of disjoint neighbour pairs); Dykstra's algorithm converges to the projection.
+    """
+    a = np.array(V, dtype=float)
+    if a.ndim not in (2, 3) or not np.all(np.isfinite(a)):
+        raise ValueError(f"V must be a finite (rows, cols) or (B, rows, cols) array of volts, got shape {a.shape}")
+    single = a.ndim == 2
+    x = a.reshape((1,) + a.shape) if single else a
+    shape = x.shape[1:]
+    x = x.reshape(x.shape[0], -1)
+    if neighbour_limit is None:
+        out = np.clip(x, vmin, vmax)
+        return out.reshape(a.shape)
+    L = float(neighbour_limit) - float(margin)
+    if L <= 0:
+        raise ValueError(f"neighbour_limit - margin must be > 0 V, got {neighbour_limit} - {margin}")
+    sets = _pair_sets(shape)
+
+    def proj_pairs(y, pairs):
+        y = y.copy()
+        d = y[:, pairs[:, 0]] - y[:, pairs[:, 1]]
+        excess = np.sign(d) * np.maximum(np.abs(d) - L, 0.0) / 2
+        y[:, pairs[:, 0]] -= excess
+        y[:, pairs[:, 1]] += excess
+        return y
+
+    projs = [lambda y: np.clip(y, vmin, vmax)] + [functools.partial(proj_pairs, pairs=p) for p in sets]
+    incr = [np.zeros_like(x) for _ in projs]
+    all_pairs = neighbour_pairs(shape)
+    for _ in range(max_iter):
+        x_prev = x
+        for k, P in enumerate(projs):
+            y = x + incr[k]
+            xn = P(y)
+            incr[k] = y - xn
+            x = xn
+        steps = np.abs(x[:, all_pairs[:, 0]] - x[:, all_pairs[:, 1]])
+        feasible = steps.max() <= L + tol and x.min() >= vmin - tol and x.max() <= vmax + tol
+        if feasible and np.abs(x - x_prev).max() <= tol:
+            break
+    x = np.clip(x, vmin, vmax)
+    return x.reshape(a.shape)
+
+
+# ======================================================================== models
+@functools.lru_cache(maxsize=8)
+def _cached(path: str, mtime: float):
+    from .models import load_model
+    return load_model(path, device="cpu")
+
+
+def default_models(directory: str | os.PathLike | None = None, field: str = "z"):
+    """The shipped ``(forward, inverse)`` models from ``data/models`` (inverse None if absent).
+
+    ``field="z"`` loads ``forward.pt`` / ``inverse.pt``; another field loads
+    ``forward_<field>.pt`` / ``inverse_<field>.pt``.
+    """
+    d = Path(directory) if directory is not None else MODELS_DIR
+    suffix = "" if field == "z" else f"_{field}"
+    fpath, ipath = d / f"forward{suffix}.pt", d / f"inverse{suffix}.pt"
+    if not fpath.is_file():
+        raise FileNotFoundError(f"no forward model at {fpath}; train one with "
+                                "`python -m parmslab.models train` (see data/models/README.md)")
+    fwd = _cached(str(fpath), fpath.stat().st_mtime)
+    inv = _cached(str(ipath), ipath.stat().st_mtime) if ipath.is_file() else None
+    return fwd, inv
+
+
+# ======================================================================= inverse
+@dataclass
+class InverseResult:
+    """Outcome of :func:`inverse`.
+
+    Attributes
+    ----------
+    V : ndarray
+        ``(rows, cols)`` pixel voltages, V.
+    surface : ndarray
+        The forward model's surface for ``V`` on the ``n x n`` grid, mm.
+    target : ndarray
+        The target actually fitted, mm (the z component for a displacement target).
+    residual_rmse : float
+        RMSE between ``surface`` (plus ``offset``) and ``target`` over the weighted
+        points, mm.
+    offset : float
+        Constant height added to the surface before comparing (0 unless
+        ``free_offset=True``), mm.
+    constraints : ConstraintReport
+        Bounds and neighbour limit of ``V``.
+    method : str
+        ``"mlp"`` or ``"optimise"``.
+    warm_start_rmse : float
+        Residual of the starting voltages (the projected MLP answer), mm.
+    iterations : int
+        Solver iterations (0 for ``"mlp"``).
+    success : bool
+        The solver's convergence flag (True for ``"mlp"``).
+    message : str
+        The solver's message.
+    seconds : float
+        Wall time, s.
+    """
+
+    V: Voltages
+    surface: Array
+    target: Array
+    residual_rmse: float
+    offset: float
+    constraints: ConstraintReport
+    method: str
+    warm_start_rmse: float
+    iterations: int = 0
+    success: bool = True
+    message: str = ""
+    seconds: float = 0.0
+    info: dict[str, Any] = field(default_factory=dict)
+
+    def __array__(self, dtype=None, copy=None):
+        return np.asarray(self.V, dtype=dtype)
+
+
+class InverseVoltages(np.ndarray):
+    """A ``(rows, cols)`` voltage array (V) that also carries its :class:`InverseResult`.
+
+    Behaves as a plain ndarray; ``.result`` (and the shortcuts ``.surface``,
+    ``.residual_rmse``, ``.constraints``) give the details. Arrays derived from it
+    (slices, arithmetic) are plain ndarrays.
+    """
+
+    result: InverseResult
+
+    def __new__(cls, result: InverseResult) -> "InverseVoltages":
+        obj = np.asarray(result.V, dtype=float).copy().view(cls)
+        obj.result = result
+        return obj
+
+    def __array_finalize__(self, obj) -> None:
+        if obj is not None and not hasattr(self, "result"):
+            self.result = None  # type: ignore[assignment]
+
+    def __array_wrap__(self, arr, context=None, return_scalar=False):
+        out = np.asarray(arr)
+        return out[()] if return_scalar else out
+
+    def __getitem__(self, key):
+        return np.asarray(self)[key]
+
+    @property
+    def surface(self) -> Array:
+        return self.result.surface
+
+    @property
+    def residual_rmse(self) -> float:
+        return self.result.residual_rmse
+
+    @property
+    def constraints(self) -> ConstraintReport:
+        return self.result.constraints
+
+    def __reduce__(self):
+        return (np.asarray, (np.asarray(self),))
+
+
+def _target_z(target: ArrayLike, n: int) -> Array:
+    try:
+        t = np.asarray(target, dtype=float)
+    except (TypeError, ValueError):
+        raise TypeError("target must be an array of numbers (mm)") from None
+    if t.shape == (n, n, 3):
+        t = t[..., 2]
+    elif t.shape == (n * n,):
+        t = t.reshape(n, n)
+    if t.shape != (n, n):
+        raise ValueError(f"target must be a ({n}, {n}) z map in mm (or ({n}, {n}, 3) displacement) "
+                         f"for this model's {n} x {n} sampling grid, got shape {t.shape}")
+    if not np.all(np.isfinite(t)):
+        raise ValueError("target contains NaN or inf (mm); mask such points with weights=0 and fill them")
+    return t
+
+
+def _weights(weights, n: int) -> Array:
+    if weights is None:
+        return np.ones((n, n))
+    w = np.asarray(weights, dtype=float)
+    if w.shape != (n, n) or not np.all(np.isfinite(w)) or w.min() < 0 or w.sum() <= 0:
+        raise ValueError(f"weights must be a finite non-negative ({n}, {n}) array with a positive sum, "
+                         f"got shape {w.shape}")
+    return w / w.mean()
+
+
+class _Objective:
+    """Weighted MSE through the forward model, with value and gradient from one pass."""
+
+    def __init__(self, module, target: Array, w: Array, free_offset: bool) -> None:
+        self.m = module
+        self.t = torch.as_tensor(target.ravel(), dtype=torch.float64)
+        self.w = torch.as_tensor(w.ravel(), dtype=torch.float64)
+        self.free = free_offset
+        self._x = None
+        self.calls = 0
+
+    def residual(self, v: torch.Tensor):
+        r = self.m(v.reshape(1, -1))[0] - self.t
+        c = -(self.w * r).sum() / self.w.sum() if self.free else torch.zeros((), dtype=r.dtype)
+        return r + c, c
+
+    def _eval(self, x: Array) -> None:
+        if self._x is not None and np.array_equal(x, self._x):
+            return
+        self.calls += 1
+        v = torch.tensor(x, dtype=torch.float64, requires_grad=True)
+        r, _ = self.residual(v)
+        f = (self.w * r * r).mean()
+        (g,) = torch.autograd.grad(f, v)
+        self._x, self._f, self._g = x.copy(), float(f), g.numpy().copy()
+
+    def fun(self, x: Array) -> float:
+        self._eval(x)
+        return self._f
+
+    def jac(self, x: Array) -> Array:
+        self._eval(x)
+        return self._g
+
+    def evaluate(self, x: Array) -> tuple[Array, float, float]:
+        with torch.no_grad():
+            v = torch.as_tensor(x, dtype=torch.float64)
+            r, c = self.residual(v)
+            s = self.m(v.reshape(1, -1))[0]
+            rmse = float(torch.sqrt((self.w * r * r).mean()))
+        return s.numpy().copy(), rmse, float(c)
+
+
+def _jacobian(module, x: Array) -> Array:
+    """d surface / d V of a StandardisedMLP at ``x`` (forward-mode, float64), (n_out, n_in)."""
+    with torch.no_grad():
+        v = torch.as_tensor(x, dtype=torch.float64)
+        a = ((v - module.x_mean) / module.x_std).reshape(1, -1)
+        T = torch.diag(1.0 / module.x_std)               # (n_in, width): d a / d x
+        for layer in module.net:
+            if isinstance(layer, torch.nn.Linear):
+                a = layer(a)
+                T = T @ layer.weight.T
+            else:
+                with torch.enable_grad():
+                    h = a.detach().requires_grad_(True)
+                    out = layer(h)
+                    (d,) = torch.autograd.grad(out.sum(), h)
+                a = out.detach()
+                T = T * d
+        return (T * module.y_std).T.numpy().copy()
+
+
+def _blas_single_thread():
+    """Context limiting BLAS to one thread (SLSQP's small dense algebra slows down badly
+    when OpenBLAS spreads it over busy cores); a no-op without threadpoolctl."""
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:  # pragma: no cover
+        import contextlib
+        return contextlib.nullcontext()
+    return threadpool_limits(limits=1, user_api="blas")
+
+
+def _solve_slsqp(obj: "_Objective", module, x0: Array, w: Array, lo: float, hi: float,
+                 neighbour_limit: float | None, margin: float, shape: tuple[int, int],
+                 maxiter: int, ftol: float) -> tuple[Array, int, bool, str]:
+    """SLSQP in whitened coordinates ``V = x0 + M u`` with ``M^T H M = I``.
+
+    ``H`` is the Gauss-Newton Hessian of the objective at ``x0``, so SLSQP's BFGS
+    model (started at the identity) is nearly exact from the first step and it
+    converges in a few iterations instead of ~n_pixels.
+    """
+    from scipy.optimize import minimize
+
+    k = x0.size
+    J = _jacobian(module, x0)
+    H = (2.0 / J.shape[0]) * (J.T * w.ravel()) @ J
+    H += (1e-8 * np.trace(H) / k + 1e-12) * np.eye(k)
+    L = np.linalg.cholesky(H)
+    M = np.linalg.solve(L.T, np.eye(k))                 # L^-T
+    rows = [np.eye(k), -np.eye(k)]
+    rhs = [np.full(k, hi) - x0, x0 - np.full(k, lo)]
+    if neighbour_limit is not None:
+        P = neighbour_pairs(shape)
+        A = np.zeros((len(P), k))
+        A[np.arange(len(P)), P[:, 0]] = 1.0
+        A[np.arange(len(P)), P[:, 1]] = -1.0
+        Lm = neighbour_limit - margin
+        rows += [A, -A]
+        rhs += [Lm - A @ x0, Lm + A @ x0]
+    C = np.vstack(rows) @ M                             # C u <= d
+    d = np.concatenate(rhs)
+    cons = [{"type": "ineq", "fun": lambda u: d - C @ u, "jac": lambda u: -C}]
+    with warnings.catch_warnings(), _blas_single_thread():
+        warnings.simplefilter("ignore")
+        res = minimize(lambda u: obj.fun(x0 + M @ u), np.zeros(k), jac=lambda u: M.T @ obj.jac(x0 + M @ u),
+                       method="SLSQP", constraints=cons, options={"maxiter": int(maxiter), "ftol": float(ftol)})
+    return x0 + M @ res.x, int(res.nit), bool(res.success), str(res.message)
+
+
+def inverse(
+    target: ArrayLike,
+    method: str = "mlp",
+    *,
+    forward=None,
+    inverse_model=None,
+    models_dir: str | os.PathLike | None = None,
+    vmin: float = -1.0,
+    vmax: float = 1.0,
+    neighbour_limit: float | None = 1.0,
+    margin: float = 1e-3,
+    weights: ArrayLike | None = None,
+    free_offset: bool = False,
+    warm_start: ArrayLike | str = "mlp",
+    maxiter: int = 100,
+    ftol: float = 1e-10,
+    return_result: bool = False,
+):
+    """Pixel voltages that make a target surface.
+
+    Parameters
+    ----------
+    target : array_like
+        Target z on the model's ``n x n`` sampling grid, mm, shape ``(n, n)``
+        (``(n, n, 3)`` displacement: its z component is used; flat ``n*n`` accepted).
+        Need not be reachable (letters, steps): the best achievable is returned.
+    method : {"mlp", "optimise"}
+        ``"mlp"``: the inverse MLP's answer, projected onto the constraints.
+        ``"optimise"`` (or ``"optimize"``): minimise the weighted MSE through the
+        forward MLP with SLSQP under the constraints, warm-started from ``"mlp"``.
+    forward, inverse_model : ForwardMLP, InverseMLP, optional
+        Models to use; default the shipped ``data/models/forward.pt`` / ``inverse.pt``.
+        The forward model must predict ``z`` and the inverse take ``z`` input.
+    models_dir : path, optional
+        Directory of the shipped models (default ``parmslab.control.MODELS_DIR``).
+    vmin, vmax : float
+        Voltage bounds, V (default the paper's [-1, 1]).
+    neighbour_limit : float or None
+        The paper's strict limit on ``|V_a - V_b|`` for edge-adjacent pixels, V
+        (default 1); None disables it.
+    margin : float
+        Safety margin under the neighbour limit, V (default 0.001 V, so ``<`` holds).
+    weights : array_like, optional
+        ``(n, n)`` non-negative weights of the grid points (0 masks a point).
+    free_offset : bool
+        Compare up to a constant height (for targets whose absolute level is arbitrary).
+    warm_start : {"mlp", "zeros"} or array_like
+        Starting voltages for ``"optimise"`` (V); ``"mlp"`` falls back to zeros when no
+        inverse model is available.
+    maxiter : int
+        SLSQP iteration limit.
+    ftol : float
+        SLSQP tolerance on the objective (mm^2).
+    return_result : bool
+        Return the :class:`InverseResult` dataclass instead of the voltage array.
+
+    Returns
+    -------
+    InverseVoltages or InverseResult
+        By default a ``(rows, cols)`` ndarray of volts that also carries ``.result``,
+        ``.surface``, ``.residual_rmse`` and ``.constraints``.
+    """
+    t0 = time.perf_counter()
+    if not isinstance(method, str) or method.lower() not in _METHODS:
+        raise ValueError(f"method must be 'mlp' or 'optimise', got {method!r}")
+    method = _METHODS[method.lower()]
+    if not (np.isfinite(vmin) and np.isfinite(vmax) and vmin < vmax):
+        raise ValueError(f"need finite vmin < vmax (V), got vmin={vmin!r}, vmax={vmax!r}")
+    if neighbour_limit is not None and not (np.isfinite(neighbour_limit) and neighbour_limit > margin >= 0):
+        raise ValueError(f"neighbour_limit must be > margin >= 0 (V) or None, got {neighbour_limit!r} (margin {margin!r})")
+    if forward is None:
+        fwd0, inv0 = default_models(models_dir)
+        forward = fwd0
+        if inverse_model is None:
+            inverse_model = inv0
+    if getattr(forward, "kind", None) != "forward" or forward.field != "z":
+        raise ValueError("forward must be a ForwardMLP with field='z'")
+    if inverse_model is not None and (getattr(inverse_model, "kind", None) != "inverse" or inverse_model.field != "z"
+                                      or inverse_model.n != forward.n
+                                      or inverse_model.geometry.shape != forward.geometry.shape):
+        raise ValueError("inverse_model must be an InverseMLP with field='z' on the forward model's grid and geometry")
+    g: ArrayGeometry = forward.geometry
+    n = forward.n
+    t = _target_z(target, n)
+    w = _weights(weights, n)
+    lo, hi = max(vmin, forward.vmin), min(vmax, forward.vmax)
+    proj = functools.partial(project_voltages, vmin=lo, vmax=hi, neighbour_limit=neighbour_limit, margin=margin)
+
+    # --- starting point
+    if isinstance(warm_start, str):
+        if warm_start not in ("mlp", "zeros"):
+            raise ValueError(f"warm_start must be 'mlp', 'zeros' or a {g.shape} array (V), got {warm_start!r}")
+        if warm_start == "mlp" and inverse_model is not None:
+            V0 = inverse_model.predict(t)
+        elif method == "mlp":
+            raise ValueError("method='mlp' needs an inverse model (none given and none shipped)")
+        else:
+            V0 = np.zeros(g.shape)
+    else:
+        V0 = np.asarray(warm_start, dtype=float)
+        if V0.shape != g.shape or not np.all(np.isfinite(V0)):
+            raise ValueError(f"warm_start array must be finite with shape {g.shape} (V), got {V0.shape}")
+    if method == "mlp" and inverse_model is None:
+        raise ValueError("method='mlp' needs an inverse model (none given and none shipped)")
+    V0 = proj(V0)
+    obj = _Objective(forward.torch_module(torch.float64), t, w, free_offset)
+    _, rmse0, _ = obj.evaluate(V0.ravel())
+
+    x, it, ok, msg = V0.ravel(), 0, True, "inverse MLP (projected onto the constraints)"
+    if method == "optimise":
+        xs, it, ok, msg = _solve_slsqp(obj, forward.torch_module(torch.float64), V0.ravel(), w, lo, hi,
+                                       neighbour_limit, margin, g.shape, maxiter, ftol)
+        xs = proj(xs.reshape(g.shape)).ravel()  # remove round-off infeasibility
+        if obj.fun(xs) <= obj.fun(x):
+            x = xs
+    V = x.reshape(g.shape)
+    surf, rmse, off = obj.evaluate(x)
+    rep = check_constraints(V, lo, hi, neighbour_limit)
+    result = InverseResult(V=V, surface=surf.reshape(n, n) + 0.0, target=t, residual_rmse=rmse, offset=off,
+                           constraints=rep, method=method, warm_start_rmse=rmse0, iterations=it,
+                           success=ok, message=msg, seconds=time.perf_counter() - t0,
+                           info={"function_calls": obj.calls})
+    return result if return_result else InverseVoltages(result)

@@ -1,0 +1,164 @@
+"""Tests of parmslab.control: constraints, projection, the MLP and optimisation inverses."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from scipy.optimize import minimize
+
+from parmslab import ArrayGeometry
+from parmslab.control import (InverseResult, _jacobian, check_constraints, inverse, neighbour_pairs,
+                              project_voltages)
+from parmslab.models import ForwardMLP, InverseMLP
+
+torch.set_num_threads(1)
+G = ArrayGeometry()
+
+
+def random_forward(seed: int = 0) -> ForwardMLP:
+    """An untrained forward MLP with random weights: a known smooth nonlinear map V -> z."""
+    f = ForwardMLP(hidden=(64, 64), activation="tanh", seed=seed, device="cpu")
+    with torch.no_grad():
+        f.module.y_std.fill_(3.0)              # a few mm of relief
+    f.history = None
+    return f
+
+
+def steps(V):
+    V = np.asarray(V)
+    return np.concatenate([np.abs(np.diff(V, axis=0)).ravel(), np.abs(np.diff(V, axis=1)).ravel()])
+
+
+# ------------------------------------------------------------ constraints
+def test_neighbour_pairs_and_report():
+    P = neighbour_pairs((6, 6))
+    assert P.shape == (60, 2)
+    assert all(abs(a // 6 - b // 6) + abs(a % 6 - b % 6) == 1 for a, b in P)
+    V = np.zeros((6, 6))
+    V[2, 3] = 1.0
+    assert not check_constraints(V).satisfied          # a 1 V step violates the strict < 1 V
+    assert check_constraints(V, neighbour_limit=1.01).satisfied
+    V[0, 0] = -1.2
+    rep = check_constraints(V)
+    assert rep.n_violations == 4 + 1 + 2 and rep.v_min == -1.2 and rep.max_neighbour_step == pytest.approx(1.2)
+
+
+def test_projection_is_feasible_and_euclidean():
+    rng = np.random.default_rng(0)
+    V = rng.uniform(-2, 2, (4, 6, 6))
+    P = project_voltages(V)
+    for v, p in zip(V, P):
+        assert p.min() >= -1 and p.max() <= 1 and steps(p).max() < 1.0
+        # independent check: SLSQP on ||x - v||^2 with the same constraints
+        A = np.zeros((60, 36))
+        pairs = neighbour_pairs((6, 6))
+        A[np.arange(60), pairs[:, 0]], A[np.arange(60), pairs[:, 1]] = 1.0, -1.0
+        L = 1.0 - 1e-3
+        ref = minimize(lambda x: np.sum((x - v.ravel()) ** 2), np.zeros(36), jac=lambda x: 2 * (x - v.ravel()),
+                       method="SLSQP", bounds=[(-1, 1)] * 36,
+                       constraints=[{"type": "ineq", "fun": lambda x: np.concatenate([L - A @ x, L + A @ x])}],
+                       options={"ftol": 1e-14, "maxiter": 500})
+        assert np.linalg.norm(p.ravel() - v.ravel()) == pytest.approx(np.linalg.norm(ref.x - v.ravel()), abs=1e-5)
+    ok = project_voltages(np.clip(V[0], -0.3, 0.3))
+    assert np.allclose(ok, np.clip(V[0], -0.3, 0.3))    # feasible input is unchanged
+
+
+def test_jacobian_matches_finite_differences():
+    f = random_forward(1)
+    m = f.torch_module()
+    x = np.random.default_rng(2).uniform(-1, 1, 36)
+    J = _jacobian(m, x)
+    h = 1e-6
+    with torch.no_grad():
+        fd = np.stack([(m(torch.as_tensor(x + h * e).reshape(1, -1))[0] - m(torch.as_tensor(x - h * e).reshape(1, -1))[0]).numpy()
+                       / (2 * h) for e in np.eye(36)], axis=1)
+    assert np.allclose(J, fd, atol=1e-7 * np.abs(fd).max())
+
+
+# --------------------------------------------------------------- optimise
+def test_optimiser_recovers_a_reachable_target():
+    f = random_forward(3)
+    rng = np.random.default_rng(4)
+    for _ in range(3):
+        Vt = project_voltages(rng.uniform(-0.9, 0.9, (6, 6)))
+        target = f.predict(Vt)
+        r = inverse(target, "optimise", forward=f, warm_start="zeros", return_result=True)
+        assert isinstance(r, InverseResult)
+        assert r.residual_rmse < 1e-3 * np.abs(target).max()
+        assert r.residual_rmse < 0.01 * r.warm_start_rmse
+        assert r.constraints.satisfied and np.abs(r.V).max() <= 1 and steps(r.V).max() < 1
+        assert np.allclose(r.surface, f.predict(r.V), atol=1e-5)
+
+
+def test_optimiser_respects_constraints_on_unreachable_targets():
+    f = random_forward(5)
+    X, Y = G.sampling_grid(20)
+    rng = np.random.default_rng(6)
+    # a step, a letter-like bar pattern, and a surface made by voltages that break the limits
+    Vbad = rng.choice([-1.6, 1.6], size=(6, 6))
+    f_wide = ForwardMLP(hidden=(64, 64), activation="tanh", seed=5, vmin=-2, vmax=2)
+    f_wide.module.load_state_dict(f.module.state_dict())
+    targets = [np.where(X > 0, 4.0, -2.0), 3.0 * ((np.abs(X) < 6) | (np.abs(Y - 20) < 4)), f_wide.predict(Vbad)]
+    for t in targets:
+        r = inverse(t, "optimise", forward=f, warm_start="zeros", return_result=True)
+        assert r.constraints.satisfied, r.constraints
+        assert r.V.min() >= -1 and r.V.max() <= 1 and steps(r.V).max() < 1.0
+        assert r.residual_rmse == pytest.approx(np.sqrt(np.mean((f.predict(r.V) - t) ** 2)), rel=1e-4)
+        assert r.residual_rmse <= r.warm_start_rmse + 1e-12
+        # no better than the optimum: compare with the best of many random feasible voltages
+        cands = project_voltages(rng.uniform(-1, 1, (200, 6, 6)))
+        best_random = np.sqrt(np.mean((f.predict(cands) - t) ** 2, axis=(1, 2))).min()
+        assert r.residual_rmse < best_random
+
+
+def test_free_offset_and_weights():
+    f = random_forward(7)
+    Vt = project_voltages(np.random.default_rng(8).uniform(-0.8, 0.8, (6, 6)))
+    t = f.predict(Vt) + 5.0
+    r = inverse(t, "optimise", forward=f, warm_start="zeros", free_offset=True, return_result=True)
+    assert r.residual_rmse < 1e-3 and r.offset == pytest.approx(5.0, abs=1e-3)
+    r0 = inverse(t, "optimise", forward=f, warm_start="zeros", return_result=True)
+    assert r0.residual_rmse > 1.0
+    w = np.ones((20, 20))
+    w[:, :10] = 0.0
+    t2 = f.predict(Vt)
+    t2[:, :10] = 100.0                                   # masked nonsense
+    rw = inverse(t2, "optimise", forward=f, warm_start="zeros", weights=w, return_result=True)
+    assert rw.residual_rmse < 1e-2
+
+
+def test_mlp_method_and_array_behaviour():
+    f = random_forward(9)
+    rng = np.random.default_rng(10)
+    V = project_voltages(rng.uniform(-1, 1, (300, 6, 6)))
+    inv = InverseMLP(hidden=(32,), max_epochs=3).fit(f.predict(V), V, progress=False)
+    t = f.predict(V[0])
+    Vm = inverse(t, "mlp", forward=f, inverse_model=inv)
+    assert Vm.shape == (6, 6) and Vm.constraints.satisfied
+    assert np.array_equal(np.asarray(Vm), project_voltages(inv.predict(t)))
+    Vo = inverse(t, "optimise", forward=f, inverse_model=inv)
+    assert Vo.residual_rmse <= Vm.residual_rmse + 1e-12
+    # usable as a plain (6, 6) array
+    d = Vo - np.zeros((6, 6))
+    assert type(d) is np.ndarray and float(np.abs(Vo).max()) <= 1.0
+    assert G.check_voltages(Vo).shape == (6, 6)
+    assert torch.as_tensor(np.asarray(Vo)).shape == (6, 6)
+    r = inverse(t, "optimize", forward=f, inverse_model=inv, return_result=True)
+    assert np.asarray(r).shape == (6, 6) and r.method == "optimise"
+
+
+def test_inverse_bad_input():
+    f = random_forward(11)
+    with pytest.raises(ValueError, match=r"\(20, 20\) z map"):
+        inverse(np.zeros((10, 10)), "optimise", forward=f)
+    with pytest.raises(ValueError, match="NaN"):
+        inverse(np.full((20, 20), np.nan), "optimise", forward=f)
+    with pytest.raises(ValueError, match="method"):
+        inverse(np.zeros((20, 20)), "gradient", forward=f)
+    with pytest.raises(ValueError, match="needs an inverse model"):
+        inverse(np.zeros((20, 20)), "mlp", forward=f)
+    with pytest.raises(ValueError, match="vmin"):
+        inverse(np.zeros((20, 20)), "optimise", forward=f, vmin=1, vmax=-1)
+    with pytest.raises(ValueError, match="weights"):
+        inverse(np.zeros((20, 20)), "optimise", forward=f, weights=np.zeros((20, 20)))
