@@ -283,21 +283,22 @@ class SerialDevice:
         """
         seq = self._next_seq()
         self._write(command(seq, name, *args))
-        deadline = time.monotonic() + (self.timeout if timeout is None else timeout)
+        wait = self.timeout if timeout is None else timeout
+        deadline = time.monotonic() + wait
+        garbled = 0
         while time.monotonic() < deadline:
             for m in self._pump():
-                if m.kind == "EVT" or m.seq == 0 and m.kind != "ERR":
+                if m.kind == "EVT":
                     self._events.append(m)
                 elif m.seq == seq:
                     if m.kind == "ERR":
                         raise DeviceError(f"device refused {name}: ERR {m.code} {m.name} {' '.join(m.args)}".strip(),
                                           code=m.code)
                     return m
-                elif m.kind == "ERR" and m.seq == 0 and m.code == 1:
-                    # our command was garbled on the way: nothing was executed, say so
-                    raise DeviceError(f"device rejected the CRC of {name} (line noise?)", code=1)
-        raise DeviceError(f"no reply to {name} from {self.url} within "
-                          f"{self.timeout if timeout is None else timeout:.2f} s")
+                elif m.kind == "ERR" and m.seq == 0:
+                    garbled += 1      # a frame the device could not read (ours or an earlier one)
+        extra = f" (the device reported {garbled} unreadable frame(s): line noise?)" if garbled else ""
+        raise DeviceError(f"no reply to {name} from {self.url} within {wait:.2f} s{extra}")
 
     def events(self) -> list[Message]:
         """Events received so far (and clear them)."""
