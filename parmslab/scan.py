@@ -218,5 +218,533 @@ def pixel_voltages(step: Step) -> np.ndarray:
     return c[None, :] - r[:, None]
 
 
-__all__ = ["Step", "Schedule", "pixel_voltages", "VREF", "DAC_BITS"]
 
+# ====================================================================== planners
+#
+# Three schedule families for the same target pixel voltages ``V`` (rows, cols), V:
+#
+# * ``direct_passive`` (DPA, Fig. 2A): every needed line at once, potentials
+#   solving ``phi_col[j] - phi_row[i] = V[i, j]`` (the issue writes
+#   ``r_i - c_j`` with the names the other way round; we keep data line minus
+#   scan line);
+# * ``progressive`` (PS, Fig. 2B-D, the paper's control system): a positive
+#   round then a negative round, one scan line at a time;
+# * ``adaptive`` (beyond the paper): PS that skips what has nothing to do and
+#   sets each dwell from the predicted charge.
+#
+# A Step holds one level per line, so a line cannot be driven from two sources at
+# once by construction; DAC range and GPIO levels are checked by Schedule.validate.
+
+#: Targets smaller than half a DAC LSB count as zero (not driven by PS), V.
+ZERO_TOL: float = 0.5 * VREF / ((1 << DAC_BITS) - 1)
+#: The paper's PS dwell per scan line (current falls 85.3 % in 3 s), s.
+PS_DWELL: float = 3.0
+
+
+def check_target(target: Any, limit: float = 1.0, name: str = "target",
+                 shape: Optional[tuple[int, int]] = None) -> np.ndarray:
+    """Validate pixel voltages: a finite 2-D (rows, cols) array within [-limit, limit] V.
+
+    Parameters
+    ----------
+    target : array_like
+        Pixel voltages, V.
+    limit : float
+        Allowed magnitude, V (the actuator window is 1 V).
+    name : str
+        Name used in the error message.
+    shape : (int, int), optional
+        Required shape.
+    """
+    try:
+        a = np.array(target, dtype=float)
+    except (TypeError, ValueError):
+        raise TypeError(f"{name} must be a 2-D array of pixel voltages (V)") from None
+    if a.ndim != 2 or min(a.shape) < 1:
+        raise ValueError(f"{name} must be a 2-D (rows, cols) array of pixel voltages, got shape {a.shape}")
+    if shape is not None and a.shape != tuple(shape):
+        raise ValueError(f"{name} must have shape {tuple(shape)} (rows, cols), got {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"{name} contains NaN or inf; allowed range [{-limit}, {limit}] V")
+    lo, hi = float(a.min()), float(a.max())
+    if lo < -limit - 1e-12 or hi > limit + 1e-12:
+        raise ValueError(f"{name} must lie in the actuator window [{-limit}, {limit}] V, "
+                         f"got values in [{lo:.4g}, {hi:.4g}] V")
+    return a
+
+
+def _check_dwell(dwell: Any, name: str = "dwell") -> float:
+    try:
+        d = float(dwell)
+    except (TypeError, ValueError):
+        raise TypeError(f"{name} must be a number of seconds, got {dwell!r}") from None
+    if not math.isfinite(d) or d <= 0:
+        raise ValueError(f"{name} must be finite and > 0 s, got {dwell!r}")
+    return d
+
+
+def voltage_error(achieved: Any, target: Any, full_scale: float = 1.0) -> float:
+    """Average absolute pixel-voltage error in % of full scale (the paper's Table 1 metric).
+
+    Parameters
+    ----------
+    achieved, target : array_like
+        Pixel voltages, V, same shape.
+    full_scale : float
+        Full scale, V (the actuator window's 1 V).
+    """
+    a = np.asarray(achieved, float)
+    t = np.asarray(target, float)
+    if a.shape != t.shape:
+        raise ValueError(f"achieved and target must have the same shape, got {a.shape} and {t.shape}")
+    return float(100.0 * np.mean(np.abs(a - t)) / full_scale)
+
+
+# ------------------------------------------------------------------ PS
+def progressive(target: Any, dwell: float = PS_DWELL, *, vref: float = VREF, limit: float = 1.0,
+                skip_empty: bool = False) -> Schedule:
+    """Progressive scan (PS) exactly as the paper's control system does it.
+
+    Positive round: for each scan line ``i`` in turn, that line at 0 V (GPIO low),
+    the data lines of its positive pixels at their DAC voltage ``V[i, j]``, every
+    other line floating. Negative round: each scan line at ``vref`` (GPIO high),
+    the data lines of its negative pixels at ``vref + V[i, j]``. Zero pixels
+    (|V| below half an LSB) are never connected. Every line gets its ``dwell``,
+    even when nothing is connected on it (set ``skip_empty`` to drop those).
+
+    Parameters
+    ----------
+    target : (rows, cols) array_like
+        Pixel voltages, V, within [-limit, limit].
+    dwell : float
+        Time per scan line and round, s (paper: 3 s).
+    vref : float
+        DAC / GPIO full scale, V.
+    limit : float
+        Largest |V| accepted, V (1 V actuator window; :func:`compensate` may overdrive).
+    skip_empty : bool
+        Leave out steps in which no data line is connected.
+
+    Returns
+    -------
+    Schedule
+        ``2 * rows`` steps (``hardware="rig"``), ``meta["planner"] = "progressive"``.
+
+    Examples
+    --------
+    >>> s = progressive([[0.5, -0.2], [0.0, 1.0]])
+    >>> len(s), s.steps[0].cols, s.steps[2].rows
+    (4, (0.5, None), (5.0, None))
+    """
+    V = check_target(target, limit=limit)
+    d = _check_dwell(dwell)
+    nr, nc = V.shape
+    steps = []
+    for sign, level in ((1, 0.0), (-1, vref)):
+        for i in range(nr):
+            cols = tuple(level + float(V[i, j]) if sign * V[i, j] > ZERO_TOL else None for j in range(nc))
+            if skip_empty and all(c is None for c in cols):
+                continue
+            rows = tuple(level if k == i else None for k in range(nr))
+            steps.append(Step(rows=rows, cols=cols, dwell=d, label=f"row {i} {'+' if sign > 0 else '-'}"))
+    if not steps:   # an all-zero target with skip_empty: one idle step
+        steps.append(Step(rows=(None,) * nr, cols=(None,) * nc, dwell=d, label="idle"))
+    return Schedule(steps, shape=(nr, nc), hardware="rig", vref=vref,
+                    meta={"planner": "progressive", "dwell": d, "target": V.tolist()})
+
+
+# ------------------------------------------------------------------ DPA
+def _additive(S: np.ndarray, atol: float = 1e-6) -> bool:
+    R = S - S[:, :1] - S[:1, :] + S[0, 0]
+    return bool(np.all(np.abs(R) <= atol))
+
+
+def direct_passive(target: Any, hardware: str = "ideal", dwell: Optional[float] = None, *,
+                   vref: float = VREF, strict: bool = False) -> Schedule:
+    """Direct passive addressing (DPA, Fig. 2A): all needed lines at once.
+
+    Line potentials solve ``phi_col[j] - phi_row[i] = V[i, j]`` (data line minus
+    scan line):
+
+    * if the whole target has that additive form (and, on the rig, the hardware
+      can make it) every line is driven and the target is **exact**
+      (``meta["exact"] = True``, Demo III);
+    * otherwise only the lines that carry a non-zero pixel are driven, the others
+      float (as the paper does for Demo II); this is **possible** if the non-zero
+      block is additive: the non-zero pixels are then set exactly and the others
+      are left to the network (``meta["exact"] = False``, Demos I, II);
+    * else DPA cannot make the target (``meta["possible"] = False``, Demo IV):
+      a best-effort least-squares schedule is returned, or ValueError if ``strict``.
+
+    Parameters
+    ----------
+    target : (rows, cols) array_like
+        Pixel voltages, V, in [-1, 1].
+    hardware : {"ideal", "rig"}
+        ``"ideal"``: any potential on any line (Fig. 2A). ``"rig"``: scan lines
+        only 0 V or ``vref`` (GPIO), data lines 0..vref (DAC), so the driven scan
+        lines must share one level and the driven block must have identical rows
+        of one sign: far fewer patterns.
+    dwell : float, optional
+        Hold time, s; default one PS frame (``2 * rows * 3 s``), long enough to
+        reach steady state (> 10 pixel time constants).
+    vref : float
+        DAC / GPIO full scale, V.
+    strict : bool
+        Raise ValueError when DPA cannot make the target.
+
+    Returns
+    -------
+    Schedule
+        One step; ``meta`` has ``exact``, ``possible``, ``floating_rows``,
+        ``floating_cols`` and ``reason``.
+
+    Examples
+    --------
+    >>> s = direct_passive([[1.0, 0.0], [0.0, -1.0]])
+    >>> s.meta["possible"], s.meta["exact"], s.steps[0].rows, s.steps[0].cols
+    (True, True, (-0.5, 0.5), (0.5, -0.5))
+    """
+    V = check_target(target)
+    if hardware not in ("ideal", "rig"):
+        raise ValueError(f"hardware must be 'ideal' or 'rig', got {hardware!r}")
+    nr, nc = V.shape
+    d = _check_dwell(2 * nr * PS_DWELL if dwell is None else dwell)
+    nz = np.abs(V) > ZERO_TOL
+
+    def potentials(rows_on: np.ndarray, cols_on: np.ndarray) -> Optional[tuple[np.ndarray, np.ndarray]]:
+        S = V[np.ix_(rows_on, cols_on)]
+        if S.size == 0 or not _additive(S):
+            return None
+        r = S[0, 0] - S[:, 0]          # phi_row relative to the first driven row
+        c = S[0, :] + 0.0              # so that c_j - r_i = S_ij
+        if hardware == "ideal":
+            off = -(max(r.max(), c.max()) + min(r.min(), c.min())) / 2
+            return r + off, c + off
+        if np.ptp(r) > 1e-9:           # GPIO scan lines must share one level
+            return None
+        if S.min() >= -1e-12:
+            return np.zeros_like(r), c - r[0]
+        if S.max() <= 1e-12:
+            return np.full_like(r, vref), vref + c - r[0]
+        return None
+
+    all_r, all_c = np.arange(nr), np.arange(nc)
+    req_r, req_c = all_r[nz.any(axis=1)], all_c[nz.any(axis=0)]
+    exact, possible, reason = False, False, ""
+    sol = potentials(all_r, all_c)
+    if sol is not None:
+        rows_on, cols_on, exact, possible = all_r, all_c, True, True
+        reason = "additive target: every line driven, no floating line"
+    elif req_r.size == 0:
+        rows_on, cols_on, possible = req_r, req_c, True
+        reason = "all-zero target: every line floating"
+        sol = (np.zeros(0), np.zeros(0))
+    else:
+        sol = potentials(req_r, req_c)
+        if sol is not None:
+            rows_on, cols_on, possible = req_r, req_c, True
+            reason = "non-zero pixels exact; lines with only zero pixels floating"
+        else:
+            reason = ("the non-zero block is not of the form phi_col - phi_row"
+                      + (" with one GPIO level" if hardware == "rig" else ""))
+            if strict:
+                raise ValueError(f"direct_passive: target not reachable by DPA on '{hardware}' hardware: {reason}")
+            # best effort: least-squares additive fit on every line
+            rows_on, cols_on = all_r, all_c
+            c = V.mean(axis=0)
+            r = -(V - c[None, :]).mean(axis=1)
+            if hardware == "ideal":
+                sol = (r, c)
+            else:
+                sol = (np.zeros(nr), np.clip(np.maximum(V, 0).mean(axis=0), 0.0, vref))
+    rows: list[Level] = [None] * nr
+    cols: list[Level] = [None] * nc
+    for k, i in enumerate(rows_on):
+        rows[int(i)] = float(sol[0][k])
+    for k, j in enumerate(cols_on):
+        cols[int(j)] = float(sol[1][k])
+    meta = {"planner": "direct_passive", "hardware": hardware, "exact": exact, "possible": possible,
+            "reason": reason, "target": V.tolist(),
+            "floating_rows": [i for i in range(nr) if rows[i] is None],
+            "floating_cols": [j for j in range(nc) if cols[j] is None]}
+    step = Step(rows=tuple(rows), cols=tuple(cols), dwell=d, label="DPA")
+    return Schedule([step], shape=(nr, nc), hardware=hardware, vref=vref, meta=meta)
+
+
+# ------------------------------------------------------------------ adaptive
+def _residual_curve(params: Any, area: float, tmax: float, n: int = 400) -> tuple[np.ndarray, np.ndarray]:
+    """Fraction of a voltage change still missing in the pixel's *charge* after driving for t.
+
+    The relaxed voltage after floating is ``(C_1 V_1 + C_2 V_2) / (C_1 + C_2)``;
+    the curve is for a pixel at rest (V_1 = V_2) driven at a new level (leakage neglected).
+    """
+    from scipy.linalg import expm
+
+    pc = params.circuit(area)
+    A, _ = pc.state_matrices(True)
+    t = np.linspace(0.0, tmax, n)
+    E1 = expm(A * (t[1] - t[0]))
+    x = np.array([1.0, 1.0])
+    out = np.empty(n)
+    for k in range(n):
+        out[k] = (pc.C_1 * x[0] + pc.C_2 * x[1]) / (pc.C_1 + pc.C_2)
+        x = E1 @ x
+    return t, out
+
+
+def adaptive(target: Any, previous: Any = None, *, dwell_max: float = PS_DWELL, dwell_min: float = 0.2,
+             change_tol: float = 0.02, params: Any = None, area: float = 56.25,
+             vref: float = VREF) -> Schedule:
+    """Adaptive progressive scan: only what changed, each dwell from the predicted charge.
+
+    Beyond the paper. Compared with :func:`progressive`:
+
+    * a pixel is connected only if its target differs from ``previous`` (the
+      present pixel voltages, e.g. the last frame's ``Trace.final``) by more
+      than ``change_tol``; pixels moving to 0 V are driven at 0 V (DAC 0 V in the
+      positive round, ``vref`` in the negative round, by the sign they come from);
+    * scan lines and rounds with nothing to do are skipped;
+    * each step's dwell is the time after which the charge the worst pixel of
+      that step still misses is no more than what fixed PS leaves for a
+      full-scale (1 V) change at ``dwell_max`` (single-pixel circuit of
+      ``params.circuit(area)``), clipped to [dwell_min, dwell_max].
+
+    Parameters
+    ----------
+    target : (rows, cols) array_like
+        Pixel voltages, V, in [-1, 1].
+    previous : (rows, cols) array_like, Trace or None
+        Present pixel voltages, V (None: a discharged array).
+    dwell_max, dwell_min : float
+        Dwell bounds, s.
+    change_tol : float
+        Changes at or below this are skipped, V.
+    params : ActuatorParams, optional
+        Actuator used for the charge prediction (default library values).
+    area : float
+        Pixel overlap area, mm^2 (default 7.5 x 7.5 mm).
+    vref : float
+        DAC / GPIO full scale, V.
+
+    Returns
+    -------
+    Schedule
+        ``meta["planner"] = "adaptive"``; possibly a single idle step if nothing changed.
+
+    Examples
+    --------
+    >>> s = adaptive([[0.5, 0.0], [0.0, 0.0]])
+    >>> len(s), s.steps[0].cols, s.steps[0].dwell < 3.0
+    (1, (0.5, None), True)
+    """
+    from .actuator import ActuatorParams
+
+    V = check_target(target)
+    nr, nc = V.shape
+    if previous is None:
+        P = np.zeros_like(V)
+    else:
+        prev = getattr(previous, "final", previous)
+        P = check_target(prev, limit=vref, name="previous", shape=V.shape)
+    dmax = _check_dwell(dwell_max, "dwell_max")
+    dmin = _check_dwell(dwell_min, "dwell_min")
+    if dmin > dmax:
+        raise ValueError(f"dwell_min must be <= dwell_max = {dmax} s, got {dwell_min!r}")
+    if not (math.isfinite(change_tol) and change_tol >= 0):
+        raise ValueError(f"change_tol must be finite and >= 0 V, got {change_tol!r}")
+    params = params or ActuatorParams()
+    t_grid, resid = _residual_curve(params, float(area), dmax)
+    eps = float(resid[-1])                      # PS residual for a 1 V change
+    delta = V - P
+    upd = np.abs(delta) > change_tol
+    # round by the sign of the target; a target of 0 takes the sign it comes from
+    sign = np.where(np.abs(V) > ZERO_TOL, np.sign(V), -np.sign(P))
+    sign[sign == 0] = 1
+    steps = []
+    for s, level in ((1, 0.0), (-1, vref)):
+        for i in range(nr):
+            js = [j for j in range(nc) if upd[i, j] and sign[i, j] == s]
+            if not js:
+                continue
+            need = max(abs(delta[i, j]) for j in js)
+            ok = np.nonzero(need * resid <= eps + 1e-12)[0]
+            d = float(t_grid[ok[0]]) if ok.size else dmax
+            d = min(dmax, max(dmin, d))
+            cols = tuple(level + float(V[i, j]) if j in js else None for j in range(nc))
+            rows = tuple(level if k == i else None for k in range(nr))
+            steps.append(Step(rows=rows, cols=cols, dwell=d, label=f"row {i} {'+' if s > 0 else '-'}"))
+    if not steps:
+        steps.append(Step(rows=(None,) * nr, cols=(None,) * nc, dwell=dmin, label="idle"))
+    return Schedule(steps, shape=(nr, nc), hardware="rig", vref=vref,
+                    meta={"planner": "adaptive", "target": V.tolist(), "updated": int(upd.sum())})
+
+
+# ------------------------------------------------------------------ compensation
+@dataclass
+class Compensation:
+    """Result of :func:`compensate`.
+
+    Attributes
+    ----------
+    inputs : (rows, cols) array, V
+        Corrected pixel inputs given to the planner.
+    schedule : Schedule
+        The schedule of the corrected inputs.
+    achieved : (rows, cols) array, V
+        Pixel voltages the crossbar reaches with them.
+    error : float
+        Average error, % of full scale (1 V).
+    uncompensated_error : float
+        Same without compensation, %.
+    unreachable : (rows, cols) bool array
+        Pixels whose input hit the limit while still off by more than ``tol``.
+    iterations : int
+    report : str
+        One line per unreachable pixel, or "all pixels within tolerance".
+    """
+
+    inputs: np.ndarray
+    schedule: Schedule
+    achieved: np.ndarray
+    error: float
+    uncompensated_error: float
+    unreachable: np.ndarray
+    iterations: int
+    report: str
+
+
+def compensate(target: Any, crossbar: Any, *, dwell: float = PS_DWELL, method: str = "network",
+               v_limit: float = 1.25, iterations: int = 6, tol: float = 0.01, v0: Any = None) -> Compensation:
+    """Progressive-scan inputs corrected for the electrode drop (and crosstalk) of the network.
+
+    ``method="network"``: fixed-point iteration on the network itself,
+    ``u <- clip(u + (target - achieved(u)))`` with ``achieved`` from
+    ``crossbar.simulate(progressive(u, dwell), v0).final``; it corrects the IR
+    drop, the incomplete charging in one dwell and the sneak-path crosstalk.
+    ``method="ir_map"``: the paper's static correction, ``u = target / f`` with
+    ``f`` the Fig. S7 fraction of each pixel (:func:`parmslab.circuit.ir_drop_map`).
+    Inputs are clipped to ``[-v_limit, v_limit]`` (the rig's DAC range allows more;
+    the limit protects the electrolyte: an assumption, the paper overdrove by
+    1 / 0.796 = 1.26x).
+
+    Parameters
+    ----------
+    target : (rows, cols) array_like
+        Wanted pixel voltages, V, in [-1, 1].
+    crossbar : parmslab.circuit.Crossbar
+        The network.
+    dwell : float
+        PS dwell, s.
+    method : {"network", "ir_map"}
+    v_limit : float
+        Largest |input|, V, in [1, 5].
+    iterations : int
+        Maximum fixed-point iterations (network method), >= 1.
+    tol : float
+        Stop when every pixel is within tol, V; also the unreachable threshold.
+    v0 : optional
+        Initial crossbar state (see :meth:`Crossbar.simulate`).
+
+    Returns
+    -------
+    Compensation
+    """
+    V = check_target(target, shape=tuple(crossbar.geometry.shape))
+    if method not in ("network", "ir_map"):
+        raise ValueError(f"method must be 'network' or 'ir_map', got {method!r}")
+    if not (1.0 <= float(v_limit) <= VREF):
+        raise ValueError(f"v_limit must be in [1, {VREF}] V, got {v_limit!r}")
+    if isinstance(iterations, bool) or not isinstance(iterations, (int, np.integer)) or iterations < 1:
+        raise ValueError(f"iterations must be an integer >= 1, got {iterations!r}")
+
+    def run(u: np.ndarray) -> np.ndarray:
+        return crossbar.simulate(progressive(u, dwell, limit=v_limit), v0=v0, record="steps").final
+
+    base = run(V)
+    if method == "ir_map":
+        from .circuit import ir_drop_map
+
+        u = np.clip(V / ir_drop_map(crossbar).fraction, -v_limit, v_limit)
+        ach = run(u)
+        it = 1
+    else:
+        u, ach, it = V.copy(), base, 0
+        best = (np.abs(ach - V).mean(), u, ach)
+        for it in range(1, iterations + 1):
+            u = np.clip(u + (V - ach), -v_limit, v_limit)
+            ach = run(u)
+            e = np.abs(ach - V).mean()
+            if e < best[0]:
+                best = (e, u.copy(), ach)
+            if np.max(np.abs(ach - V)) <= tol:
+                break
+        _, u, ach = best
+    err = np.abs(ach - V)
+    unreach = (np.abs(u) >= v_limit - 1e-9) & (err > tol)
+    lines = [f"pixel ({i}, {j}): target {V[i, j]:+.3f} V, reached {ach[i, j]:+.3f} V at the input limit "
+             f"{u[i, j]:+.3f} V" for i, j in zip(*np.nonzero(unreach))]
+    return Compensation(inputs=u, schedule=progressive(u, dwell, limit=v_limit), achieved=ach,
+                        error=voltage_error(ach, V), uncompensated_error=voltage_error(base, V),
+                        unreachable=unreach, iterations=it,
+                        report="\n".join(lines) if lines else "all pixels within tolerance")
+
+
+# ------------------------------------------------------------------ demos
+def demo_patterns(shape: tuple[int, int] = (6, 6)) -> dict[str, np.ndarray]:
+    """The four demonstration distributions of Fig. 2E / Table 1, for any array size.
+
+    * ``"I"``: one pixel at +1 V (row ``rows // 2 - 1``, column ``cols // 2``), all others 0;
+    * ``"II"``: two pixels of opposite polarity, (0, 0) = +1 V and (1, 1) = -1 V;
+    * ``"III"``: column stripes 0.2 .. 1.0 V, identical rows: DPA reaches it with
+      no floating line (even on the rig: every scan line at 0 V);
+    * ``"IV"``: a saddle ``x_j * y_i`` (x, y from -1 to 1): every pixel non-zero
+      and not of the form ``phi_col - phi_row``, so DPA cannot make it.
+
+    The paper does not print its patterns; these follow its descriptions.
+    """
+    nr, nc = (int(shape[0]), int(shape[1]))
+    if nr < 2 or nc < 2:
+        raise ValueError(f"shape must be at least (2, 2), got {shape!r}")
+    I_ = np.zeros((nr, nc))
+    I_[max(nr // 2 - 1, 0), nc // 2] = 1.0
+    II = np.zeros((nr, nc))
+    II[0, 0], II[1, 1] = 1.0, -1.0
+    III = np.tile(np.linspace(0.2, 1.0, nc), (nr, 1))
+    x = np.linspace(-1, 1, nc) if nc % 2 == 0 else np.linspace(-1, 1, nc + 1)[np.r_[0:nc // 2, nc // 2 + 1:nc + 1]]
+    y = np.linspace(-1, 1, nr) if nr % 2 == 0 else np.linspace(-1, 1, nr + 1)[np.r_[0:nr // 2, nr // 2 + 1:nr + 1]]
+    IV = np.outer(y, x)
+    return {"I": I_, "II": II, "III": III, "IV": IV}
+
+
+def demo_sequence(name: str = "wave", shape: tuple[int, int] = (6, 6), frames: int = 6) -> np.ndarray:
+    """Demo target sequences (frames, rows, cols), V, for dynamic morphing.
+
+    ``"wave"``: a cosine bump travelling across the columns; ``"grow"``: the
+    saddle of Demo IV growing from 0.2 to 1 of its amplitude, then one letter-like
+    ``"L"`` frame.
+    """
+    nr, nc = (int(shape[0]), int(shape[1]))
+    if isinstance(frames, bool) or not isinstance(frames, (int, np.integer)) or frames < 1:
+        raise ValueError(f"frames must be an integer >= 1, got {frames!r}")
+    if name == "wave":
+        out = []
+        jj, ii = np.meshgrid(np.arange(nc), np.arange(nr))
+        for k in range(frames):
+            c = k * (nc - 1) / max(frames - 1, 1)
+            out.append(np.round(0.8 * np.exp(-((jj - c) ** 2) / 2.0) * np.cos(np.pi * (ii - (nr - 1) / 2) / nr), 3))
+        return np.array(out)
+    if name == "grow":
+        IV = demo_patterns((nr, nc))["IV"]
+        out = [np.round(a * IV, 3) for a in np.linspace(0.2, 1.0, max(frames - 1, 1))]
+        L = np.full((nr, nc), -0.3)
+        L[:, 0] = 0.8
+        L[-1, :] = 0.8
+        out.append(L)
+        return np.array(out[:frames])
+    raise ValueError(f"name must be 'wave' or 'grow', got {name!r}")
+
+
+__all__ = ["Step", "Schedule", "pixel_voltages", "VREF", "DAC_BITS", "ZERO_TOL", "PS_DWELL",
+           "check_target", "voltage_error", "progressive", "direct_passive", "adaptive", "compensate",
+           "Compensation", "demo_patterns", "demo_sequence"]

@@ -1,0 +1,828 @@
+"""Passive-matrix crossbar network of a PARMS array and its transient simulation.
+
+Network (one node set per pixel ``(i, j)``, ``i`` = row = scan line, ``j`` =
+column = data line)::
+
+    data line j (top face) ... c_ij --[DL_top]-- a --R_s/2-- e --R_s/2-- b --[DL_bot]-- r_ij ... scan line i (bottom face)
+                                                             |
+                                          lateral ionic conductances to the
+                                          electrolyte nodes e of the neighbours
+
+* the pixel is the foundation's single-actuator circuit
+  (:meth:`parmslab.actuator.ActuatorParams.circuit` of the overlap area
+  ``pixel**2``), split symmetrically about the mid-separator electrolyte node
+  ``e`` so that lateral ionic currents have somewhere to enter: each face carries
+  ``R_s / 2`` and a double layer ``DL = [2 C_1 || R_p / 2 || (R_2 / 2 + 2 C_2)]``;
+  two such halves in series are exactly the foundation's
+  ``R_s + [C_1 || R_p || (R_2 + C_2)]``. The **pixel voltage** (the actuation
+  state, the voltage on ``C_1``) is the sum of the two ``DL`` capacitor
+  voltages, data-line side positive: ``V[i, j] = phi_col[j] - phi_row[i]`` at rest
+  (the issue writes ``r_i - c_j`` with the names the other way round; we keep the
+  house convention: data line minus scan line);
+* each electrode line is a chain of resistive segments between the pixel nodes
+  (sheet resistance ``sheet_resistance`` ohm/sq of the thin sputtered Pt/Pd under
+  12 um PPy, strip width = ``pixel``); the **contacts** are at the start of each
+  line: scan lines (rows) at the ``x = -x_edge`` sheet edge (column 0 side), data
+  lines (columns) at the ``y = -y_edge`` edge (row 0 side), so pixel
+  ``(rows-1, cols-1)`` is the one farthest from the contacts;
+* neighbouring pixels are coupled by lateral ionic conductances between their
+  electrolyte nodes (4-neighbours through the gaps, diagonal ones through the
+  separator outside the pixels), multiplied by ``blocker_factor`` where polymer
+  blockers fill the gaps;
+* line drivers: data lines are DACs (ideal source behind ``dac_resistance``,
+  12-bit quantised, 0..vref), scan lines GPIO pins (0 V or vref behind
+  ``gpio_resistance``); a relay connects or floats each line (a floating line
+  keeps only the ``isolation`` conductance to ground, which also fixes the
+  potential of an all-floating network).
+
+Simulation: modified nodal analysis (drivers as Norton equivalents, so the
+unknowns are the node potentials only), sparse matrices, implicit **BDF2**
+time stepping started by one backward-Euler step after every step boundary (the
+topology switches there); one sparse LU per distinct (topology, time step),
+cached and reused.
+
+Parameter choices (the paper's Section S2 / Fig. S7 values are not available):
+
+* pixel elements: the foundation's :class:`~parmslab.actuator.ActuatorParams`;
+* ``sheet_resistance``: **fitted** (:func:`fit_sheet_resistance`) so that the
+  far pixel gets 79.6 % of the contact voltage in the Fig. S7 protocol
+  (:func:`ir_drop_map`); the result, 0.454 ohm/sq, is at the low end for
+  sputtered Pt/Pd (a few 100 nm) in parallel with 12 um PPy; it scales with the
+  assumed pixel R_s (the sneak currents of the other pixels load the lines too,
+  so the "quarter of R_s" estimate of a single path gives about twice this);
+* lateral conductances: a **physical estimate** from the separator
+  (:func:`lateral_conductance_estimate`, ~2 uS, 10^4 x below 1 / R_s); blockers
+  divide them by 10 (:data:`BLOCKER_FACTOR`, an assumption). Table 1 was tried
+  as a fit target for them, but in this linear network stronger lateral paths
+  *lower* the PS errors of Demos I-III (they add discharge paths) instead of
+  raising them, so no value reproduces the paper's blocker effect; see
+  :func:`table1_study` and notebook 02.
+"""
+
+from __future__ import annotations
+
+import math
+import subprocess
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Optional, Union
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+from numpy.typing import NDArray
+from scipy.optimize import brentq
+
+from .actuator import ActuatorParams, PixelCircuit
+from .geometry import ArrayGeometry
+from .scan import DAC_BITS, VREF, Schedule, Step
+
+Array = NDArray[np.float64]
+
+#: Fitted sheet resistance of an electrode line (Pt/Pd + PPy), ohm per square
+#: (:func:`fit_sheet_resistance` on the default device; test_circuit re-fits it).
+SHEET_RESISTANCE: float = 0.4543
+#: PVDF separator thickness, mm (Fig. 1D).
+SEPARATOR_THICKNESS: float = 0.090
+#: Ratio of diagonal (through the separator outside the pixels) to 4-neighbour conductance.
+DIAGONAL_RATIO: float = 0.25
+#: Factor on the lateral conductances where polymer blockers (Sylgard 184 filling
+#: the pores) fill the gaps: an assumption (blocked pores, 10x less ionic area).
+BLOCKER_FACTOR: float = 0.1
+
+
+def lateral_conductance_estimate(geometry: ArrayGeometry, params: ActuatorParams,
+                                 separator: float = SEPARATOR_THICKNESS) -> float:
+    """Ionic conductance between the electrolytes of two 4-neighbour pixels, S.
+
+    The separator's ionic resistivity is taken from the pixel's series resistance
+    (``rho = r_s / t``, ohm*mm, with ``r_s`` the areal value, all of it attributed
+    to the separator: an upper bound on rho, so a lower bound on the lateral
+    conductance); the lateral path is one pitch long through a cross-section of
+    ``t * pixel``: ``G = t**2 * pixel / (r_s * pitch)``. For the default device
+    about 2 uS, i.e. ~10^4 times smaller than the pixel's own 1 / R_s.
+
+    Parameters
+    ----------
+    geometry : ArrayGeometry
+    params : ActuatorParams
+    separator : float
+        Separator thickness, mm.
+    """
+    t = _positive("separator (mm)", separator)
+    return t * t * geometry.pixel / (params.r_s * geometry.pitch)
+#: Fraction of the applied voltage the far pixel gets in the paper's Fig. S7.
+FAR_PIXEL_FRACTION: float = 0.796
+
+
+@dataclass
+class CrossbarState:
+    """Full internal state of a crossbar: every node potential, V.
+
+    Returned as :attr:`Trace.state` and accepted back as ``v0`` by
+    :meth:`Crossbar.simulate`, so a device carries its state from frame to frame.
+    """
+
+    v: Array
+    shape: tuple[int, int]
+    t: float = 0.0
+
+
+@dataclass
+class Trace:
+    """Result of :meth:`Crossbar.simulate`.
+
+    Attributes
+    ----------
+    t : (T,) array, s
+        Sample times (every internal time step, and every step boundary).
+    pixel : (T, rows, cols) array, V
+        Pixel actuation voltages (the voltage on ``C_1``).
+    final : (rows, cols) array, V
+        Pixel voltages at the end of the schedule.
+    line_currents : (T, rows + cols) array, A
+        Current delivered by each driver into its line (rows then columns);
+        0 while floating.
+    state : CrossbarState
+        Full internal state at the end (pass as ``v0`` to continue).
+    step_index : (T,) int array
+        Index of the schedule step each sample belongs to (-1 for t = 0).
+    step_end : (n_steps, rows, cols) array, V
+        Pixel voltages at the end of each step.
+    """
+
+    t: Array
+    pixel: Array
+    final: Array
+    line_currents: Array
+    state: CrossbarState
+    step_index: NDArray[np.int64]
+    step_end: Array
+
+
+def _positive(name: str, v: float, allow_zero: bool = False) -> float:
+    try:
+        f = float(v)
+    except (TypeError, ValueError):
+        raise TypeError(f"{name} must be a number, got {v!r}") from None
+    if not math.isfinite(f) or f < 0 or (f == 0 and not allow_zero):
+        raise ValueError(f"{name} must be finite and {'>= 0' if allow_zero else '> 0'}, got {v!r}")
+    return f
+
+
+class Crossbar:
+    """Crossbar network of a PARMS array (pixels, electrode lines, lateral ionic paths, drivers).
+
+    Parameters
+    ----------
+    geometry : ArrayGeometry, optional
+        Array layout (mm); default the paper's 6 x 6 device.
+    blockers : bool
+        Polymer blockers in the gaps (lateral conductances times ``blocker_factor``).
+    params : ActuatorParams, optional
+        Areal actuator circuit; the pixel is ``params.circuit(pixel**2)``.
+    sheet_resistance : float
+        Electrode sheet resistance, ohm/sq (fitted to Fig. S7, :data:`SHEET_RESISTANCE`).
+    lateral_conductance : float, optional
+        Ionic conductance between 4-neighbour pixel electrolytes without blockers, S
+        (default :func:`lateral_conductance_estimate`, from the separator).
+    diagonal_ratio : float
+        Diagonal-neighbour conductance as a fraction of ``lateral_conductance``.
+    blocker_factor : float
+        Multiplier on lateral conductances with blockers, in [0, 1].
+    dac_resistance, gpio_resistance : float
+        Output resistance of a data-line DAC and a scan-line GPIO, incl. relay and wire, ohm.
+    isolation : float
+        Conductance of every line contact to ground (board leakage), S; keeps a
+        fully floating network well posed.
+    dt : float
+        Maximum internal time step, s.
+    quantise : bool
+        Round data-line potentials of ``hardware="rig"`` schedules to 12-bit DAC codes.
+
+    Examples
+    --------
+    >>> from parmslab.scan import progressive
+    >>> xb = Crossbar(ArrayGeometry(rows=2, cols=2))
+    >>> tr = xb.simulate(progressive([[0.5, 0.0], [0.0, -0.5]], dwell=3.0))
+    >>> tr.final.shape, bool(0.3 < tr.final[0, 0] < 0.6)
+    ((2, 2), True)
+    """
+
+    def __init__(self, geometry: Optional[ArrayGeometry] = None, blockers: bool = True,
+                 params: Optional[ActuatorParams] = None, *,
+                 sheet_resistance: float = SHEET_RESISTANCE,
+                 lateral_conductance: Optional[float] = None,
+                 diagonal_ratio: float = DIAGONAL_RATIO,
+                 blocker_factor: float = BLOCKER_FACTOR,
+                 dac_resistance: float = 1.0, gpio_resistance: float = 1.0,
+                 isolation: float = 1e-9, dt: float = 0.05, quantise: bool = True) -> None:
+        if geometry is None:
+            geometry = ArrayGeometry()
+        if not isinstance(geometry, ArrayGeometry):
+            raise TypeError(f"geometry must be an ArrayGeometry, got {type(geometry).__name__}")
+        if params is None:
+            params = ActuatorParams()
+        if not isinstance(params, ActuatorParams):
+            raise TypeError(f"params must be an ActuatorParams, got {type(params).__name__}")
+        self.geometry = geometry
+        self.blockers = bool(blockers)
+        self.params = params
+        self.sheet_resistance = _positive("sheet_resistance (ohm/sq)", sheet_resistance, allow_zero=True)
+        if lateral_conductance is None:
+            lateral_conductance = lateral_conductance_estimate(geometry, params)
+        self.lateral_conductance = _positive("lateral_conductance (S)", lateral_conductance, allow_zero=True)
+        self.diagonal_ratio = _positive("diagonal_ratio", diagonal_ratio, allow_zero=True)
+        bf = _positive("blocker_factor", blocker_factor, allow_zero=True)
+        if bf > 1:
+            raise ValueError(f"blocker_factor must be in [0, 1], got {blocker_factor!r}")
+        self.blocker_factor = bf
+        self.dac_resistance = _positive("dac_resistance (ohm)", dac_resistance)
+        self.gpio_resistance = _positive("gpio_resistance (ohm)", gpio_resistance)
+        self.isolation = _positive("isolation (S)", isolation)
+        self.dt = _positive("dt (s)", dt)
+        self.quantise = bool(quantise)
+        self.pixel_circuit: PixelCircuit = params.circuit(geometry.pixel ** 2)
+        self._build()
+        self._lu: dict = {}
+
+    # ------------------------------------------------------------ assembly
+    def _build(self) -> None:
+        g = self.geometry
+        nr, nc = g.shape
+        npx = nr * nc
+        # node blocks per pixel: c (col electrode), a, e, b, r (row electrode), dT, dB
+        names = ("c", "a", "e", "b", "r", "dT", "dB")
+        self._blk = {n: k for k, n in enumerate(names)}
+        self.n_pixel_nodes = len(names) * npx
+        # contact pads: one per row line, one per column line
+        self._row_pad = self.n_pixel_nodes + np.arange(nr)
+        self._col_pad = self.n_pixel_nodes + nr + np.arange(nc)
+        self.n_nodes = self.n_pixel_nodes + nr + nc
+        pc = self.pixel_circuit
+
+        def node(name: str, i, j):
+            return self._blk[name] * npx + np.asarray(i) * nc + np.asarray(j)
+
+        self._node = node
+        rows_g: list = []
+        cols_g: list = []
+        vals_g: list = []
+        rows_c: list = []
+        cols_c: list = []
+        vals_c: list = []
+
+        def stamp(lst_r, lst_c, lst_v, n1, n2, val):
+            n1 = np.atleast_1d(n1).ravel()
+            n2 = np.atleast_1d(n2).ravel()
+            val = np.broadcast_to(np.asarray(val, float), n1.shape).ravel()
+            lst_r += [n1, n2, n1, n2]
+            lst_c += [n1, n2, n2, n1]
+            lst_v += [val, val, -val, -val]
+
+        def G(n1, n2, val):
+            stamp(rows_g, cols_g, vals_g, n1, n2, val)
+
+        def C(n1, n2, val):
+            stamp(rows_c, cols_c, vals_c, n1, n2, val)
+
+        I, J = np.meshgrid(np.arange(nr), np.arange(nc), indexing="ij")
+        # pixel stacks: two symmetric halves
+        for top, (outer, inner, res) in (("T", ("c", "a", "dT")), ("B", ("b", "r", "dB"))):
+            n_out, n_in, n_res = node(outer, I, J), node(inner, I, J), node(res, I, J)
+            C(n_out, n_in, 2 * pc.C_1)
+            G(n_out, n_in, 2.0 / pc.R_p)
+            G(n_out, n_res, 2.0 / pc.R_2)
+            C(n_res, n_in, 2 * pc.C_2)
+        G(node("a", I, J), node("e", I, J), 2.0 / pc.R_s)
+        G(node("e", I, J), node("b", I, J), 2.0 / pc.R_s)
+        # electrode lines: rows along x (contacts at j = 0 end), columns along y (contacts at i = 0 end)
+        w = g.pixel
+        rs = self.sheet_resistance
+        lead = g.margin + g.pitch / 2          # contact at the sheet edge -> first pixel centre
+        g_seg = 1.0 / max(rs * g.pitch / w, 1e-9)
+        g_lead = 1.0 / max(rs * lead / w, 1e-9)
+        if nc > 1:
+            G(node("r", I[:, :-1], J[:, :-1]), node("r", I[:, 1:], J[:, 1:]), g_seg)
+        if nr > 1:
+            G(node("c", I[:-1, :], J[:-1, :]), node("c", I[1:, :], J[1:, :]), g_seg)
+        G(self._row_pad, node("r", np.arange(nr), 0), g_lead)
+        G(self._col_pad, node("c", 0, np.arange(nc)), g_lead)
+        # lateral ionic conductances between electrolyte nodes
+        gl = self.lateral_conductance * (self.blocker_factor if self.blockers else 1.0)
+        gd = gl * self.diagonal_ratio
+        if gl > 0:
+            if nc > 1:
+                G(node("e", I[:, :-1], J[:, :-1]), node("e", I[:, 1:], J[:, 1:]), gl)
+            if nr > 1:
+                G(node("e", I[:-1, :], J[:-1, :]), node("e", I[1:, :], J[1:, :]), gl)
+            if gd > 0 and nr > 1 and nc > 1:
+                G(node("e", I[:-1, :-1], J[:-1, :-1]), node("e", I[1:, 1:], J[1:, 1:]), gd)
+                G(node("e", I[:-1, 1:], J[:-1, 1:]), node("e", I[1:, :-1], J[1:, :-1]), gd)
+        n = self.n_nodes
+        pads = np.concatenate([self._row_pad, self._col_pad])
+        rows_g.append(pads)
+        cols_g.append(pads)
+        vals_g.append(np.full(pads.size, self.isolation))
+        self.G = sp.csc_matrix((np.concatenate(vals_g), (np.concatenate(rows_g), np.concatenate(cols_g))),
+                               shape=(n, n))
+        self.C = sp.csc_matrix((np.concatenate(vals_c), (np.concatenate(rows_c), np.concatenate(cols_c))),
+                               shape=(n, n))
+        # pixel voltage = (v_c - v_a) + (v_b - v_r)
+        k = np.arange(npx)
+        P = sp.coo_matrix((np.concatenate([np.ones(npx), -np.ones(npx), np.ones(npx), -np.ones(npx)]),
+                           (np.tile(k, 4), np.concatenate([node("c", I, J).ravel(), node("a", I, J).ravel(),
+                                                           node("b", I, J).ravel(), node("r", I, J).ravel()]))),
+                          shape=(npx, n))
+        self.P = P.tocsr()
+        self._pads = pads
+
+    # ------------------------------------------------------------ drivers
+    def _drivers(self, step: Step, hardware: str, vref: float) -> tuple[Array, Array]:
+        """Driver conductance (S) and source potential (V) per line (rows then cols)."""
+        nr, nc = self.geometry.shape
+        g = np.zeros(nr + nc)
+        v = np.zeros(nr + nc)
+        full = (1 << DAC_BITS) - 1
+        for k, lv in enumerate(step.rows):
+            if lv is not None:
+                g[k] = 1.0 / self.gpio_resistance
+                v[k] = lv
+        for k, lv in enumerate(step.cols):
+            if lv is not None:
+                g[nr + k] = 1.0 / self.dac_resistance
+                if hardware == "rig" and self.quantise:
+                    lv = round(lv / vref * full) * vref / full
+                v[nr + k] = lv
+        return g, v
+
+    def _factor(self, gdrv: Array, h: float, order: int):
+        key = (tuple(np.round(gdrv, 12)), round(h, 12), order)
+        lu = self._lu.get(key)
+        if lu is None:
+            A = self.G + sp.csc_matrix((gdrv, (self._pads, self._pads)), shape=self.G.shape)
+            A = A + self.C * ((1.0 if order == 1 else 1.5) / h)
+            lu = spla.splu(A.tocsc())
+            if len(self._lu) > 256:
+                self._lu.clear()
+            self._lu[key] = lu
+        return lu
+
+    # ------------------------------------------------------------ state
+    def initial_state(self, v0: Union[None, CrossbarState, Array] = None) -> CrossbarState:
+        """Node potentials for ``v0``: None (all discharged), a CrossbarState, or (rows, cols) pixel voltages, V.
+
+        For a pixel-voltage array each pixel's double layers and reservoirs are set
+        to the given voltage (half on each face), electrode potentials to the
+        additive least-squares fit ``phi_col[j] - phi_row[i]`` of the pattern.
+        """
+        nr, nc = self.geometry.shape
+        if v0 is None:
+            return CrossbarState(np.zeros(self.n_nodes), (nr, nc))
+        if isinstance(v0, CrossbarState):
+            if v0.v.shape != (self.n_nodes,) or tuple(v0.shape) != (nr, nc):
+                raise ValueError(f"v0 state has {v0.v.shape[0]} nodes for shape {v0.shape}; "
+                                 f"this crossbar needs {self.n_nodes} for {(nr, nc)}")
+            return CrossbarState(v0.v.copy(), (nr, nc), v0.t)
+        V = self.geometry.check_voltages(v0, vmin=-VREF, vmax=VREF, name="v0")
+        # additive fit: V ~ c_j - r_i
+        c = V.mean(axis=0)
+        r = -(V - c[None, :]).mean(axis=1)
+        x = np.zeros(self.n_nodes)
+        node = self._node
+        I, J = np.meshgrid(np.arange(nr), np.arange(nc), indexing="ij")
+        vr = np.broadcast_to(r[:, None], (nr, nc))
+        vc = np.broadcast_to(c[None, :], (nr, nc))
+        x[node("r", I, J).ravel()] = vr.ravel()
+        x[node("c", I, J).ravel()] = vc.ravel()
+        x[node("a", I, J).ravel()] = (vc - V / 2).ravel()
+        x[node("dT", I, J).ravel()] = vc.ravel()
+        x[node("b", I, J).ravel()] = (vr + V / 2).ravel()
+        x[node("dB", I, J).ravel()] = (vr + V / 2).ravel()
+        x[node("e", I, J).ravel()] = ((vc - V / 2 + vr + V / 2) / 2).ravel()
+        x[self._row_pad] = r
+        x[self._col_pad] = c
+        return CrossbarState(x, (nr, nc))
+
+    def pixel_voltages(self, state: CrossbarState) -> Array:
+        """Pixel actuation voltages (rows, cols), V, of a state."""
+        return (self.P @ state.v).reshape(self.geometry.shape)
+
+    # ------------------------------------------------------------ simulate
+    def check_schedule(self, schedule: Schedule) -> None:
+        """Raise ValueError/TypeError if ``schedule`` does not fit this crossbar."""
+        if not isinstance(schedule, Schedule):
+            raise TypeError(f"schedule must be a parmslab.scan.Schedule, got {type(schedule).__name__}")
+        if tuple(schedule.shape) != self.geometry.shape:
+            raise ValueError(f"schedule.shape {schedule.shape} does not match the crossbar {self.geometry.shape}")
+        if len(schedule) == 0:
+            raise ValueError("schedule has no steps; nothing to simulate")
+        schedule.validate()
+
+    def simulate(self, schedule: Schedule, v0: Union[None, CrossbarState, Array] = None,
+                 record: str = "all") -> Trace:
+        """Transient simulation of a schedule (sparse MNA, BDF2, LU cached per topology).
+
+        Parameters
+        ----------
+        schedule : Schedule
+            Steps of line potentials (V) and dwells (s); validated first.
+        v0 : None, CrossbarState or (rows, cols) array
+            Initial state: discharged, a previous :attr:`Trace.state`, or pixel voltages (V).
+        record : {"all", "steps"}
+            Store every internal time step or only the step boundaries.
+
+        Returns
+        -------
+        Trace
+        """
+        self.check_schedule(schedule)
+        if record not in ("all", "steps"):
+            raise ValueError(f"record must be 'all' or 'steps', got {record!r}")
+        st = self.initial_state(v0)
+        nr, nc = self.geometry.shape
+        x = st.v.copy()
+        t = st.t
+        P = self.P
+        C = self.C
+        ts = [t]
+        pix = [P @ x]
+        cur = [np.zeros(nr + nc)]
+        sidx = [-1]
+        step_end = []
+        for k, step in enumerate(schedule.steps):
+            gdrv, vsrc = self._drivers(step, schedule.hardware, schedule.vref)
+            b = np.zeros(self.n_nodes)
+            b[self._pads] = gdrv * vsrc
+            n = max(2, int(math.ceil(step.dwell / self.dt - 1e-9)))
+            h = step.dwell / n
+            lu1 = self._factor(gdrv, h, 1)
+            lu2 = self._factor(gdrv, h, 2)
+            x_prev = x
+            # backward Euler start, then BDF2
+            x = lu1.solve(C @ (x / h) + b)
+            for m in range(1, n + 1):
+                if m > 1:
+                    x_new = lu2.solve(C @ ((2.0 * x - 0.5 * x_prev) / h) + b)
+                    x_prev, x = x, x_new
+                if record == "all" or m == n:
+                    ts.append(t + m * h)
+                    pix.append(P @ x)
+                    cur.append(gdrv * (vsrc - x[self._pads]))
+                    sidx.append(k)
+            t += step.dwell
+            step_end.append((P @ x).reshape(nr, nc))
+        pixel = np.array(pix).reshape(-1, nr, nc)
+        return Trace(t=np.array(ts), pixel=pixel, final=pixel[-1].copy(), line_currents=np.array(cur),
+                     state=CrossbarState(x, (nr, nc), t), step_index=np.array(sidx, dtype=np.int64),
+                     step_end=np.array(step_end))
+
+
+# ====================================================================== Fig. S7: IR drop
+@dataclass
+class IRDrop:
+    """Fig. S7 analogue: fraction of the contact voltage across each pixel.
+
+    Attributes
+    ----------
+    fraction : (rows, cols) array
+        Device voltage / contact voltage per pixel (1 = no electrode loss).
+    far_pixel : (int, int)
+        Index of the pixel farthest from the contacts.
+    far_fraction : float
+        ``fraction`` at that pixel.
+    """
+
+    fraction: Array
+    far_pixel: tuple[int, int]
+    far_fraction: float
+
+
+def ir_drop_map(crossbar: Crossbar) -> IRDrop:
+    """Fig. S7 protocol: the ohmic share of the contact voltage that reaches each pixel.
+
+    Protocol (our precise reading of "we applied 1 V to each pixel"): one pixel at
+    a time, its scan line at 0 V and its data line at 1 V **at the contacts**
+    (ideal sources at the pads, so driver resistance is excluded), every other
+    line floating, the array discharged. The device voltage is the voltage
+    between the two electrodes at that pixel, ``phi_c[i, j] - phi_r[i, j]``, read
+    in the *ohmic quasi-steady state* of the charging current: after the line
+    and driver transients (micro-seconds), before the double layers charge
+    (t << R_s C_1 = 1.3 s). There the network is a resistive divider between the
+    ionic series resistances (the low resistance through the ionic dielectric) and
+    the electrode segments, which is what the paper's sentence describes. At DC
+    the fraction is ~1 (leakage R_p C ~ 1 h means ~0 current), so "steady state"
+    cannot mean DC. Computed by one LU of the network with capacitors shorted
+    and balanced unit current injections at the pads (superposition).
+
+    Parameters
+    ----------
+    crossbar : Crossbar
+
+    Returns
+    -------
+    IRDrop
+    """
+    if not isinstance(crossbar, Crossbar):
+        raise TypeError(f"crossbar must be a Crossbar, got {type(crossbar).__name__}")
+    xb = crossbar
+    nr, nc = xb.geometry.shape
+    A = (xb.G + xb.C * 1e9).tolil()
+    ref = int(xb._row_pad[0])
+    A[ref, ref] += 1.0                        # one ground: balanced injections draw no current through it
+    lu = spla.splu(A.tocsc())
+    pads = np.concatenate([xb._row_pad, xb._col_pad])
+    E = np.zeros((xb.n_nodes, pads.size))
+    E[pads, np.arange(pads.size)] = 1.0
+    Z = lu.solve(E)                           # potentials per unit current into each pad
+    frac = np.empty((nr, nc))
+    for i in range(nr):
+        for j in range(nc):
+            z = Z[:, nr + j] - Z[:, i]        # +1 A into column pad j, -1 A out of row pad i
+            v_pad = z[xb._col_pad[j]] - z[xb._row_pad[i]]
+            v_dev = z[xb._node("c", i, j)] - z[xb._node("r", i, j)]
+            frac[i, j] = v_dev / v_pad
+    k = int(np.argmin(frac))
+    far = (k // nc, k % nc)
+    return IRDrop(fraction=frac, far_pixel=far, far_fraction=float(frac[far]))
+
+
+def fit_sheet_resistance(geometry: Optional[ArrayGeometry] = None, params: Optional[ActuatorParams] = None,
+                         far_fraction: float = FAR_PIXEL_FRACTION, **crossbar_kwargs) -> float:
+    """Sheet resistance (ohm/sq) that makes the far pixel get ``far_fraction`` in :func:`ir_drop_map`.
+
+    Parameters
+    ----------
+    geometry : ArrayGeometry, optional
+    params : ActuatorParams, optional
+    far_fraction : float
+        Target fraction, in (0, 1) (paper: 0.796).
+    **crossbar_kwargs
+        Other :class:`Crossbar` arguments.
+    """
+    if not (0.0 < far_fraction < 1.0):
+        raise ValueError(f"far_fraction must be in (0, 1), got {far_fraction!r}")
+    crossbar_kwargs.pop("sheet_resistance", None)
+
+    def f(rs: float) -> float:
+        xb = Crossbar(geometry, params=params, sheet_resistance=rs, **crossbar_kwargs)
+        return ir_drop_map(xb).far_fraction - far_fraction
+
+    return float(brentq(f, 1e-4, 1e3, xtol=1e-6, rtol=1e-8))
+
+
+# ====================================================================== Table 1 study
+@dataclass
+class AddressingStudy:
+    """Table 1 analogue: average voltage error (% of 1 V) per demo, protocol and blockers.
+
+    Attributes
+    ----------
+    targets : dict name -> (rows, cols) target, V
+    achieved : dict (name, protocol, blockers) -> (rows, cols) final pixel voltages, V (None: not possible)
+    error : dict (name, protocol, blockers) -> float, % (NaN: not possible)
+    possible : dict name -> bool (DPA can make the target)
+    """
+
+    targets: dict
+    achieved: dict
+    error: dict
+    possible: dict
+
+    def table(self) -> str:
+        """The study as a Markdown table laid out like the paper's Table 1."""
+        names = list(self.targets)
+        head = "| | " + " | ".join(f"Demo {n} DPA | Demo {n} PS" for n in names) + " |"
+        sep = "|---" * (1 + 2 * len(names)) + "|"
+        lines = [head, sep]
+        for blk in (False, True):
+            cells = []
+            for n in names:
+                for p in ("DPA", "PS"):
+                    e = self.error[(n, p, blk)]
+                    cells.append("N/A" if not np.isfinite(e) else f"{e:.1f} %")
+            lines.append(f"| {'with' if blk else 'without'} blockers | " + " | ".join(cells) + " |")
+        return "\n".join(lines)
+
+
+def table1_study(geometry: Optional[ArrayGeometry] = None, dwell: float = 3.0,
+                 dpa_hardware: str = "ideal", **crossbar_kwargs) -> AddressingStudy:
+    """Simulate the four demos (:func:`parmslab.scan.demo_patterns`) by DPA and PS, with and without blockers.
+
+    DPA: :func:`~parmslab.scan.direct_passive` (``dpa_hardware``, held one PS frame
+    time); PS: :func:`~parmslab.scan.progressive` with ``dwell`` s. Each run starts
+    discharged; the error is read at the end of the schedule.
+
+    Parameters
+    ----------
+    geometry : ArrayGeometry, optional
+    dwell : float
+        PS dwell, s.
+    dpa_hardware : {"ideal", "rig"}
+    **crossbar_kwargs
+        Other :class:`Crossbar` arguments.
+    """
+    from .scan import demo_patterns, direct_passive, progressive, voltage_error
+
+    g = geometry or ArrayGeometry()
+    targets = demo_patterns(g.shape)
+    achieved, error, possible = {}, {}, {}
+    for blk in (False, True):
+        xb = Crossbar(g, blockers=blk, **crossbar_kwargs)
+        for name, V in targets.items():
+            d = direct_passive(V, hardware=dpa_hardware)
+            possible[name] = bool(d.meta["possible"])
+            if possible[name]:
+                a = xb.simulate(d, record="steps").final
+                achieved[(name, "DPA", blk)], error[(name, "DPA", blk)] = a, voltage_error(a, V)
+            else:
+                achieved[(name, "DPA", blk)], error[(name, "DPA", blk)] = None, float("nan")
+            a = xb.simulate(progressive(V, dwell), record="steps").final
+            achieved[(name, "PS", blk)], error[(name, "PS", blk)] = a, voltage_error(a, V)
+    return AddressingStudy(targets=targets, achieved=achieved, error=error, possible=possible)
+
+
+def error_vs_size(sizes=(6, 12, 18, 24), pattern: str = "IV", dwell: float = 3.0,
+                  blockers: bool = True, **crossbar_kwargs) -> dict[int, float]:
+    """PS error (% of 1 V) of one demo pattern on N x N arrays of the default pixel and gap.
+
+    Parameters
+    ----------
+    sizes : iterable of int
+        Array sizes N (>= 2).
+    pattern : {"I", "II", "III", "IV"}
+    dwell : float
+        PS dwell, s.
+    blockers : bool
+    """
+    from .scan import demo_patterns, progressive, voltage_error
+
+    out = {}
+    for n in sizes:
+        g = ArrayGeometry(rows=int(n), cols=int(n))
+        V = demo_patterns(g.shape)[pattern]
+        xb = Crossbar(g, blockers=blockers, **crossbar_kwargs)
+        out[int(n)] = voltage_error(xb.simulate(progressive(V, dwell), record="steps").final, V)
+    return out
+
+
+# ====================================================================== SPICE
+@dataclass(frozen=True)
+class Diode:
+    """SPICE diode in series with each pixel (anode on the data line), the paper's crosstalk fix.
+
+    Default: a low-V_F Schottky rectifier (1N5817-like: IS = 31.7 uA, N = 1.373,
+    RS = 51 mOhm, no junction capacitance), so that only ~0.2 V is lost at the
+    pixel currents here.
+
+    Examples
+    --------
+    >>> Diode().model_card("dpix")
+    '.model dpix D(IS=3.17e-05 N=1.373 RS=0.051)'
+    """
+
+    IS: float = 31.7e-6
+    N: float = 1.373
+    RS: float = 0.051
+
+    def model_card(self, name: str) -> str:
+        return f".model {name} D(IS={self.IS:.3g} N={self.N:.4g} RS={self.RS:.3g})"
+
+
+@dataclass
+class SpiceResult:
+    """ngspice transient: t (s), pixel (T, rows, cols) V, final (rows, cols) V, netlist text."""
+
+    t: Array
+    pixel: Array
+    final: Array
+    netlist: str
+
+
+def _fmt(x: float) -> str:
+    return f"{x:.10g}"
+
+
+def to_spice(crossbar: Crossbar, schedule: Schedule, v0: Union[None, CrossbarState, Array] = None,
+             diode: Optional[Diode] = None, output: str = "pixels.txt", tstep: Optional[float] = None) -> str:
+    """ngspice netlist of the crossbar under a schedule (``ngspice -b``).
+
+    Same elements as :meth:`Crossbar.simulate`; each line's driver (source
+    behind its output resistance, behind its relay) is a behavioural current
+    source ``I = g(t) (v_s(t) - v_pad)`` with piecewise-linear ``g`` (1 / R_driver
+    when the relay is closed, 0 when open; 1 us ramps) and ``v_s``;
+    ``uic`` with ``.ic`` from ``v0``. With ``diode`` a diode sits in series with
+    every pixel (anode on the data line). The control block writes the
+    electrode and double-layer node voltages of every pixel to ``output``.
+    """
+    crossbar.check_schedule(schedule)
+    xb = crossbar
+    nr, nc = xb.geometry.shape
+    npx = nr * nc
+    G = sp.triu(xb.G, k=1).tocoo()
+    Cm = sp.triu(xb.C, k=1).tocoo()
+    lines = [f"* parmslab crossbar {nr}x{nc}, blockers={xb.blockers}, {len(schedule)} steps",
+             ".option reltol=1e-5 abstol=1e-12 vntol=1e-8"]
+    name = lambda k: "0" if k < 0 else f"n{k}"    # noqa: E731
+    c_nodes = set(int(k) for k in xb._node("c", *np.meshgrid(np.arange(nr), np.arange(nc), indexing="ij")).ravel())
+    # with a diode, the top double layer hangs from a new node x_k instead of c_k
+    remap = {}
+    if diode is not None:
+        for k in c_nodes:
+            remap[k] = f"x{k}"
+    dl_top = {xb._blk["a"], xb._blk["dT"]}
+    npix_block = npx
+
+    def term(k_from: int, k_to: int) -> str:
+        # element between electrode c (k_from) and a top-DL node is moved onto x
+        if diode is not None and k_from in c_nodes and (k_to // npix_block) in dl_top and k_to < xb.n_pixel_nodes:
+            return remap[k_from]
+        return name(k_from)
+
+    for idx, (i, j, gval) in enumerate(zip(G.row, G.col, -G.data)):
+        if gval <= 0:
+            continue
+        lines.append(f"R{idx} {term(int(i), int(j))} {term(int(j), int(i))} {_fmt(1.0 / gval)}")
+    # grounded conductances (isolation): diagonal excess
+    diag = np.asarray(xb.G.sum(axis=1)).ravel()
+    for k in np.nonzero(diag > 1e-30)[0]:
+        lines.append(f"Rg{k} {name(int(k))} 0 {_fmt(1.0 / diag[k])}")
+    for idx, (i, j, cval) in enumerate(zip(Cm.row, Cm.col, -Cm.data)):
+        if cval <= 0:
+            continue
+        lines.append(f"C{idx} {term(int(i), int(j))} {term(int(j), int(i))} {_fmt(cval)}")
+    if diode is not None:
+        lines.append(diode.model_card("dpix"))
+        for k in sorted(c_nodes):
+            lines.append(f"D{k} n{k} x{k} dpix")
+    # drivers: a behavioural current source per line, I = g(t) * (v_src(t) - v(pad)),
+    # with PWL g(t) (relay on: 1 / R_driver, off: 0) and PWL v_src(t)
+    pads = np.concatenate([xb._row_pad, xb._col_pad])
+    t_edges = np.concatenate([[0.0], np.cumsum([s.dwell for s in schedule.steps])])
+    tr = 1e-6
+    drv = [xb._drivers(s, schedule.hardware, schedule.vref) for s in schedule.steps]
+    for li, pad in enumerate(pads):
+        vs, cs = [], []
+        for k, (gd, vsrc) in enumerate(drv):
+            t0 = t_edges[k] + (tr if k > 0 else 0.0)
+            t1 = t_edges[k + 1]
+            vs += [(t0, vsrc[li]), (t1, vsrc[li])]
+            cs += [(t0, gd[li]), (t1, gd[li])]
+        pwl_v = " ".join(f"{_fmt(t)} {_fmt(v)}" for t, v in vs)
+        pwl_c = " ".join(f"{_fmt(t)} {_fmt(v)}" for t, v in cs)
+        lines += [f"Vs{li} s{li} 0 PWL({pwl_v})", f"Vg{li} k{li} 0 PWL({pwl_c})",
+                  f"Rs{li} s{li} 0 1e6", f"Rk{li} k{li} 0 1e6",
+                  f"B{li} 0 n{int(pad)} I=v(k{li})*(v(s{li})-v(n{int(pad)}))"]
+    # initial conditions
+    st = xb.initial_state(v0)
+    ics = [f"v(n{k})={_fmt(st.v[k])}" for k in range(xb.n_nodes) if abs(st.v[k]) > 0]
+    if diode is not None:
+        ics += [f"v(x{k})={_fmt(st.v[k])}" for k in sorted(c_nodes) if abs(st.v[k]) > 0]
+    for k in range(0, len(ics), 8):
+        lines.append(".ic " + " ".join(ics[k:k + 8]))
+    h = tstep or xb.dt
+    lines.append(f".tran {_fmt(h / 10)} {_fmt(t_edges[-1])} 0 {_fmt(h)} uic")
+    I, J = np.meshgrid(np.arange(nr), np.arange(nc), indexing="ij")
+    vecs = []
+    for nm in ("c", "a", "b", "r"):
+        for k in xb._node(nm, I, J).ravel():
+            vecs.append(f"v({remap.get(int(k), f'n{int(k)}') if nm == 'c' and diode is not None else f'n{int(k)}'})")
+    lines += [".control", "set wr_singlescale", "set wr_vecnames", "option numdgt=10", "run",
+              f"wrdata {output} " + " ".join(vecs), "quit", ".endc", ".end"]
+    return "\n".join(lines) + "\n"
+
+
+def run_spice(crossbar: Crossbar, schedule: Schedule, v0: Union[None, CrossbarState, Array] = None,
+              diode: Optional[Diode] = None, timeout: float = 300.0) -> SpiceResult:
+    """Run :func:`to_spice` through ``ngspice -b`` and return the pixel voltages.
+
+    With a diode, the pixel voltage is read across the pixel itself (from the
+    diode's cathode to the scan line), not across diode plus pixel.
+    Raises RuntimeError if ngspice is missing or fails.
+    """
+    import shutil
+
+    exe = shutil.which("ngspice")
+    if exe is None:
+        raise RuntimeError("ngspice not found on PATH (Debian package 'ngspice')")
+    nr, nc = crossbar.geometry.shape
+    npx = nr * nc
+    with tempfile.TemporaryDirectory() as d:
+        out = Path(d) / "pixels.txt"
+        net = to_spice(crossbar, schedule, v0=v0, diode=diode, output=str(out))
+        (Path(d) / "deck.cir").write_text(net)
+        p = subprocess.run([exe, "-b", "deck.cir"], cwd=d, capture_output=True, text=True, timeout=timeout)
+        if p.returncode != 0 or not out.exists():
+            raise RuntimeError(f"ngspice failed (rc={p.returncode}): {p.stderr[-500:] or p.stdout[-500:]}")
+        data = np.loadtxt(out, skiprows=1)
+    t = data[:, 0]
+    v = data[:, 1:]
+    vc, va, vb, vr = (v[:, k * npx:(k + 1) * npx] for k in range(4))
+    pix = ((vc - va) + (vb - vr)).reshape(-1, nr, nc)
+    return SpiceResult(t=t, pixel=pix, final=pix[-1].copy(), netlist=net)
+
+
+__all__ = ["Crossbar", "CrossbarState", "Trace", "IRDrop", "ir_drop_map", "fit_sheet_resistance",
+           "AddressingStudy", "table1_study", "error_vs_size", "Diode", "SpiceResult", "to_spice", "run_spice",
+           "lateral_conductance_estimate", "SHEET_RESISTANCE", "BLOCKER_FACTOR", "FAR_PIXEL_FRACTION"]
