@@ -143,6 +143,7 @@ class SerialDevice:
         self._deframer = Deframer()
         self._seq = 0
         self._events: list[Message] = []
+        self._inbox: list[Message] = []
         self._last_tx = 0.0
         if open:
             self.open()
@@ -263,10 +264,11 @@ class SerialDevice:
             raise DeviceError(f"read from {self.url} failed ({e}): cable pulled or device gone") from None
 
     def _pump(self) -> list[Message]:
-        out = []
+        """Messages received so far (read once more from the port)."""
         for m in self._deframer.feed(self._read_raw()):
             if isinstance(m, Message):
-                out.append(m)
+                self._inbox.append(m)
+        out, self._inbox = self._inbox, []
         return out
 
     def send_raw(self, data: bytes) -> None:
@@ -287,10 +289,12 @@ class SerialDevice:
         deadline = time.monotonic() + wait
         garbled = 0
         while time.monotonic() < deadline:
-            for m in self._pump():
+            msgs = self._pump()
+            for k, m in enumerate(msgs):
                 if m.kind == "EVT":
                     self._events.append(m)
                 elif m.seq == seq:
+                    self._inbox = msgs[k + 1:] + self._inbox      # keep what came after the reply
                     if m.kind == "ERR":
                         raise DeviceError(f"device refused {name}: ERR {m.code} {m.name} {' '.join(m.args)}".strip(),
                                           code=m.code)

@@ -1,0 +1,350 @@
+"""SerialDevice driver suite on every backend, plus the virtual device's physics.
+
+Backends: ``virtual`` (the parmssim:// URL handler), ``simavr`` (the firmware on a
+simulated ATmega2560) and ``board`` (a real controller, only when the environment
+variable PARMSLAB_PORT names its port).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import socket
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from parmslab import ArrayGeometry
+from parmslab.actuator import ActuatorParams, drive, float_, simulate
+from parmslab.device import DeviceError, SerialDevice, VirtualDevice
+from parmslab.device.protocol import command, frame_steps, volts_to_mv
+from parmslab.device.virtual import IdealPixels, PlateShape, ShapeResult, SimpleCamera, Unit
+from parmslab.scan import Schedule, Step
+
+pytestmark = pytest.mark.timeout(120)
+
+BACKENDS = ["virtual", "simavr"] + (["board"] if os.environ.get("PARMSLAB_PORT") else [])
+VIRTUAL_URL = "parmssim://?unit=3&timescale=1&electrical=ideal&shape=plate&camera=simple"
+
+
+@pytest.fixture(scope="module")
+def simavr_mcu():
+    from parmslab.device.simavr import SimulatedMCU
+    m = SimulatedMCU()
+    yield m
+    m.stop()
+
+
+@pytest.fixture(params=BACKENDS)
+def url(request):
+    if request.param == "virtual":
+        return VIRTUAL_URL
+    if request.param == "simavr":
+        return request.getfixturevalue("simavr_mcu").url
+    return os.environ["PARMSLAB_PORT"]
+
+
+@pytest.fixture()
+def dev(url):
+    d = SerialDevice(url, timeout=3.0)
+    yield d
+    d.close()
+
+
+def _one_pixel_step(i: int, j: int, v: float, dwell: float) -> Step:
+    rows = [None] * 6
+    cols = [None] * 6
+    rows[i] = 0.0 if v >= 0 else 5.0
+    cols[j] = v if v >= 0 else 5.0 + v
+    return Step(rows=tuple(rows), cols=tuple(cols), dwell=dwell)
+
+
+# ----------------------------------------------------------- the driver suite
+def test_handshake(dev):
+    assert dev.info.shape == (6, 6) and dev.info.proto == 1 and dev.info.vref == 5.0
+    s = dev.status()
+    assert s.floating and s.window == (-1.0, 1.0)
+    assert 0 < dev.ping() < 1.0
+
+
+def test_frame_with_progress(dev):
+    V = np.array([[0.4, -0.4, 0, 0, 0, 0.9]] * 6)
+    seen = []
+    r = dev.frame(V, dwell=0.02, progress=lambda k, n, s: seen.append((k, n, s)))
+    assert r.steps == 12 and [k for k, _, _ in seen] == list(range(1, 13))
+    want = [w.to_step() for w in frame_steps(volts_to_mv(V), 20)]
+    assert [s for _, _, s in seen] == want
+    assert dev.status().floating
+
+
+def test_schedule_with_progress(dev):
+    steps = [_one_pixel_step(k % 6, (2 * k) % 6, 0.1 * (k % 10) - 0.45, 0.01) for k in range(15)]
+    seen = []
+    r = dev.apply(Schedule(steps, shape=(6, 6)), progress=lambda k, n, s: seen.append((k, n)))
+    assert r.steps == 15 and seen == [(k, 15) for k in range(1, 16)]
+    assert dev.status().floating
+
+
+def test_window_refused_by_host_and_device(dev):
+    n0 = dev.status().window_refusals
+    with pytest.raises(ValueError, match="window"):
+        dev.apply(Schedule([_one_pixel_step(0, 0, 0.5, 0.01), Step(rows=(0.0,) + (None,) * 5,
+                                                                   cols=(1.5,) + (None,) * 5, dwell=0.01)],
+                           shape=(6, 6)))
+    with pytest.raises(ValueError, match="window"):
+        dev.frame(np.full((6, 6), 1.01), dwell=0.01)
+    assert dev.status().window_refusals == n0          # nothing reached the device
+    with pytest.raises(DeviceError) as e:
+        dev.request("STEP", "801", "0", "-", "-", "-", "-", "-", "1228", "10")     # +1.5 V on (0, 5)
+    assert e.value.code == 5 and e.value.name == "WINDOW"
+    assert dev.status().window_refusals == n0 + 1 and dev.status().queued == 0
+
+
+def test_bad_commands(dev):
+    for args, code in ((("WARP",), 3), (("STEP", "1"), 4), (("CFG", "WINDOW", "-6000", "0"), 4)):
+        with pytest.raises(DeviceError) as e:
+            dev.request(*args)
+        assert e.value.code == code
+    dev.request("CLEAR")
+    with pytest.raises(DeviceError) as e:
+        dev.request("RUN")
+    assert e.value.code == 7
+
+
+def test_crc_and_truncation_counted(dev):
+    s0 = dev.status()
+    dev.send_raw(command(77, "PING").replace(b"PING", b"PINH"))
+    dev.send_raw(b"$78 STAT")
+    dev.ping()
+    dev.send_raw(b"$79 STEP 41 0")
+    time.sleep(0.45)
+    s = dev.status()
+    assert s.crc == s0.crc + 1 and s.frame == s0.frame + 2
+
+
+def test_watchdog_floats_when_the_host_goes_silent(url):
+    d = SerialDevice(url, keepalive=0.0)
+    try:
+        n0 = d.status().wdog
+        d.request("FRAME", 1000, *([300] * 36))
+        t0 = time.monotonic()
+        with pytest.raises(DeviceError, match="watchdog"):
+            d._wait_run(12, [None] * 12, None, 5.0, [], 0)
+        assert time.monotonic() - t0 < 1.5
+        s = d.status()
+        assert s.floating and s.wdog == n0 + 1
+    finally:
+        d.close()
+
+
+def test_stop_mid_run_floats(dev):
+    dev.request("FRAME", 1000, *([200] * 36))
+    time.sleep(0.2)
+    assert not dev.status().floating
+    dev.stop()
+    s = dev.status()
+    assert s.floating and s.state == "IDLE" and s.queued == 0
+
+
+def test_reconnect(dev):
+    dev.reconnect()
+    assert dev.info.shape == (6, 6) and dev.status().state == "IDLE"
+
+
+# ---------------------------------------------------- faults of the link
+def _server(handler):
+    srv = socket.socket()
+    srv.bind(("127.0.0.1", 0))
+    srv.listen(1)
+    srv.settimeout(10)
+
+    def run():
+        try:
+            c, _ = srv.accept()
+        except OSError:
+            return
+        with c:
+            handler(c)
+    t = threading.Thread(target=run, daemon=True)
+    t.start()
+    return srv, f"socket://127.0.0.1:{srv.getsockname()[1]}"
+
+
+def test_not_a_parms_controller_is_reported():
+    def chatter(c):
+        t_end = time.monotonic() + 3
+        c.settimeout(0.1)
+        while time.monotonic() < t_end:
+            try:
+                if c.recv(100):
+                    c.sendall(b"AT OK\r\nhello from a GPS\r\n")
+            except socket.timeout:
+                pass
+            except OSError:
+                return
+    srv, url = _server(chatter)
+    with pytest.raises(DeviceError, match="not a PARMS controller"):
+        SerialDevice(url, retries=2)
+    srv.close()
+
+
+def test_silent_port_is_reported():
+    srv, url = _server(lambda c: time.sleep(2))
+    with pytest.raises(DeviceError, match="not answering"):
+        SerialDevice(url, retries=2)
+    srv.close()
+
+
+def test_unopenable_port_and_bad_arguments():
+    with pytest.raises(DeviceError, match="cannot open"):
+        SerialDevice("/dev/does-not-exist-parms")
+    with pytest.raises(DeviceError, match="cannot open"):
+        SerialDevice("parmssim://?colour=blue")
+    with pytest.raises(TypeError):
+        SerialDevice(None)
+    with pytest.raises(ValueError, match="timeout"):
+        SerialDevice(VIRTUAL_URL, timeout=-1)
+    with pytest.raises(ValueError, match="window"):
+        SerialDevice(VIRTUAL_URL, window=(1, -1))
+
+
+def test_virtual_url_attaches_to_an_existing_device():
+    vd = VirtualDevice(unit=None, timescale=float("inf"), electrical="ideal", shape=PlateShape(m=15))
+    with SerialDevice(vd.url) as d:
+        V = np.zeros((6, 6))
+        V[2, 3] = 0.8
+        V[4, 1] = -0.6
+        d.frame(V, dwell=3.0)
+    px = vd.state.pixel
+    # one PS pass of 3 s charges a pixel to about 70 % (the paper's 85 % current drop in 3 s)
+    assert 0.5 < px[2, 3] < 0.8 and -0.6 < px[4, 1] < -0.35
+    assert np.all(np.abs(np.delete(px.ravel(), [2 * 6 + 3, 4 * 6 + 1])) < 1e-12)   # ideal: no crosstalk
+    assert vd.t == pytest.approx(36.0)
+
+
+# ---------------------------------------------------- virtual device physics
+def test_ideal_pixels_match_the_single_actuator_model():
+    """A pixel driven for 3 s then floating 60 s equals parmslab.actuator.simulate of one actuator."""
+    g = ArrayGeometry()
+    px = IdealPixels(g)
+    st = _one_pixel_step(1, 4, 0.8, 3.0)
+    px.step(st, 3.0)
+    px.step(None, 60.0)
+    ref = simulate(ActuatorParams(), [drive(0.8, 3.0), float_(60.0)], area=g.pixel ** 2, dt=0.01)
+    assert px.pixel[1, 4] == pytest.approx(ref.u[-1], rel=2e-3)
+    assert np.count_nonzero(px.pixel) == 1
+
+
+def test_time_scaling_runs_a_36_s_frame_fast():
+    vd = VirtualDevice(unit=0, timescale=100, electrical="ideal", shape=PlateShape(m=15))
+    t = time.monotonic()
+    vd.apply(np.full((6, 6), 0.5), dwell=3.0)
+    wall = time.monotonic() - t
+    assert vd.t == pytest.approx(36.0) and 0.3 < wall < 1.0
+
+
+def test_floating_pixels_hold_and_relax_slowly():
+    vd = VirtualDevice(unit=None, timescale=float("inf"), electrical="ideal", shape=PlateShape(m=15))
+    vd.apply(np.full((6, 6), 0.8), dwell=3.0)
+    u0 = vd.state.pixel.copy()
+    vd.idle(180.0)
+    u1 = vd.state.pixel
+    loss = 1 - u1 / u0
+    assert np.all(loss > 0.0) and np.all(loss < 0.2)         # holds while floating (paper: ~4 % in 3 min)
+
+
+def test_unit_is_seeded_and_ideal_unit_is_identity():
+    a, b, c = (Unit.from_seed(s, (6, 6)) for s in (3, 3, 4))
+    assert np.array_equal(a.gain, b.gain) and not np.array_equal(a.gain, c.gain)
+    u = np.random.default_rng(0).uniform(-1, 1, (6, 6))
+    assert np.array_equal(Unit.ideal((6, 6)).effective(u), u)
+    assert np.all(np.abs(a.offset) < 0.1) and 0.5 < a.leak < 2
+
+
+def test_plate_shape_is_exact_for_uniform_curvature():
+    """Uniform natural curvature k0 on a free plate: the paraboloid k0 (x^2 + y^2) / 2."""
+    g = ArrayGeometry()
+    ps = PlateShape(m=21)
+    k0 = 0.01
+    inner = np.full((ps.m - 2) ** 2, k0)
+    r = ps.solve_curvature(g, inner)
+    X, Y = np.meshgrid(r.x, r.y)
+    assert np.allclose(r.displacement[..., 2], k0 * (X ** 2 + Y ** 2) / 2, atol=1e-6 * k0 * 33 ** 2)
+
+
+def test_plate_shape_converges_and_has_the_right_sign():
+    g = ArrayGeometry()
+    V = np.zeros((6, 6))
+    V[0, 0] = 1.0                                        # a corner pixel bends up (concave up, V > 0)
+    X, Y = g.sampling_grid(20)
+    zs = [PlateShape(m=m)(V, g, None).z(X, Y) for m in (23, 45, 89)]
+    e1, e2 = np.abs(zs[0] - zs[2]).max(), np.abs(zs[1] - zs[2]).max()
+    assert e2 < e1 / 2.5                                 # about second order
+    x0, y0 = float(g.column_x()[0]), float(g.row_y()[0])
+    r = PlateShape(m=45)(V, g, None)
+    zx = r.z(np.array([x0 - 3, x0, x0 + 3]), np.array([y0, y0, y0]))
+    zy = r.z(np.array([x0, x0, x0]), np.array([y0 - 3, y0, y0 + 3]))
+    assert zx[0] + zx[2] - 2 * zx[1] > 0 and zy[0] + zy[2] - 2 * zy[1] > 0      # concave up
+    far = r.z(np.array([-x0]), np.array([-y0]))                                 # opposite corner: rigid
+    assert abs(far[0]) > 0                                                      # motion from the pin
+
+
+def test_measurements_differ_between_units_like_real_devices():
+    V = np.random.default_rng(5).uniform(-0.8, 0.8, (6, 6))
+    zs = []
+    for unit in (None, 1, 2):
+        vd = VirtualDevice(unit=unit, timescale=float("inf"), electrical="ideal", shape=PlateShape(m=23),
+                           camera=SimpleCamera(spacing=3.0))
+        vd.apply(V, dwell=3.0)
+        zs.append(vd.measure_grid(20, noise=0.0))
+        cloud = vd.measure()
+        assert cloud.ndim == 2 and cloud.shape[1] == 3 and np.all(np.isfinite(cloud))
+    d12 = np.abs(zs[1] - zs[2]).max()
+    d01 = np.abs(zs[0] - zs[1]).max()
+    assert d12 > 0.05 and d01 > 0.05
+    assert np.corrcoef(zs[0].ravel(), zs[1].ravel())[0, 1] > 0.8      # same shape, slightly off
+
+
+def test_shape_stage_is_injectable_and_carries_state():
+    calls = []
+
+    def model(Veff, geometry, previous):
+        calls.append(previous)
+        x = np.linspace(-27, 27, 5)
+        u = np.zeros((5, 5, 3))
+        u[..., 2] = float(np.mean(Veff))
+        return ShapeResult(x, x, u, state=len(calls))
+    vd = VirtualDevice(unit=None, timescale=float("inf"), electrical="ideal", shape=model)
+    vd.apply(np.full((6, 6), 0.5), dwell=3.0)
+    z1 = vd.measure_grid(20, noise=0.0)
+    vd.apply(np.full((6, 6), -0.5), dwell=3.0)
+    z2 = vd.measure_grid(20, noise=0.0)
+    assert calls == [None, 1] and z1.mean() > 0 > z2.mean()
+
+
+def test_virtual_device_validates_input():
+    with pytest.raises(ValueError, match="timescale"):
+        VirtualDevice(timescale=0)
+    with pytest.raises(TypeError, match="unit"):
+        VirtualDevice(unit="three")
+    with pytest.raises(ValueError, match="shape"):
+        VirtualDevice(shape="clay")
+    vd = VirtualDevice(timescale=float("inf"), electrical="ideal", shape=PlateShape(m=15))
+    with pytest.raises(ValueError):
+        vd.apply(np.full((6, 6), 2.0))
+    with pytest.raises(ValueError, match="dwell"):
+        vd.apply(np.zeros((6, 6)), dwell=-1)
+
+
+def test_crossbar_stage_when_the_circuit_is_available():
+    pytest.importorskip("parmslab.circuit")
+    vd = VirtualDevice(unit=None, timescale=float("inf"), electrical="crossbar", shape=PlateShape(m=15))
+    V = np.zeros((6, 6))
+    V[1, 1] = 0.8
+    V[4, 4] = -0.8
+    vd.apply(V, dwell=3.0)
+    px = vd.state.pixel
+    assert px[1, 1] > 0.3 and px[4, 4] < -0.3
+    assert math.isfinite(float(np.abs(px).sum()))
