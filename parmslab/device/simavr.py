@@ -80,8 +80,9 @@ class SimulatedMCU:
 
     Examples
     --------
-    >>> with SimulatedMCU() as mcu:                  # doctest: +SKIP  (needs the AVR toolchain)
-    ...     SerialDevice(mcu.url).info.shape
+    >>> from parmslab.device import SerialDevice
+    >>> with SimulatedMCU() as mcu, SerialDevice(mcu.url) as dev:   # builds the firmware if needed
+    ...     dev.info.shape
     (6, 6)
     """
 
