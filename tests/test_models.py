@@ -214,3 +214,40 @@ def test_interrupted_training_resumes_to_the_same_end(data, tmp_path):
     # a checkpoint of other data is refused, not silently mixed in
     with pytest.raises(ValueError, match="fingerprint mismatch"):
         ForwardMLP(**kw).fit(X, Y + 1.0, progress=False, checkpoint=ck)
+
+
+# ------------------------------------------------------------ data + CLI
+def test_cli_trains_and_ships_from_hdf5(tmp_path, data):
+    """The data pipeline end to end on an HDF5 file laid out like parmslab.dataset's."""
+    import json
+
+    import h5py
+
+    from parmslab.models.__main__ import main
+    from parmslab.models.data import load_fem_data, split_indices, surface_field
+
+    V = data[0][:250]
+    z = smooth_map(V)
+    U = np.stack([0.05 * z, -0.05 * z, z], axis=-1)
+    f = tmp_path / "chunk_000.h5"
+    with h5py.File(f, "w") as h:
+        h["V"] = V
+        h["displacement"] = U
+        h.attrs["solver"] = "synthetic (test)"
+    d = load_fem_data(tmp_path)
+    assert len(d) == 250 and d.n == 20 and np.array_equal(d.surface("z"), z)
+    assert np.allclose(surface_field(U, "total"), np.sqrt((U ** 2).sum(-1)))
+    assert d.provenance["files"][0]["attrs"]["solver"] == "synthetic (test)"
+    tr, te = split_indices(250, 50, seed=0)
+    assert len(np.intersect1d(tr, te)) == 0 and len(tr) + len(te) == 250
+    out = tmp_path / "models"
+    assert main(["train", "--data", str(tmp_path), "--out", str(out), "--n-test", "50",
+                 "--max-epochs", "3", "--no-progress"]) == 0
+    fwd, inv = load_model(out / "forward.pt"), load_model(out / "inverse.pt")
+    assert fwd.metadata["provisional"] is True and "PROVISIONAL: trained on 200" in fwd.metadata["note"]
+    assert inv.kind == "inverse" and fwd.metadata["n_train"] == 200
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["n_test"] == 50 and m["evaluation"]["n_test"] == 50
+    assert m["evaluation"]["forward_r2"] == pytest.approx(fwd.score(d.V[te], d.surface("z")[te]), rel=1e-6)
+    with pytest.raises(FileNotFoundError):
+        load_fem_data(tmp_path / "nothing_here")

@@ -1,0 +1,215 @@
+"""Training data for the surrogates: read FEM datasets, derive fields, split train/test.
+
+FEM datasets are written by :mod:`parmslab.dataset` (HDF5: voltages ``V`` of shape
+``(n, rows, cols)`` in V and displacement ``(n, 20, 20, 3)`` in mm, z = ``[..., 2]``,
+possibly in several chunk files). :func:`load_fem_data` reads one or more files or
+directories through ``parmslab.dataset.load`` when that module is present, and
+directly with h5py otherwise.
+"""
+
+from __future__ import annotations
+
+import glob
+import hashlib
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+from numpy.typing import NDArray
+
+from ..geometry import ArrayGeometry
+
+__all__ = ["FEMData", "load_fem_data", "surface_field", "split_indices", "fem_files"]
+
+Array = NDArray[np.float64]
+
+_V_KEYS = ("V", "voltages", "voltage")
+_U_KEYS = ("displacement", "U", "u", "disp")
+
+
+@dataclass
+class FEMData:
+    """FEM samples: ``V`` ``(N, rows, cols)`` V and displacement ``U`` ``(N, n, n, 3)`` mm.
+
+    ``provenance`` lists the files (with a content hash), sample counts and any
+    attributes the files carry (geometry, solver, seed...).
+    """
+
+    V: Array
+    U: Array
+    provenance: dict[str, Any] = field(default_factory=dict)
+    geometry: ArrayGeometry | None = None
+    seconds: Array | None = None
+
+    def __len__(self) -> int:
+        return int(self.V.shape[0])
+
+    @property
+    def n(self) -> int:
+        return int(self.U.shape[1])
+
+    def surface(self, field: str = "z") -> Array:
+        return surface_field(self.U, field)
+
+    def subset(self, idx) -> "FEMData":
+        return FEMData(self.V[idx], self.U[idx], dict(self.provenance), self.geometry,
+                       None if self.seconds is None else self.seconds[idx])
+
+
+def surface_field(U: Array, field: str = "z") -> Array:
+    """Surface representation from a displacement ``(..., n, n, 3)`` mm.
+
+    ``"z"``: ``U[..., 2]``; ``"total"``: ``sqrt(ux^2 + uy^2 + uz^2)`` (the paper's total
+    displacement); ``"displacement"``: ``U`` itself.
+    """
+    U = np.asarray(U, dtype=float)
+    if U.ndim < 3 or U.shape[-1] != 3:
+        raise ValueError(f"displacement must have shape (..., n, n, 3) mm, got {U.shape}")
+    if field == "z":
+        return U[..., 2]
+    if field == "total":
+        return np.sqrt(np.sum(U * U, axis=-1))
+    if field == "displacement":
+        return U
+    raise ValueError(f"field must be 'z', 'total' or 'displacement', got {field!r}")
+
+
+def split_indices(n: int, n_test: int, seed: int = 0) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """Seeded random (train, test) index split of ``n`` samples with ``n_test`` in the test set."""
+    if not (0 < n_test < n):
+        raise ValueError(f"n_test must be in [1, {n - 1}] for {n} samples, got {n_test}")
+    perm = np.random.default_rng(seed).permutation(n)
+    return np.sort(perm[n_test:]), np.sort(perm[:n_test])
+
+
+def fem_files(paths: str | os.PathLike | Sequence[str | os.PathLike]) -> list[Path]:
+    """Expand files, directories (their ``*.h5``/``*.hdf5``) and glob patterns, sorted."""
+    if isinstance(paths, (str, os.PathLike)):
+        paths = [paths]
+    out: list[Path] = []
+    for p in paths:
+        p = Path(p)
+        if p.is_dir():
+            out += sorted(list(p.glob("*.h5")) + list(p.glob("*.hdf5")))
+        elif p.is_file():
+            out.append(p)
+        else:
+            hits = sorted(glob.glob(str(p)))
+            if not hits:
+                raise FileNotFoundError(f"no FEM dataset at {p}")
+            out += [Path(h) for h in hits]
+    seen, uniq = set(), []
+    for p in out:
+        if p.resolve() not in seen:
+            seen.add(p.resolve())
+            uniq.append(p)
+    if not uniq:
+        raise FileNotFoundError(f"no .h5 dataset files in {paths}")
+    return uniq
+
+
+def _read_h5(path: Path) -> tuple[Array, Array, dict[str, Any], Array | None]:
+    import h5py
+
+    with h5py.File(path, "r") as f:
+        def find(keys):
+            for k in keys:
+                if k in f:
+                    return k
+            for grp in f.values():   # one level of groups
+                if isinstance(grp, h5py.Group):
+                    for k in keys:
+                        if k in grp:
+                            return f"{grp.name}/{k}"
+            return None
+
+        kv, ku = find(_V_KEYS), find(_U_KEYS)
+        if kv is None or ku is None:
+            raise ValueError(f"{path}: needs datasets {_V_KEYS[0]!r} and {_U_KEYS[0]!r}, found {list(f.keys())}")
+        V = np.asarray(f[kv], dtype=float)
+        U = np.asarray(f[ku], dtype=float)
+        ks = next((k for k in ("seconds", "time", "solve_seconds") if k in f), None)
+        sec = np.asarray(f[ks], dtype=float) if ks is not None else None
+        attrs = {k: (v.item() if hasattr(v, "item") and np.ndim(v) == 0 else
+                     (v.tolist() if hasattr(v, "tolist") else v)) for k, v in f.attrs.items()}
+        mask = None
+        for k in ("converged", "ok", "valid"):
+            if k in f:
+                mask = np.asarray(f[k], dtype=bool)
+                break
+    if mask is not None:
+        V, U = V[mask], U[mask]
+        sec = sec[mask] if sec is not None and sec.shape[0] == mask.shape[0] else sec
+    return V, U, {k: (str(v) if isinstance(v, bytes) else v) for k, v in attrs.items()}, sec
+
+
+def _digest(path: Path) -> str:
+    h = hashlib.sha1()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()[:16]
+
+
+def load_fem_data(paths, geometry: ArrayGeometry | None = None) -> FEMData:
+    """Read FEM samples from HDF5 files or directories of chunk files.
+
+    Parameters
+    ----------
+    paths : path, glob pattern or sequence of them
+        Dataset files (``.h5``) or directories holding them (e.g. ``data/dataset``).
+    geometry : ArrayGeometry, optional
+        Expected device; voltages of another shape are refused.
+
+    Returns
+    -------
+    FEMData
+        Samples that did not converge (if the file marks them) are left out.
+    """
+    files = fem_files(paths)
+    Vs, Us, secs, info = [], [], [], []
+    for p in files:
+        try:
+            from .. import dataset as _ds  # type: ignore[attr-defined]
+            loader = getattr(_ds, "load", None)
+        except Exception:
+            loader = None
+        V = U = sec = None
+        attrs: dict[str, Any] = {}
+        if loader is not None:
+            try:
+                d = loader(p)
+                V = np.asarray(getattr(d, "V"), dtype=float)
+                U = np.asarray(getattr(d, "displacement", None) if hasattr(d, "displacement") else d.U, dtype=float)
+                sec = getattr(d, "seconds", None)
+                attrs = dict(getattr(d, "provenance", {}) or getattr(d, "attrs", {}) or {})
+                ok = getattr(d, "converged", None)
+                if ok is not None:
+                    ok = np.asarray(ok, dtype=bool)
+                    V, U = V[ok], U[ok]
+                    sec = None if sec is None else np.asarray(sec, dtype=float)[ok]
+            except Exception:
+                V = None
+        if V is None:
+            V, U, attrs, sec = _read_h5(p)
+        if V.ndim == 2:
+            side = int(round(np.sqrt(V.shape[1])))
+            V = V.reshape(V.shape[0], side, side)
+        if U.ndim != 4 or U.shape[-1] != 3 or U.shape[0] != V.shape[0]:
+            raise ValueError(f"{p}: displacement must be (N, n, n, 3) with N = {V.shape[0]}, got {U.shape}")
+        Vs.append(V)
+        Us.append(U)
+        secs.append(np.full(V.shape[0], np.nan) if sec is None else np.asarray(sec, dtype=float).reshape(-1)[:V.shape[0]])
+        info.append({"file": str(p), "sha1": _digest(p), "samples": int(V.shape[0]),
+                     "attrs": {k: v for k, v in attrs.items() if isinstance(v, (int, float, str, bool, list))}})
+    V, U = np.concatenate(Vs), np.concatenate(Us)
+    if geometry is not None and V.shape[1:] != geometry.shape:
+        raise ValueError(f"dataset voltages have shape {V.shape[1:]}, the geometry needs {geometry.shape}")
+    if not (np.all(np.isfinite(V)) and np.all(np.isfinite(U))):
+        keep = np.isfinite(V).all(axis=(1, 2)) & np.isfinite(U).all(axis=(1, 2, 3))
+        V, U = V[keep], U[keep]
+    seconds = np.concatenate(secs)
+    prov = {"files": info, "samples": int(V.shape[0]), "n_grid": int(U.shape[1])}
+    return FEMData(V, U, prov, geometry, seconds if np.isfinite(seconds).any() else None)

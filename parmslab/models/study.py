@@ -1,0 +1,250 @@
+"""The training study (Fig. 3B/C analogue) and the held-out evaluation of trained models.
+
+:func:`learning_curve` trains forward and inverse MLPs on growing prefixes of a
+training set (z or total displacement, the paper's architecture or ours) and scores
+each on a fixed held-out test set: R2 (uniform average over outputs) and MSE.
+:func:`evaluate` scores one trained pair on a test set. :func:`fem_resimulation`
+re-solves the FEM for inverse voltages and reports the surface RMSE against the
+targets; :func:`perturbation_spread` measures how far the FEM's own answer moves
+under tiny voltage perturbations (the multistability bound of issue 5).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass, field
+from typing import Any, Callable, Sequence
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .data import surface_field
+from .metrics import mse, r2_score
+from .mlp import ForwardMLP, InverseMLP
+
+__all__ = ["StudyPoint", "StudyResult", "learning_curve", "evaluate", "Evaluation",
+           "fem_resimulation", "perturbation_spread"]
+
+Array = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class StudyPoint:
+    """One trained model of the study: what it was and how it scored on the test set.
+
+    ``r2`` and ``mse`` are on the model's output (mm^2 for surfaces, V^2 for voltages).
+    """
+
+    direction: str
+    field: str
+    arch: str
+    n_train: int
+    r2: float
+    mse: float
+    seconds: float
+    epochs: int
+    n_test: int
+
+
+@dataclass
+class StudyResult:
+    """All points of a :func:`learning_curve` run."""
+
+    points: list[StudyPoint] = field(default_factory=list)
+    info: dict[str, Any] = field(default_factory=dict)
+
+    def curve(self, direction: str, field: str, arch: str) -> tuple[Array, Array, Array]:
+        """(n_train, r2, mse) arrays of one curve, sorted by size."""
+        pts = sorted((p for p in self.points if (p.direction, p.field, p.arch) == (direction, field, arch)),
+                     key=lambda p: p.n_train)
+        return (np.array([p.n_train for p in pts]), np.array([p.r2 for p in pts]),
+                np.array([p.mse for p in pts]))
+
+    @property
+    def curves(self) -> list[tuple[str, str, str]]:
+        seen: list[tuple[str, str, str]] = []
+        for p in self.points:
+            k = (p.direction, p.field, p.arch)
+            if k not in seen:
+                seen.append(k)
+        return seen
+
+    def to_markdown(self) -> str:
+        lines = ["| direction | field | architecture | training samples | test R2 | test MSE | epochs | train time [s] |",
+                 "| --- | --- | --- | ---: | ---: | ---: | ---: | ---: |"]
+        for p in sorted(self.points, key=lambda p: (p.direction, p.field, p.arch, p.n_train)):
+            unit = "V^2" if p.direction == "inverse" else "mm^2"
+            lines.append(f"| {p.direction} | {p.field} | {p.arch} | {p.n_train} | {p.r2:.4f} | "
+                         f"{p.mse:.4g} {unit} | {p.epochs} | {p.seconds:.1f} |")
+        return "\n".join(lines)
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"points": [asdict(p) for p in self.points], "info": self.info}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "StudyResult":
+        return cls([StudyPoint(**p) for p in d["points"]], dict(d.get("info", {})))
+
+
+def _make(direction: str, field: str, arch: str, geometry, n: int, overrides: dict[str, Any]):
+    cls = ForwardMLP if direction == "forward" else InverseMLP
+    kw = dict(geometry=geometry, n=n, field=field, **overrides)
+    return cls.paper(**kw) if arch == "paper" else cls(**kw)
+
+
+def learning_curve(
+    V_train: Array, U_train: Array, V_test: Array, U_test: Array, *,
+    sizes: Sequence[int] = (250, 500, 1000, 2000, 5000),
+    directions: Sequence[str] = ("forward", "inverse"),
+    fields: Sequence[str] = ("z", "total"),
+    archs: Sequence[str] = ("ours", "paper"),
+    geometry=None,
+    max_epochs: int | None = None,
+    overrides: dict[str, Any] | None = None,
+    progress: bool = True,
+    on_point: Callable[[StudyPoint], Any] | None = None,
+) -> StudyResult:
+    """Test R2 and MSE against training-set size (Fig. 3B/C analogue).
+
+    Parameters
+    ----------
+    V_train, U_train : ndarray
+        Training voltages ``(N, rows, cols)`` V and displacements ``(N, n, n, 3)`` mm;
+        the first ``size`` samples form each training set (so the sets are nested).
+    V_test, U_test : ndarray
+        The fixed held-out test set (the issue asks for >= 1000 FEM samples).
+    sizes : sequence of int
+        Training-set sizes; sizes above ``N`` are replaced by ``N`` (once).
+    directions, fields, archs : sequences
+        ``"forward"``/``"inverse"``; ``"z"``/``"total"``/``"displacement"``;
+        ``"ours"``/``"paper"``.
+    max_epochs : int, optional
+        Epoch limit for every model (FAST runs use a few).
+    overrides : dict, optional
+        Extra constructor arguments for every model (e.g. ``patience``).
+    """
+    from ..geometry import ArrayGeometry
+
+    g = geometry or ArrayGeometry(rows=V_train.shape[1], cols=V_train.shape[2])
+    N, n = V_train.shape[0], U_train.shape[1]
+    szs = sorted({min(int(s), N) for s in sizes if int(s) >= 8})
+    if not szs:
+        raise ValueError(f"sizes must contain values >= 8 samples, got {list(sizes)}")
+    kw = dict(overrides or {})
+    if max_epochs is not None:
+        kw["max_epochs"] = int(max_epochs)
+    res = StudyResult(info={"n_test": int(V_test.shape[0]), "n_available": int(N), "sizes": szs})
+    for direction in directions:
+        for fld in fields:
+            S_tr, S_te = surface_field(U_train, fld), surface_field(U_test, fld)
+            for arch in archs:
+                for s in szs:
+                    m = _make(direction, fld, arch, g, n, kw)
+                    t0 = time.perf_counter()
+                    if direction == "forward":
+                        m.fit(V_train[:s], S_tr[:s], progress=progress)
+                        P, Y = m.predict(V_test), S_te
+                    else:
+                        m.fit(S_tr[:s], V_train[:s], progress=progress)
+                        P, Y = m.predict(S_te), V_test
+                    pt = StudyPoint(direction, fld, arch, s, r2_score(Y, P), mse(Y, P),
+                                    time.perf_counter() - t0, m.history.epochs, int(Y.shape[0]))
+                    res.points.append(pt)
+                    if on_point is not None:
+                        on_point(pt)
+    return res
+
+
+@dataclass
+class Evaluation:
+    """Held-out scores of a forward/inverse pair (z field).
+
+    ``forward_r2``/``forward_rmse`` (mm): surface prediction; ``inverse_r2`` /
+    ``inverse_rmse`` (V): voltage recovery; ``inverse_surface_rmse`` (mm): the forward
+    model's surface for the inverse's voltages against the true surfaces (a
+    surrogate of the FEM re-simulation).
+    """
+
+    n_test: int
+    forward_r2: float
+    forward_rmse: float
+    inverse_r2: float | None = None
+    inverse_rmse: float | None = None
+    inverse_surface_rmse: float | None = None
+
+    def as_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def evaluate(forward: ForwardMLP, V_test: Array, U_test: Array, inverse: InverseMLP | None = None) -> Evaluation:
+    """Score trained models on held-out FEM samples ``V_test`` (V), ``U_test`` (mm)."""
+    Sf = surface_field(U_test, forward.field)
+    P = forward.predict(V_test)
+    ev = Evaluation(int(V_test.shape[0]), r2_score(Sf, P), float(np.sqrt(mse(Sf, P))))
+    if inverse is not None:
+        Si = surface_field(U_test, inverse.field)
+        Vp = inverse.predict(Si)
+        ev.inverse_r2 = r2_score(V_test, Vp)
+        ev.inverse_rmse = float(np.sqrt(mse(V_test, Vp)))
+        if forward.field == "z" and inverse.field == "z":
+            ev.inverse_surface_rmse = float(np.sqrt(mse(Sf, forward.predict(Vp))))
+    return ev
+
+
+def _fem_z(V: Array, solver: Callable | None, geometry, n: int) -> Array:
+    if solver is None:
+        from ..fem import solve_sheet as solver  # type: ignore[no-redef]
+    sol = solver(V, geometry=geometry)
+    if not getattr(sol, "converged", True):
+        return np.full((n, n), np.nan)
+    return np.asarray(sol.grid(n))[..., 2]
+
+
+def fem_resimulation(targets: Array, voltages: dict[str, Array], *, geometry=None, n: int = 20,
+                     solver: Callable | None = None) -> dict[str, Array]:
+    """FEM surface RMSE (mm) of each method's voltages against its target.
+
+    Parameters
+    ----------
+    targets : ndarray
+        ``(T, n, n)`` target z, mm.
+    voltages : dict
+        Method name -> ``(T, rows, cols)`` voltages, V.
+    solver : callable, optional
+        ``solver(V, geometry=g)`` returning an object with ``grid(n)`` (default
+        :func:`parmslab.fem.solve_sheet`, from flat).
+
+    Returns
+    -------
+    dict
+        Method name -> ``(T,)`` RMSE in mm (NaN where the FEM did not converge).
+    """
+    from ..geometry import ArrayGeometry
+
+    g = geometry or ArrayGeometry()
+    out = {}
+    for name, Vs in voltages.items():
+        out[name] = np.array([np.sqrt(np.mean((_fem_z(V, solver, g, n) - t) ** 2)) for V, t in zip(Vs, targets)])
+    return out
+
+
+def perturbation_spread(V: Array, *, eps: float = 0.01, count: int = 4, seed: int = 0, geometry=None,
+                        n: int = 20, solver: Callable | None = None) -> dict[str, Any]:
+    """How much the FEM surface moves when ``V`` (V) is perturbed by +-``eps`` V per pixel.
+
+    Returns the reference surface, the perturbed ones and their RMSE from the
+    reference (mm): near a bifurcation a tiny perturbation gives a different
+    equilibrium, and no model of V -> z can be more accurate than this spread.
+    """
+    from ..geometry import ArrayGeometry
+
+    g = geometry or ArrayGeometry()
+    rng = np.random.default_rng(seed)
+    z0 = _fem_z(V, solver, g, n)
+    zs, rms = [], []
+    for _ in range(count):
+        Vp = np.clip(V + rng.choice([-eps, eps], size=V.shape), -1, 1)
+        z = _fem_z(Vp, solver, g, n)
+        zs.append(z)
+        rms.append(float(np.sqrt(np.mean((z - z0) ** 2))))
+    return {"z0": z0, "z": np.array(zs), "rmse": np.array(rms), "eps": eps}
