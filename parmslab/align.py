@@ -54,7 +54,7 @@ __all__ = [
     "PointCloud", "read_cloud", "write_cloud", "read_mesh", "write_mesh",
     "CleanResult", "clean", "PlaneFit", "fit_plane", "rotation_to_z",
     "HeightGrid", "resample", "Comparison", "compare", "to_grid",
-    "LevelledSurface", "level_displacement", "level_points",
+    "LevelledSurface", "level_displacement", "level_points", "LinearInterpolator",
 ]
 
 
@@ -614,15 +614,24 @@ def _median_spacing(points: Points, rng: np.random.Generator, k: int = 2000) -> 
     return float(np.median(d[:, 1]))
 
 
-def _find_magnet(q: Points, radius: float, magnet_height: float, half: float):
-    """Locate the magnet top near the origin of q (sheet-ish frame). Returns (cx, cy, z0, ok)."""
+def _find_magnet(q: Points, radius: float, magnet_height: float, half: float, centred: bool = False):
+    """Locate the magnet top near the origin of q (sheet-ish frame). Returns (cx, cy, z0, ok).
+
+    A robust quadratic fit of the sheet around the origin (started without the highest
+    10 % of the points, and without the central box when ``centred``), then the top
+    face: the compact group of points standing > 0.75 magnet_height above the fit.
+    """
     r2 = q[:, 0] ** 2 + q[:, 1] ** 2
     sel = r2 <= radius ** 2
     if sel.sum() < 12:
         return 0.0, 0.0, (float(np.median(q[sel, 2])) if sel.any() else 0.0), False
     x, y, z = q[sel].T
     A = np.column_stack([np.ones_like(x), x, y, x * x, x * y, y * y])
-    use = np.ones(len(x), bool)
+    use = z <= np.percentile(z, 90)
+    if centred:
+        use &= (np.abs(x) > half + 0.75) | (np.abs(y) > half + 0.75)
+    if use.sum() < 12:
+        use = np.ones(len(x), bool)
     coef = np.zeros(6)
     for _ in range(6):
         coef, *_ = np.linalg.lstsq(A[use], z[use], rcond=None)
@@ -737,6 +746,7 @@ def clean(cloud: CloudLike, geometry: ArrayGeometry | None = None, *,
         if len(idx) < 50:
             raise ValueError(f"only {len(idx)} points above the support plane: no sheet in view")
 
+    idx_above = idx
     # 2. largest DBSCAN cluster
     Q = P[idx]
     e = float(eps) if eps is not None else 4.0 * _median_spacing(Q, rng)
@@ -789,10 +799,15 @@ def clean(cloud: CloudLike, geometry: ArrayGeometry | None = None, *,
     q[:, 2] -= z_ref
     found = False
     if centre == "magnet" and magnet_height > 0:
-        cx, cy, z0, found = _find_magnet(q, max(10.0, 5 * g.pin), magnet_height, half)
+        # search all points above the support: without visible side walls the magnet
+        # top is its own DBSCAN cluster
+        qa = P[idx_above] @ R.T - o - np.array([0.0, 0.0, z_ref])
+        rad = max(10.0, 5 * g.pin)
+        qa = qa[qa[:, 0] ** 2 + qa[:, 1] ** 2 <= rad ** 2]
+        cx, cy, z0, found = _find_magnet(qa, rad, magnet_height, half)
         if found:   # second pass centred on the magnet
-            q2 = q - np.array([cx, cy, 0.0])
-            dx, dy, z0, found2 = _find_magnet(q2, max(6.0, 3 * g.pin), magnet_height, half)
+            q2 = qa - np.array([cx, cy, 0.0])
+            dx, dy, z0, found2 = _find_magnet(q2, max(6.0, 3 * g.pin), magnet_height, half, centred=True)
             if found2:
                 cx, cy = cx + dx, cy + dy
     if not found:
@@ -880,6 +895,43 @@ class HeightGrid(np.ndarray):
         return np.asarray(self).view(np.ndarray)
 
 
+class LinearInterpolator:
+    """Piecewise-linear interpolation on the Delaunay triangulation of x-y points.
+
+    (scipy.spatial only: NaN outside the convex hull.)
+
+    Parameters
+    ----------
+    xy : ndarray
+        (M >= 3, 2) sample positions, mm.
+    values : ndarray
+        (M,) values there.
+    """
+
+    def __init__(self, xy: Array, values: Array) -> None:
+        from scipy.spatial import Delaunay
+        self.tri = Delaunay(np.asarray(xy, dtype=float))
+        self.values = np.asarray(values, dtype=float)
+
+    def __call__(self, x, y=None) -> Array:
+        if y is None:
+            q = np.asarray(x, dtype=float)
+            shape = q.shape[:-1]
+            q = q.reshape(-1, 2)
+        else:
+            x, y = np.broadcast_arrays(np.asarray(x, float), np.asarray(y, float))
+            shape = x.shape
+            q = np.column_stack([x.ravel(), y.ravel()])
+        s = self.tri.find_simplex(q)
+        out = np.full(len(q), np.nan)
+        ok = s >= 0
+        T = self.tri.transform[s[ok]]
+        b = np.einsum("nij,nj->ni", T[:, :2], q[ok] - T[:, 2])
+        w = np.column_stack([b, 1 - b.sum(axis=1)])
+        out[ok] = np.sum(w * self.values[self.tri.simplices[s[ok]]], axis=1)
+        return out.reshape(shape)
+
+
 def _grid_arrays(grid) -> tuple[Array, Array]:
     if isinstance(grid, ArrayGeometry):
         return grid.sampling_grid(20)
@@ -942,10 +994,9 @@ def resample(cloud: CloudLike, grid, method: str = "nearest", *,
     if method == "nearest":
         z = p[nn, 2]
     elif method == "linear":
-        from scipy.interpolate import LinearNDInterpolator
         if len(p) < 3:
             raise ValueError(f"cloud has {len(p)} points; linear interpolation needs >= 3")
-        z = LinearNDInterpolator(p[:, :2], p[:, 2])(q)
+        z = LinearInterpolator(p[:, :2], p[:, 2])(q)
         missing |= ~np.isfinite(z)
     elif method == "local":
         r = md if radius is None else float(radius)

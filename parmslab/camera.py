@@ -169,9 +169,10 @@ class SheetSurface:
         """An (n, n, 3) displacement on ``geometry.sampling_grid(n)``, mm.
 
         The passive margin beyond the active area is extrapolated linearly (it carries
-        no actuation); the surface between grid points is a bicubic spline.
+        no actuation); the surface between grid points is a cubic spline
+        (``scipy.ndimage.map_coordinates``).
         """
-        from scipy.interpolate import RectBivariateSpline
+        from scipy.ndimage import map_coordinates
         g = geometry or ArrayGeometry()
         u = np.asarray(displacement, dtype=float)
         if u.ndim != 3 or u.shape[2] != 3 or u.shape[0] < 2 or u.shape[1] < 2:
@@ -180,22 +181,25 @@ class SheetSurface:
             raise ValueError("displacement contains NaN or inf")
         ny, nx = u.shape[:2]
         w, h = g.active_size
-        xs, ys = np.linspace(-w / 2, w / 2, nx), np.linspace(-h / 2, h / 2, ny)
-        X, Y = np.meshgrid(xs, ys)
+        dx, dy = w / (nx - 1), h / (ny - 1)
+        X, Y = np.meshgrid(np.linspace(-w / 2, w / 2, nx), np.linspace(-h / 2, h / 2, ny))
         P = np.stack([X + u[..., 0], Y + u[..., 1], u[..., 2]], axis=-1)
-        m = g.margin
-        if m > 0:
-            fx, fy = m / (xs[1] - xs[0]), m / (ys[1] - ys[0])
-            P = np.concatenate([P[:, :1] + fx * (P[:, :1] - P[:, 1:2]), P,
-                                P[:, -1:] + fx * (P[:, -1:] - P[:, -2:-1])], axis=1)
-            P = np.concatenate([P[:1] + fy * (P[:1] - P[1:2]), P, P[-1:] + fy * (P[-1:] - P[-2:-1])], axis=0)
-            xs = np.r_[xs[0] - m, xs, xs[-1] + m]
-            ys = np.r_[ys[0] - m, ys, ys[-1] + m]
-        k = 3 if min(len(xs), len(ys)) >= 4 else 1
+        # extend into the margin by linear extrapolation, on the same uniform spacing
+        kx, ky = int(np.ceil(g.margin / dx - 1e-9)), int(np.ceil(g.margin / dy - 1e-9))
+        if kx:
+            s = np.arange(1, kx + 1)[None, :, None]
+            P = np.concatenate([P[:, :1] + s[:, ::-1] * (P[:, :1] - P[:, 1:2]), P,
+                                P[:, -1:] + s * (P[:, -1:] - P[:, -2:-1])], axis=1)
+        if ky:
+            s = np.arange(1, ky + 1)[:, None, None]
+            P = np.concatenate([P[:1] + s[::-1] * (P[:1] - P[1:2]), P, P[-1:] + s * (P[-1:] - P[-2:-1])], axis=0)
         sp = _num("spacing", spacing, 0.0, None, open_lo=True)
-        fxs = np.linspace(xs[0], xs[-1], max(3, int(round((xs[-1] - xs[0]) / sp)) + 1))
-        fys = np.linspace(ys[0], ys[-1], max(3, int(round((ys[-1] - ys[0]) / sp)) + 1))
-        comps = [RectBivariateSpline(ys, xs, P[..., c], kx=k, ky=k, s=0)(fys, fxs) for c in range(3)]
+        hx, hy = g.half_extent
+        fxs = np.linspace(-hx, hx, max(3, int(round(2 * hx / sp)) + 1))
+        fys = np.linspace(-hy, hy, max(3, int(round(2 * hy / sp)) + 1))
+        FX, FY = np.meshgrid((fxs + w / 2) / dx + kx, (fys + h / 2) / dy + ky)
+        order = 3 if min(P.shape[:2]) >= 4 else 1
+        comps = [map_coordinates(P[..., c], [FY, FX], order=order, mode="nearest") for c in range(3)]
         V = np.stack(comps, axis=-1).reshape(-1, 3)
         return cls(V, _grid_triangles(len(fys), len(fxs)))
 

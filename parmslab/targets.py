@@ -30,7 +30,7 @@ from typing import Any, Callable, Sequence
 import numpy as np
 from numpy.typing import NDArray
 
-from .align import read_cloud, read_mesh, write_mesh
+from .align import LinearInterpolator, read_cloud, read_mesh, write_mesh
 from .geometry import ArrayGeometry
 
 Array = NDArray[np.float64]
@@ -311,7 +311,6 @@ def sample(target: Any, geometry: ArrayGeometry | None = None, n: int = 20, *,
                 raise ValueError(f"the target function returned shape {z.shape}, expected {X.shape}") from None
         z0 = float(np.asarray(target(np.zeros(1), np.zeros(1)), float).ravel()[0]) if zero_pin else 0.0
     else:
-        from scipy.interpolate import LinearNDInterpolator
         try:
             p = np.asarray(target, dtype=float)
         except (TypeError, ValueError):
@@ -325,12 +324,12 @@ def sample(target: Any, geometry: ArrayGeometry | None = None, n: int = 20, *,
         if (ex > hx + 1.0 or ey > hy + 1.0) and not crop:
             raise ValueError(f"target is larger than the sheet: it reaches |x| = {ex:.1f}, |y| = {ey:.1f} mm, "
                              f"the sheet only {hx:g}, {hy:g} mm (centre it, scale it, or pass crop=True)")
-        interp = LinearNDInterpolator(p[:, :2], p[:, 2])
+        interp = LinearInterpolator(p[:, :2], p[:, 2])
         z = interp(X, Y)
         if not np.all(np.isfinite(z)):
             raise ValueError(f"target does not cover the active area: {int((~np.isfinite(z)).sum())} of "
                              f"{z.size} grid points lie outside its footprint")
-        z0 = float(interp(0.0, 0.0)) if zero_pin else 0.0
+        z0 = float(interp(np.zeros(1), np.zeros(1))[0]) if zero_pin else 0.0
         if not math.isfinite(z0):
             raise ValueError("target does not cover the pin (the sheet centre)")
     if not np.all(np.isfinite(z)):
@@ -386,7 +385,6 @@ def read_stl(path: str | Path) -> Target:
     path : str or Path
         ``.stl`` file, mm.
     """
-    from scipy.interpolate import LinearNDInterpolator
     v, _ = read_mesh(path)
     xy, inv = np.unique(np.round(v[:, :2], 6), axis=0, return_inverse=True)
     if len(xy) != len(v):
@@ -397,7 +395,7 @@ def read_stl(path: str | Path) -> Target:
         if np.max(zr - zl) > 1e-6:
             raise ValueError(f"{path}: not a height field (several heights at the same x-y)")
         v = np.column_stack([xy, zr])
-    interp = LinearNDInterpolator(v[:, :2], v[:, 2])
+    interp = LinearInterpolator(v[:, :2], v[:, 2])
 
     def f(x, y):
         return interp(np.asarray(x, float), np.asarray(y, float))
