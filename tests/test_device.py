@@ -348,3 +348,18 @@ def test_crossbar_stage_when_the_circuit_is_available():
     px = vd.state.pixel
     assert px[1, 1] > 0.3 and px[4, 4] < -0.3
     assert math.isfinite(float(np.abs(px).sum()))
+
+
+def test_pixel_voltage_plot_of_the_virtual_state():
+    import matplotlib
+    matplotlib.use("Agg")
+    from parmslab.plot.device import plot_pixel_voltages, plot_relay_timeline
+    vd = VirtualDevice(unit=2, timescale=float("inf"), electrical="ideal", shape=PlateShape(m=15))
+    vd.apply(np.eye(6) * 0.7, dwell=1.0)
+    ax = plot_pixel_voltages(vd.state.pixel)
+    assert len(ax.texts) == 36
+    t, m = zip(*vd.history)
+    ax2 = plot_relay_timeline(t, m)
+    assert ax2.get_xlim()[1] > 11.0
+    with pytest.raises(ValueError):
+        plot_pixel_voltages(np.zeros(6))

@@ -334,3 +334,23 @@ def test_missing_dac_on_the_mux_is_a_fault(built):
             assert d.frame(V, dwell=0.01).steps == 12
         finally:
             d.close()
+
+
+def test_relay_timeline_and_its_plot(mcu, dev):
+    import matplotlib
+    matplotlib.use("Agg")
+    from parmslab.device.simavr import relay_timeline
+    from parmslab.plot.device import plot_relay_timeline
+    since = mcu.mark()
+    V = np.zeros((6, 6))
+    V[1, 2] = 0.5
+    V[4, 0] = -0.5
+    dev.frame(V, dwell=0.02)
+    assert mcu.wait_for(lambda ev: sum(e.kind == "DAC" and e.args[1] == "0" for e in ev) >= 6, 2.0, since)
+    t, m = relay_timeline(mcu.events(since=since))
+    closed = [x for x in m if x]
+    # 12 steps: rows 0..5 alone, row 1 with column 2 in the positive round, row 4 with column 0 later
+    assert (1 << 1 | 1 << (6 + 2)) in closed and (1 << 4 | 1 << 6) in closed
+    assert sorted({x & 0x3F for x in closed}) == [1 << i for i in range(6)]
+    ax = plot_relay_timeline(t, m)
+    assert len(ax.get_yticklabels()) == 12

@@ -196,3 +196,21 @@ def test_frame_args_validate():
         frame_args(V, 0.0)
     with pytest.raises(ValueError):
         frame_args(np.full((6, 6), np.nan), 3.0)
+
+
+def test_frame_expansion_matches_the_scan_planner():
+    """The firmware's FRAME (frame_steps) and parmslab.scan.progressive give the same steps."""
+    from parmslab.scan import progressive
+    rng = np.random.default_rng(8)
+    for _ in range(20):
+        V = np.round(rng.uniform(-1, 1, (6, 6)), 3)
+        V[rng.random((6, 6)) < 0.2] = 0.0
+        planned = [WireStep.from_step(s) for s in progressive(V, dwell=3.0).steps]
+        fw = frame_steps(volts_to_mv(V), 3000)
+        assert len(planned) == len(fw) == 12
+        for a, b in zip(planned, fw):
+            assert (a.relays, a.gpio, a.dwell_ms) == (b.relays, b.gpio, b.dwell_ms)
+            for ca, cb in zip(a.codes, b.codes):
+                assert (ca is None) == (cb is None)
+                if ca is not None:
+                    assert abs(ca - cb) <= 1          # rounding ties differ by at most one LSB

@@ -41,6 +41,31 @@ class SimEvent:
         return int(self.args[0], 0)
 
 
+def relay_timeline(events: list[SimEvent], rows: int = 6) -> tuple[list[float], list[int]]:
+    """Relay masks over simulated time from harness events: ``(t in s, masks)``.
+
+    Mask bit ``i`` is row ``i``, bit ``rows + j`` column ``j`` (as in the protocol);
+    feed it to :func:`parmslab.plot.device.plot_relay_timeline`.
+    """
+    rr = rc = 0
+    t: list[float] = []
+    m: list[int] = []
+    for e in events:
+        if e.kind == "RELAY_ROWS":
+            rr = e.value
+        elif e.kind == "RELAY_COLS":
+            rc = e.value
+        else:
+            continue
+        mask = rr | rc << rows
+        if t and abs(t[-1] - e.t_us * 1e-6) < 1e-4:
+            m[-1] = mask
+        else:
+            t.append(e.t_us * 1e-6)
+            m.append(mask)
+    return t, m
+
+
 def build_firmware(build: Optional[Path] = None, timeout: float = 300.0) -> tuple[Path, Path]:
     """Build the firmware and the harness; returns ``(elf, harness)`` paths.
 
@@ -177,4 +202,4 @@ class SimulatedMCU:
         self.stop()
 
 
-__all__ = ["SimulatedMCU", "SimEvent", "build_firmware", "FIRMWARE_DIR"]
+__all__ = ["SimulatedMCU", "SimEvent", "build_firmware", "relay_timeline", "FIRMWARE_DIR"]
