@@ -338,16 +338,30 @@ def test_virtual_device_validates_input():
         vd.apply(np.zeros((6, 6)), dwell=-1)
 
 
-def test_crossbar_stage_when_the_circuit_is_available():
-    pytest.importorskip("parmslab.circuit")
-    vd = VirtualDevice(unit=None, timescale=float("inf"), electrical="crossbar", shape=PlateShape(m=15))
+def test_crossbar_stage_stepwise_equals_the_whole_schedule():
+    """The virtual device steps the real crossbar one step at a time, carrying its state;
+    that must equal simulating the whole PS schedule at once."""
+    from parmslab.circuit import Crossbar
+    from parmslab.scan import progressive
+    g = ArrayGeometry()
     V = np.zeros((6, 6))
     V[1, 1] = 0.8
     V[4, 4] = -0.8
-    vd.apply(V, dwell=3.0)
-    px = vd.state.pixel
-    assert px[1, 1] > 0.3 and px[4, 4] < -0.3
-    assert math.isfinite(float(np.abs(px).sum()))
+    V[2, 5] = 0.4
+    vd = VirtualDevice(g, unit=None, timescale=float("inf"), electrical="crossbar", shape=PlateShape(m=15))
+    vd.apply(progressive(V, dwell=3.0))
+    ref = Crossbar(g, blockers=True).simulate(progressive(V, dwell=3.0)).final
+    assert np.allclose(vd.state.pixel, ref, atol=1e-9)
+    assert vd.state.pixel[1, 1] > 0.3 and vd.state.pixel[4, 4] < -0.3
+
+
+def test_depth_camera_stage():
+    from parmslab.device.virtual import DepthCameraStage
+    vd = VirtualDevice(unit=1, timescale=float("inf"), electrical="ideal", shape=PlateShape(m=15),
+                       camera=DepthCameraStage(width=212, height=120))
+    vd.apply(np.full((6, 6), 0.4), dwell=1.0)
+    cloud = vd.measure()
+    assert cloud.ndim == 2 and cloud.shape[1] == 3 and len(cloud) > 1000 and np.all(np.isfinite(cloud))
 
 
 def test_pixel_voltage_plot_of_the_virtual_state():
