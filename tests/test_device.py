@@ -139,6 +139,18 @@ def test_watchdog_floats_when_the_host_goes_silent(url):
         d.close()
 
 
+def test_slow_progress_callback_does_not_trip_the_watchdog(dev):
+    n0 = dev.status().wdog
+    seen = []
+
+    def slow(k, n, step):
+        seen.append(k)
+        if k == 2:
+            time.sleep(0.9)                   # longer than the 0.5 s watchdog
+    r = dev.frame(np.full((6, 6), 0.2), dwell=0.05, progress=slow)
+    assert r.steps == 12 and seen == list(range(1, 13)) and dev.status().wdog == n0
+
+
 def test_stop_mid_run_floats(dev):
     dev.request("FRAME", 1000, *([200] * 36))
     time.sleep(0.2)
@@ -208,6 +220,14 @@ def test_unopenable_port_and_bad_arguments():
         SerialDevice(VIRTUAL_URL, timeout=-1)
     with pytest.raises(ValueError, match="window"):
         SerialDevice(VIRTUAL_URL, window=(1, -1))
+
+
+def test_serial_device_exposes_the_virtual_device():
+    with SerialDevice("parmssim://?unit=4&timescale=inf&electrical=ideal&shape=plate") as d:
+        d.frame(np.full((6, 6), 0.3), dwell=1.0)
+        vd = d.virtual
+        assert isinstance(vd, VirtualDevice) and vd.unit.seed == 4 and vd.t == pytest.approx(12.0)
+        assert 0.05 < vd.state.pixel.min() <= vd.state.pixel.max() < 0.3     # 1 s rows: partly charged
 
 
 def test_virtual_url_attaches_to_an_existing_device():

@@ -7,6 +7,7 @@ the virtual device (``parmssim://?unit=3&timescale=100``).
 
 from __future__ import annotations
 
+import threading
 import time
 from dataclasses import dataclass, field
 from typing import Callable, Optional, Union
@@ -145,6 +146,8 @@ class SerialDevice:
         self._events: list[Message] = []
         self._inbox: list[Message] = []
         self._last_tx = 0.0
+        self._wlock = threading.Lock()
+        self._slock = threading.Lock()
         if open:
             self.open()
 
@@ -241,15 +244,17 @@ class SerialDevice:
 
     # -------------------------------------------------------------- low level
     def _next_seq(self) -> int:
-        self._seq = self._seq % 65535 + 1
-        return self._seq
+        with self._slock:
+            self._seq = self._seq % 65535 + 1
+            return self._seq
 
     def _write(self, data: bytes) -> None:
         if self._port is None:
             raise DeviceError(f"{self.url} is not open")
         try:
-            self._port.write(data)
-            self._port.flush()
+            with self._wlock:
+                self._port.write(data)
+                self._port.flush()
         except (serial.SerialException, OSError) as e:
             raise DeviceError(f"write to {self.url} failed ({e}): cable pulled or device gone") from None
         self._last_tx = time.monotonic()
@@ -420,8 +425,36 @@ class SerialDevice:
         if tuple(shape) != self.info.shape:
             raise ValueError(f"shape {tuple(shape)} does not match the controller's {self.info.shape} array")
 
+    def _keepalive_loop(self, stop: threading.Event) -> None:
+        """Ping every ``keepalive`` s from a thread, so slow progress callbacks cannot trip the watchdog."""
+        while not stop.wait(self.keepalive / 2):
+            if time.monotonic() - self._last_tx >= self.keepalive:
+                try:
+                    self._write(command(self._next_seq(), "PING"))
+                except DeviceError:
+                    return
+
+    @property
+    def virtual(self):
+        """The :class:`~parmslab.device.VirtualDevice` behind a ``parmssim://`` port, else None."""
+        return getattr(self._port, "device", None)
+
     def _wait_run(self, n: int, steps: list, progress: Optional[Progress], t_limit: float,
                   wires: list[WireStep], sent: int) -> RunResult:
+        stop = threading.Event()
+        ka = None
+        if self.keepalive:
+            ka = threading.Thread(target=self._keepalive_loop, args=(stop,), daemon=True)
+            ka.start()
+        try:
+            return self._wait_run_inner(n, steps, progress, t_limit, wires, sent)
+        finally:
+            stop.set()
+            if ka is not None:
+                ka.join(timeout=2.0)
+
+    def _wait_run_inner(self, n: int, steps: list, progress: Optional[Progress], t_limit: float,
+                        wires: list[WireStep], sent: int) -> RunResult:
         t0 = time.monotonic()
         done = 0
         events: list[Message] = []
@@ -434,11 +467,9 @@ class SerialDevice:
                 except DeviceError:
                     pass
                 raise DeviceError(f"run of {n} steps did not finish within {t_limit:.1f} s ({done} started)")
-            if self.keepalive and now - self._last_tx > self.keepalive:
-                self.request("PING")
             for m in pending + self._pump() + self.events():
                 if m.kind != "EVT":
-                    continue
+                    continue          # replies to keepalive pings
                 events.append(m)
                 if m.name == "STEP":
                     done = int(m.args[0])
