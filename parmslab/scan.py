@@ -493,33 +493,47 @@ def _residual_curve(params: Any, area: float, tmax: float, n: int = 400) -> tupl
     return t, out
 
 
-def adaptive(target: Any, previous: Any = None, *, dwell_max: float = PS_DWELL, dwell_min: float = 0.2,
-             change_tol: float = 0.02, params: Any = None, area: float = 56.25,
-             vref: float = VREF) -> Schedule:
+def adaptive(target: Any, previous: Any = None, *, crossbar: Any = None, refine: int = 2,
+             dwell_max: float = PS_DWELL, dwell_min: float = 0.2, change_tol: float = 0.02,
+             v_limit: float = 1.25, params: Any = None, area: float = 56.25, vref: float = VREF) -> Schedule:
     """Adaptive progressive scan: only what changed, each dwell from the predicted charge.
 
     Beyond the paper. Compared with :func:`progressive`:
 
     * a pixel is connected only if its target differs from ``previous`` (the
-      present pixel voltages, e.g. the last frame's ``Trace.final``) by more
-      than ``change_tol``; pixels moving to 0 V are driven at 0 V (DAC 0 V in the
-      positive round, ``vref`` in the negative round, by the sign they come from);
-    * scan lines and rounds with nothing to do are skipped;
-    * each step's dwell is the time after which the charge the worst pixel of
-      that step still misses is no more than what fixed PS leaves for a
-      full-scale (1 V) change at ``dwell_max`` (single-pixel circuit of
-      ``params.circuit(area)``), clipped to [dwell_min, dwell_max].
+      present pixel voltages, e.g. the last frame's ``Trace``) by more than
+      ``change_tol``; scan lines and rounds with nothing to do are skipped;
+    * the round is the sign of the target (a pixel going to 0 V keeps the round of
+      the sign it comes from: DAC 0 V in the positive round, ``vref`` in the
+      negative one);
+    * the charge a pixel takes is predicted with the single-pixel circuit
+      ``params.circuit(area)`` (fast and reservoir capacitances, from rest): the
+      missing fraction ``m(d)`` of a change after a dwell ``d``. Each step's
+      dwell is the shortest at which the worst pixel of the step misses no more
+      charge, in volts, than fixed PS leaves for a full-scale (1 V) change:
+      ``max |T - P| * m(d) <= m(dwell_max)``, clipped to [dwell_min, dwell_max];
+    * with a ``crossbar``, the levels are then refined ``refine`` times on the
+      network itself (``u <- u + (T - achieved)`` on the connected pixels,
+      clipped to ``[0, v_limit]`` / ``[-v_limit, 0]``), which corrects the
+      electrode drop, the sneak paths and the incomplete charge.
 
     Parameters
     ----------
     target : (rows, cols) array_like
         Pixel voltages, V, in [-1, 1].
-    previous : (rows, cols) array_like, Trace or None
-        Present pixel voltages, V (None: a discharged array).
+    previous : Trace, (rows, cols) array_like or None
+        Present state: a Trace (its ``final`` and, for the refinement, its
+        ``state``), pixel voltages (V), or None (discharged).
+    crossbar : parmslab.circuit.Crossbar, optional
+        Network for the level refinement.
+    refine : int
+        Refinement iterations (>= 0; only with ``crossbar``).
     dwell_max, dwell_min : float
         Dwell bounds, s.
     change_tol : float
         Changes at or below this are skipped, V.
+    v_limit : float
+        Largest |level| applied to a pixel by the refinement, V, in [1, 5].
     params : ActuatorParams, optional
         Actuator used for the charge prediction (default library values).
     area : float
@@ -530,7 +544,7 @@ def adaptive(target: Any, previous: Any = None, *, dwell_max: float = PS_DWELL, 
     Returns
     -------
     Schedule
-        ``meta["planner"] = "adaptive"``; possibly a single idle step if nothing changed.
+        ``meta["planner"] = "adaptive"``; a single idle step if nothing changed.
 
     Examples
     --------
@@ -542,42 +556,71 @@ def adaptive(target: Any, previous: Any = None, *, dwell_max: float = PS_DWELL, 
 
     V = check_target(target)
     nr, nc = V.shape
+    v0 = None
     if previous is None:
         P = np.zeros_like(V)
     else:
         prev = getattr(previous, "final", previous)
         P = check_target(prev, limit=vref, name="previous", shape=V.shape)
+        v0 = getattr(previous, "state", P)
     dmax = _check_dwell(dwell_max, "dwell_max")
     dmin = _check_dwell(dwell_min, "dwell_min")
     if dmin > dmax:
         raise ValueError(f"dwell_min must be <= dwell_max = {dmax} s, got {dwell_min!r}")
     if not (math.isfinite(change_tol) and change_tol >= 0):
         raise ValueError(f"change_tol must be finite and >= 0 V, got {change_tol!r}")
+    if not (1.0 <= float(v_limit) <= vref):
+        raise ValueError(f"v_limit must be in [1, {vref}] V, got {v_limit!r}")
+    if isinstance(refine, bool) or not isinstance(refine, (int, np.integer)) or refine < 0:
+        raise ValueError(f"refine must be an integer >= 0, got {refine!r}")
     params = params or ActuatorParams()
-    t_grid, resid = _residual_curve(params, float(area), dmax)
-    eps = float(resid[-1])                      # PS residual for a 1 V change
+    t_grid, miss = _residual_curve(params, float(area), dmax)
+    eps = float(miss[-1])
     delta = V - P
     upd = np.abs(delta) > change_tol
-    # round by the sign of the target; a target of 0 takes the sign it comes from
-    sign = np.where(np.abs(V) > ZERO_TOL, np.sign(V), -np.sign(P))
+    sign = np.where(np.abs(V) > ZERO_TOL, np.sign(V), np.sign(P))
     sign[sign == 0] = 1
-    steps = []
-    for s, level in ((1, 0.0), (-1, vref)):
+    plan = []          # (round sign, row, [cols], dwell)
+    for s in (1, -1):
         for i in range(nr):
             js = [j for j in range(nc) if upd[i, j] and sign[i, j] == s]
             if not js:
                 continue
             need = max(abs(delta[i, j]) for j in js)
-            ok = np.nonzero(need * resid <= eps + 1e-12)[0]
+            ok = np.nonzero(need * miss <= eps + 1e-12)[0]
             d = float(t_grid[ok[0]]) if ok.size else dmax
-            d = min(dmax, max(dmin, d))
-            cols = tuple(level + float(V[i, j]) if j in js else None for j in range(nc))
+            plan.append((s, i, js, min(dmax, max(dmin, d))))
+    U = V.copy()       # levels applied to the pixels (V, relative to the scan line)
+
+    def build(U: np.ndarray) -> Schedule:
+        steps = []
+        for s, i, js, d in plan:
+            level = 0.0 if s > 0 else vref
+            cols = tuple(level + float(U[i, j]) if j in js else None for j in range(nc))
             rows = tuple(level if k == i else None for k in range(nr))
             steps.append(Step(rows=rows, cols=cols, dwell=d, label=f"row {i} {'+' if s > 0 else '-'}"))
-    if not steps:
-        steps.append(Step(rows=(None,) * nr, cols=(None,) * nc, dwell=dmin, label="idle"))
-    return Schedule(steps, shape=(nr, nc), hardware="rig", vref=vref,
-                    meta={"planner": "adaptive", "target": V.tolist(), "updated": int(upd.sum())})
+        if not steps:
+            steps.append(Step(rows=(None,) * nr, cols=(None,) * nc, dwell=dmin, label="idle"))
+        return Schedule(steps, shape=(nr, nc), hardware="rig", vref=vref,
+                        meta={"planner": "adaptive", "target": V.tolist(), "updated": int(upd.sum())})
+
+    sch = build(U)
+    if crossbar is not None and plan:
+        conn = np.zeros_like(upd)
+        for s, i, js, d in plan:
+            conn[i, js] = True
+        lo = np.where(sign > 0, 0.0, -v_limit)
+        hi = np.where(sign > 0, v_limit, 0.0)
+        best = None
+        for _ in range(refine + 1):
+            ach = crossbar.simulate(sch, v0=v0, record="steps").final
+            e = float(np.mean(np.abs(ach - V)))
+            if best is None or e < best[0]:
+                best = (e, sch)
+            U = np.where(conn, np.clip(U + (V - ach), lo, hi), U)
+            sch = build(U)
+        sch = best[1]
+    return sch
 
 
 # ------------------------------------------------------------------ compensation

@@ -1,0 +1,213 @@
+"""Tests of parmslab.circuit: the crossbar network, its time stepping, Fig. S7, Table 1, ngspice."""
+
+import shutil
+
+import numpy as np
+import pytest
+
+from parmslab import ArrayGeometry
+from parmslab.actuator import ActuatorParams, drive, float_, simulate
+from parmslab.circuit import (FAR_PIXEL_FRACTION, SHEET_RESISTANCE, Crossbar, CrossbarState, Diode,
+                              fit_sheet_resistance, ir_drop_map, run_spice, table1_study, to_spice)
+from parmslab.scan import (Schedule, Step, adaptive, compensate, demo_patterns, demo_sequence,
+                           direct_passive, progressive, voltage_error)
+
+
+def _ideal_single(dt: float = 0.05) -> Crossbar:
+    """A 1 x 1 'array' with ideal lines and drivers: just the foundation's pixel."""
+    return Crossbar(ArrayGeometry(rows=1, cols=1, pin=1.0), sheet_resistance=0.0, lateral_conductance=0.0,
+                    dac_resistance=1e-6, gpio_resistance=1e-6, isolation=1e-12, dt=dt, quantise=False)
+
+
+def _one_pixel_schedule(v: float, t_on: float, t_off: float) -> Schedule:
+    return Schedule([Step(rows=(0.0,), cols=(v,), dwell=t_on), Step(rows=(None,), cols=(None,), dwell=t_off)],
+                    shape=(1, 1), hardware="ideal")
+
+
+# ------------------------------------------------------------ the pixel is the foundation's circuit
+def test_single_pixel_matches_foundation_actuator_simulate():
+    params = ActuatorParams()
+    tr = _ideal_single(0.01).simulate(_one_pixel_schedule(0.8, 3.0, 10.0))
+    ref = simulate(params, [drive(0.8, 3.0), float_(10.0)], 56.25, dt=0.01)
+    assert tr.t[-1] == pytest.approx(13.0)
+    v_ref = np.interp(tr.t, ref.t, ref.v1)
+    assert np.max(np.abs(tr.pixel[:, 0, 0] - v_ref)) < 2e-3
+    # 85.3 % current decay in 3 s (Fig. S5) seen at the driver
+    i = tr.line_currents[tr.step_index == 0, 1]
+    assert 1 - i[-1] / (0.8 / params.circuit(56.25).R_s) == pytest.approx(0.853, abs=0.01)
+
+
+def test_bdf2_converges_at_second_order():
+    ref = simulate(ActuatorParams(), [drive(1.0, 3.0)], 56.25, dt=0.001).v1[-1]
+    errs = [abs(_ideal_single(dt).simulate(_one_pixel_schedule(1.0, 3.0, 1.0)).step_end[0, 0, 0] - ref)
+            for dt in (0.2, 0.1, 0.05)]
+    rates = np.log2(np.array(errs[:-1]) / np.array(errs[1:]))
+    assert np.all(rates > 1.7) and np.all(rates < 2.5), rates
+
+
+# ------------------------------------------------------------ network physics
+def test_additive_pattern_held_floating_and_non_additive_relaxes_to_its_projection():
+    """At rest with every line floating a pixel pattern is an equilibrium iff it is
+    phi_col[j] - phi_row[i]; anything else relaxes through the loops of the
+    crossbar towards its additive projection (row mean + column mean - mean)."""
+    g = ArrayGeometry(rows=4, cols=4)
+    xb = Crossbar(g, lateral_conductance=0.0)
+    idle = Schedule([Step(rows=(None,) * 4, cols=(None,) * 4, dwell=30.0)], shape=(4, 4))
+    rng = np.random.default_rng(1)
+    r, c = rng.uniform(-0.3, 0.3, 4), rng.uniform(-0.5, 0.5, 4)
+    A = c[None, :] - r[:, None]
+    assert np.allclose(xb.simulate(idle, v0=A).final, A, atol=0.01)
+    B = rng.uniform(-1, 1, (4, 4))
+    proj = B.mean(0)[None, :] + B.mean(1)[:, None] - B.mean()
+    out = xb.simulate(idle, v0=B).final
+    assert np.max(np.abs(out - proj)) < 0.03
+    assert np.max(np.abs(out - B)) > 0.3
+
+
+def test_dpa_of_an_additive_target_is_exact_at_steady_state():
+    V = demo_patterns()["III"]
+    for blk in (False, True):
+        a = Crossbar(blockers=blk).simulate(direct_passive(V), record="steps").final
+        assert voltage_error(a, V) < 0.5
+
+
+def test_state_carries_between_calls():
+    xb = Crossbar(ArrayGeometry(rows=3, cols=3))
+    V1 = np.array([[0.5, -0.2, 0.0], [0.0, 0.9, -0.7], [0.3, 0.0, 0.1]])
+    s1, s2 = progressive(V1), progressive(-V1)
+    whole = Schedule(s1.steps + s2.steps, shape=(3, 3))
+    a = xb.simulate(s1)
+    b = xb.simulate(s2, v0=a.state)
+    ref = xb.simulate(whole)
+    assert np.allclose(b.final, ref.final, atol=1e-9)
+    assert isinstance(b.state, CrossbarState) and b.state.t == pytest.approx(whole.duration)
+    assert b.pixel.shape[1:] == (3, 3) and b.line_currents.shape[1] == 6
+
+
+def test_line_currents_obey_charge_balance():
+    """Driver currents sum to ~0 (only the isolation and the network's charge move)."""
+    xb = Crossbar()
+    tr = xb.simulate(progressive(demo_patterns()["IV"]))
+    assert np.max(np.abs(tr.line_currents.sum(axis=1))) < 1e-6
+    assert np.max(np.abs(tr.line_currents)) > 1e-3
+
+
+# ------------------------------------------------------------ Fig. S7
+def test_far_pixel_gets_79_6_percent_and_fit_recovers_the_default():
+    m = ir_drop_map(Crossbar())
+    assert m.far_pixel == (5, 5)
+    assert m.far_fraction == pytest.approx(FAR_PIXEL_FRACTION, abs=0.03)
+    f = m.fraction
+    assert np.all(np.diff(f, axis=0) < 0) and np.all(np.diff(f, axis=1) < 0)   # contacts at row 0 / col 0
+    assert fit_sheet_resistance() == pytest.approx(SHEET_RESISTANCE, rel=0.01)
+    # no electrode resistance: the whole voltage is across every pixel
+    assert np.allclose(ir_drop_map(Crossbar(sheet_resistance=0.0)).fraction, 1.0, atol=1e-5)
+    # the far pixel loses more on a bigger array of the same pixels
+    assert ir_drop_map(Crossbar(ArrayGeometry(rows=10, cols=10))).far_fraction < m.far_fraction - 0.05
+
+
+def test_ir_drop_matches_a_transient_ohmic_reading():
+    """The divider of ir_drop_map equals the device voltage a few microseconds into
+    the Fig. S7 step, simulated in time with near-ideal drivers."""
+    g = ArrayGeometry(rows=3, cols=3)
+    xb = Crossbar(g, dac_resistance=1e-6, gpio_resistance=1e-6, dt=1e-5, quantise=False)
+    sch = Schedule([Step(rows=(None, None, 0.0), cols=(None, None, 1.0), dwell=2e-5)], shape=(3, 3),
+                   hardware="ideal")
+    tr = xb.simulate(sch)
+    x = tr.state.v
+    v_dev = x[xb._node("c", 2, 2)] - x[xb._node("r", 2, 2)]
+    assert v_dev == pytest.approx(ir_drop_map(xb).fraction[2, 2], abs=2e-3)
+
+
+# ------------------------------------------------------------ Table 1
+def test_table1_ordering_of_the_paper():
+    st = table1_study()
+    e = st.error
+    for blk in (False, True):
+        assert e[("I", "PS", blk)] < e[("I", "DPA", blk)]
+        assert e[("II", "PS", blk)] < e[("II", "DPA", blk)]
+        assert e[("III", "DPA", blk)] < e[("III", "PS", blk)]
+        assert np.isnan(e[("IV", "DPA", blk)])
+    assert st.possible == {"I": True, "II": True, "III": True, "IV": False}
+    assert "N/A" in st.table()
+
+
+# ------------------------------------------------------------ planners on the network
+def test_compensation_reduces_error_and_reports_unreachable():
+    xb = Crossbar()
+    c = compensate(demo_patterns()["III"], xb)
+    assert c.error < 0.3 * c.uncompensated_error
+    assert np.max(np.abs(c.inputs)) <= 1.25 + 1e-12
+    c4 = compensate(demo_patterns()["IV"], xb, iterations=2)
+    assert c4.unreachable.any() and "input limit" in c4.report
+    c_ir = compensate(demo_patterns()["III"], xb, method="ir_map")
+    assert c_ir.error < c_ir.uncompensated_error
+
+
+def test_adaptive_is_shorter_than_ps_at_equal_or_lower_error_on_demo_sequences():
+    xb = Crossbar()
+    for name in ("wave", "grow"):
+        total = {}
+        for planner in ("ps", "adaptive"):
+            prev, dur, errs = None, 0.0, []
+            for V in demo_sequence(name, (6, 6), 4):
+                sch = progressive(V) if planner == "ps" else adaptive(V, previous=prev, crossbar=xb)
+                prev = xb.simulate(sch, v0=None if prev is None else prev.state, record="steps")
+                dur += sch.duration
+                errs.append(voltage_error(prev.final, V))
+            total[planner] = (dur, float(np.mean(errs)))
+        assert total["adaptive"][0] < 0.6 * total["ps"][0], (name, total)
+        assert total["adaptive"][1] <= total["ps"][1] + 1e-9, (name, total)
+
+
+# ------------------------------------------------------------ validation
+def test_bad_input_is_rejected_before_simulating():
+    xb = Crossbar(ArrayGeometry(rows=2, cols=2))
+    with pytest.raises(ValueError, match="shape"):
+        xb.simulate(progressive(np.zeros((3, 3)) + 0.1))
+    with pytest.raises(TypeError, match="Schedule"):
+        xb.simulate([Step(rows=(0.0, None), cols=(0.1, None), dwell=1.0)])
+    with pytest.raises(ValueError, match="v0"):
+        xb.simulate(progressive(np.full((2, 2), 0.1)), v0=np.zeros((3, 3)))
+    with pytest.raises(ValueError, match="NaN"):
+        xb.simulate(progressive(np.full((2, 2), 0.1)), v0=np.full((2, 2), np.nan))
+    with pytest.raises(ValueError, match="sheet_resistance"):
+        Crossbar(sheet_resistance=-1.0)
+    with pytest.raises(ValueError, match="blocker_factor"):
+        Crossbar(blocker_factor=2.0)
+    with pytest.raises(TypeError, match="geometry"):
+        Crossbar(geometry=(6, 6))
+    with pytest.raises(ValueError, match="record"):
+        xb.simulate(progressive(np.full((2, 2), 0.1)), record="some")
+
+
+# ------------------------------------------------------------ ngspice cross-check
+def test_ngspice_agrees_on_a_ps_frame_within_one_percent():
+    assert shutil.which("ngspice"), "ngspice (Debian package) is required for this cross-check"
+    for blk in (True, False):
+        xb = Crossbar(blockers=blk)
+        sch = progressive(demo_patterns()["IV"])
+        tr = xb.simulate(sch)
+        sp = run_spice(xb, sch)
+        ends = np.cumsum([s.dwell for s in sch.steps])
+        idx = [int(np.argmin(np.abs(sp.t - te))) for te in ends]
+        assert np.max(np.abs(sp.pixel[idx] - tr.step_end)) < 0.01      # 1 % of 1 V full scale
+        assert np.max(np.abs(sp.final - tr.final)) < 0.01
+
+
+def test_ngspice_diode_in_series_blocks_the_sneak_paths():
+    assert shutil.which("ngspice"), "ngspice (Debian package) is required for this cross-check"
+    xb = Crossbar()
+    V = demo_patterns()["I"]
+    sch = progressive(V)
+    net = to_spice(xb, sch, diode=Diode())
+    assert sum(ln.startswith("D") and ln.endswith(" dpix") for ln in net.splitlines()) == 36
+    assert ".model dpix D(" in net
+    plain, with_d = run_spice(xb, sch), run_spice(xb, sch, diode=Diode())
+    off = V == 0
+    assert np.max(np.abs(with_d.final[off])) < 0.5 * np.max(np.abs(plain.final[off]))
+    assert voltage_error(with_d.final, V) < voltage_error(plain.final, V)
+    # a state carried in through .ic
+    v0 = np.full((6, 6), 0.3)
+    idle = Schedule([Step(rows=(None,) * 6, cols=(None,) * 6, dwell=2.0)], shape=(6, 6))
+    assert np.allclose(run_spice(xb, idle, v0=v0).final, xb.simulate(idle, v0=v0).final, atol=0.01)
