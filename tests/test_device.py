@@ -132,7 +132,7 @@ def test_watchdog_floats_when_the_host_goes_silent(url):
         t0 = time.monotonic()
         with pytest.raises(DeviceError, match="watchdog"):
             d._wait_run(12, [None] * 12, None, 5.0, [], 0)
-        assert time.monotonic() - t0 < 1.5
+        assert time.monotonic() - t0 < 3.0          # (exactly < 1 s of simulated time: test_firmware)
         s = d.status()
         assert s.floating and s.wdog == n0 + 1
     finally:

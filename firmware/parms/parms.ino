@@ -24,6 +24,7 @@
  * avr-libc, arduino-core-avr) or with the Arduino IDE.
  */
 #include <Arduino.h>
+#include <avr/sleep.h>
 #include <avr/wdt.h>
 #include <string.h>
 #include <stdlib.h>
@@ -690,4 +691,10 @@ void loop() {
     send_evt("WDOG", (int32_t)n_wdog, 0, false);
   }
   if (running && now - step_start >= step_dwell) start_next_step();
+  /* idle until the next interrupt (UART byte, or the 1 ms timer tick): saves power
+   * on the board, and lets simavr skip the idle cycles */
+  if (Serial.available() == 0) {
+    set_sleep_mode(SLEEP_MODE_IDLE);
+    sleep_mode();
+  }
 }
