@@ -397,3 +397,18 @@ def test_pixel_voltage_plot_of_the_virtual_state():
     assert ax2.get_xlim()[1] > 11.0
     with pytest.raises(ValueError):
         plot_pixel_voltages(np.zeros(6))
+
+
+def test_forward_model_shape_stage():
+    from parmslab.device.virtual import ForwardModelShape
+
+    class Linear:                      # z = 2 mm per volt of the mean, a stand-in surrogate
+        def predict(self, V):
+            V = np.asarray(V)
+            return np.broadcast_to(2.0 * V.mean(axis=(1, 2))[:, None, None], (len(V), 20, 20)).copy()
+    vd = VirtualDevice(unit=None, timescale=float("inf"), electrical="ideal", shape=ForwardModelShape(Linear()))
+    vd.apply(np.full((6, 6), 0.5), dwell=3.0)
+    z = vd.measure_grid(20, noise=0.0)
+    assert np.allclose(z, 2.0 * vd.state.effective.mean())
+    with pytest.raises(TypeError):
+        ForwardModelShape(object())

@@ -372,6 +372,45 @@ class FEMShape:
         return ShapeResult(np.linspace(-hx, hx, self.n), np.linspace(-hy, hy, self.n), u, sol)
 
 
+class ForwardModelShape:
+    """A trained forward surrogate as the shape stage (fast; no mechanical history).
+
+    Parameters
+    ----------
+    model : object or str
+        Anything with ``predict(V_batch (B, rows, cols)) -> (B, n, n)`` heights, mm, on
+        ``geometry.sampling_grid(n)`` (e.g. :class:`parmslab.models.ForwardMLP`), or a
+        path for :func:`parmslab.models.load_model` (default ``data/models/forward.pt``).
+
+    Examples
+    --------
+    >>> class Flat:
+    ...     def predict(self, V): return np.zeros((len(V), 20, 20))
+    >>> ForwardModelShape(Flat())(np.zeros((6, 6)), ArrayGeometry(), None).displacement.shape
+    (20, 20, 3)
+    """
+
+    def __init__(self, model: Any = "data/models/forward.pt") -> None:
+        if isinstance(model, str):
+            from pathlib import Path
+            from ..models import load_model
+            p = Path(model)
+            if not p.is_absolute():
+                p = Path(__file__).resolve().parents[2] / p
+            model = load_model(p)
+        if not hasattr(model, "predict"):
+            raise TypeError(f"model must have predict(V_batch), got {type(model).__name__}")
+        self.model = model
+
+    def __call__(self, V: Array, geometry: ArrayGeometry, previous: Any = None) -> ShapeResult:
+        z = np.asarray(self.model.predict(np.asarray(V, dtype=float)[None]), dtype=float)[0]
+        n = z.shape[0]
+        X, Y = geometry.sampling_grid(n)
+        u = np.zeros((n, n, 3))
+        u[..., 2] = z
+        return ShapeResult(X[0, :].copy(), Y[:, 0].copy(), u, None)
+
+
 def default_shape() -> ShapeModel:
     """The FEM when it can be imported, else :class:`PlateShape`."""
     try:
@@ -462,8 +501,11 @@ class VirtualDevice:
         Circuit stage: the real crossbar (``"auto"`` falls back to :class:`IdealPixels`
         if the circuit module is missing) or an object with ``step(step, duration)``
         and ``pixel``.
-    shape : {"auto", "fem", "plate"} or callable
-        Shape stage ``shape(V_eff, geometry, previous) -> ShapeResult``.
+    shape : {"auto", "fem", "plate", "mlp"} or callable
+        Shape stage ``shape(V_eff, geometry, previous) -> ShapeResult``: the FEM
+        (``"auto"`` when importable; slow: about 20-60 s per new shape on 2 cores),
+        the fast linear :class:`PlateShape`, or the trained forward model
+        (:class:`ForwardModelShape`, ``data/models/forward.pt``).
     camera : {"auto", "simple"} or callable
         Camera stage ``camera(shape_result, geometry, rng) -> (N, 3)`` cloud, mm.
     blockers : bool
@@ -503,8 +545,8 @@ class VirtualDevice:
         self._electrical = self._make_electrical(electrical) if self.physics else None
         self._shape_spec = shape
         self._shape: Optional[ShapeModel] = None if isinstance(shape, str) else shape
-        if isinstance(shape, str) and shape not in ("auto", "fem", "plate"):
-            raise ValueError(f"shape must be 'auto', 'fem', 'plate' or a callable, got {shape!r}")
+        if isinstance(shape, str) and shape not in ("auto", "fem", "plate", "mlp"):
+            raise ValueError(f"shape must be 'auto', 'fem', 'plate', 'mlp' or a callable, got {shape!r}")
         if isinstance(camera, str) and camera not in ("auto", "simple"):
             raise ValueError(f"camera must be 'auto', 'simple' or a callable, got {camera!r}")
         self._camera_spec = camera
@@ -544,7 +586,14 @@ class VirtualDevice:
     def shape_model(self) -> ShapeModel:
         if self._shape is None:
             spec = self._shape_spec
-            self._shape = PlateShape() if spec == "plate" else (FEMShape() if spec == "fem" else default_shape())
+            if spec == "plate":
+                self._shape = PlateShape()
+            elif spec == "fem":
+                self._shape = FEMShape()
+            elif spec == "mlp":
+                self._shape = ForwardModelShape()
+            else:
+                self._shape = default_shape()
         return self._shape
 
     @shape_model.setter
@@ -697,5 +746,6 @@ class RunSummary:
     t: float
 
 
-__all__ = ["VirtualDevice", "Unit", "IdealPixels", "CrossbarPixels", "PlateShape", "FEMShape", "ShapeResult",
+__all__ = ["VirtualDevice", "Unit", "IdealPixels", "CrossbarPixels", "PlateShape", "FEMShape", "ForwardModelShape",
+           "ShapeResult",
            "SimpleCamera", "DepthCameraStage", "DeviceState", "RunSummary", "default_shape"]
