@@ -357,7 +357,7 @@ class _Objective:
 def _jacobian(module, x: Array) -> Array:
     """d surface / d V of a StandardisedMLP at ``x`` (forward-mode, float64), (n_out, n_in)."""
     with torch.no_grad():
-        v = torch.as_tensor(x, dtype=torch.float64)
+        v = torch.as_tensor(x, dtype=module.x_mean.dtype)
         a = ((v - module.x_mean) / module.x_std).reshape(1, -1)
         T = torch.diag(1.0 / module.x_std)               # (n_in, width): d a / d x
         for layer in module.net:
@@ -365,13 +365,45 @@ def _jacobian(module, x: Array) -> Array:
                 a = layer(a)
                 T = T @ layer.weight.T
             else:
-                with torch.enable_grad():
-                    h = a.detach().requires_grad_(True)
-                    out = layer(h)
-                    (d,) = torch.autograd.grad(out.sum(), h)
-                a = out.detach()
+                h = a
+                a = layer(h)
+                if isinstance(layer, torch.nn.SiLU):
+                    sg = torch.sigmoid(h)
+                    d = sg * (1 + h * (1 - sg))
+                elif isinstance(layer, torch.nn.ReLU):
+                    d = (h > 0).to(h.dtype)
+                elif isinstance(layer, torch.nn.Tanh):
+                    d = 1 - a * a
+                else:  # any other elementwise activation: its derivative by autograd
+                    with torch.enable_grad():
+                        hh = h.detach().requires_grad_(True)
+                        (d,) = torch.autograd.grad(layer(hh).sum(), hh)
                 T = T * d
-        return (T * module.y_std).T.numpy().copy()
+        return (T * module.y_std).T.numpy().astype(np.float64)
+
+
+@functools.lru_cache(maxsize=32)
+def _difference_matrix(shape: tuple[int, int]) -> Array:
+    """(P, rows*cols) matrix of V_a - V_b over the neighbour pairs."""
+    P = neighbour_pairs(shape)
+    A = np.zeros((len(P), shape[0] * shape[1]))
+    A[np.arange(len(P)), P[:, 0]] = 1.0
+    A[np.arange(len(P)), P[:, 1]] = -1.0
+    A.setflags(write=False)
+    return A
+
+
+@functools.lru_cache(maxsize=32)
+def _constraint_matrix(shape: tuple[int, int], neighbours: bool) -> Array:
+    """Rows of ``C V <= d``: upper bounds, lower bounds, then +-(V_a - V_b)."""
+    k = shape[0] * shape[1]
+    rows = [np.eye(k), -np.eye(k)]
+    if neighbours:
+        A = _difference_matrix(shape)
+        rows += [A, -A]
+    C = np.vstack(rows)
+    C.setflags(write=False)
+    return C
 
 
 def _blas_single_thread():
@@ -402,20 +434,15 @@ def _solve_slsqp(obj: "_Objective", module, x0: Array, w: Array, lo: float, hi: 
     H += (1e-8 * np.trace(H) / k + 1e-12) * np.eye(k)
     L = np.linalg.cholesky(H)
     M = np.linalg.solve(L.T, np.eye(k))                 # L^-T
-    rows = [np.eye(k), -np.eye(k)]
     rhs = [np.full(k, hi) - x0, x0 - np.full(k, lo)]
     if neighbour_limit is not None:
-        P = neighbour_pairs(shape)
-        A = np.zeros((len(P), k))
-        A[np.arange(len(P)), P[:, 0]] = 1.0
-        A[np.arange(len(P)), P[:, 1]] = -1.0
         Lm = neighbour_limit - margin
-        rows += [A, -A]
-        rhs += [Lm - A @ x0, Lm + A @ x0]
-    C = np.vstack(rows) @ M                             # C u <= d
+        Ax = _difference_matrix(shape) @ x0
+        rhs += [Lm - Ax, Lm + Ax]
+    C = _constraint_matrix(shape, neighbour_limit is not None) @ M   # C u <= d
     d = np.concatenate(rhs)
     cons = [{"type": "ineq", "fun": lambda u: d - C @ u, "jac": lambda u: -C}]
-    with warnings.catch_warnings(), _blas_single_thread():
+    with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         res = minimize(lambda u: obj.fun(x0 + M @ u), np.zeros(k), jac=lambda u: M.T @ obj.jac(x0 + M @ u),
                        method="SLSQP", constraints=cons, options={"maxiter": int(maxiter), "ftol": float(ftol)})
@@ -437,7 +464,7 @@ def inverse(
     free_offset: bool = False,
     warm_start: ArrayLike | str = "mlp",
     maxiter: int = 100,
-    ftol: float = 1e-10,
+    ftol: float = 1e-8,
     return_result: bool = False,
 ):
     """Pixel voltages that make a target surface.
@@ -484,6 +511,13 @@ def inverse(
         By default a ``(rows, cols)`` ndarray of volts that also carries ``.result``,
         ``.surface``, ``.residual_rmse`` and ``.constraints``.
     """
+    with _blas_single_thread():
+        return _inverse(target, method, forward, inverse_model, models_dir, vmin, vmax, neighbour_limit,
+                        margin, weights, free_offset, warm_start, maxiter, ftol, return_result)
+
+
+def _inverse(target, method, forward, inverse_model, models_dir, vmin, vmax, neighbour_limit, margin,
+             weights, free_offset, warm_start, maxiter, ftol, return_result):
     t0 = time.perf_counter()
     if not isinstance(method, str) or method.lower() not in _METHODS:
         raise ValueError(f"method must be 'mlp' or 'optimise', got {method!r}")
@@ -532,7 +566,7 @@ def inverse(
 
     x, it, ok, msg = V0.ravel(), 0, True, "inverse MLP (projected onto the constraints)"
     if method == "optimise":
-        xs, it, ok, msg = _solve_slsqp(obj, forward.torch_module(torch.float64), V0.ravel(), w, lo, hi,
+        xs, it, ok, msg = _solve_slsqp(obj, forward.torch_module(torch.float32), V0.ravel(), w, lo, hi,
                                        neighbour_limit, margin, g.shape, maxiter, ftol)
         xs = proj(xs.reshape(g.shape)).ravel()  # remove round-off infeasibility
         if obj.fun(xs) <= obj.fun(x):

@@ -189,7 +189,7 @@ class SurrogateMLP:
         self.module = StandardisedMLP(self._in_dim, self._out_dim, self.hidden, activation)
         self.history: TrainingHistory | None = None
         self.metadata: dict[str, Any] = {}
-        self._f64: StandardisedMLP | None = None
+        self._copies: dict[torch.dtype, StandardisedMLP] = {}
 
     # ---------------------------------------------------------------- sizes
     @property
@@ -324,7 +324,7 @@ class SurrogateMLP:
             self.module, Xf, Yf, val, cfg, device=self.device, progress=progress, desc=desc,
             checkpoint=checkpoint, checkpoint_every=checkpoint_every, resume=resume,
             callback=callback, signature=self._signature())
-        self._f64 = None
+        self._copies = {}
         self.metadata.update({
             "dataset": dict(dataset or {}),
             # samples given for training (the study's "training-set size"), of which
@@ -344,9 +344,13 @@ class SurrogateMLP:
     def predict(self, X: ArrayLike, batch_size: int = 8192) -> Array:
         """Evaluate the model (no gradients), float64 out; see the class for shapes."""
         a, single = self._inputs(X)
-        m = self.module.to(self.device).eval()
+        m = self.module
+        if m.training:
+            m.eval()
+        if m.x_mean.device != self.device:
+            m.to(self.device)
         outs = []
-        with torch.no_grad():
+        with torch.inference_mode():
             for s in range(0, a.shape[0], batch_size):
                 xb = torch.as_tensor(a[s:s + batch_size], dtype=torch.float32, device=self.device)
                 outs.append(m(xb).cpu().numpy().astype(np.float64))
@@ -361,14 +365,13 @@ class SurrogateMLP:
         return r2_score(Yf, P.reshape(P.shape[0], -1))
 
     def torch_module(self, dtype: torch.dtype = torch.float64) -> StandardisedMLP:
-        """A CPU copy of the network in ``dtype`` (cached for float64), for autograd use."""
-        if dtype == torch.float64 and self._f64 is not None:
-            return self._f64
-        m = copy.deepcopy(self.module).to("cpu", dtype).eval()
-        for p in m.parameters():
-            p.requires_grad_(False)
-        if dtype == torch.float64:
-            self._f64 = m
+        """A frozen CPU copy of the network in ``dtype`` (cached), for autograd use."""
+        m = self._copies.get(dtype)
+        if m is None:
+            m = copy.deepcopy(self.module).to("cpu", dtype).eval()
+            for p in m.parameters():
+                p.requires_grad_(False)
+            self._copies[dtype] = m
         return m
 
     # ------------------------------------------------------------- save/load

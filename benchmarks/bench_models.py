@@ -1,0 +1,122 @@
+"""Models benchmark (Table S3 analogue): training time, latency, throughput, inverse speed.
+
+Uses the shipped models in data/models when present (their training time and
+held-out metrics come from their metadata); otherwise untrained networks of the
+same architecture (latency does not depend on the weights) and says so. Torch runs
+on one thread, as in the interactive lab on the shared CPU.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _time(fn, repeat: int) -> tuple[float, float]:
+    fn()
+    ts = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t0)
+    return float(np.median(ts)), float(np.percentile(ts, 90))
+
+
+def run() -> str:
+    from parmslab import ArrayGeometry
+    from parmslab.control import inverse, project_voltages
+    from parmslab.models import ForwardMLP, InverseMLP, load_model
+    from parmslab.targets import sample, static_targets
+
+    torch.set_num_threads(1)
+    g = ArrayGeometry()
+    mdir = ROOT / "data" / "models"
+    shipped = (mdir / "forward.pt").is_file() and (mdir / "inverse.pt").is_file()
+    if shipped:
+        fwd, inv = load_model(mdir / "forward.pt", device="cpu"), load_model(mdir / "inverse.pt", device="cpu")
+        src = f"shipped models ({fwd.metadata.get('note', '')})"
+    else:
+        fwd, inv = ForwardMLP(device="cpu"), InverseMLP(device="cpu")
+        src = "UNTRAINED networks of the default architecture (no shipped models yet)"
+    pf, pi = ForwardMLP.paper(device="cpu"), InverseMLP.paper(device="cpu")
+    rng = np.random.default_rng(0)
+    V1 = project_voltages(rng.uniform(-1, 1, (6, 6)))
+    VB = rng.uniform(-1, 1, (1000, 6, 6))
+    Z1 = fwd.predict(V1)
+    ZB = fwd.predict(VB)
+
+    rows = []
+    for name, m, x1, xb in (("forward MLP (ours)", fwd, V1, VB), ("inverse MLP (ours)", inv, Z1, ZB),
+                            ("forward MLP (paper arch.)", pf, V1, VB), ("inverse MLP (paper arch.)", pi, Z1, ZB)):
+        lat, lat90 = _time(lambda: m.predict(x1), 300)
+        thr, _ = _time(lambda: m.predict(xb), 10)
+        tt = ""
+        if m.history is not None:
+            tt = f"{m.history.seconds:.0f} s ({m.history.epochs} epochs, {m.metadata.get('n_train', '?')} samples)"
+        rows.append(f"| {name} | {m.n_parameters / 1e6:.2f} M | {tt or 'n/a'} | {lat * 1e3:.3f} ms "
+                    f"(p90 {lat90 * 1e3:.3f}) | {1000 / thr:,.0f} /s |")
+
+    # optimisation inverse on the shipped targets and on reachable surfaces
+    targets = {k: sample(t, g, 20) for k, t in static_targets(g).items()}
+    for k in range(5):
+        targets[f"reachable {k}"] = fwd.predict(project_voltages(rng.uniform(-1, 1, (6, 6))))
+    opt_rows, times = [], []
+    for name, t in targets.items():
+        inverse(t, "optimise", forward=fwd, inverse_model=inv)        # warm caches
+        t0 = time.perf_counter()
+        r = inverse(t, "optimise", forward=fwd, inverse_model=inv, return_result=True)
+        dt = time.perf_counter() - t0
+        rm = inverse(t, "mlp", forward=fwd, inverse_model=inv, return_result=True)
+        times.append(dt)
+        opt_rows.append(f"| {name} | {rm.residual_rmse:.3f} | {r.residual_rmse:.3f} | {r.iterations} | "
+                        f"{dt * 1e3:.1f} ms | {'yes' if r.constraints.satisfied else 'NO'} |")
+
+    fem_line = "not measured (no dataset with solve times)"
+    ds = ROOT / "data" / "dataset"
+    if ds.is_dir() and any(ds.glob("*.h5")):
+        try:
+            from parmslab.models.data import load_fem_data
+            d = load_fem_data(ds)
+            if d.seconds is not None:
+                s = d.seconds[np.isfinite(d.seconds)]
+                fem_line = f"{np.median(s):.1f} s median per sample ({len(s)} samples of data/dataset)"
+        except Exception as exc:  # pragma: no cover
+            fem_line = f"dataset unreadable ({exc})"
+
+    out = ["## Models", "",
+           f"Surrogates: {src}. Torch {torch.__version__}, 1 thread, CPU. Latency = one `predict` call "
+           "on a single sample, input checks and standardisation included (median of 300, p90).", "",
+           "| model | parameters | training time | single-sample latency | batch throughput (B = 1000) |",
+           "| --- | ---: | --- | ---: | ---: |", *rows,
+           f"| FEM (`parmslab.fem.solve_sheet`) | | | {fem_line} | |", "",
+           "Paper (Table S3): 0.010 s per ML prediction, about 30 min per Abaqus simulation.", "",
+           "### Inverse control: `inverse(target, method=...)`", "",
+           "Surface RMSE against the target through the forward surrogate, mm (the shipped targets are "
+           "not all reachable: their residual is the best the 6 x 6 sheet can do under the constraints).", "",
+           "| target | MLP RMSE [mm] | optimised RMSE [mm] | SLSQP iterations | optimise time | constraints |",
+           "| --- | ---: | ---: | ---: | ---: | --- |", *opt_rows, "",
+           f"Optimise time per target: median {np.median(times) * 1e3:.1f} ms, max {np.max(times) * 1e3:.1f} ms "
+           "(goal <= 20 ms).", ""]
+    mfile = mdir / "metrics.json"
+    if mfile.is_file():
+        m = json.loads(mfile.read_text())
+        ev = m["evaluation"]
+        out += ["### Held-out FEM test set", "",
+                f"{m['note']}; test set {m['n_test']} FEM samples.", "",
+                "| metric | value | target |", "| --- | ---: | ---: |",
+                f"| forward R2 (z) | {ev['forward_r2']:.4f} | >= 0.995 |",
+                f"| forward RMSE | {ev['forward_rmse']:.3f} mm | |",
+                f"| inverse voltage R2 | {ev['inverse_r2']:.4f} | >= 0.98 |",
+                f"| inverse voltage RMSE | {ev['inverse_rmse']:.3f} V | |",
+                f"| surrogate surface RMSE of inverse voltages | {ev['inverse_surface_rmse']:.3f} mm | |", ""]
+    return "\n".join(out)
+
+
+if __name__ == "__main__":
+    print(run())
