@@ -106,6 +106,14 @@ class PointCloud:
     def __array__(self, dtype=None, copy=None):
         return np.asarray(self.points, dtype=dtype)
 
+    @property
+    def shape(self) -> tuple[int, int]:
+        """Shape of ``points``: (N, 3)."""
+        return self.points.shape
+
+    def __getitem__(self, index):
+        return self.points[index]
+
     def select(self, index) -> "PointCloud":
         """The sub-cloud at ``index`` (boolean mask or integer indices)."""
         return PointCloud(self.points[index],
@@ -596,6 +604,12 @@ class CleanResult:
     magnet_found: bool
     counts: dict = field(default_factory=dict)
 
+    def __array__(self, dtype=None, copy=None):
+        return np.asarray(self.points, dtype=dtype)
+
+    def __len__(self) -> int:
+        return len(self.points)
+
     def to_sheet(self, points: Points) -> Points:
         """Map camera-frame points (N, 3) to the sheet frame, mm."""
         p = _check_points(points)
@@ -654,8 +668,58 @@ def _find_magnet(q: Points, radius: float, magnet_height: float, half: float, ce
     return cx, cy, z0, True
 
 
+def _support_plane(P: Points, thr: float, g: ArrayGeometry, rng: np.random.Generator):
+    """The table: the largest RANSAC plane, if it is large and has the sheet above it.
+
+    Returns ``(plane (4,) or None, reason)``; the normal points to the viewer.
+    """
+    sub = P if len(P) <= 60000 else P[rng.choice(len(P), 60000, replace=False)]
+    model, _ = _o3d_cloud(sub).segment_plane(thr, 3, 1000)
+    n = np.asarray(model[:3], float)
+    d = float(model[3]) / np.linalg.norm(n)
+    n = n / np.linalg.norm(n)
+    inl = np.abs(P @ n + d) < thr
+    frac = float(inl.mean())
+    if inl.sum() < 100 or frac < 0.05:
+        return None, (f"no support plane found: the largest plane holds {100 * frac:.1f}% of "
+                      f"{len(P)} points (need >= 5%)")
+    fit = fit_plane(P[inl])
+    n, d = fit.normal, fit.offset
+    # everything a camera sees stands on the table: most off-plane points lie on the
+    # normal's side; a tie falls back to the camera at the origin (camera coordinates)
+    h = P @ n + d
+    up, down = int(np.sum(h > 2 * thr)), int(np.sum(h < -2 * thr))
+    if (down > 1.5 * up) or (up <= 1.5 * down and d < 0):
+        n, d = -n, -d
+    # a table reaches beyond the sheet; a plane inside the sheet's footprint is not one
+    e1 = np.cross(n, [1.0, 0, 0] if abs(n[0]) < 0.9 else [0, 1.0, 0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(n, e1)
+    q = P[inl]
+    ext = max(np.ptp(q @ e1), np.ptp(q @ e2))
+    if ext < 1.1 * max(g.sample_size):
+        return None, (f"no support plane in view: the largest plane spans {ext:.0f} mm, "
+                      f"not more than the {max(g.sample_size):g} mm sheet")
+    return np.r_[n, d], ""
+
+
+def _check_surface(q: Points, rng: np.random.Generator, k: int = 16) -> None:
+    """Refuse a 'sheet' that is not a surface (a cloud of scattered outliers)."""
+    from scipy.spatial import cKDTree
+    if len(q) < 3 * k:
+        raise ValueError(f"only {len(q)} points on the sheet footprint; need >= {3 * k}")
+    sub = q[rng.choice(len(q), min(len(q), 400), replace=False)]
+    _, nb = cKDTree(q).query(sub, k=k)
+    nbh = q[nb] - q[nb].mean(axis=1, keepdims=True)
+    ev = np.linalg.eigvalsh(np.einsum("nki,nkj->nij", nbh, nbh))       # ascending
+    ratio = float(np.median(ev[:, 0] / np.maximum(ev[:, 1], 1e-300)))
+    if ratio > 0.3:
+        raise ValueError(f"the largest cluster is not a surface (local thickness ratio {ratio:.2f}, "
+                         f"a sheet gives < 0.3): all outliers?")
+
+
 def clean(cloud: CloudLike, geometry: ArrayGeometry | None = None, *,
-          support: str | None = "ransac", plane_threshold: float = 1.5,
+          support: str | None = "auto", plane_threshold: float = 1.5,
           eps: float | None = None, min_points: int = 8,
           nb_neighbors: int = 20, std_ratio: float = 3.0,
           magnet_height: float = 2.0, yaw: float = 0.0, centre: str = "magnet",
@@ -677,9 +741,12 @@ def clean(cloud: CloudLike, geometry: ArrayGeometry | None = None, *,
         Raw scan in camera coordinates, mm.
     geometry : ArrayGeometry
         The device (sample size and pin), default the paper's.
-    support : {"ransac", None}
-        ``"ransac"``: the support plane is in view and sets the level; None: no table
-        in view, the frame comes from the least-squares plane of the largest cluster.
+    support : {"auto", "ransac", None}
+        ``"ransac"``: the support plane (table) must be in view and sets the level;
+        None: no table in view, the frame comes from the least-squares plane of the
+        largest cluster; ``"auto"`` (default): the table if one is found (a RANSAC plane
+        holding >= 5 % of the points and reaching beyond the sheet), else as None,
+        with a warning.
     plane_threshold : float
         RANSAC inlier distance, mm (> 0; about 3-5 x the depth noise).
     eps : float or None
@@ -707,8 +774,8 @@ def clean(cloud: CloudLike, geometry: ArrayGeometry | None = None, *,
     rng = np.random.default_rng(seed)
     if not (isinstance(plane_threshold, (int, float)) and plane_threshold > 0):
         raise ValueError(f"plane_threshold must be > 0 mm, got {plane_threshold!r}")
-    if support not in ("ransac", None):
-        raise ValueError(f"support must be 'ransac' or None, got {support!r}")
+    if support not in ("auto", "ransac", None):
+        raise ValueError(f"support must be 'auto', 'ransac' or None, got {support!r}")
     if centre not in ("magnet", "footprint"):
         raise ValueError(f"centre must be 'magnet' or 'footprint', got {centre!r}")
     pc = _as_cloud(cloud)
@@ -722,30 +789,18 @@ def clean(cloud: CloudLike, geometry: ArrayGeometry | None = None, *,
     # 1. support plane by RANSAC on a subsample, refined by least squares on all inliers
     idx = np.arange(len(P))
     plane = None
-    if support == "ransac":
-        sub = P if len(P) <= 60000 else P[rng.choice(len(P), 60000, replace=False)]
-        model, inl = _o3d_cloud(sub).segment_plane(float(plane_threshold), 3, 1000)
-        n = np.asarray(model[:3], float)
-        d = float(model[3]) / np.linalg.norm(n)
-        n = n / np.linalg.norm(n)
-        dist = P @ n + d
-        inl = np.abs(dist) < plane_threshold
-        frac = inl.mean()
-        if inl.sum() < 100 or frac < 0.05:
-            raise ValueError(f"no support plane found: the largest plane holds {100 * frac:.1f}% of "
-                             f"{len(P)} points (need >= 5%); all outliers? pass support=None if no table is in view")
-        fit = fit_plane(P[inl])
-        n, d = fit.normal, fit.offset
-        if d < 0:            # normal towards the camera (the camera is at the origin)
-            n, d = -n, -d
-        plane = np.r_[n, d]
-        h = P @ n + d
-        keep = h > 2.0 * plane_threshold
-        idx = idx[keep]
-        counts["above_support"] = len(idx)
-        if len(idx) < 50:
-            raise ValueError(f"only {len(idx)} points above the support plane: no sheet in view")
-
+    if support in ("ransac", "auto"):
+        plane, why = _support_plane(P, float(plane_threshold), g, rng)
+        if plane is None:
+            if support == "ransac":
+                raise ValueError(f"{why}; all outliers? pass support=None if no table is in view")
+            warnings.warn(f"{why}: levelling by the sheet's own plane instead", stacklevel=3)
+        else:
+            keep = P @ plane[:3] + plane[3] > 2.0 * plane_threshold
+            idx = idx[keep]
+            counts["above_support"] = len(idx)
+            if len(idx) < 50:
+                raise ValueError(f"only {len(idx)} points above the support plane: no sheet in view")
     idx_above = idx
     # 2. largest DBSCAN cluster
     Q = P[idx]
@@ -762,8 +817,13 @@ def clean(cloud: CloudLike, geometry: ArrayGeometry | None = None, *,
     # 3. sheet frame: z = table normal (or cluster plane), x = camera x projected
     if plane is None:
         n = fit_plane(P[idx]).normal
-        if n @ (-P[idx].mean(axis=0)) < 0:
+        m = P[idx].mean(axis=0)
+        if abs(n @ m) < 50.0:      # not camera coordinates (no camera within 50 mm): z up
+            n = n if n[2] >= 0 else -n
+        elif n @ (-m) < 0:         # towards the camera at the origin
             n = -n
+    else:
+        n = plane[:3]
     xt = np.array([1.0, 0.0, 0.0]) - n[0] * n
     if np.linalg.norm(xt) < 1e-6:
         xt = np.array([0.0, 1.0, 0.0]) - n[1] * n
@@ -787,6 +847,7 @@ def clean(cloud: CloudLike, geometry: ArrayGeometry | None = None, *,
     crop = (np.abs(q[:, 0]) <= hx + tol) & (np.abs(q[:, 1]) <= hy + tol)
     idx, q = idx[crop], q[crop]
     counts["crop"] = len(idx)
+    _check_surface(q, rng)
     # 5. statistical outlier removal
     if len(idx) > nb_neighbors + 1:
         _, ok = _o3d_cloud(q).remove_statistical_outlier(int(nb_neighbors), float(std_ratio))
@@ -935,6 +996,8 @@ class LinearInterpolator:
 def _grid_arrays(grid) -> tuple[Array, Array]:
     if isinstance(grid, ArrayGeometry):
         return grid.sampling_grid(20)
+    if isinstance(grid, (int, np.integer)) and not isinstance(grid, bool):
+        return ArrayGeometry().sampling_grid(int(grid))
     if isinstance(grid, tuple) and len(grid) == 2:
         X, Y = (np.asarray(a, dtype=float) for a in grid)
         if X.shape != Y.shape:
@@ -1173,6 +1236,16 @@ class Comparison:
     percent: float
     percent_mae: float
     n_valid: int
+
+    @property
+    def error_map(self) -> Array:
+        """Alias of ``error``."""
+        return self.error
+
+    @property
+    def percent_of_height(self) -> float:
+        """Alias of ``percent``."""
+        return self.percent
 
     def summary(self) -> str:
         return (f"RMSE {self.rmse:.3f} mm, MAE {self.mae:.3f} mm, max {self.max_abs:.3f} mm, "

@@ -427,3 +427,36 @@ def test_malformed_files_give_one_line_errors(tmp_path, name):
 def test_missing_file():
     with pytest.raises(FileNotFoundError, match="no such file"):
         read_cloud("/nonexistent/scan.ply")
+
+
+def test_world_frame_and_sheet_only_clouds():
+    """Not only camera coordinates: a z-up world frame, and a scan with no table in view."""
+    rng = np.random.default_rng(16)
+    P, A, b = synthetic_scan(rng, tilt=10.0, axis=(1, 0, 0))
+    X, Y = G.sampling_grid(20)
+    Ps = (P - b) @ A                                       # back to the sheet frame (z up)
+    z = to_grid(Ps + np.array([100.0, 50.0, 30.0]), G, 20, method="local")
+    assert compare(z, surface(X, Y)).rmse < 0.2
+    only = (np.abs(Ps[:, 0]) < 33) & (np.abs(Ps[:, 1]) < 33) & (Ps[:, 2] > -20)
+    with pytest.warns(UserWarning, match="no support plane"):
+        z = to_grid(P[only], G, 20, level="fit", method="local")
+    # the paper's levelling of the true surface (symmetric enough to be nearly flat-fitted)
+    lev, _ = align.level_points(np.column_stack([X.ravel(), Y.ravel(), surface(X, Y).ravel()]), G)
+    want = resample(lev, (X, Y), method="linear").z
+    ok = np.isfinite(want)
+    assert compare(z[ok], want[ok]).rmse < 0.25
+    with pytest.raises(ValueError, match="support plane"):
+        to_grid(P[only], G, 20, support="ransac")
+
+
+def test_clean_result_behaves_as_points():
+    rng = np.random.default_rng(17)
+    P, A, _ = synthetic_scan(rng, tilt=5.0, axis=(1, 0, 0))
+    res = clean(P, G)
+    pts = np.asarray(res)
+    assert pts.shape == (len(res), 3) and res.magnet_found
+    hx, hy = G.half_extent
+    assert np.all(np.abs(pts[:, 0]) <= hx + 0.5) and np.all(np.abs(pts[:, 1]) <= hy + 0.5)
+    # the magnet is removed, the table and clutter are gone
+    assert not np.any((np.abs(pts[:, 0]) < 0.9) & (np.abs(pts[:, 1]) < 0.9) & (pts[:, 2] > 1.0))
+    assert pts[:, 2].min() > surface(33.0, 33.0) - 1.5          # lowest sheet corner; the table is at -30
