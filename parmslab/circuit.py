@@ -38,8 +38,9 @@ column = data line)::
 Simulation: modified nodal analysis (drivers as Norton equivalents, so the
 unknowns are the node potentials only), sparse matrices, implicit **BDF2**
 time stepping started by one backward-Euler step after every step boundary (the
-topology switches there); one sparse LU per distinct (topology, time step),
-cached and reused.
+topology switches there); one sparse LU per time step size (the driver-free
+matrix, symmetric positive definite: symmetric ordering, no pivoting) and a
+Woodbury low-rank update per distinct driver topology, both cached and reused.
 
 Parameter choices (the paper's Section S2 / Fig. S7 values are not available):
 
@@ -217,7 +218,7 @@ class Crossbar:
                  diagonal_ratio: float = DIAGONAL_RATIO,
                  blocker_factor: float = BLOCKER_FACTOR,
                  dac_resistance: float = 1.0, gpio_resistance: float = 1.0,
-                 isolation: float = 1e-9, dt: float = 0.05, quantise: bool = True) -> None:
+                 isolation: float = 1e-9, dt: float = 0.1, quantise: bool = True) -> None:
         if geometry is None:
             geometry = ArrayGeometry()
         if not isinstance(geometry, ArrayGeometry):
@@ -357,17 +358,50 @@ class Crossbar:
                 v[nr + k] = lv
         return g, v
 
-    def _factor(self, gdrv: Array, h: float, order: int):
-        key = (tuple(np.round(gdrv, 12)), round(h, 12), order)
-        lu = self._lu.get(key)
-        if lu is None:
-            A = self.G + sp.csc_matrix((gdrv, (self._pads, self._pads)), shape=self.G.shape)
-            A = A + self.C * ((1.0 if order == 1 else 1.5) / h)
-            lu = spla.splu(A.tocsc())
-            if len(self._lu) > 256:
+    def _base(self, h: float, order: int):
+        """LU of the driver-free matrix ``G + alpha C / h`` and its response to unit pad currents."""
+        key = (round(h, 12), order)
+        base = self._lu.get(key)
+        if base is None:
+            A = (self.G + self.C * ((1.0 if order == 1 else 1.5) / h)).tocsc()
+            # symmetric positive definite (conductance Laplacian + C/h + isolation):
+            # symmetric ordering, no pivoting
+            lu = spla.splu(A, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+                           options=dict(SymmetricMode=True))
+            E = np.zeros((self.n_nodes, self._pads.size))
+            E[self._pads, np.arange(self._pads.size)] = 1.0
+            base = (lu, lu.solve(E))
+            if len(self._lu) > 64:
                 self._lu.clear()
-            self._lu[key] = lu
-        return lu
+            self._lu[key] = base
+        return base
+
+    def _factor(self, gdrv: Array, h: float, order: int):
+        """Solver for ``(G + alpha C / h + drivers) x = rhs`` (Woodbury update of the base LU, cached per topology)."""
+        key = (tuple(np.round(gdrv, 12)), round(h, 12), order)
+        sol = self._lu.get(key)
+        if sol is None:
+            lu, Zall = self._base(h, order)
+            on = np.nonzero(gdrv > 0)[0]
+            if on.size == 0:
+                sol = lu.solve
+            elif gdrv.max() > 1e3:
+                # near-ideal drivers: the Woodbury update would cancel badly; factorise directly
+                A = self.G + sp.csc_matrix((gdrv, (self._pads, self._pads)), shape=self.G.shape)
+                A = (A + self.C * ((1.0 if order == 1 else 1.5) / h)).tocsc()
+                sol = spla.splu(A, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+                                options=dict(SymmetricMode=True)).solve
+            else:
+                Z = Zall[:, on]                                   # A0^-1 E_D
+                S = np.diag(1.0 / gdrv[on]) + Z[self._pads[on], :]
+                W = np.linalg.solve(S.T, Z.T).T                   # Z S^-1
+                pads_on = self._pads[on]
+
+                def sol(rhs, lu=lu, W=W, pads_on=pads_on):
+                    y = lu.solve(rhs)
+                    return y - W @ y[pads_on]
+            self._lu[key] = sol
+        return sol
 
     # ------------------------------------------------------------ state
     def initial_state(self, v0: Union[None, CrossbarState, Array] = None) -> CrossbarState:
@@ -461,10 +495,10 @@ class Crossbar:
             lu2 = self._factor(gdrv, h, 2)
             x_prev = x
             # backward Euler start, then BDF2
-            x = lu1.solve(C @ (x / h) + b)
+            x = lu1(C @ (x / h) + b)
             for m in range(1, n + 1):
                 if m > 1:
-                    x_new = lu2.solve(C @ ((2.0 * x - 0.5 * x_prev) / h) + b)
+                    x_new = lu2(C @ ((2.0 * x - 0.5 * x_prev) / h) + b)
                     x_prev, x = x, x_new
                 if record == "all" or m == n:
                     ts.append(t + m * h)
