@@ -66,6 +66,13 @@ class ConstraintReport:
     the array's ``v_min``/``v_max`` (V), the largest step between edge-adjacent
     pixels ``max_neighbour_step`` (V), ``n_violations`` (bound or neighbour
     violations beyond ``tol``) and ``satisfied``.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> rep = check_constraints(np.array([[0.0, 0.6], [0.9, -0.2]]))
+    >>> rep.satisfied, round(rep.max_neighbour_step, 2)
+    (False, 1.1)
     """
 
     vmin: float
@@ -222,6 +229,16 @@ class InverseResult:
         The solver's message.
     seconds : float
         Wall time, s.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from parmslab.models import ForwardMLP
+    >>> fwd = ForwardMLP(hidden=(8,), device="cpu")          # untrained: any smooth map will do
+    >>> r = inverse(fwd.predict(np.zeros((6, 6))), "optimise", forward=fwd, warm_start="zeros",
+    ...             return_result=True)
+    >>> r.V.shape, r.residual_rmse < 1e-6, r.constraints.satisfied
+    ((6, 6), True, True)
     """
 
     V: Voltages
@@ -248,6 +265,15 @@ class InverseVoltages(np.ndarray):
     Behaves as a plain ndarray; ``.result`` (and the shortcuts ``.surface``,
     ``.residual_rmse``, ``.constraints``) give the details. Arrays derived from it
     (slices, arithmetic) are plain ndarrays.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from parmslab.models import ForwardMLP
+    >>> fwd = ForwardMLP(hidden=(8,), device="cpu")
+    >>> V = inverse(np.zeros((20, 20)), "optimise", forward=fwd, warm_start="zeros")
+    >>> V.shape, type(V + 0.0).__name__, V.residual_rmse >= 0
+    ((6, 6), 'ndarray', True)
     """
 
     result: InverseResult

@@ -35,6 +35,13 @@ class FEMData:
 
     ``provenance`` lists the files (with a content hash), sample counts and any
     attributes the files carry (geometry, solver, seed...).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> d = FEMData(np.zeros((3, 6, 6)), np.ones((3, 20, 20, 3)))
+    >>> len(d), d.n, d.surface("total").shape
+    (3, 20, (3, 20, 20))
     """
 
     V: Array

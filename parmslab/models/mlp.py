@@ -61,6 +61,13 @@ class StandardisedMLP(nn.Module):
 
     ``forward(x) = net((x - x_mean) / x_std) * y_std + y_mean``: physical units in
     and out (V and mm). The four statistics are buffers, saved with the weights.
+
+    Examples
+    --------
+    >>> import torch
+    >>> m = StandardisedMLP(36, 400, (16,), "silu")
+    >>> m(torch.zeros(2, 36)).shape
+    torch.Size([2, 400])
     """
 
     def __init__(self, n_in: int, n_out: int, hidden: Sequence[int], activation: str) -> None:
@@ -139,6 +146,11 @@ class SurrogateMLP:
         Seeds weight initialisation, the validation split and the shuffling.
     device : str, optional
         ``"cpu"``, ``"cuda"``, or ``"auto"`` (a GPU when present, else the CPU).
+
+    Examples
+    --------
+    >>> issubclass(ForwardMLP, SurrogateMLP), ForwardMLP(hidden=(8,)).n_voltages
+    (True, 36)
     """
 
     kind: str = ""
@@ -508,7 +520,7 @@ class InverseMLP(SurrogateMLP):
     >>> import numpy as np
     >>> inv = InverseMLP(hidden=(32,), max_epochs=3)
     >>> Z = np.random.default_rng(0).normal(size=(40, 20, 20))
-    >>> V = np.tanh(Z[:, ::4, ::4][:, :6, :6])
+    >>> V = np.tanh(Z[:, 2::3, 2::3])
     >>> inv.fit(Z, V, progress=False).predict(Z[:2]).shape
     (2, 6, 6)
     """

@@ -33,6 +33,11 @@ class StudyPoint:
     """One trained model of the study: what it was and how it scored on the test set.
 
     ``r2`` and ``mse`` are on the model's output (mm^2 for surfaces, V^2 for voltages).
+
+    Examples
+    --------
+    >>> StudyPoint("forward", "z", "ours", 250, 0.99, 0.1, 3.0, 40, 100).n_train
+    250
     """
 
     direction: str
@@ -48,7 +53,14 @@ class StudyPoint:
 
 @dataclass
 class StudyResult:
-    """All points of a :func:`learning_curve` run."""
+    """All points of a :func:`learning_curve` run.
+
+    Examples
+    --------
+    >>> s = StudyResult([StudyPoint("forward", "z", "ours", 250, 0.99, 0.1, 3.0, 40, 100)])
+    >>> s.curves, s.curve("forward", "z", "ours")[1]
+    ([('forward', 'z', 'ours')], array([0.99]))
+    """
 
     points: list[StudyPoint] = field(default_factory=list)
     info: dict[str, Any] = field(default_factory=dict)
@@ -163,6 +175,11 @@ class Evaluation:
     ``inverse_rmse`` (V): voltage recovery; ``inverse_surface_rmse`` (mm): the forward
     model's surface for the inverse's voltages against the true surfaces (a
     surrogate of the FEM re-simulation).
+
+    Examples
+    --------
+    >>> Evaluation(1000, 0.996, 0.2).as_dict()["forward_r2"]
+    0.996
     """
 
     n_test: int

@@ -51,6 +51,11 @@ class TrainConfig:
         Split and shuffling seed.
     min_lr : float
         Floor of the plateau schedule, >= 0.
+
+    Examples
+    --------
+    >>> TrainConfig(lr=1e-3).replace(patience=20).patience
+    20
     """
 
     lr: float = 2e-3
@@ -89,7 +94,14 @@ class TrainConfig:
 
 @dataclass
 class TrainingHistory:
-    """What happened during training (losses are standardised MSE, dimensionless)."""
+    """What happened during training (losses are standardised MSE, dimensionless).
+
+    Examples
+    --------
+    >>> h = TrainingHistory(train_loss=[1.0, 0.5], val_loss=[1.1, 0.6])
+    >>> h.epochs, TrainingHistory.from_dict(h.as_dict()) == h
+    (2, True)
+    """
 
     train_loss: list[float] = field(default_factory=list)
     val_loss: list[float] = field(default_factory=list)
