@@ -28,8 +28,8 @@ Sensor model (documented choices, the paper gives only the D435 and +/- 0.2 %):
 Surfaces (:func:`as_surface`): a height function ``z = f(x, y)`` on the sheet, an
 (n, n, 3) displacement on ``geometry.sampling_grid(n)`` (the FEM's common currency;
 the passive margin is extrapolated linearly), an (n, n) height grid on the same
-points, reference and deformed mesh nodes ``(ref, deformed)``, or a
-:class:`SheetSurface`.
+points, reference and deformed mesh nodes ``(ref, deformed)``, an FEM
+``SheetSolution`` (its nodes and triangles), or a :class:`SheetSurface`.
 
 :class:`RealSenseCamera` has the same ``capture`` interface for the real camera; it
 needs ``pyrealsense2`` (imported lazily).
@@ -241,7 +241,10 @@ def as_surface(surface: Any, geometry: ArrayGeometry | None = None, spacing: flo
         return SheetSurface.from_nodes(*surface)
     if callable(surface):
         return SheetSurface.from_height(surface, g, spacing)
-    if hasattr(surface, "grid") and callable(surface.grid):      # an FEM solution
+    if hasattr(surface, "reference") and hasattr(surface, "deformed"):   # an FEM SheetSolution
+        tris = getattr(getattr(surface, "mesh", None), "tris", None)
+        return SheetSurface.from_nodes(np.asarray(surface.reference), np.asarray(surface.deformed), tris)
+    if hasattr(surface, "grid") and callable(surface.grid):      # anything giving (n, n, 3)
         return SheetSurface.from_displacement(surface.grid(33), g, spacing)
     try:
         a = np.asarray(surface, dtype=float)

@@ -460,3 +460,25 @@ def test_clean_result_behaves_as_points():
     # the magnet is removed, the table and clutter are gone
     assert not np.any((np.abs(pts[:, 0]) < 0.9) & (np.abs(pts[:, 1]) < 0.9) & (pts[:, 2] > 1.0))
     assert pts[:, 2].min() > surface(33.0, 33.0) - 1.5          # lowest sheet corner; the table is at -30
+
+
+def test_plots_draw_the_numbers():
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from parmslab.plot import plot_cloud, plot_comparison, plot_depth, plot_error_map, plot_heights
+    from parmslab.camera import DepthCamera
+    X, Y = G.sampling_grid(20)
+    meas = surface(X, Y) + 0.1
+    meas[3, 4] = np.nan
+    fig = plot_comparison(meas, surface(X, Y), G)
+    img = fig.axes[2].images[0].get_array()
+    assert np.allclose(img.compressed(), 0.1) and img.mask[3, 4]          # error map shows the error
+    ax = plot_heights(surface(X, Y), G)
+    assert ax.images[0].get_extent()[0] == pytest.approx(-27 - 27 / 19)   # origin lower, mm extent
+    assert ax.images[0].origin == "lower"
+    frame = DepthCamera(width=64, height=36, clutter=0).capture(surface)
+    plot_depth(frame)
+    plot_cloud(frame)
+    plot_error_map(compare(meas, surface(X, Y)))
+    plt.close("all")
