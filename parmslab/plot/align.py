@@ -47,8 +47,7 @@ def plot_heights(z: Any, geometry: ArrayGeometry | None = None, ax=None, title: 
     import matplotlib.pyplot as plt
     a = np.asarray(z, dtype=float).view(np.ndarray)
     ax = _ax(ax)
-    cm = plt.get_cmap(cmap).copy()
-    cm.set_bad("0.75")
+    cm = plt.get_cmap(cmap).with_extremes(bad="0.75")
     im = ax.imshow(np.ma.masked_invalid(a), origin="lower", extent=_extent(a, geometry), cmap=cm,
                    vmin=vmin, vmax=vmax, interpolation="nearest")
     ax.set_xlabel("x (mm)")
@@ -138,8 +137,7 @@ def plot_depth(frame: Any, ax=None, title: str = "depth (mm)"):
     import matplotlib.pyplot as plt
     d = np.asarray(frame.depth, dtype=float)
     ax = _ax(ax)
-    cm = plt.get_cmap("magma").copy()
-    cm.set_bad("0.75")
+    cm = plt.get_cmap("magma").with_extremes(bad="0.75")
     im = ax.imshow(np.ma.masked_less_equal(d, 0), cmap=cm)
     ax.set_xlabel("column (pixel)")
     ax.set_ylabel("row (pixel)")
