@@ -172,7 +172,7 @@ def test_schedule_streams_beyond_the_queue(mcu, dev):
         cols = [None] * COLS
         rows[i] = 0.0
         cols[j] = round(0.01 * (k % 90), 3)
-        steps.append(Step(rows=tuple(rows), cols=tuple(cols), dwell=0.004))
+        steps.append(Step(rows=tuple(rows), cols=tuple(cols), dwell=0.015))
     seen = []
     res = dev.run(Schedule(steps, shape=(6, 6)), progress=lambda k, n, s: seen.append(k))
     assert res.steps == 60 and seen == list(range(1, 61))
