@@ -412,3 +412,26 @@ def test_forward_model_shape_stage():
     assert np.allclose(z, 2.0 * vd.state.effective.mean())
     with pytest.raises(TypeError):
         ForwardModelShape(object())
+
+
+def test_shape_stage_failure_is_a_device_error_and_retries_from_flat():
+    calls = []
+
+    def flaky(Veff, geometry, previous):
+        calls.append(previous)
+        if previous is not None:
+            raise RuntimeError("no convergence on this path")
+        x = np.linspace(-27, 27, 3)
+        return ShapeResult(x, x, np.zeros((3, 3, 3)), state="sol")
+    vd = VirtualDevice(unit=None, timescale=float("inf"), electrical="ideal", shape=flaky)
+    vd.apply(np.full((6, 6), 0.3), dwell=1.0)
+    vd.measure_grid()
+    vd.apply(np.full((6, 6), -0.3), dwell=1.0)
+    vd.measure_grid()                               # failed from "sol", succeeded from flat
+    assert calls == [None, "sol", None]
+
+    def broken(Veff, geometry, previous):
+        raise RuntimeError("boom")
+    vd2 = VirtualDevice(unit=None, timescale=float("inf"), electrical="ideal", shape=broken)
+    with pytest.raises(DeviceError, match="shape stage"):
+        vd2.measure()

@@ -2,8 +2,8 @@
 
 ``serial.serial_for_url("parmssim://?unit=3&timescale=100")`` creates a fresh
 :class:`~parmslab.device.VirtualDevice`; ``parmssim://dev1?...`` attaches to an
-existing one (``dev.url``). Options: ``unit`` (int or ``none``), ``timescale``
-(float or ``inf``), ``electrical``/``shape``/``camera`` (stage names),
+existing one (``dev.url``). Options: ``unit`` (int or ``none``; default 0),
+``timescale`` (float or ``inf``; default 100), ``electrical``/``shape``/``camera`` (stage names),
 ``physics=0`` (protocol only), ``seed``.
 
 :class:`VirtualController` implements the firmware's commands, queue, window,
@@ -290,7 +290,7 @@ def device_from_url(url: str):
         return dev, o
     try:
         unit = None if o.get("unit", "0").lower() == "none" else int(o.get("unit", "0"))
-        ts = float(o.get("timescale", "1"))
+        ts = float(o.get("timescale", "100"))
         seed = int(o.get("seed", "0"))
     except ValueError as e:
         raise SerialException(f"bad parmssim:// option in {url!r}: {e}") from None

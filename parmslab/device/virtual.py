@@ -495,8 +495,9 @@ class VirtualDevice:
     unit : int or None
         Seed of the non-idealities (:class:`Unit`); None = ideal device.
     timescale : float
-        Virtual seconds per wall second (100: a 36 s frame takes 0.36 s); ``inf``
-        runs without waiting.
+        Virtual seconds per wall second (default 100: a 36 s PS frame takes 0.36 s;
+        1 emulates the rig in real time; ``inf`` runs without waiting). The physics
+        always integrates the full virtual durations.
     electrical : {"auto", "crossbar", "ideal"} or object
         Circuit stage: the real crossbar (``"auto"`` falls back to :class:`IdealPixels`
         if the circuit module is missing) or an object with ``step(step, duration)``
@@ -526,7 +527,7 @@ class VirtualDevice:
     """
 
     def __init__(self, geometry: Optional[ArrayGeometry] = None, unit: Optional[int] = 0,
-                 timescale: float = 1.0, electrical: Union[str, Any] = "auto",
+                 timescale: float = 100.0, electrical: Union[str, Any] = "auto",
                  shape: Union[str, ShapeModel] = "auto", camera: Union[str, Callable] = "auto",
                  blockers: bool = True, seed: int = 0, physics: bool = True) -> None:
         self.geometry = geometry or ArrayGeometry()
@@ -705,13 +706,26 @@ class VirtualDevice:
             return DeviceState(self.t, px, self.unit.effective(px), self._relays, self._steps)
 
     def shape(self) -> ShapeResult:
-        """The sheet's shape now (solved lazily; continues from the previous shape)."""
+        """The sheet's shape now (solved lazily; continues from the previous shape).
+
+        Raises DeviceError if the shape stage fails both from the previous shape and from flat.
+        """
         with self._lock:
             Veff = self.state.effective
             if self._shape_result is None or self._shape_for is None or not np.allclose(Veff, self._shape_for,
                                                                                           atol=1e-4):
                 prev = self._shape_result.state if self._shape_result is not None else None
-                self._shape_result = self.shape_model(Veff, self.geometry, prev)
+                try:
+                    res = self.shape_model(Veff, self.geometry, prev)
+                except Exception as e:          # e.g. an FEM convergence failure on this path
+                    if prev is None:
+                        raise DeviceError(f"the shape stage {type(self.shape_model).__name__} failed: {e}") from e
+                    try:
+                        res = self.shape_model(Veff, self.geometry, None)
+                    except Exception as e2:
+                        raise DeviceError(f"the shape stage {type(self.shape_model).__name__} failed from the "
+                                          f"previous shape ({e}) and from flat ({e2})") from e2
+                self._shape_result = res
                 self._shape_for = Veff.copy()
             return self._shape_result
 
