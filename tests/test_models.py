@@ -88,7 +88,8 @@ def test_shapes_single_flat_batch_and_displacement(trained, data):
     torch_in = torch.as_tensor(V[:2])
     assert trained.predict(torch_in).shape == (2, 20, 20)
     U = np.stack([0.1 * smooth_map(V[:200]), -0.1 * smooth_map(V[:200]), smooth_map(V[:200])], axis=-1)
-    fd = ForwardMLP(field="displacement", hidden=(16,), max_epochs=2).fit(V[:200], U, progress=False)
+    fd = ForwardMLP(field="displacement", hidden=(16,)).fit(V[:200], U, epochs=2, lr=1e-3, progress=False)
+    assert fd.history.epochs == 2
     assert fd.predict(V[:4]).shape == (4, 20, 20, 3) and fd.predict(V[0]).shape == (20, 20, 3)
     idisp = InverseMLP(field="displacement", hidden=(16,), max_epochs=2).fit(U, V[:200], progress=False)
     assert idisp.predict(U[0]).shape == (6, 6) and idisp.predict(U[:5].reshape(5, -1)).shape == (5, 6, 6)

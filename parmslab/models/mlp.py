@@ -282,6 +282,12 @@ class SurrogateMLP:
         X_val: ArrayLike | None = None,
         Y_val: ArrayLike | None = None,
         max_epochs: int | None = None,
+        epochs: int | None = None,
+        lr: float | None = None,
+        batch_size: int | None = None,
+        patience: int | None = None,
+        val_fraction: float | None = None,
+        seed: int | None = None,
         progress: bool = True,
         checkpoint: str | os.PathLike | None = None,
         checkpoint_every: int = 10,
@@ -298,8 +304,10 @@ class SurrogateMLP:
         X_val, Y_val : array_like, optional
             Validation set for early stopping; by default ``val_fraction`` of
             ``(X, Y)`` is held out (seeded).
-        max_epochs : int, optional
-            Overrides the configured limit for this call.
+        max_epochs, epochs : int, optional
+            Override the configured epoch limit for this call (``epochs`` is an alias).
+        lr, batch_size, patience, val_fraction, seed : optional
+            Override the configured values for this call (see the class).
         progress : bool
             Show a ``tqdm.auto`` bar (notebook widget or terminal).
         checkpoint : path, optional
@@ -330,7 +338,13 @@ class SurrogateMLP:
             val = (Xv, Yv)
         elif Xf.shape[0] < 4:
             raise ValueError(f"need at least 4 training samples for a validation split, got {Xf.shape[0]}")
-        cfg = self.config if max_epochs is None else self.config.replace(max_epochs=int(max_epochs))
+        if max_epochs is not None and epochs is not None and max_epochs != epochs:
+            raise ValueError(f"give max_epochs or epochs, not both ({max_epochs} != {epochs})")
+        over = {k: v for k, v in dict(max_epochs=max_epochs if max_epochs is not None else epochs, lr=lr,
+                                      batch_size=batch_size, patience=patience, val_fraction=val_fraction,
+                                      seed=seed).items() if v is not None}
+        cfg = self.config.replace(**over) if over else self.config
+        self.config = cfg               # the saved metadata describes the run that was made
         desc = f"{self.kind} {self.field}"
         self.module, self.history = train_network(
             self.module, Xf, Yf, val, cfg, device=self.device, progress=progress, desc=desc,
