@@ -66,10 +66,10 @@ def cmd_train(args) -> int:
     t0 = time.perf_counter()
     fwd = ForwardMLP(n=n, field=args.field, seed=args.seed, **kw)
     fwd.fit(Vtr, data.surface(args.field)[tr], progress=not args.no_progress,
-            checkpoint=ck / f"forward{suffix}.ckpt", dataset=prov)
+            checkpoint=ck / f"forward{suffix}.ckpt", resume=not args.fresh, dataset=prov)
     inv = InverseMLP(n=n, field=args.field, seed=args.seed, **kw)
     inv.fit(data.surface(args.field)[tr], Vtr, progress=not args.no_progress,
-            checkpoint=ck / f"inverse{suffix}.ckpt", dataset=prov)
+            checkpoint=ck / f"inverse{suffix}.ckpt", resume=not args.fresh, dataset=prov)
     ev = evaluate(fwd, data.V[te], data.U[te], inv)
     results = {"evaluation": ev.as_dict(), "n_train": int(len(tr)), "n_test": int(len(te)),
                "provisional": provisional, "note": note, "seconds": time.perf_counter() - t0,
@@ -80,8 +80,66 @@ def cmd_train(args) -> int:
     fwd.save(out / f"forward{suffix}.pt", **meta)
     inv.save(out / f"inverse{suffix}.pt", **meta)
     (out / f"metrics{suffix}.json").write_text(json.dumps(results, indent=2, default=str) + "\n")
+    if args.readme:
+        _write_readme(out, results, fwd, inv, suffix)
+    for name in (f"forward{suffix}.ckpt", f"inverse{suffix}.ckpt"):   # done: the models are saved
+        (ck / name).unlink(missing_ok=True)
+    if ck.is_dir() and not any(ck.iterdir()):
+        ck.rmdir()
     print(json.dumps({k: v for k, v in results.items() if k != "dataset"}, indent=2, default=str))
     return 0
+
+
+def _write_readme(out: Path, res: dict, fwd, inv, suffix: str) -> None:
+    ev = res["evaluation"]
+    files = ", ".join(f"`{Path(f['file']).name}` ({f['samples']} samples, sha1 {f['sha1']})"
+                      for f in res["dataset"].get("files", []))
+    status = (f"**{res['note']}**: a provisional model; the issue asks for at least {PROVISIONAL_BELOW} training "
+              "samples and 1000 test samples." if res["provisional"] else res["note"] + ".")
+    text = f"""# data/models/
+
+Trained surrogates of the FEM (issue 5), loaded by `parmslab.control.inverse`, the
+virtual device and the interactive notebooks:
+
+```python
+from parmslab.models import load_model
+fwd = load_model("data/models/forward{suffix}.pt")   # (B, 6, 6) V -> (B, 20, 20) z, mm
+inv = load_model("data/models/inverse{suffix}.pt")   # (B, 20, 20) z, mm -> (B, 6, 6) V
+```
+
+{status}
+
+| file | model | field | hidden layers | parameters | epochs (best) | training time |
+| --- | --- | --- | --- | ---: | --- | ---: |
+| `forward{suffix}.pt` | `ForwardMLP` | {fwd.field} | {fwd.hidden} {fwd.activation} | {fwd.n_parameters:,} | {fwd.history.epochs} ({fwd.history.best_epoch + 1}) | {fwd.history.seconds:.0f} s |
+| `inverse{suffix}.pt` | `InverseMLP` | {inv.field} | {inv.hidden} {inv.activation} | {inv.n_parameters:,} | {inv.history.epochs} ({inv.history.best_epoch + 1}) | {inv.history.seconds:.0f} s |
+
+Held-out FEM test set: {res['n_test']} samples never used for training or early stopping
+(seeded split, seed {res['dataset'].get('train_indices_seed')}); training set {res['n_train']} samples
+(of which 10 % are the early-stopping validation split).
+
+| metric (held-out FEM test set) | value | issue-5 target |
+| --- | ---: | ---: |
+| forward R2 (z, uniform average over the 400 outputs) | {ev['forward_r2']:.4f} | >= 0.995 |
+| forward RMSE | {ev['forward_rmse']:.3f} mm | |
+| inverse voltage R2 | {ev['inverse_r2']:.4f} | >= 0.98 |
+| inverse voltage RMSE | {ev['inverse_rmse']:.3f} V | |
+| forward-model surface RMSE of the inverse's voltages | {ev['inverse_surface_rmse']:.3f} mm | |
+
+Dataset: {files or 'see metrics.json'}.
+
+Remake (CPU, about the training time above; single-threaded torch, `nice` on a shared machine):
+
+```sh
+nice .venv/bin/python -m parmslab.models train --data data/dataset --out data/models
+```
+
+`metrics{suffix}.json` holds the same numbers, the dataset provenance and the exact command of this
+run (`{res['command']}`). Each `.pt` file carries its geometry, sampling grid, field,
+normalisation, training history, dataset provenance and format version; `load_model` refuses a
+file made for another geometry or a newer format.
+"""
+    (out / "README.md").write_text(text)
 
 
 def cmd_study(args) -> int:
@@ -123,6 +181,9 @@ def main(argv: list[str] | None = None) -> int:
     _common(p)
     p.add_argument("--out", default="data/models", help="output directory")
     p.add_argument("--field", default="z", choices=("z", "total", "displacement"))
+    p.add_argument("--fresh", action="store_true", help="ignore checkpoints of an interrupted run")
+    p.add_argument("--readme", action=argparse.BooleanOptionalAction, default=True,
+                   help="write <out>/README.md with the metrics and the command")
     p.set_defaults(func=cmd_train)
     p = sub.add_parser("study", help="R2/MSE against training-set size")
     _common(p)
