@@ -435,3 +435,27 @@ def test_shape_stage_failure_is_a_device_error_and_retries_from_flat():
     vd2 = VirtualDevice(unit=None, timescale=float("inf"), electrical="ideal", shape=broken)
     with pytest.raises(DeviceError, match="shape stage"):
         vd2.measure()
+
+
+def test_window_can_be_widened_only_up_to_the_hard_limit(dev):
+    with pytest.raises(DeviceError) as e:
+        dev.configure(window=(-3.0, 3.0))
+    assert e.value.code == 4
+    dev.configure(window=(-1.25, 1.25))
+    try:
+        assert dev.status().window == (-1.25, 1.25)
+        dev.frame(np.full((6, 6), 1.2), dwell=0.01)          # IR-drop compensation overdrive
+    finally:
+        dev.configure(window=(-1.0, 1.0))
+    with pytest.raises(ValueError, match="window"):
+        dev.frame(np.full((6, 6), 1.2), dwell=0.01)
+
+
+def test_larger_virtual_arrays_through_the_protocol():
+    g = ArrayGeometry(rows=8, cols=8)
+    vd = VirtualDevice(g, unit=None, timescale=float("inf"), electrical="ideal", shape=PlateShape(m=15))
+    with SerialDevice(vd.url) as d:
+        assert d.info.shape == (8, 8)
+        V = np.random.default_rng(2).uniform(-1, 1, (8, 8)).round(2)
+        assert d.frame(V, dwell=3.0).steps == 16
+    assert np.all(np.sign(vd.state.pixel[np.abs(V) > 0.05]) == np.sign(V[np.abs(V) > 0.05]))

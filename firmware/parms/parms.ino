@@ -349,8 +349,8 @@ static void cmd_cfg(const char *seq) {
   if (!strcmp(what, "WDOG") && ntok == 4 && parse_long(tok[3], 100, 60000, &a, 10)) {
     wdog_ms = (uint16_t)a;
     ok = true;
-  } else if (!strcmp(what, "WINDOW") && ntok == 5 && parse_long(tok[3], -PARMS_VREF_MV, 0, &a, 10) &&
-             parse_long(tok[4], 0, PARMS_VREF_MV, &b, 10)) {
+  } else if (!strcmp(what, "WINDOW") && ntok == 5 && parse_long(tok[3], -PARMS_WINDOW_HARD_MV, 0, &a, 10) &&
+             parse_long(tok[4], 0, PARMS_WINDOW_HARD_MV, &b, 10)) {
     vmin_mv = (int16_t)a;
     vmax_mv = (int16_t)b;
     ok = true;
@@ -534,6 +534,7 @@ static void handle_body(char *body, uint8_t n) {
     out_kv("bits", PARMS_DAC_BITS);
     out_kv("vref_mv", PARMS_VREF_MV);
     out_kv("qcap", PARMS_QCAP);
+    out_kv("line", PARMS_LINE_MAX);
     out_str(" mux=");
     utoa(mux_addr, num, 16);
     out_str(num);

@@ -55,6 +55,8 @@
 /* default pixel voltage window, mV (the actuator's [-1, 1] V) */
 #define PARMS_VMIN_MV (-1000)
 #define PARMS_VMAX_MV 1000
+/* CFG WINDOW can widen the window (IR-drop compensation overdrives) up to this, mV */
+#define PARMS_WINDOW_HARD_MV 2000
 /* safe DAC code when everything floats */
 #define PARMS_SAFE_CODE 0
 /* step queue capacity (a PS frame of a 6 x 6 array is 12 steps) */

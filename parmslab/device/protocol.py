@@ -21,10 +21,10 @@ and unsolicited events ``0 EVT <NAME> <args>``.
 ========  ==========================================  =============================
 command   arguments                                   reply
 ========  ==========================================  =============================
-HELLO                                                 ``OK HELLO PARMS proto= fw= rows= cols= bits= vref_mv= qcap= mux=``
+HELLO                                                 ``OK HELLO PARMS proto= fw= rows= cols= bits= vref_mv= qcap= line= mux=``
 PING                                                  ``OK PING ms=<uptime>``
 STATUS                                                state, step, queued, relays, gpio, error counters
-CFG       ``WDOG ms`` | ``WINDOW vmin_mv vmax_mv`` |  ``OK CFG <what>``
+CFG       ``WDOG ms`` | ``WINDOW vmin_mv vmax_mv`` |  ``OK CFG <what>`` (window at most +-2000 mV)
           ``MUX hex`` | ``DAC j hex ch`` | ``SAFE code``
 STEP      ``relays gpio c0 .. c5 dwell_ms``           ``OK STEP queued=n``
 FRAME     ``dwell_ms v00 .. v55`` (mV, row-major)     ``OK FRAME queued=n``; starts the run
@@ -100,13 +100,17 @@ def crc16(data: bytes) -> int:
     return crc
 
 
-def encode(body: str) -> bytes:
-    """Frame a body: ``$body*CRC\\n``. Raises ValueError for bodies the firmware cannot take."""
+def encode(body: str, line_max: int = LINE_MAX) -> bytes:
+    """Frame a body: ``$body*CRC\\n``. Raises ValueError for bodies the device cannot take.
+
+    ``line_max`` is the receiver's longest body (the firmware's 250; the virtual device
+    says its own in ``HELLO line=``).
+    """
     if not isinstance(body, str):
         raise TypeError(f"body must be str, got {type(body).__name__}")
     raw = body.encode("ascii")
-    if any(c in raw for c in b"$*\r\n") or len(raw) > LINE_MAX:
-        raise ValueError(f"body must be <= {LINE_MAX} ASCII characters without $ * CR LF, got {body[:40]!r}")
+    if any(c in raw for c in b"$*\r\n") or len(raw) > line_max:
+        raise ValueError(f"body must be <= {line_max} ASCII characters without $ * CR LF, got {body[:40]!r}")
     return b"$" + raw + b"*%04X\n" % crc16(raw)
 
 
@@ -454,11 +458,11 @@ def schedule_wire_steps(schedule: Schedule, vmin: float = -1.0, vmax: float = 1.
     return out
 
 
-def command(seq: int, name: str, *args: object) -> bytes:
+def command(seq: int, name: str, *args: object, line_max: int = LINE_MAX) -> bytes:
     """A framed host command ``<seq> <NAME> <args>``."""
     if not (isinstance(seq, int) and 0 < seq <= 65535):
         raise ValueError(f"seq must be an int in 1..65535, got {seq!r}")
-    return encode(" ".join([str(seq), name, *(str(a) for a in args)]))
+    return encode(" ".join([str(seq), name, *(str(a) for a in args)]), line_max)
 
 
 def parse_fields(msg: Message, types: dict[str, type]) -> dict:

@@ -23,11 +23,13 @@ import numpy as np
 import serial
 from serial.serialutil import PortNotOpenError, SerialBase, SerialException
 
-from .protocol import (DAC_FULL, LINE_MAX, PROTOCOL_VERSION, Deframer, DeviceError, Message, WireStep, encode,
+from .protocol import (DAC_FULL, PROTOCOL_VERSION, Deframer, DeviceError, Message, WireStep, encode,
                        frame_steps)
 
 FW_VERSION = "0.1.0-virtual"
 QCAP = 48
+#: the virtual device takes longer frames than the firmware (FRAME of larger arrays)
+VIRTUAL_LINE_MAX = 8192
 
 
 class VirtualController:
@@ -46,7 +48,7 @@ class VirtualController:
     def __init__(self, device, watchdog_ms: int = 500) -> None:
         self.device = device
         self.rows, self.cols = device.geometry.shape
-        self.deframer = Deframer(LINE_MAX)
+        self.deframer = Deframer(VIRTUAL_LINE_MAX)
         self.out = bytearray()
         self.cond = threading.Condition()
         self.queue: deque[WireStep] = deque()
@@ -69,7 +71,7 @@ class VirtualController:
     # ---------------------------------------------------------------- I/O
     def _emit(self, body: str) -> None:
         with self.cond:
-            self.out += encode(body)
+            self.out += encode(body, VIRTUAL_LINE_MAX)
             self.cond.notify_all()
 
     def _emit_evt(self, name: str, *args: object) -> None:
@@ -115,7 +117,7 @@ class VirtualController:
         name = m.name
         if name == "HELLO":
             self._emit(f"{seq} OK HELLO PARMS proto={PROTOCOL_VERSION} fw={FW_VERSION} rows={self.rows} "
-                       f"cols={self.cols} bits=12 vref_mv=5000 qcap={QCAP} mux=0")
+                       f"cols={self.cols} bits=12 vref_mv=5000 qcap={QCAP} mux=0 line={VIRTUAL_LINE_MAX}")
         elif name == "PING":
             self._emit(f"{seq} OK PING ms={int(time.monotonic() * 1000) % 2**32}")
         elif name == "STATUS":
@@ -185,7 +187,7 @@ class VirtualController:
         try:
             if len(a) == 2 and a[0] == "WDOG" and 100 <= int(a[1]) <= 60000:
                 self.wdog_ms, ok = int(a[1]), True
-            elif len(a) == 3 and a[0] == "WINDOW" and -5000 <= int(a[1]) <= 0 <= int(a[2]) <= 5000:
+            elif len(a) == 3 and a[0] == "WINDOW" and -2000 <= int(a[1]) <= 0 <= int(a[2]) <= 2000:
                 self.vmin_mv, self.vmax_mv, ok = int(a[1]), int(a[2]), True
             elif len(a) == 2 and a[0] == "MUX" and (int(a[1], 16) == 0 or 0x70 <= int(a[1], 16) <= 0x77):
                 ok = True

@@ -41,6 +41,7 @@ class DeviceInfo:
     vref: float
     queue: int
     mux: int = 0
+    line_max: int = 250
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -202,7 +203,7 @@ class SerialDevice:
             proto = int(f["proto"])
             info = DeviceInfo(proto=proto, firmware=f.get("fw", "?"), rows=int(f["rows"]), cols=int(f["cols"]),
                               bits=int(f["bits"]), vref=int(f["vref_mv"]) / 1000.0, queue=int(f["qcap"]),
-                              mux=int(f.get("mux", "0"), 16))
+                              mux=int(f.get("mux", "0"), 16), line_max=int(f.get("line", "250")))
         except (KeyError, ValueError):
             raise DeviceError(f"{self.url}: malformed HELLO reply {m.body!r}") from None
         if proto != PROTOCOL_VERSION:
@@ -289,7 +290,7 @@ class SerialDevice:
             On an ``ERR`` reply (with its code), a timeout, or an I/O fault.
         """
         seq = self._next_seq()
-        self._write(command(seq, name, *args))
+        self._write(command(seq, name, *args, line_max=self.info.line_max if self.info else 250))
         wait = self.timeout if timeout is None else timeout
         deadline = time.monotonic() + wait
         garbled = 0
