@@ -414,6 +414,8 @@ class Crossbar:
         nr, nc = self.geometry.shape
         if v0 is None:
             return CrossbarState(np.zeros(self.n_nodes), (nr, nc))
+        if isinstance(v0, Trace):
+            v0 = v0.state
         if isinstance(v0, CrossbarState):
             if v0.v.shape != (self.n_nodes,) or tuple(v0.shape) != (nr, nc):
                 raise ValueError(f"v0 state has {v0.v.shape[0]} nodes for shape {v0.shape}; "
@@ -443,6 +445,20 @@ class Crossbar:
         """Pixel actuation voltages (rows, cols), V, of a state."""
         return (self.P @ state.v).reshape(self.geometry.shape)
 
+    # ------------------------------------------------------------ SPICE
+    def to_spice(self, schedule: Schedule, v0: Union[None, CrossbarState, Array] = None,
+                 diode: Optional["Diode"] = None, path: Union[None, str, Path] = None, **kw) -> str:
+        """ngspice netlist of this network under ``schedule`` (see :func:`to_spice`); written to ``path`` if given."""
+        text = to_spice(self, schedule, v0=v0, diode=diode, **kw)
+        if path is not None:
+            Path(path).write_text(text)
+        return text
+
+    def run_spice(self, schedule: Schedule, v0: Union[None, CrossbarState, Array] = None,
+                  diode: Optional["Diode"] = None) -> "SpiceResult":
+        """Simulate ``schedule`` with ``ngspice -b`` (see :func:`run_spice`)."""
+        return run_spice(self, schedule, v0=v0, diode=diode)
+
     # ------------------------------------------------------------ simulate
     def check_schedule(self, schedule: Schedule) -> None:
         """Raise ValueError/TypeError if ``schedule`` does not fit this crossbar."""
@@ -462,8 +478,9 @@ class Crossbar:
         ----------
         schedule : Schedule
             Steps of line potentials (V) and dwells (s); validated first.
-        v0 : None, CrossbarState or (rows, cols) array
-            Initial state: discharged, a previous :attr:`Trace.state`, or pixel voltages (V).
+        v0 : None, CrossbarState, Trace or (rows, cols) array
+            Initial state: discharged, a previous :attr:`Trace.state` (or the Trace
+            itself), or pixel voltages (V).
         record : {"all", "steps"}
             Store every internal time step or only the step boundaries.
 

@@ -188,7 +188,7 @@ def test_ngspice_agrees_on_a_ps_frame_within_one_percent():
         xb = Crossbar(blockers=blk)
         sch = progressive(demo_patterns()["IV"])
         tr = xb.simulate(sch)
-        sp = run_spice(xb, sch)
+        sp = xb.run_spice(sch)
         ends = np.cumsum([s.dwell for s in sch.steps])
         idx = [int(np.argmin(np.abs(sp.t - te))) for te in ends]
         assert np.max(np.abs(sp.pixel[idx] - tr.step_end)) < 0.01      # 1 % of 1 V full scale
@@ -200,7 +200,8 @@ def test_ngspice_diode_in_series_blocks_the_sneak_paths():
     xb = Crossbar()
     V = demo_patterns()["I"]
     sch = progressive(V)
-    net = to_spice(xb, sch, diode=Diode())
+    net = xb.to_spice(sch, diode=Diode())
+    assert net == to_spice(xb, sch, diode=Diode())
     assert sum(ln.startswith("D") and ln.endswith(" dpix") for ln in net.splitlines()) == 36
     assert ".model dpix D(" in net
     plain, with_d = run_spice(xb, sch), run_spice(xb, sch, diode=Diode())
