@@ -354,3 +354,19 @@ def test_relay_timeline_and_its_plot(mcu, dev):
     assert sorted({x & 0x3F for x in closed}) == [1 << i for i in range(6)]
     ax = plot_relay_timeline(t, m)
     assert len(ax.get_yticklabels()) == 12
+
+
+def test_lost_connection_is_a_device_error(built):
+    m = SimulatedMCU(*built)
+    d = SerialDevice(m.url, timeout=1.0)
+    try:
+        d.request("FRAME", 1000, *([100] * 36))
+        m.stop()                                        # the board disappears mid-run
+        t0 = time.monotonic()
+        with pytest.raises(DeviceError) as e:
+            d._wait_run(12, [None] * 12, None, 20.0, [], 0)
+        assert time.monotonic() - t0 < 10.0
+        assert any(w in str(e.value) for w in ("gone", "no reply", "failed"))
+    finally:
+        d._close_port()
+        m.stop()
