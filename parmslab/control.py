@@ -342,8 +342,9 @@ class _Objective:
 
     def __init__(self, module, target: Array, w: Array, free_offset: bool) -> None:
         self.m = module
-        self.t = torch.as_tensor(target.ravel(), dtype=torch.float64)
-        self.w = torch.as_tensor(w.ravel(), dtype=torch.float64)
+        self.dtype = module.x_mean.dtype
+        self.t = torch.as_tensor(target.ravel(), dtype=self.dtype)
+        self.w = torch.as_tensor(w.ravel(), dtype=self.dtype)
         self.free = free_offset
         self._x = None
         self.calls = 0
@@ -357,11 +358,11 @@ class _Objective:
         if self._x is not None and np.array_equal(x, self._x):
             return
         self.calls += 1
-        v = torch.tensor(x, dtype=torch.float64, requires_grad=True)
+        v = torch.tensor(x, dtype=self.dtype, requires_grad=True)
         r, _ = self.residual(v)
         f = (self.w * r * r).mean()
         (g,) = torch.autograd.grad(f, v)
-        self._x, self._f, self._g = x.copy(), float(f), g.numpy().copy()
+        self._x, self._f, self._g = x.copy(), float(f), g.numpy().astype(np.float64)
 
     def fun(self, x: Array) -> float:
         self._eval(x)
@@ -373,11 +374,11 @@ class _Objective:
 
     def evaluate(self, x: Array) -> tuple[Array, float, float]:
         with torch.no_grad():
-            v = torch.as_tensor(x, dtype=torch.float64)
+            v = torch.as_tensor(x, dtype=self.dtype)
             r, c = self.residual(v)
             s = self.m(v.reshape(1, -1))[0]
             rmse = float(torch.sqrt((self.w * r * r).mean()))
-        return s.numpy().copy(), rmse, float(c)
+        return s.numpy().astype(np.float64), rmse, float(c)
 
 
 def _jacobian(module, x: Array) -> Array:
@@ -471,7 +472,9 @@ def _solve_slsqp(obj: "_Objective", module, x0: Array, w: Array, lo: float, hi: 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         res = minimize(lambda u: obj.fun(x0 + M @ u), np.zeros(k), jac=lambda u: M.T @ obj.jac(x0 + M @ u),
-                       method="SLSQP", constraints=cons, options={"maxiter": int(maxiter), "ftol": float(ftol)})
+                       method="SLSQP", constraints=cons,
+                       # the objective is evaluated in float32: no tolerance below its round-off
+                       options={"maxiter": int(maxiter), "ftol": max(float(ftol), 2e-6 * obj.fun(x0))})
     return x0 + M @ res.x, int(res.nit), bool(res.success), str(res.message)
 
 
@@ -527,7 +530,8 @@ def inverse(
     maxiter : int
         SLSQP iteration limit.
     ftol : float
-        SLSQP tolerance on the objective (mm^2).
+        SLSQP tolerance on the objective (mm^2); at least 2e-6 of the starting objective
+        (the float32 round-off of the surrogate).
     return_result : bool
         Return the :class:`InverseResult` dataclass instead of the voltage array.
 
@@ -587,7 +591,8 @@ def _inverse(target, method, forward, inverse_model, models_dir, vmin, vmax, nei
     if method == "mlp" and inverse_model is None:
         raise ValueError("method='mlp' needs an inverse model (none given and none shipped)")
     V0 = proj(V0)
-    obj = _Objective(forward.torch_module(torch.float64), t, w, free_offset)
+    # float32 objective: twice as fast as float64 and far more precise than the surrogate itself
+    obj = _Objective(forward.torch_module(torch.float32), t, w, free_offset)
     _, rmse0, _ = obj.evaluate(V0.ravel())
 
     x, it, ok, msg = V0.ravel(), 0, True, "inverse MLP (projected onto the constraints)"
