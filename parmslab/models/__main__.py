@@ -162,6 +162,33 @@ def cmd_study(args) -> int:
     return 0
 
 
+def cmd_spread(args) -> int:
+    """FEM surface change under tiny voltage perturbations (the multistability bound)."""
+    import torch
+
+    from ..geometry import ArrayGeometry
+    from .study import perturbation_spread
+
+    torch.set_num_threads(max(1, args.threads))
+    g = ArrayGeometry()
+    rng = np.random.default_rng(args.seed)
+    levels = np.round(np.arange(-20, 21) / 20, 2)          # the paper's sampler: -1, -0.95, ..., 1
+    rows = []
+    for k in range(args.samples):
+        V = rng.choice(levels, size=g.shape)
+        t0 = time.perf_counter()
+        r = perturbation_spread(V, eps=args.eps, count=args.count, seed=args.seed + k, geometry=g)
+        rows.append({"V": V.tolist(), "eps": args.eps, "rmse": r["rmse"].tolist(),
+                     "max_abs": [float(np.nanmax(np.abs(z - r["z0"]))) for z in r["z"]],
+                     "height_range": float(np.ptp(r["z0"])), "seconds": time.perf_counter() - t0,
+                     "solves": args.count + 1})
+        print(json.dumps(rows[-1]["rmse"]), f"range {rows[-1]['height_range']:.1f} mm", flush=True)
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(json.dumps({"command": "python -m parmslab.models " + " ".join(sys.argv[1:]),
+                                              "samples": rows}, indent=1) + "\n")
+    return 0
+
+
 def cmd_evaluate(args) -> int:
     from .mlp import load_model
     from .study import evaluate
@@ -193,6 +220,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--fields", nargs="+", default=["z", "total"])
     p.add_argument("--archs", nargs="+", default=["ours", "paper"])
     p.set_defaults(func=cmd_study)
+    p = sub.add_parser("spread", help="FEM surface change under +-eps V perturbations (multistability bound)")
+    p.add_argument("--samples", type=int, default=2, help="random voltage patterns (paper's sampler)")
+    p.add_argument("--count", type=int, default=3, help="perturbations per pattern")
+    p.add_argument("--eps", type=float, default=0.01, help="perturbation per pixel, V")
+    p.add_argument("--seed", type=int, default=2024)
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--out", default="data/models/multistability.json")
+    p.set_defaults(func=cmd_spread)
     p = sub.add_parser("evaluate", help="score shipped models on the held-out test split")
     _common(p)
     p.add_argument("--models", default="data/models")
