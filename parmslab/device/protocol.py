@@ -130,6 +130,12 @@ class Message:
         Remaining tokens; ``fields`` holds the ``k=v`` ones.
     code : int or None
         Error code of an ``ERR``.
+
+    Examples
+    --------
+    >>> m = decode(b"$3 OK STEP queued=2*" + b"%04X" % crc16(b"3 OK STEP queued=2"))
+    >>> m.kind, m.name, m.fields["queued"]
+    ('OK', 'STEP', '2')
     """
 
     seq: int

@@ -305,7 +305,17 @@ def device_from_url(url: str):
 
 
 class Serial(SerialBase):
-    """pyserial port object for ``parmssim://`` URLs (in-process, no OS port)."""
+    """pyserial port object for ``parmssim://`` URLs (in-process, no OS port).
+
+    Examples
+    --------
+    >>> import serial, parmslab.device
+    >>> p = serial.serial_for_url("parmssim://?physics=0", timeout=0.5)
+    >>> _ = p.write(parmslab.device.encode("1 PING"))
+    >>> p.readline().startswith(b"$1 OK PING")
+    True
+    >>> p.close()
+    """
 
     def open(self) -> None:
         if self._port is None:

@@ -58,6 +58,13 @@ class DeviceStatus:
     relays, gpio : int masks of the outputs now; crc, frame, cmd, window, wdog, i2c : counters of
     rejected CRCs, bad/truncated frames, unknown commands, refused windows, watchdog trips and
     I2C faults; watchdog_ms : host timeout, ms; window : (vmin, vmax), V.
+
+    Examples
+    --------
+    >>> with SerialDevice("parmssim://?physics=0") as dev:
+    ...     s = dev.status()
+    >>> s.state, s.floating, s.watchdog_ms
+    ('IDLE', True, 500)
     """
 
     state: str
@@ -83,7 +90,14 @@ class DeviceStatus:
 
 @dataclass
 class RunResult:
-    """Outcome of a schedule or frame: steps run and wall time, s."""
+    """Outcome of a schedule or frame: steps run and wall time, s.
+
+    Examples
+    --------
+    >>> with SerialDevice("parmssim://?timescale=inf&physics=0") as dev:
+    ...     dev.frame(np.zeros((6, 6)), dwell=3.0).steps
+    12
+    """
 
     steps: int
     seconds: float

@@ -176,7 +176,18 @@ class IdealPixels:
 
 
 class CrossbarPixels:
-    """The real crossbar (:class:`parmslab.circuit.Crossbar`) stepped one step at a time."""
+    """The real crossbar (:class:`parmslab.circuit.Crossbar`) stepped one step at a time.
+
+    The circuit's full state is carried from step to step (and across idle, floating
+    intervals), so a run step by step equals the whole schedule simulated at once.
+
+    Examples
+    --------
+    >>> cp = CrossbarPixels(ArrayGeometry())
+    >>> cp.step(Step(rows=(0.0,) + (None,) * 5, cols=(0.8,) + (None,) * 5, dwell=3.0), 3.0)
+    >>> bool(cp.pixel[0, 0] > 0.3)
+    True
+    """
 
     def __init__(self, geometry: ArrayGeometry, blockers: bool = True, leak: float = 1.0):
         from ..circuit import Crossbar
@@ -218,6 +229,13 @@ class ShapeResult:
     ----------
     x, y : 1-D arrays, mm (grid axes); displacement : (ny, nx, 3), mm;
     state : anything the shape stage wants back as ``previous`` (e.g. the FEM solution).
+
+    Examples
+    --------
+    >>> x = np.linspace(-27, 27, 3)
+    >>> u = np.zeros((3, 3, 3)); u[..., 2] = 1.0
+    >>> float(ShapeResult(x, x, u).z(np.array(5.0), np.array(-3.0)))
+    1.0
     """
 
     x: Array
@@ -228,9 +246,8 @@ class ShapeResult:
     def z(self, X: Array, Y: Array) -> Array:
         """Height, mm, at points (X, Y) (linear interpolation, clamped at the border)."""
         f = RegularGridInterpolator((self.y, self.x), self.displacement[..., 2], bounds_error=False, fill_value=None)
-        Xc = np.clip(X, self.x[0], self.x[-1])
-        Yc = np.clip(Y, self.y[0], self.y[-1])
-        return f(np.stack([Yc, Xc], axis=-1))
+        Xc, Yc = np.broadcast_arrays(np.clip(X, self.x[0], self.x[-1]), np.clip(Y, self.y[0], self.y[-1]))
+        return f(np.stack([Yc.ravel(), Xc.ravel()], axis=-1)).reshape(Xc.shape)
 
     def grid(self, geometry: ArrayGeometry, n: int = 20) -> Array:
         """Displacement (n, n, 3), mm, at ``geometry.sampling_grid(n)``."""
@@ -354,7 +371,16 @@ class PlateShape:
 
 
 class FEMShape:
-    """The FEM (:func:`parmslab.fem.solve_sheet`) as a shape stage, continuing from the previous shape."""
+    """The FEM (:func:`parmslab.fem.solve_sheet`) as a shape stage, continuing from the previous shape.
+
+    Slow (tens of seconds per shape on 2 cores); the sheet is multistable, so the
+    previous solution is passed as ``initial`` to follow the device's history.
+
+    Examples
+    --------
+    >>> type(default_shape()).__name__ in ("FEMShape", "PlateShape")   # the FEM when importable
+    True
+    """
 
     def __init__(self, n: int = 33, **kwargs: Any) -> None:
         from ..fem import solve_sheet
@@ -444,7 +470,15 @@ class SimpleCamera:
 
 
 class DepthCameraStage:
-    """The simulated depth camera (:class:`parmslab.camera.DepthCamera`), cloud in camera coordinates."""
+    """The simulated depth camera (:class:`parmslab.camera.DepthCamera`), cloud in camera coordinates.
+
+    Examples
+    --------
+    >>> cam = DepthCameraStage(width=64, height=48)
+    >>> r = PlateShape(m=11)(np.zeros((6, 6)), ArrayGeometry(), None)
+    >>> cam(r, ArrayGeometry(), np.random.default_rng(0)).shape[1]
+    3
+    """
 
     def __init__(self, **kwargs: Any) -> None:
         from ..camera import DepthCamera
@@ -472,6 +506,11 @@ class DeviceState:
         Relay mask now (0: every line floats).
     steps : int
         Steps executed since creation.
+
+    Examples
+    --------
+    >>> VirtualDevice(unit=None, physics=False).state.relays
+    0
     """
 
     t: float
@@ -753,7 +792,13 @@ class VirtualDevice:
 
 @dataclass
 class RunSummary:
-    """Steps run, wall seconds and the device's virtual time at the end, s."""
+    """Steps run, wall seconds and the device's virtual time at the end, s.
+
+    Examples
+    --------
+    >>> VirtualDevice(timescale=float("inf"), physics=False).apply(np.zeros((6, 6)), dwell=0.5).t
+    6.0
+    """
 
     steps: int
     seconds: float
