@@ -703,6 +703,21 @@ def _support_plane(P: Points, thr: float, g: ArrayGeometry, rng: np.random.Gener
     return np.r_[n, d], ""
 
 
+def _outline_yaw(xy: Array) -> float:
+    """Angle (degrees, in (-45, 45]) of the minimum-area rectangle around the points."""
+    from scipy.spatial import ConvexHull
+    h = xy[ConvexHull(xy).vertices]
+    e = np.diff(np.vstack([h, h[:1]]), axis=0)
+    best, best_a = np.inf, 0.0
+    for a in np.unique(np.round(np.arctan2(e[:, 1], e[:, 0]) % (np.pi / 2), 9)):
+        c, s = math.cos(a), math.sin(a)
+        area = np.ptp(h @ [c, s]) * np.ptp(h @ [-s, c])
+        if area < best:
+            best, best_a = area, a
+    d = math.degrees(best_a)
+    return d - 90.0 if d > 45.0 else d
+
+
 def _check_surface(q: Points, rng: np.random.Generator, k: int = 16) -> None:
     """Refuse a 'sheet' that is not a surface (a cloud of scattered outliers)."""
     from scipy.spatial import cKDTree
@@ -722,7 +737,7 @@ def clean(cloud: CloudLike, geometry: ArrayGeometry | None = None, *,
           support: str | None = "auto", plane_threshold: float = 1.5,
           eps: float | None = None, min_points: int = 8,
           nb_neighbors: int = 20, std_ratio: float = 3.0,
-          magnet_height: float = 2.0, yaw: float = 0.0, centre: str = "magnet",
+          magnet_height: float = 2.0, yaw: float | str = 0.0, centre: str = "magnet",
           seed: int | np.random.Generator | None = 0) -> CleanResult:
     """Isolate the sheet in a raw scan and express it in the sheet frame (no hand work).
 
@@ -758,8 +773,11 @@ def clean(cloud: CloudLike, geometry: ArrayGeometry | None = None, *,
     magnet_height : float
         Height of the centre magnet above the sheet, mm (assumed 2 mm: the paper's
         2 x 2 mm magnets taken as 2 mm cubes); 0 disables the magnet search.
-    yaw : float
-        Rotation of the sheet's x axis from the camera's projected x axis, degrees.
+    yaw : float or "auto"
+        Rotation of the sheet's x axis from the camera's projected x axis, degrees
+        (counter-clockwise about the table normal); ``"auto"``: from the sheet's
+        outline (the minimum-area rectangle around it, within +/- 45 degrees of the
+        camera's x axis; about 1 degree on a deformed sheet).
     centre : {"magnet", "footprint"}
         How the pin is located in x-y (the magnet falls back to the footprint, with a
         warning, when not found).
@@ -829,7 +847,11 @@ def clean(cloud: CloudLike, geometry: ArrayGeometry | None = None, *,
         xt = np.array([0.0, 1.0, 0.0]) - n[1] * n
     xt /= np.linalg.norm(xt)
     yt = np.cross(n, xt)
-    cy_, sy_ = math.cos(math.radians(yaw)), math.sin(math.radians(yaw))
+    auto_yaw = isinstance(yaw, str)
+    if auto_yaw and yaw != "auto":
+        raise ValueError(f"yaw must be a number (degrees) or 'auto', got {yaw!r}")
+    yaw0 = 0.0 if auto_yaw else float(yaw)
+    cy_, sy_ = math.cos(math.radians(yaw0)), math.sin(math.radians(yaw0))
     xt, yt = cy_ * xt + sy_ * yt, -sy_ * xt + cy_ * yt
     R = np.vstack([xt, yt, n])
     q = P[idx] @ R.T
@@ -844,7 +866,10 @@ def clean(cloud: CloudLike, geometry: ArrayGeometry | None = None, *,
     # 4. crop to the sample footprint (generous: the centre is still approximate)
     hx, hy = g.half_extent
     tol = 3.0
-    crop = (np.abs(q[:, 0]) <= hx + tol) & (np.abs(q[:, 1]) <= hy + tol)
+    if auto_yaw:     # orientation unknown yet: a round crop
+        crop = np.hypot(q[:, 0], q[:, 1]) <= math.hypot(hx, hy) + tol
+    else:
+        crop = (np.abs(q[:, 0]) <= hx + tol) & (np.abs(q[:, 1]) <= hy + tol)
     idx, q = idx[crop], q[crop]
     counts["crop"] = len(idx)
     _check_surface(q, rng)
@@ -854,6 +879,19 @@ def clean(cloud: CloudLike, geometry: ArrayGeometry | None = None, *,
         ok = np.asarray(ok, dtype=np.int64)
         idx, q = idx[ok], q[ok]
     counts["outliers_removed"] = len(idx)
+    if auto_yaw:     # the sheet's edges from its outline: turn the frame, re-centre, crop
+        th = _outline_yaw(q[:, :2])
+        c_, s_ = math.cos(math.radians(th)), math.sin(math.radians(th))
+        Rz = np.array([[c_, s_, 0.0], [-s_, c_, 0.0], [0.0, 0.0, 1.0]])
+        q = q @ Rz.T
+        R = Rz @ R
+        o = Rz @ o
+        lo, hi = np.percentile(q[:, :2], [0.2, 99.8], axis=0)
+        shift = np.r_[(lo + hi) / 2, 0.0]
+        q, o = q - shift, o + shift
+        crop = (np.abs(q[:, 0]) <= hx + tol) & (np.abs(q[:, 1]) <= hy + tol)
+        idx, q = idx[crop], q[crop]
+        counts["yaw"] = th
     # 6. the pin: height of the sheet at the centre, x-y from the magnet
     half = g.pin / 2
     z_ref = np.median(q[:, 2])
@@ -971,8 +1009,22 @@ class LinearInterpolator:
 
     def __init__(self, xy: Array, values: Array) -> None:
         from scipy.spatial import Delaunay
-        self.tri = Delaunay(np.asarray(xy, dtype=float))
+        xy = np.asarray(xy, dtype=float)
+        self.tri = Delaunay(xy)
         self.values = np.asarray(values, dtype=float)
+        # barycentric transforms in numpy (scipy's per-simplex LAPACK calls crawl when
+        # OpenBLAS threads compete for the cores); handed to find_simplex as its cache
+        v = xy[self.tri.simplices]
+        r = v[:, 2]
+        a, b = v[:, 0] - r, v[:, 1] - r
+        with np.errstate(divide="ignore", invalid="ignore"):
+            det = a[:, 0] * b[:, 1] - b[:, 0] * a[:, 1]
+            inv = np.stack([np.stack([b[:, 1], -b[:, 0]], 1), np.stack([-a[:, 1], a[:, 0]], 1)], 1) / det[:, None, None]
+        self._T = np.concatenate([inv, r[:, None, :]], axis=1)
+        try:
+            self.tri._transform = self._T
+        except AttributeError:  # pragma: no cover - other scipy versions
+            self._T = self.tri.transform
 
     def __call__(self, x, y=None) -> Array:
         if y is None:
@@ -986,7 +1038,7 @@ class LinearInterpolator:
         s = self.tri.find_simplex(q)
         out = np.full(len(q), np.nan)
         ok = s >= 0
-        T = self.tri.transform[s[ok]]
+        T = self._T[s[ok]]
         b = np.einsum("nij,nj->ni", T[:, :2], q[ok] - T[:, 2])
         w = np.column_stack([b, 1 - b.sum(axis=1)])
         out[ok] = np.sum(w * self.values[self.tri.simplices[s[ok]]], axis=1)

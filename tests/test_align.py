@@ -118,6 +118,12 @@ def test_wrong_yaw_is_visible():
     good = compare(to_grid(P, G, 20, yaw=yaw_of(A), method="local"), surface(X, Y)).rmse
     bad = compare(to_grid(P, G, 20, yaw=yaw_of(A) + 15.0, method="local"), surface(X, Y)).rmse
     assert bad > 3 * good
+    # yaw="auto" finds the turn from the sheet's square outline
+    za = to_grid(P, G, 20, yaw="auto", method="local")
+    assert abs(za.info.counts["yaw"] - yaw_of(A)) < 0.5
+    assert compare(za, surface(X, Y)).rmse < 1.2 * good + 0.02
+    with pytest.raises(ValueError, match="yaw"):
+        clean(P, G, yaw="sideways")
 
 
 def test_level_fit_removes_mount_tilt():
@@ -179,8 +185,11 @@ def test_empty_and_malformed_clouds():
 def test_all_outliers_is_an_error():
     rng = np.random.default_rng(5)
     P = rng.uniform([-150, -100, 250], [150, 100, 350], (20000, 3))
-    with pytest.raises(ValueError, match="support plane|cluster"):
+    with pytest.raises(ValueError, match="support plane|cluster"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)        # "no support plane ... instead"
         to_grid(P, G)
+    with pytest.raises(ValueError, match="support plane"):
+        to_grid(P, G, support="ransac")
 
 
 def test_table_only_is_an_error():

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import importlib.util
 import math
+import warnings
 
 import numpy as np
 import pytest
@@ -115,6 +116,17 @@ def test_known_surface_recovered_through_camera(pose):
     assert z.coverage == 1.0 and z.info.magnet_found
     assert compare(z, truth).rmse <= 1.5 * sigma
     assert compare(to_grid(f.points, G, 20, method="local"), truth).rmse < sigma
+
+
+def test_turned_camera_with_auto_yaw():
+    """Camera turned about the table normal (azimuth) and rolled: yaw='auto' undoes it."""
+    f = DepthCamera(pose=CameraPose(tilt=15, azimuth=30, roll=12)).capture(surface)
+    truth = surface(X20, Y20)
+    z = to_grid(f.points, G, 20, yaw="auto", method="local")
+    assert compare(z, truth).rmse < float(DepthCamera().noise_sigma(300.0))
+    with warnings.catch_warnings():                      # turned corners may leave grid points empty
+        warnings.simplefilter("ignore", UserWarning)
+        assert compare(to_grid(f.points, G, 20, method="local"), truth).rmse > 1.0      # yaw ignored
 
 
 def test_centre_pin_located():
