@@ -252,3 +252,36 @@ def test_cli_trains_and_ships_from_hdf5(tmp_path, data):
     assert m["evaluation"]["forward_r2"] == pytest.approx(fwd.score(d.V[te], d.surface("z")[te]), rel=1e-6)
     with pytest.raises(FileNotFoundError):
         load_fem_data(tmp_path / "nothing_here")
+
+
+def test_learning_curve_and_evaluation(data):
+    from parmslab.models.study import StudyResult, evaluate, fem_resimulation, learning_curve
+
+    V, Z = data
+    U = np.stack([0.05 * Z, -0.05 * Z, Z], axis=-1)
+    res = learning_curve(V[:120], U[:120], V[1500:1560], U[1500:1560], sizes=[40, 80, 5000],
+                         fields=("z", "total"), max_epochs=2, overrides={"hidden": (16,)}, progress=False)
+    assert res.info["sizes"] == [40, 80, 120]              # 5000 clipped to what exists
+    assert len(res.points) == 2 * 2 * 2 * 3
+    n, r2, m = res.curve("forward", "total", "paper")
+    assert list(n) == [40, 80, 120] and np.all(np.isfinite(r2)) and np.all(m > 0)
+    assert StudyResult.from_dict(res.as_dict()).points == res.points
+    assert "| forward | z | ours | 40 |" in res.to_markdown()
+    # evaluate() agrees with direct metric calls
+    f = ForwardMLP(hidden=(16,), max_epochs=2).fit(V[:200], Z[:200], progress=False)
+    inv = InverseMLP(hidden=(16,), max_epochs=2).fit(Z[:200], V[:200], progress=False)
+    ev = evaluate(f, V[1500:1560], U[1500:1560], inv)
+    assert ev.forward_r2 == pytest.approx(r2_score(Z[1500:1560], f.predict(V[1500:1560])))
+    assert ev.inverse_r2 == pytest.approx(r2_score(V[1500:1560], inv.predict(Z[1500:1560])))
+
+    class AnalyticSheet:                      # an exact "solver": the smooth map itself
+        def __init__(self, V):
+            self.z = smooth_map(np.asarray(V)[None])[0]
+            self.converged = True
+
+        def grid(self, n):
+            return np.stack([0 * self.z, 0 * self.z, self.z], axis=-1)
+
+    rm = fem_resimulation(Z[:3], {"exact": V[:3], "zero": np.zeros((3, 6, 6))},
+                          solver=lambda V, geometry: AnalyticSheet(V))
+    assert np.allclose(rm["exact"], 0.0) and np.allclose(rm["zero"], np.sqrt((Z[:3] ** 2).mean(axis=(1, 2))))
