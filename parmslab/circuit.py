@@ -113,6 +113,8 @@ def lateral_conductance_estimate(geometry: ArrayGeometry, params: ActuatorParams
     """
     t = _positive("separator (mm)", separator)
     return t * t * geometry.pixel / (params.r_s * geometry.pitch)
+
+
 #: Fraction of the applied voltage the far pixel gets in the paper's Fig. S7.
 FAR_PIXEL_FRACTION: float = 0.796
 
@@ -128,6 +130,7 @@ class CrossbarState:
     v: Array
     shape: tuple[int, int]
     t: float = 0.0
+    ion_state: Optional[NDArray[np.int64]] = None   # dead-band states (-1, 0, +1) with ion_threshold > 0
 
 
 @dataclass
@@ -201,6 +204,15 @@ class Crossbar:
         Maximum internal time step, s.
     quantise : bool
         Round data-line potentials of ``hardware="rig"`` schedules to 12-bit DAC codes.
+    ion_threshold : float
+        **Exploratory, off by default.** A dead band, V, on the ionic path of each
+        pixel (on its scan-line half): no ionic current until the voltage across
+        that ``R_s / 2`` exceeds the threshold, then ohmic beyond it, a
+        piecewise-linear stand-in for the redox overpotential / hysteresis of PPy.
+        It is what lets a passive matrix hold non-additive patterns (notebook 02);
+        the paper does not measure it, so it is not part of the default pixel.
+        Simulated by an active-set piecewise-linear solve per time step (one LU per
+        on/off configuration, cached): practical up to ~12 x 12. Not exported to SPICE.
 
     Examples
     --------
@@ -218,7 +230,8 @@ class Crossbar:
                  diagonal_ratio: float = DIAGONAL_RATIO,
                  blocker_factor: float = BLOCKER_FACTOR,
                  dac_resistance: float = 1.0, gpio_resistance: float = 1.0,
-                 isolation: float = 1e-9, dt: float = 0.1, quantise: bool = True) -> None:
+                 isolation: float = 1e-9, dt: float = 0.1, quantise: bool = True,
+                 ion_threshold: float = 0.0) -> None:
         if geometry is None:
             geometry = ArrayGeometry()
         if not isinstance(geometry, ArrayGeometry):
@@ -244,6 +257,9 @@ class Crossbar:
         self.isolation = _positive("isolation (S)", isolation)
         self.dt = _positive("dt (s)", dt)
         self.quantise = bool(quantise)
+        self.ion_threshold = _positive("ion_threshold (V)", ion_threshold, allow_zero=True)
+        if self.ion_threshold > 1.0:
+            raise ValueError(f"ion_threshold must be in [0, 1] V, got {ion_threshold!r}")
         self.pixel_circuit: PixelCircuit = params.circuit(geometry.pixel ** 2)
         self._build()
         self._lu: dict = {}
@@ -403,6 +419,46 @@ class Crossbar:
             self._lu[key] = sol
         return sol
 
+    def _pwl_solve(self, gdrv: Array, h: float, order: int, rhs: Array, ion: NDArray[np.int64]):
+        """Active-set solve with the ionic dead band: states -1 / 0 / +1 per pixel."""
+        nr, nc = self.geometry.shape
+        I, J = np.meshgrid(np.arange(nr), np.arange(nc), indexing="ij")
+        ne, nb = self._node("e", I, J).ravel(), self._node("b", I, J).ravel()
+        g = 2.0 / self.pixel_circuit.R_s
+        vth = self.ion_threshold
+        s = ion.copy()
+        for _ in range(4 * nr * nc + 4):
+            key = ("pwl", tuple(np.round(gdrv, 12)), round(h, 12), order, (s != 0).tobytes())
+            sol = self._lu.get(key)
+            if sol is None:
+                off = np.nonzero(s == 0)[0]
+                e, bb = ne[off], nb[off]
+                gg = np.full(off.size, -g)           # remove the conductance of the off pixels
+                A = self.G + sp.csc_matrix((np.concatenate([gg, gg, -gg, -gg]),
+                                            (np.concatenate([e, bb, e, bb]), np.concatenate([e, bb, bb, e]))),
+                                           shape=self.G.shape)
+                A = A + sp.csc_matrix((gdrv, (self._pads, self._pads)), shape=self.G.shape)
+                A = (A + self.C * ((1.0 if order == 1 else 1.5) / h)).tocsc()
+                sol = spla.splu(A, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+                                options=dict(SymmetricMode=True)).solve
+                if len(self._lu) > 2048:
+                    self._lu.clear()
+                self._lu[key] = sol
+            src = np.zeros(self.n_nodes)
+            src[ne] += g * vth * s
+            src[nb] -= g * vth * s
+            x = sol(rhs + src)
+            v = x[ne] - x[nb]
+            new = s.copy()
+            new[(s == 0) & (v > vth)] = 1
+            new[(s == 0) & (v < -vth)] = -1
+            new[(s == 1) & (v < vth)] = 0
+            new[(s == -1) & (v > -vth)] = 0
+            if np.array_equal(new, s):
+                return x, s
+            s = new
+        return x, s
+
     # ------------------------------------------------------------ state
     def initial_state(self, v0: Union[None, CrossbarState, Array] = None) -> CrossbarState:
         """Node potentials for ``v0``: None (all discharged), a CrossbarState, or (rows, cols) pixel voltages, V.
@@ -420,7 +476,8 @@ class Crossbar:
             if v0.v.shape != (self.n_nodes,) or tuple(v0.shape) != (nr, nc):
                 raise ValueError(f"v0 state has {v0.v.shape[0]} nodes for shape {v0.shape}; "
                                  f"this crossbar needs {self.n_nodes} for {(nr, nc)}")
-            return CrossbarState(v0.v.copy(), (nr, nc), v0.t)
+            return CrossbarState(v0.v.copy(), (nr, nc), v0.t,
+                                 None if v0.ion_state is None else v0.ion_state.copy())
         V = self.geometry.check_voltages(v0, vmin=-VREF, vmax=VREF, name="v0")
         # additive fit: V ~ c_j - r_i
         c = V.mean(axis=0)
@@ -502,14 +559,30 @@ class Crossbar:
         cur = [np.zeros(nr + nc)]
         sidx = [-1]
         step_end = []
+        pwl = self.ion_threshold > 0
+        ion = None
+        if pwl:
+            ion = (st.ion_state.copy() if st.ion_state is not None
+                   else np.zeros(nr * nc, dtype=np.int64))
         for k, step in enumerate(schedule.steps):
             gdrv, vsrc = self._drivers(step, schedule.hardware, schedule.vref)
             b = np.zeros(self.n_nodes)
             b[self._pads] = gdrv * vsrc
             n = max(2, int(math.ceil(step.dwell / self.dt - 1e-9)))
             h = step.dwell / n
-            lu1 = self._factor(gdrv, h, 1)
-            lu2 = self._factor(gdrv, h, 2)
+            if pwl:
+                def lu1(rhs, gdrv=gdrv, h=h):
+                    nonlocal ion
+                    x_, ion = self._pwl_solve(gdrv, h, 1, rhs, ion)
+                    return x_
+
+                def lu2(rhs, gdrv=gdrv, h=h):
+                    nonlocal ion
+                    x_, ion = self._pwl_solve(gdrv, h, 2, rhs, ion)
+                    return x_
+            else:
+                lu1 = self._factor(gdrv, h, 1)
+                lu2 = self._factor(gdrv, h, 2)
             x_prev = x
             # backward Euler start, then BDF2
             x = lu1(C @ (x / h) + b)
@@ -526,7 +599,7 @@ class Crossbar:
             step_end.append((P @ x).reshape(nr, nc))
         pixel = np.array(pix).reshape(-1, nr, nc)
         return Trace(t=np.array(ts), pixel=pixel, final=pixel[-1].copy(), line_currents=np.array(cur),
-                     state=CrossbarState(x, (nr, nc), t), step_index=np.array(sidx, dtype=np.int64),
+                     state=CrossbarState(x, (nr, nc), t, ion), step_index=np.array(sidx, dtype=np.int64),
                      step_end=np.array(step_end))
 
 
@@ -769,6 +842,8 @@ def to_spice(crossbar: Crossbar, schedule: Schedule, v0: Union[None, CrossbarSta
     """
     crossbar.check_schedule(schedule)
     xb = crossbar
+    if xb.ion_threshold > 0:
+        raise ValueError(f"ion_threshold = {xb.ion_threshold} V is not exported to SPICE; use ion_threshold=0")
     nr, nc = xb.geometry.shape
     npx = nr * nc
     G = sp.triu(xb.G, k=1).tocoo()
@@ -797,7 +872,7 @@ def to_spice(crossbar: Crossbar, schedule: Schedule, v0: Union[None, CrossbarSta
         lines.append(f"R{idx} {term(int(i), int(j))} {term(int(j), int(i))} {_fmt(1.0 / gval)}")
     # grounded conductances (isolation): diagonal excess
     diag = np.asarray(xb.G.sum(axis=1)).ravel()
-    for k in np.nonzero(diag > 1e-30)[0]:
+    for k in np.nonzero(diag > 0.5 * xb.isolation)[0]:
         lines.append(f"Rg{k} {name(int(k))} 0 {_fmt(1.0 / diag[k])}")
     for idx, (i, j, cval) in enumerate(zip(Cm.row, Cm.col, -Cm.data)):
         if cval <= 0:

@@ -212,3 +212,30 @@ def test_ngspice_diode_in_series_blocks_the_sneak_paths():
     v0 = np.full((6, 6), 0.3)
     idle = Schedule([Step(rows=(None,) * 6, cols=(None,) * 6, dwell=2.0)], shape=(6, 6))
     assert np.allclose(run_spice(xb, idle, v0=v0).final, xb.simulate(idle, v0=v0).final, atol=0.01)
+
+
+# ------------------------------------------------------------ exploratory ionic dead band
+def test_ion_threshold_single_pixel_stops_short_by_the_threshold():
+    xb = Crossbar(ArrayGeometry(rows=1, cols=1, pin=1.0), sheet_resistance=0.0, lateral_conductance=0.0,
+                  dac_resistance=1e-6, gpio_resistance=1e-6, isolation=1e-12, quantise=False,
+                  ion_threshold=0.2)
+    sch = Schedule([Step(rows=(0.0,), cols=(0.8,), dwell=40.0)], shape=(1, 1), hardware="ideal")
+    tr = xb.simulate(sch)
+    assert tr.final[0, 0] == pytest.approx(0.6, abs=0.01)
+    assert tr.state.ion_state is not None
+    # driven back to 0.7 V: inside the dead band (|0.7 - 0.6| < 0.2), nothing moves
+    sch2 = Schedule([Step(rows=(0.0,), cols=(0.7,), dwell=5.0)], shape=(1, 1), hardware="ideal")
+    assert xb.simulate(sch2, v0=tr).final[0, 0] == pytest.approx(tr.final[0, 0], abs=2e-3)
+
+
+def test_ion_threshold_suppresses_sneak_paths():
+    V = demo_patterns()["I"]
+    off = V == 0
+    lin = Crossbar().simulate(progressive(V), record="steps").final
+    thr = Crossbar(ion_threshold=0.35).simulate(progressive(V), record="steps").final
+    assert np.max(np.abs(thr[off])) < 0.5 * np.max(np.abs(lin[off]))
+    assert voltage_error(thr, V) < voltage_error(lin, V)
+    with pytest.raises(ValueError, match="SPICE"):
+        to_spice(Crossbar(ion_threshold=0.3), progressive(V))
+    with pytest.raises(ValueError, match="ion_threshold"):
+        Crossbar(ion_threshold=2.0)
