@@ -575,21 +575,18 @@ def _inverse(target, method, forward, inverse_model, models_dir, vmin, vmax, nei
     proj = functools.partial(project_voltages, vmin=lo, vmax=hi, neighbour_limit=neighbour_limit, margin=margin)
 
     # --- starting point
-    if isinstance(warm_start, str):
+    if method == "mlp":
+        if inverse_model is None:
+            raise ValueError("method='mlp' needs an inverse model (none given and none shipped)")
+        V0 = inverse_model.predict(t)
+    elif isinstance(warm_start, str):
         if warm_start not in ("mlp", "zeros"):
             raise ValueError(f"warm_start must be 'mlp', 'zeros' or a {g.shape} array (V), got {warm_start!r}")
-        if warm_start == "mlp" and inverse_model is not None:
-            V0 = inverse_model.predict(t)
-        elif method == "mlp":
-            raise ValueError("method='mlp' needs an inverse model (none given and none shipped)")
-        else:
-            V0 = np.zeros(g.shape)
+        V0 = inverse_model.predict(t) if (warm_start == "mlp" and inverse_model is not None) else np.zeros(g.shape)
     else:
         V0 = np.asarray(warm_start, dtype=float)
         if V0.shape != g.shape or not np.all(np.isfinite(V0)):
             raise ValueError(f"warm_start array must be finite with shape {g.shape} (V), got {V0.shape}")
-    if method == "mlp" and inverse_model is None:
-        raise ValueError("method='mlp' needs an inverse model (none given and none shipped)")
     V0 = proj(V0)
     # float32 objective: twice as fast as float64 and far more precise than the surrogate itself
     obj = _Objective(forward.torch_module(torch.float32), t, w, free_offset)
