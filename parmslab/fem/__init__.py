@@ -1,0 +1,13 @@
+"""Nonlinear FEM of the PARMS sheet (discrete Kirchhoff-Love shell), calibration, CalculiX reference.
+
+Stable names: ``solve_sheet, solve_strip, SheetSolution, StripSolution,
+FEMConvergenceError, calibrate_beta``.
+"""
+
+from __future__ import annotations
+
+from .sheet import SheetSolution, sheet_model, solve_sheet
+from .strip import StripSolution, solve_strip
+from .solver import FEMConvergenceError, NewtonOptions
+
+__all__ = ["solve_sheet", "solve_strip", "StripSolution", "SheetSolution", "FEMConvergenceError", "NewtonOptions", "sheet_model"]

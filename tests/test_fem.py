@@ -1,0 +1,241 @@
+"""Tests of the nonlinear shell FEM (parmslab.fem): derivatives, large rotations,
+linear plate theory (scikit-fem Morley), symmetry, stability, bad input."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from parmslab import ArrayGeometry, Laminate
+from parmslab.fem import FEMConvergenceError, NewtonOptions, solve_sheet, solve_strip
+from parmslab.fem.mesh import sheet_mesh, strip_mesh
+from parmslab.fem.shell import ShellModel
+
+LAM = Laminate()
+SMALL = ArrayGeometry(rows=2, cols=2, margin=3.0)
+
+
+def _model(h=1.0):
+    mesh = strip_mesh(8.0, 4.0, h)
+    return ShellModel(mesh, LAM.membrane_stiffness, LAM.bending_stiffness, LAM.nu_eff)
+
+
+def _random_state(model, seed=0):
+    rng = np.random.default_rng(seed)
+    x = model.reference()
+    X = x[:, 0]
+    # a finite bend + twist + noise: a generic large-deformation state
+    x = np.column_stack([np.sin(0.2 * X) / 0.2, x[:, 1] * (1 + 0.01 * X), (1 - np.cos(0.2 * X)) / 0.2 + 0.05 * X * x[:, 1]])
+    x += 0.01 * rng.standard_normal(x.shape)
+    b0 = 0.1 * rng.standard_normal((model.mesh.n_tris, 3))
+    return x, b0
+
+
+def test_energy_numpy_matches_torch_and_vanishes_in_natural_state():
+    m = _model()
+    x, b0 = _random_state(m)
+    assert m.energy(x, b0) == pytest.approx(m.energy_torch(x, b0), rel=1e-12)
+    # rigid motion of the flat sheet has zero energy
+    R = np.array([[0.0, -1, 0], [1, 0, 0], [0, 0, 1]]) @ np.array([[1, 0, 0], [0, 0.6, -0.8], [0, 0.8, 0.6]])
+    xr = m.reference() @ R.T + [1.0, 2.0, 3.0]
+    assert abs(m.energy(xr, np.zeros((m.mesh.n_tris, 3)))) < 1e-20
+
+
+def test_gradient_and_hessian_match_finite_differences():
+    m = _model()
+    x, b0 = _random_state(m, 1)
+    e, g, K = m.gradient_hessian(x, b0)
+    rng = np.random.default_rng(2)
+    d = rng.standard_normal(x.shape)
+    d.reshape(-1)[np.setdiff1d(np.arange(x.size), m.free)] = 0.0
+    eps = 1e-6
+    fd = (m.energy(x + eps * d, b0) - m.energy(x - eps * d, b0)) / (2 * eps)
+    assert fd == pytest.approx(g @ d.ravel(), rel=1e-6)
+    gp = m.gradient(x + eps * d, b0)[m.free]
+    gm = m.gradient(x - eps * d, b0)[m.free]
+    Hd = K @ d.reshape(-1)[m.free]
+    assert np.max(np.abs((gp - gm) / (2 * eps) - Hd)) < 1e-6 * np.max(np.abs(Hd))
+    assert abs(K - K.T).max() < 1e-10 * abs(K).max()
+
+
+@pytest.mark.parametrize("kl", [np.pi / 2, np.pi, 2 * np.pi])
+def test_strip_rolls_into_exact_arc(kl):
+    L = 54.0
+    k = kl / L
+    s = solve_strip(L, 4.5, curvature=k, h=1.0)
+    x_ex, z_ex = np.sin(kl) / k, (1 - np.cos(kl)) / k
+    err = np.hypot(s.tip[0] - x_ex, s.tip[1] - z_ex)
+    assert err < 0.005 * L
+    # and the whole mid-line lies on the circle of radius 1/k centred at (0, 1/k)
+    c = s.centreline()
+    r = np.hypot(c[:, 0], c[:, 1] - 1 / k)
+    assert np.max(np.abs(r - 1 / k)) < 0.005 * L
+
+
+def test_strip_arc_error_converges_at_second_order():
+    L, k = 54.0, 2 * np.pi / 54.0
+    errs = []
+    for h in (2.0, 1.0):
+        s = solve_strip(L, 4.0, curvature=k, h=h)
+        errs.append(np.hypot(s.tip[0], s.tip[1]))
+    rate = np.log2(errs[0] / errs[1])
+    assert rate > 1.6
+
+
+def test_free_plate_uniform_curvature_small_is_spherical():
+    # tiny isotropic natural curvature k on a free plate pinned at its centre: linear
+    # theory gives the stress-free cap z = k r^2 / 2 plus the small, log-decaying
+    # disturbance of the flat clamped patch (w = A + B log r around a rigid inclusion)
+    g = ArrayGeometry(rows=1, cols=1, pixel=20.0, gap=0.0, margin=0.0, pin=2.0)
+    sol = solve_sheet([[1e-4]], geometry=g, h=1.0, stability=False, options=NewtonOptions(xtol=1e-10))
+    k = LAM.natural_curvature(1e-4)
+    x, y, z = sol.reference[:, 0], sol.reference[:, 1], sol.displacement[:, 2]
+    r = np.hypot(x, y)
+    out = r > 3.0
+    A = np.column_stack([np.ones(out.sum()), r[out] ** 2 / 2, np.log(r[out])])
+    c, *_ = np.linalg.lstsq(A, z[out], rcond=None)
+    assert c[1] == pytest.approx(k, rel=0.01)
+    assert np.max(np.abs(A @ c - z[out])) < 0.01 * np.max(np.abs(z))
+    # isotropy: the cap is the same along x, y and the diagonal
+    from parmslab.fem.sheet import interpolate_nodal
+    t = np.linspace(3, 9.5, 8)
+    zx = interpolate_nodal(sol.mesh, sol.displacement, t, 0 * t)[:, 2]
+    zy = interpolate_nodal(sol.mesh, sol.displacement, 0 * t, t)[:, 2]
+    zd = interpolate_nodal(sol.mesh, sol.displacement, t / np.sqrt(2), t / np.sqrt(2))[:, 2]
+    assert np.max(np.abs(zx - zy)) < 1e-3 * np.max(np.abs(z))
+    assert np.max(np.abs(zx - zd)) < 0.01 * np.max(np.abs(z))
+
+
+def _morley_plate(geometry, V, beta, h):
+    """Linear Kirchhoff plate with the same thermal (natural-curvature) moment: scikit-fem Morley."""
+    from skfem import Basis, BilinearForm, ElementTriMorley, LinearForm, MeshTri, asm, condense, solve
+    from skfem.helpers import ddot, dd, trace
+
+    from parmslab.fem.field import DECAY_LENGTH_BLOCKERS, _bilinear, _fine_field
+
+    ms = sheet_mesh(geometry, h)
+    mesh = MeshTri.init_tensor(ms.xs, ms.ys)
+    basis = Basis(mesh, ElementTriMorley(), intorder=4)
+    D, nu = LAM.bending_stiffness, LAM.nu_eff
+    kpv = LAM.curvature_per_volt(beta)
+    xs, ys, Phi = _fine_field(geometry, DECAY_LENGTH_BLOCKERS, 0.25)
+    Vf = np.asarray(V, float).ravel()
+
+    @BilinearForm
+    def a(u, v, w):
+        return D * ((1 - nu) * ddot(dd(u), dd(v)) + nu * trace(dd(u)) * trace(dd(v)))
+
+    @LinearForm
+    def l(v, w):
+        X, Y = w.x
+        kap = (_bilinear(xs, ys, Phi, X.ravel(), Y.ravel()) @ Vf).reshape(X.shape) * kpv
+        return D * (1 + nu) * kap * trace(dd(v))
+
+    A = asm(a, basis)
+    b = asm(l, basis)
+    half = geometry.pin / 2 + 1e-9
+    pin_nodes = np.nonzero((np.abs(mesh.p[0]) <= half) & (np.abs(mesh.p[1]) <= half))[0]
+    mid = mesh.p[:, mesh.facets].mean(axis=1)
+    pin_facets = np.nonzero((np.abs(mid[0]) <= half) & (np.abs(mid[1]) <= half))[0]
+    fixed = np.concatenate([basis.nodal_dofs[0, pin_nodes], basis.facet_dofs[0, pin_facets]])
+    w = solve(*condense(A, b, D=fixed))
+    return ms, w[basis.nodal_dofs[0]]
+
+
+def test_small_voltage_matches_linear_kirchhoff_plate_morley():
+    rng = np.random.default_rng(3)
+    V = 1e-4 * rng.choice([-1.0, -0.5, 0.5, 1.0], size=SMALL.shape)
+    sol = solve_sheet(V, geometry=SMALL, stability=False, options=NewtonOptions(xtol=1e-11))
+    ms, wz = _morley_plate(SMALL, V, 0.0118, 0.25)
+    from parmslab.fem.sheet import interpolate_nodal
+    X, Y = SMALL.sampling_grid(15)
+    z_fem = sol.grid(15)[..., 2]
+    z_ref = interpolate_nodal(ms, wz[:, None], X, Y)[..., 0]
+    assert np.max(np.abs(z_fem - z_ref)) < 0.02 * np.max(np.abs(z_ref))
+
+
+def test_mirror_symmetry_small_deformation():
+    rng = np.random.default_rng(4)
+    g = ArrayGeometry(rows=3, cols=3, margin=3.0)
+    V = 0.01 * rng.uniform(-1, 1, size=g.shape)
+    a = solve_sheet(V, geometry=g, stability=False).grid(12)
+    bx = solve_sheet(V[:, ::-1], geometry=g, stability=False).grid(12)
+    by = solve_sheet(V[::-1, :], geometry=g, stability=False).grid(12)
+    scale = np.abs(a[..., 2]).max()
+    assert np.max(np.abs(bx[..., 2] - a[:, ::-1, 2])) < 1e-6 * scale
+    assert np.max(np.abs(bx[..., 0] + a[:, ::-1, 0])) < 1e-6 * scale
+    assert np.max(np.abs(by[..., 2] - a[::-1, :, 2])) < 1e-6 * scale
+    assert np.max(np.abs(by[..., 1] + a[::-1, :, 1])) < 1e-6 * scale
+
+
+def test_equilibrium_is_a_local_energy_minimum():
+    rng = np.random.default_rng(5)
+    V = 0.3 * rng.uniform(-1, 1, size=SMALL.shape)
+    sol = solve_sheet(V, geometry=SMALL)
+    from parmslab.fem.sheet import sheet_model
+    m = sheet_model(SMALL, 1.5)
+    b0 = m.natural_curvature(sol.V, sol.beta)
+    e0 = m.shell.energy(sol.deformed, b0)
+    assert e0 == pytest.approx(sol.energy, rel=1e-9)
+    assert e0 < m.shell.energy(m.shell.reference(), b0)
+    free = m.shell.free
+    for _ in range(5):
+        d = np.zeros(sol.deformed.size)
+        d[free] = 1e-3 * rng.standard_normal(free.size)
+        assert m.shell.energy(sol.deformed + d.reshape(-1, 3), b0) > e0
+    assert sol.stability > 0 and sol.stable
+
+
+def test_single_pixel_is_bistable_and_rolls_into_a_cylinder():
+    # an isotropic natural curvature far past the misfit-plate bifurcation: the
+    # ramped (symmetric) dome is unstable; the stable shapes are cylinders with
+    # curvature (1 + nu) k (minimum of the bending energy at zero transverse curvature)
+    g = ArrayGeometry(rows=1, cols=1, pixel=20.0, gap=0.0, margin=0.0, pin=1.0)
+    k = LAM.natural_curvature(0.5)
+    ramp = solve_sheet([[0.5]], geometry=g, h=1.0)
+    stab = solve_sheet([[0.5]], geometry=g, h=1.0, stabilise=True)
+    assert ramp.stability < 0 < stab.stability
+    assert stab.energy < ramp.energy
+    assert stab.branch.endswith("+descent")
+    # curvature along the rolled direction from the mid-line nodes
+    from parmslab.fem.sheet import interpolate_nodal
+    xs = np.linspace(-9, 9, 19)
+    zx = interpolate_nodal(stab.mesh, stab.deformed, xs, np.zeros_like(xs))
+    zy = interpolate_nodal(stab.mesh, stab.deformed, np.zeros_like(xs), xs)
+    # the rolled direction bends much more than the other one
+    bend = [np.ptp(zx[:, 2]), np.ptp(zy[:, 2])]
+    roll = zx if bend[0] > bend[1] else zy
+    pts = roll[:, [0, 2]] if bend[0] > bend[1] else roll[:, [1, 2]]
+    # fit a circle through the mid-line: algebraic fit
+    A = np.column_stack([2 * pts, np.ones(len(pts))])
+    c = np.linalg.lstsq(A, (pts**2).sum(axis=1), rcond=None)[0]
+    R = np.sqrt(c[2] + c[0] ** 2 + c[1] ** 2)
+    assert 1 / R == pytest.approx((1 + LAM.nu_eff) * k, rel=0.05)
+    assert min(bend) < 0.2 * max(bend)
+
+
+def test_bad_input_raises_clear_errors():
+    with pytest.raises(ValueError, match="NaN"):
+        solve_sheet(np.full((6, 6), np.nan))
+    with pytest.raises(ValueError, match=r"\[-1"):
+        solve_sheet(np.full((6, 6), 1.5))
+    with pytest.raises(ValueError, match="shape"):
+        solve_sheet(np.zeros((5, 6)))
+    with pytest.raises(ValueError, match="h must be"):
+        solve_sheet(np.zeros((6, 6)), h=3.5)
+    with pytest.raises(TypeError):
+        solve_sheet(np.zeros((6, 6)), geometry="6x6")
+    with pytest.raises(ValueError, match="beta"):
+        solve_sheet(np.zeros((6, 6)), beta=float("nan"))
+    with pytest.raises(ValueError, match="exactly one"):
+        solve_strip(20.0, 5.0)
+    with pytest.raises(ValueError, match="voltage"):
+        solve_strip(20.0, 5.0, voltage=2.0)
+
+
+def test_convergence_failure_reports_load_fraction():
+    opts = NewtonOptions(max_iter=1, first_step=0.5, min_step=0.2, allow_snap=False)
+    with pytest.raises(FEMConvergenceError) as ei:
+        solve_sheet(np.ones(SMALL.shape), geometry=SMALL, options=opts)
+    assert 0.0 <= ei.value.load_fraction < 1.0
+    assert "load fraction" in str(ei.value)
