@@ -1203,6 +1203,12 @@ class LevelledSurface:
         """(x, y): where to resample a measured cloud to compare the paper's way."""
         return self.x, self.y
 
+    def heights(self, x: Array, y: Array) -> Array:
+        """Heights of the levelled surface at fixed (x, y) (linear interpolation of the
+        levelled points), mm; NaN outside them (the grid only spans the active area)."""
+        f = LinearInterpolator(np.column_stack([self.x.ravel(), self.y.ravel()]), self.z.ravel())
+        return f(x, y)
+
 
 def level_displacement(displacement: Array, geometry: ArrayGeometry | None = None, *,
                        level: str = "fit", zero: str = "pin", method: str = "svd") -> LevelledSurface:
@@ -1271,6 +1277,10 @@ class Comparison:
         ``mae`` as % of ``height_range``.
     n_valid : int
         Grid points compared.
+
+    The paper quotes its errors as "MSE" in mm (0.86-0.88 mm measured vs FEM, 4.2-6.3 %
+    of the height for measured vs ML); a squared error in mm^2 cannot be, so those are
+    read as RMSE (``percent``) or mean absolute error (``percent_mae``); both are given.
 
     Examples
     --------
@@ -1343,7 +1353,7 @@ def compare(a, b) -> Comparison:
 # =============================================================================
 def to_grid(cloud: CloudLike, geometry: ArrayGeometry | None = None, n: int = 20, *,
             level: str = "table", method: str = "nearest", at=None,
-            max_distance: float | None = None, min_coverage: float = 0.5,
+            max_distance: float | None = None, min_coverage: float = 0.8,
             **clean_kwargs) -> HeightGrid:
     """Raw scan -> cleaned, levelled, centred on the sheet -> (n, n) heights, mm.
 
@@ -1369,7 +1379,9 @@ def to_grid(cloud: CloudLike, geometry: ArrayGeometry | None = None, n: int = 20
     max_distance : float or None
         No-data distance, mm (default half the grid spacing).
     min_coverage : float
-        Smallest allowed fraction of grid points with data, in [0, 1].
+        Smallest allowed fraction of grid points with data, in [0, 1] (default 0.8):
+        scattered holes (dropouts) are flagged, a cloud that does not cover the grid
+        is an error.
     **clean_kwargs
         Passed to :func:`clean` (``support``, ``yaw``, ``magnet_height``, ``seed``...).
 

@@ -364,7 +364,9 @@ class DepthCamera:
     min_depth, max_depth : float
         Valid depth range, mm.
     seed : int or None
-        Seeds the noise; a call's own ``seed`` overrides it.
+        Seeds the camera's noise generator: successive frames differ (as a real
+        camera's), the sequence repeats for the same seed; a call's own ``seed``
+        overrides it for that frame.
 
     Examples
     --------
@@ -415,6 +417,7 @@ class DepthCamera:
         _num("magnet_height", self.magnet_height, 0.0, None)
         if not isinstance(self.pose, CameraPose):
             raise TypeError(f"pose must be a CameraPose, got {type(self.pose).__name__}")
+        self._rng = np.random.default_rng(self.seed)
 
     @property
     def intrinsics(self) -> tuple[float, float, float, float]:
@@ -473,7 +476,7 @@ class DepthCamera:
         geometry : ArrayGeometry
             The device (sheet size, pin), default the paper's.
         seed : int or Generator
-            Noise seed (default the camera's ``seed``).
+            Noise seed for this frame (default: the camera's own generator).
 
         Returns
         -------
@@ -483,7 +486,7 @@ class DepthCamera:
         import open3d as o3d
         t0 = time.perf_counter()
         g = geometry or ArrayGeometry()
-        rng = np.random.default_rng(self.seed if seed is None else seed)
+        rng = self._rng if seed is None else np.random.default_rng(seed)
         sheet = as_surface(surface, g)
         R, C = self.pose.camera_to_sheet()
         sc = o3d.t.geometry.RaycastingScene()

@@ -165,6 +165,8 @@ def test_level_displacement_rigid_tilt_is_flat():
     u = P - np.stack([X, Y, np.zeros_like(X)], -1)
     lv = level_displacement(u, G)
     assert np.abs(lv.z).max() < 1e-9
+    h = lv.heights(X[2:-2, 2:-2], Y[2:-2, 2:-2])
+    assert np.all(np.isfinite(h)) and np.abs(h).max() < 1e-9
     assert abs(lv.plane.tilt - 7.0) < 1e-9
     # level='table' keeps the FEM frame
     assert np.allclose(level_displacement(u, G, level="table").z, P[..., 2])
@@ -201,19 +203,24 @@ def test_table_only_is_an_error():
 
 def test_partial_cover_is_flagged_or_refused():
     rng = np.random.default_rng(7)
-    # the sheet missing for y > 15 mm: 4 of 20 rows have no data -> flagged, not filled
-    P, A, _ = synthetic_scan(rng, tilt=0.0, keep=lambda x, y: y < 15.0)
+    # the sheet missing for y > 20 mm: 2 of 20 rows have no data -> flagged, not filled
+    P, A, _ = synthetic_scan(rng, tilt=0.0, keep=lambda x, y: y < 20.0)
     with pytest.warns(UserWarning, match="no data"):
         z = to_grid(P, G, 20)
     X, Y = G.sampling_grid(20)
     assert z.missing.any()
     assert np.all(np.isnan(np.asarray(z)[z.missing]))
-    assert np.all(Y[z.missing] > 14.0) and z.missing[Y > 16.0].all()
+    assert np.all(Y[z.missing] > 19.0) and z.missing[Y > 22.0].all()   # > 20 mm + max_distance
     X_ok = ~z.missing
     assert compare(z[X_ok], surface(X, Y)[X_ok]).rmse < 0.35
     # the same cloud with a strict coverage demand is refused
     with pytest.raises(ValueError, match="covers only"):
         to_grid(P, G, 20, min_coverage=0.95)
+    # half a sheet does not cover the grid: an error by default
+    P2, _, _ = synthetic_scan(np.random.default_rng(70), tilt=0.0, keep=lambda x, y: y < 0.0)
+    with pytest.raises(ValueError, match="covers only|not in view"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        to_grid(P2, G, 20)
 
 
 def test_clean_rejects_tiny_cluster():

@@ -76,6 +76,11 @@ def test_seeded_frames_repeat():
     c = cam.capture(surface, seed=8)
     assert np.array_equal(a.points, b.points)
     assert a.points.shape != c.points.shape or not np.array_equal(a.points, c.points)
+    # without a seed, successive frames differ and a same-seed camera repeats them
+    f1, f2 = cam.capture(surface), cam.capture(surface)
+    assert f1.points.shape != f2.points.shape or not np.array_equal(f1.points, f2.points)
+    g1 = DepthCamera(width=200, height=120).capture(surface)
+    assert np.array_equal(g1.points, f1.points)
 
 
 def test_steep_slopes_drop_out():
