@@ -153,10 +153,15 @@ def test_ps_frame_exact_output_sequence(mcu, dev):
                 assert (prev[2] ^ gp) & prev[0] == 0, "a connected scan line changed level"
         prev = (rr, rc, gp)
 
-    # 4. dwell: successive row-relay closings are one row time apart (simulated time)
-    closes = [e.t_us for (e, rr, *_ ) in st if e.kind == "RELAY_ROWS" and rr]
-    gaps = np.diff(closes) / 1e6
-    assert len(closes) == 12 and np.all(np.abs(gaps - DWELL) < 0.004), gaps
+    # 4. dwell: each scan line stays connected one row time; between steps every line has
+    #    been open for at least the relay release time (10 ms) before anything closes
+    closes = [e.t_us for (e, rr, *_) in st if e.kind == "RELAY_ROWS" and rr]
+    opens = [e.t_us for (e, rr, *_) in st if e.kind == "RELAY_ROWS" and not rr]
+    assert len(closes) == 12 and len(opens) == 12
+    held = (np.array(opens) - np.array(closes)) / 1e6
+    assert np.all(np.abs(held - DWELL) < 0.0025), held
+    released = (np.array(closes[1:]) - np.array(opens[:-1])) / 1e6
+    assert np.all(released >= 0.010) and np.all(released < 0.020), released
 
     # 5. the frame ends with every line floating and the DACs at the safe code
     _, rr, rc, gp, dac = st[-1]

@@ -18,7 +18,8 @@
  * (EVT WDOG). Every pixel voltage (data minus scan line, both connected) is
  * checked against the window before a step is queued; a refused step never
  * reaches the outputs. Switching is break-before-make: lines that open or
- * change level are disconnected first, then levels are set, then relays close.
+ * change level are disconnected first, the relays get relay_ms (default 10 ms)
+ * to release, then levels are set, then relays close.
  *
  * Builds with the plain Makefile in this folder's parent (Debian gcc-avr,
  * avr-libc, arduino-core-avr) or with the Arduino IDE.
@@ -58,6 +59,7 @@ static uint32_t last_valid = 0;
 static uint16_t wdog_ms = PARMS_WDOG_MS;
 static int16_t vmin_mv = PARMS_VMIN_MV, vmax_mv = PARMS_VMAX_MV;
 static uint16_t safe_code = PARMS_SAFE_CODE;
+static uint8_t relay_ms = PARMS_RELAY_MS;
 
 static uint8_t mux_addr = (PARMS_DAC_MODE == 0) ? PARMS_MUX_ADDR : 0;
 static uint8_t dac_addr[PARMS_COLS];
@@ -83,7 +85,7 @@ static uint16_t crc16(const char *s, uint8_t n) {
 }
 
 /* ----------------------------------------------------------------- output */
-static char obuf[200];
+static char obuf[256];
 static uint8_t olen = 0;
 
 static void out_begin(const char *seq) {
@@ -250,7 +252,10 @@ static bool apply_step(const StepRec *s) {
     if ((keep & (1u << i)) && (((out_gpio ^ s->gpio) >> i) & 1)) keep &= (uint16_t)~(1u << i);
   for (uint8_t j = 0; j < PARMS_COLS; j++)
     if ((keep & (1u << (6 + j))) && out_code[j] != s->code[j]) keep &= (uint16_t)~(1u << (6 + j));
-  if (keep != out_relays) write_relays(keep);
+  if (keep != out_relays) {
+    write_relays(keep);
+    if (relay_ms) delay(relay_ms); /* let the opened relays release before anything changes */
+  }
   uint8_t g = 0;
   for (uint8_t i = 0; i < PARMS_ROWS; i++)
     if (s->relays & (1u << i)) g |= (uint8_t)(s->gpio & (1u << i));
@@ -333,6 +338,7 @@ static void cmd_status(const char *seq) {
   out_kv("i2c", n_i2c);
   out_kv("ok", n_ok);
   out_kv("wdog_ms", wdog_ms);
+  out_kv("relay_ms", relay_ms);
   out_kvi("vmin_mv", vmin_mv);
   out_kvi("vmax_mv", vmax_mv);
   out_end();
@@ -365,12 +371,15 @@ static void cmd_cfg(const char *seq) {
     dac_chan[a] = c < 0 ? 0xFF : (uint8_t)c;
     mux_selected = -1;
     ok = true;
+  } else if (!strcmp(what, "RELAY") && ntok == 4 && parse_long(tok[3], 0, 100, &a, 10)) {
+    relay_ms = (uint8_t)a;
+    ok = true;
   } else if (!strcmp(what, "SAFE") && ntok == 4 && parse_long(tok[3], 0, PARMS_DAC_FULL, &a, 10)) {
     safe_code = (uint16_t)a;
     ok = true;
   }
   if (!ok) {
-    send_err(seq, PARMS_E_ARG, "ARG", "CFG WDOG ms|WINDOW vmin vmax|MUX hex|DAC j hex ch|SAFE code");
+    send_err(seq, PARMS_E_ARG, "ARG", "CFG WDOG ms|WINDOW vmin vmax|MUX hex|DAC j hex ch|RELAY ms|SAFE code");
     return;
   }
   reply_ok(seq, "CFG");

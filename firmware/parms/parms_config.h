@@ -52,6 +52,11 @@
 #ifndef PARMS_WDOG_MS
 #define PARMS_WDOG_MS 500
 #endif
+/* relay release time: after lines are disconnected, wait this long before levels
+ * change and other relays close (mechanical relays release in a few ms), ms */
+#ifndef PARMS_RELAY_MS
+#define PARMS_RELAY_MS 10
+#endif
 /* default pixel voltage window, mV (the actuator's [-1, 1] V) */
 #define PARMS_VMIN_MV (-1000)
 #define PARMS_VMAX_MV 1000

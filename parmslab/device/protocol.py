@@ -25,7 +25,8 @@ HELLO                                                 ``OK HELLO PARMS proto= fw
 PING                                                  ``OK PING ms=<uptime>``
 STATUS                                                state, step, queued, relays, gpio, error counters
 CFG       ``WDOG ms`` | ``WINDOW vmin_mv vmax_mv`` |  ``OK CFG <what>`` (window at most +-2000 mV)
-          ``MUX hex`` | ``DAC j hex ch`` | ``SAFE code``
+          ``MUX hex`` | ``DAC j hex ch`` | ``RELAY ms``
+          | ``SAFE code``
 STEP      ``relays gpio c0 .. c5 dwell_ms``           ``OK STEP queued=n``
 FRAME     ``dwell_ms v00 .. v55`` (mV, row-major)     ``OK FRAME queued=n``; starts the run
 RUN                                                   ``OK RUN queued=n``; events ``STEP k q`` .. ``DONE k``

@@ -54,6 +54,7 @@ class VirtualController:
         self.queue: deque[WireStep] = deque()
         self.wdog_ms = int(watchdog_ms)
         self.vmin_mv, self.vmax_mv = -1000, 1000
+        self.relay_ms = 10        # accepted and reported; the virtual relays switch instantly
         self.counters = dict(crc=0, frame=0, cmd=0, window=0, wdog=0, i2c=0, ok=0)
         self.last_valid = time.monotonic()
         self.running = False
@@ -125,7 +126,7 @@ class VirtualController:
             self._emit(f"{seq} OK STATUS state={'RUN' if self.running else 'IDLE'} step={self.step_count} "
                        f"queued={len(self.queue)} relays={self.relays:x} gpio={self.gpio:x} crc={c['crc']} "
                        f"frame={c['frame']} cmd={c['cmd']} window={c['window']} wdog={c['wdog']} i2c={c['i2c']} "
-                       f"ok={c['ok']} wdog_ms={self.wdog_ms} vmin_mv={self.vmin_mv} vmax_mv={self.vmax_mv}")
+                       f"ok={c['ok']} wdog_ms={self.wdog_ms} relay_ms={self.relay_ms} vmin_mv={self.vmin_mv} vmax_mv={self.vmax_mv}")
         elif name == "CFG":
             if not self._cfg(seq, a):
                 return
@@ -196,10 +197,12 @@ class VirtualController:
                 ok = True
             elif len(a) == 2 and a[0] == "SAFE" and 0 <= int(a[1]) <= DAC_FULL:
                 ok = True
+            elif len(a) == 2 and a[0] == "RELAY" and 0 <= int(a[1]) <= 100:
+                self.relay_ms, ok = int(a[1]), True
         except ValueError:
             ok = False
         if not ok:
-            self._err(seq, 4, "ARG", "CFG WDOG ms|WINDOW vmin vmax|MUX hex|DAC j hex ch|SAFE code")
+            self._err(seq, 4, "ARG", "CFG WDOG ms|WINDOW vmin vmax|MUX hex|DAC j hex ch|RELAY ms|SAFE code")
             return False
         self._emit(f"{seq} OK CFG {a[0]}")
         return True

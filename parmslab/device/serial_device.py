@@ -351,9 +351,10 @@ class SerialDevice:
 
     def configure(self, watchdog_ms: Optional[int] = None, window: Optional[tuple[float, float]] = None,
                   mux: Optional[int] = None, dacs: Optional[dict[int, tuple[int, int]]] = None,
-                  safe_code: Optional[int] = None) -> None:
+                  safe_code: Optional[int] = None, relay_ms: Optional[int] = None) -> None:
         """Set the firmware's watchdog (ms), window (V), TCA9548A address (0: none),
-        DAC wiring ``{column: (i2c_address, mux_channel or -1)}`` and safe DAC code."""
+        DAC wiring ``{column: (i2c_address, mux_channel or -1)}``, safe DAC code and
+        relay release time (ms, waited after lines are disconnected)."""
         if watchdog_ms is not None:
             self.request("CFG", "WDOG", int(watchdog_ms))
         if window is not None:
@@ -366,6 +367,8 @@ class SerialDevice:
             self.request("CFG", "DAC", int(j), f"{int(addr):x}", int(ch))
         if safe_code is not None:
             self.request("CFG", "SAFE", int(safe_code))
+        if relay_ms is not None:
+            self.request("CFG", "RELAY", int(relay_ms))
 
     def stop(self) -> None:
         """Abort the run: every line floats."""
