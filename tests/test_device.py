@@ -7,7 +7,6 @@ variable PARMSLAB_PORT names its port).
 
 from __future__ import annotations
 
-import math
 import os
 import socket
 import threading

@@ -20,7 +20,6 @@ from collections import deque
 from typing import Optional
 
 import numpy as np
-import serial
 from serial.serialutil import PortNotOpenError, SerialBase, SerialException
 
 from .protocol import (DAC_FULL, PROTOCOL_VERSION, Deframer, DeviceError, Message, WireStep, encode,
