@@ -731,7 +731,8 @@ class AddressingStudy:
 
 
 def table1_study(geometry: Optional[ArrayGeometry] = None, dwell: float = 3.0,
-                 dpa_hardware: str = "ideal", **crossbar_kwargs) -> AddressingStudy:
+                 dpa_hardware: str = "ideal", offset: Optional[float] = None,
+                 **crossbar_kwargs) -> AddressingStudy:
     """Simulate the four demos (:func:`parmslab.scan.demo_patterns`) by DPA and PS, with and without blockers.
 
     DPA: :func:`~parmslab.scan.direct_passive` (``dpa_hardware``, held one PS frame
@@ -744,6 +745,9 @@ def table1_study(geometry: Optional[ArrayGeometry] = None, dwell: float = 3.0,
     dwell : float
         PS dwell, s.
     dpa_hardware : {"ideal", "rig"}
+    offset : float, optional
+        Level offset of both planners, V (default: the crossbar's ``ion_threshold``,
+        which a controller would calibrate out).
     **crossbar_kwargs
         Other :class:`Crossbar` arguments.
     """
@@ -754,15 +758,16 @@ def table1_study(geometry: Optional[ArrayGeometry] = None, dwell: float = 3.0,
     achieved, error, possible = {}, {}, {}
     for blk in (False, True):
         xb = Crossbar(g, blockers=blk, **crossbar_kwargs)
+        off = xb.ion_threshold if offset is None else float(offset)
         for name, V in targets.items():
-            d = direct_passive(V, hardware=dpa_hardware)
+            d = direct_passive(V, hardware=dpa_hardware, offset=off)
             possible[name] = bool(d.meta["possible"])
             if possible[name]:
                 a = xb.simulate(d, record="steps").final
                 achieved[(name, "DPA", blk)], error[(name, "DPA", blk)] = a, voltage_error(a, V)
             else:
                 achieved[(name, "DPA", blk)], error[(name, "DPA", blk)] = None, float("nan")
-            a = xb.simulate(progressive(V, dwell), record="steps").final
+            a = xb.simulate(progressive(V, dwell, offset=off), record="steps").final
             achieved[(name, "PS", blk)], error[(name, "PS", blk)] = a, voltage_error(a, V)
     return AddressingStudy(targets=targets, achieved=achieved, error=error, possible=possible)
 

@@ -283,6 +283,16 @@ def _check_dwell(dwell: Any, name: str = "dwell") -> float:
     return d
 
 
+def _check_offset(offset: Any) -> float:
+    try:
+        o = float(offset)
+    except (TypeError, ValueError):
+        raise TypeError(f"offset must be a number of volts, got {offset!r}") from None
+    if not (math.isfinite(o) and 0.0 <= o <= 1.0):
+        raise ValueError(f"offset must be in [0, 1] V, got {offset!r}")
+    return o
+
+
 def voltage_error(achieved: Any, target: Any, full_scale: float = 1.0) -> float:
     """Average absolute pixel-voltage error in % of full scale (the paper's Table 1 metric).
 
@@ -302,7 +312,7 @@ def voltage_error(achieved: Any, target: Any, full_scale: float = 1.0) -> float:
 
 # ------------------------------------------------------------------ PS
 def progressive(target: Any, dwell: float = PS_DWELL, *, vref: float = VREF, limit: float = 1.0,
-                skip_empty: bool = False) -> Schedule:
+                skip_empty: bool = False, offset: float = 0.0) -> Schedule:
     """Progressive scan (PS) exactly as the paper's control system does it.
 
     Positive round: for each scan line ``i`` in turn, that line at 0 V (GPIO low),
@@ -324,6 +334,9 @@ def progressive(target: Any, dwell: float = PS_DWELL, *, vref: float = VREF, lim
         Largest |V| accepted, V (1 V actuator window; :func:`compensate` may overdrive).
     skip_empty : bool
         Leave out steps in which no data line is connected.
+    offset : float
+        Added to the magnitude of every connected pixel's level, V, in [0, 1]
+        (calibrates out a pixel threshold, see ``Crossbar(ion_threshold=...)``).
 
     Returns
     -------
@@ -338,11 +351,13 @@ def progressive(target: Any, dwell: float = PS_DWELL, *, vref: float = VREF, lim
     """
     V = check_target(target, limit=limit)
     d = _check_dwell(dwell)
+    off = _check_offset(offset)
     nr, nc = V.shape
     steps = []
     for sign, level in ((1, 0.0), (-1, vref)):
         for i in range(nr):
-            cols = tuple(level + float(V[i, j]) if sign * V[i, j] > ZERO_TOL else None for j in range(nc))
+            cols = tuple(level + float(V[i, j]) + sign * off if sign * V[i, j] > ZERO_TOL else None
+                         for j in range(nc))
             if skip_empty and all(c is None for c in cols):
                 continue
             rows = tuple(level if k == i else None for k in range(nr))
@@ -350,7 +365,7 @@ def progressive(target: Any, dwell: float = PS_DWELL, *, vref: float = VREF, lim
     if not steps:   # an all-zero target with skip_empty: one idle step
         steps.append(Step(rows=(None,) * nr, cols=(None,) * nc, dwell=d, label="idle"))
     return Schedule(steps, shape=(nr, nc), hardware="rig", vref=vref,
-                    meta={"planner": "progressive", "dwell": d, "target": V.tolist()})
+                    meta={"planner": "progressive", "dwell": d, "offset": off, "target": V.tolist()})
 
 
 # ------------------------------------------------------------------ DPA
@@ -360,7 +375,7 @@ def _additive(S: np.ndarray, atol: float = 1e-6) -> bool:
 
 
 def direct_passive(target: Any, hardware: str = "ideal", dwell: Optional[float] = None, *,
-                   vref: float = VREF, strict: bool = False) -> Schedule:
+                   vref: float = VREF, strict: bool = False, offset: float = 0.0) -> Schedule:
     """Direct passive addressing (DPA, Fig. 2A): all needed lines at once.
 
     Line potentials solve ``phi_col[j] - phi_row[i] = V[i, j]`` (data line minus
@@ -392,6 +407,9 @@ def direct_passive(target: Any, hardware: str = "ideal", dwell: Optional[float] 
         DAC / GPIO full scale, V.
     strict : bool
         Raise ValueError when DPA cannot make the target.
+    offset : float
+        Added to the magnitude of every non-zero pixel before solving, V, in [0, 1]
+        (calibrates out a pixel threshold, see ``Crossbar(ion_threshold=...)``).
 
     Returns
     -------
@@ -405,9 +423,11 @@ def direct_passive(target: Any, hardware: str = "ideal", dwell: Optional[float] 
     >>> s.meta["possible"], s.meta["exact"], s.steps[0].rows, s.steps[0].cols
     (True, True, (-0.5, 0.5), (0.5, -0.5))
     """
-    V = check_target(target)
+    V0 = check_target(target)
     if hardware not in ("ideal", "rig"):
         raise ValueError(f"hardware must be 'ideal' or 'rig', got {hardware!r}")
+    off = _check_offset(offset)
+    V = np.where(np.abs(V0) > ZERO_TOL, V0 + off * np.sign(V0), 0.0)
     nr, nc = V.shape
     d = _check_dwell(2 * nr * PS_DWELL if dwell is None else dwell)
     nz = np.abs(V) > ZERO_TOL
@@ -465,7 +485,7 @@ def direct_passive(target: Any, hardware: str = "ideal", dwell: Optional[float] 
     for k, j in enumerate(cols_on):
         cols[int(j)] = float(sol[1][k])
     meta = {"planner": "direct_passive", "hardware": hardware, "exact": exact, "possible": possible,
-            "reason": reason, "target": V.tolist(),
+            "reason": reason, "target": V0.tolist(), "offset": off,
             "floating_rows": [i for i in range(nr) if rows[i] is None],
             "floating_cols": [j for j in range(nc) if cols[j] is None]}
     step = Step(rows=tuple(rows), cols=tuple(cols), dwell=d, label="DPA")

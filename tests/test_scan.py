@@ -191,3 +191,18 @@ def test_demo_patterns_properties_any_size():
         assert seq.shape == (5, 6, 6) and np.all(np.abs(seq) <= 1)
     with pytest.raises(ValueError, match="name"):
         demo_sequence("nope")
+
+
+def test_offset_raises_every_connected_level_by_its_magnitude():
+    V = np.array([[0.5, -0.2], [0.0, 1.0]])
+    s = progressive(V, offset=0.3)
+    assert s.steps[0].cols == (pytest.approx(0.8), None)
+    assert s.steps[2].cols == (None, pytest.approx(VREF - 0.5))
+    II = demo_patterns()["II"]
+    d = direct_passive(II, offset=0.3)
+    pv = pixel_voltages(d.steps[0])
+    assert pv[0, 0] == pytest.approx(1.3) and pv[1, 1] == pytest.approx(-1.3)
+    assert pv[0, 1] == pytest.approx(0.0) and pv[1, 0] == pytest.approx(0.0)
+    assert d.meta["target"] == II.tolist()
+    with pytest.raises(ValueError, match="offset"):
+        progressive(V, offset=-0.1)
