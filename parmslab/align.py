@@ -718,6 +718,33 @@ def _outline_yaw(xy: Array) -> float:
     return d - 90.0 if d > 45.0 else d
 
 
+def _pick_sheet_cluster(Q: Points, labels: NDArray, normal: Array | None, g: ArrayGeometry) -> int:
+    """The DBSCAN label of the sheet: among the big clusters (>= 20 % of the largest),
+    the one whose footprint on the table is closest to the sheet's size (a large box
+    of clutter can hold more points than the sheet); the largest if none is sized
+    like it (0.5-1.6 x)."""
+    sizes = np.bincount(labels[labels >= 0])
+    order = np.argsort(sizes)[::-1]
+    if normal is None or len(order) == 1:
+        return int(order[0])
+    e1 = np.cross(normal, [1.0, 0, 0] if abs(normal[0]) < 0.9 else [0, 1.0, 0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(normal, e1)
+    want = float(np.hypot(*g.sample_size))
+    best, best_score = int(order[0]), np.inf
+    for lab in order[:5]:
+        if sizes[lab] < 0.2 * sizes[order[0]]:
+            break
+        pts = Q[labels == lab]
+        u, v = pts @ e1, pts @ e2
+        lo_u, hi_u = np.percentile(u, [0.5, 99.5])
+        lo_v, hi_v = np.percentile(v, [0.5, 99.5])
+        r = float(np.hypot(hi_u - lo_u, hi_v - lo_v)) / want
+        if 0.5 <= r <= 1.6 and abs(math.log(r)) < best_score:
+            best, best_score = int(lab), abs(math.log(r))
+    return best
+
+
 def _check_surface(q: Points, rng: np.random.Generator, k: int = 16) -> None:
     """Refuse a 'sheet' that is not a surface (a cloud of scattered outliers)."""
     from scipy.spatial import cKDTree
@@ -828,7 +855,7 @@ def clean(cloud: CloudLike, geometry: ArrayGeometry | None = None, *,
     labels = np.asarray(_o3d_cloud(Q).cluster_dbscan(eps=e, min_points=int(min_points)))
     if labels.size == 0 or labels.max() < 0:
         raise ValueError(f"no dense cluster in {len(Q)} points (DBSCAN eps={e:.3g} mm): all outliers?")
-    big = np.bincount(labels[labels >= 0]).argmax()
+    big = _pick_sheet_cluster(Q, labels, None if plane is None else plane[:3], g)
     idx = idx[labels == big]
     counts["cluster"] = len(idx)
 

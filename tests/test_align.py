@@ -223,6 +223,18 @@ def test_partial_cover_is_flagged_or_refused():
         to_grid(P2, G, 20)
 
 
+def test_big_clutter_box_is_not_taken_for_the_sheet():
+    """A 120 x 120 mm box on the table holds more points than the sheet."""
+    rng = np.random.default_rng(18)
+    P, A, b = synthetic_scan(rng, tilt=5.0, axis=(1, 0, 0))
+    box = np.column_stack([rng.uniform([-230, -60], [-110, 60], (40000, 2)), np.full(40000, -30 + 45.0)])
+    box[:, 2] += rng.normal(0, 0.2, len(box))
+    P = np.vstack([P, box @ A.T + b])
+    X, Y = G.sampling_grid(20)
+    z = to_grid(P, G, 20, method="local")
+    assert compare(z, surface(X, Y)).rmse < 0.2
+
+
 def test_clean_rejects_tiny_cluster():
     rng = np.random.default_rng(8)
     tb = np.column_stack([rng.uniform(-150, 150, (30000, 2)), np.full(30000, 0.0)])
