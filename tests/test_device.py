@@ -458,3 +458,16 @@ def test_larger_virtual_arrays_through_the_protocol():
         V = np.random.default_rng(2).uniform(-1, 1, (8, 8)).round(2)
         assert d.frame(V, dwell=3.0).steps == 16
     assert np.all(np.sign(vd.state.pixel[np.abs(V) > 0.05]) == np.sign(V[np.abs(V) > 0.05]))
+
+
+def test_camera_cloud_through_align_recovers_the_shape():
+    """Virtual device -> simulated depth camera -> align.to_grid gives back the sheet's heights."""
+    from parmslab.align import to_grid
+    g = ArrayGeometry()
+    vd = VirtualDevice(g, unit=2, timescale=float("inf"), electrical="ideal", shape=PlateShape(m=45),
+                       camera="auto")
+    vd.apply(np.random.default_rng(1).uniform(-0.6, 0.6, (6, 6)), dwell=3.0)
+    z = to_grid(vd.measure(), geometry=g, n=20)
+    truth = vd.measure_grid(20, noise=0.0)
+    assert np.ptp(truth) > 2.0
+    assert np.sqrt(np.mean((z - truth) ** 2)) < 0.1 * np.ptp(truth)
