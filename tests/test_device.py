@@ -471,3 +471,23 @@ def test_camera_cloud_through_align_recovers_the_shape():
     truth = vd.measure_grid(20, noise=0.0)
     assert np.ptp(truth) > 2.0
     assert np.sqrt(np.mean((z - truth) ** 2)) < 0.1 * np.ptp(truth)
+
+
+def test_protocol_version_mismatch_is_reported():
+    from parmslab.device.protocol import decode, encode
+
+    def old_firmware(c):
+        c.settimeout(3)
+        buf = b""
+        try:
+            while b"\n" not in buf:
+                buf += c.recv(100)
+            seq = decode(buf.split(b"\n")[0]).seq
+            c.sendall(encode(f"{seq} OK HELLO PARMS proto=2 fw=9.9 rows=6 cols=6 bits=12 vref_mv=5000 qcap=8"))
+            time.sleep(0.5)
+        except OSError:
+            pass
+    srv, url = _server(old_firmware)
+    with pytest.raises(DeviceError, match="protocol 2"):
+        SerialDevice(url, retries=2)
+    srv.close()

@@ -185,6 +185,7 @@ class SerialDevice:
 
     def _handshake(self) -> None:
         got_bytes = bytearray()
+        frames = 0
         self._deframer = Deframer()
         for attempt in range(self.retries):
             try:
@@ -200,9 +201,13 @@ class SerialDevice:
                     continue
                 got_bytes += data
                 for m in self._deframer.feed(data):
+                    frames += isinstance(m, Message)
                     if isinstance(m, Message) and m.kind == "OK" and m.name == "HELLO" and m.seq == seq:
                         self.info = self._parse_hello(m)
                         return
+        if frames:
+            raise DeviceError(f"{self.url} sends PARMS frames but never answered HELLO in {self.retries} "
+                              f"attempts (firmware busy or too old?)")
         if got_bytes:
             raise DeviceError(f"{self.url} is not a PARMS controller: no HELLO reply in {self.retries} attempts "
                               f"(got {bytes(got_bytes[:40])!r})")
