@@ -1,0 +1,87 @@
+"""Interactive lab: slider change -> updated figure data (goal <= 50 ms), frame and inverse times.
+
+Measured with the shipped forward MLP, in-process (what the kernel does on a slider
+event; the browser's own drawing is not included): the slider's value is set, its
+observer predicts the surface, recolours the heat map (PNG) and updates the 3-D
+view (``"static"``: an off-screen VTK render encoded as PNG; ``"none"``: data only,
+what the trame backend's update costs before it streams to the browser).
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+
+def _slider_times(view: str, n_events: int = 120) -> tuple[np.ndarray, float]:
+    from parmslab.widgets import VoltagePanel
+    t0 = time.perf_counter()
+    p = VoltagePanel(view=view, device_factory=lambda url: None)
+    build = time.perf_counter() - t0
+    rng = np.random.default_rng(0)
+    out = []
+    for k in range(n_events):
+        i, j = divmod(k % 36, 6)
+        v = float(np.round(rng.uniform(-1, 1) / 0.05) * 0.05)
+        if v == p.sliders[i][j].value:
+            v = -v if v else 0.05
+        t = time.perf_counter()
+        p.sliders[i][j].value = v          # observer: predict -> heat map -> 3-D view
+        out.append(time.perf_counter() - t)
+    p.view3d.close()
+    return np.array(out[5:]), build
+
+
+def _frame_time() -> tuple[float, float]:
+    from parmslab.device import VirtualDevice
+    from parmslab.widgets import DeviceLink, preset_voltages
+    link = DeviceLink(factory=lambda url: VirtualDevice(unit=1, timescale=400.0, shape="plate"))
+    V = preset_voltages("random", seed=0)
+    link.send(V)                            # warm-up: camera and plate set-up
+    r = link.send(V)
+    return r.seconds, 36.0 / 400.0
+
+
+def _inverse_time() -> np.ndarray:
+    from parmslab.widgets import TargetSketch
+    sk = TargetSketch(view="none", device_factory=lambda url: None)
+    ts = []
+    for name in ("dome", "saddle", "ridge", "wave", "letter_P", "letter_U"):
+        sk.choose(name)
+        t = time.perf_counter()
+        sk.solve("optimise")
+        ts.append(time.perf_counter() - t)
+    return np.array(ts)
+
+
+def run() -> str:
+    rows = []
+    for view in ("none", "static"):
+        t, build = _slider_times(view)
+        ms = 1e3 * t
+        rows.append(f"| `{view}` | {len(t)} | {np.median(ms):.1f} | {np.percentile(ms, 95):.1f} | "
+                    f"{ms.max():.1f} | {'yes' if np.percentile(ms, 95) <= 50 else 'NO'} | {build:.1f} |")
+    fr, wall = _frame_time()
+    inv = 1e3 * _inverse_time()
+    return "\n".join([
+        "## Widgets",
+        "",
+        "Slider change -> updated figure data (predicted surface, heat map PNG, 3-D view), "
+        "shipped forward MLP, one pixel changed per event, in the kernel's process.",
+        "",
+        "| 3-D view | events | median ms | p95 ms | max ms | p95 <= 50 ms | panel build s |",
+        "|---|---|---|---|---|---|---|",
+        *rows,
+        "",
+        "| task | time |",
+        "|---|---|",
+        f"| Apply: one PS frame (12 steps x 3 s virtual, timescale 400: {wall:.2f} s of waiting) on the "
+        f"virtual device (plate shape) + camera + `to_grid` | {fr:.2f} s |",
+        f"| Solve: `inverse(method='optimise')` + reachable preview, 6 library targets | median "
+        f"{np.median(inv):.0f} ms, max {inv.max():.0f} ms |",
+    ])
+
+
+if __name__ == "__main__":
+    print(run())
