@@ -130,7 +130,7 @@ def test_watchdog_floats_when_the_host_goes_silent(url):
         d.request("FRAME", 1000, *([300] * 36))
         t0 = time.monotonic()
         with pytest.raises(DeviceError, match="watchdog"):
-            d._wait_run(12, [None] * 12, None, 5.0, [], 0)
+            d._wait_run(12, [None] * 12, None, 5.0)
         assert time.monotonic() - t0 < 3.0          # (exactly < 1 s of simulated time: test_firmware)
         s = d.status()
         assert s.floating and s.wdog == n0 + 1
@@ -491,3 +491,22 @@ def test_protocol_version_mismatch_is_reported():
     with pytest.raises(DeviceError, match="protocol 2"):
         SerialDevice(url, retries=2)
     srv.close()
+
+
+def test_repeated_frames_refresh_back_to_back(dev):
+    seen = []
+    r = dev.frame(np.full((6, 6), -0.25), dwell=0.01, repeat=5, progress=lambda k, n, s: seen.append((k, n)))
+    assert r.steps == 60 and seen == [(k, 60) for k in range(1, 61)]
+    assert dev.status().floating
+    with pytest.raises(ValueError, match="repeat"):
+        dev.frame(np.zeros((6, 6)), repeat=0)
+
+
+def test_virtual_repeat_refreshes_the_pixels():
+    a = VirtualDevice(unit=None, timescale=float("inf"), electrical="ideal", shape=PlateShape(m=15))
+    b = VirtualDevice(unit=None, timescale=float("inf"), electrical="ideal", shape=PlateShape(m=15))
+    a.apply(np.full((6, 6), 0.8), dwell=3.0)
+    b.apply(np.full((6, 6), 0.8), dwell=3.0, repeat=3)
+    assert a.t == pytest.approx(36.0) and b.t == pytest.approx(108.0)
+    assert np.all(b.state.pixel > a.state.pixel)            # closer to the 0.8 V target
+    assert np.all(b.state.pixel < 0.8 + 1e-9)

@@ -200,7 +200,7 @@ def test_watchdog_floats_every_line_within_one_second_of_host_silence(mcu):
         since = mcu.mark()
         d.request("FRAME", 2000, *([500] * 36))           # a 24 s frame, then silence
         with pytest.raises(DeviceError, match="watchdog"):
-            d._wait_run(12, [None] * 12, None, 5.0, [], 0)
+            d._wait_run(12, [None] * 12, None, 5.0)
         assert mcu.wait_for(lambda ev: _first_open_after_close(ev) is not None, 3.0, since)
         ev = mcu.events(since=since)
         k_off = _first_open_after_close(ev)
@@ -369,7 +369,7 @@ def test_lost_connection_is_a_device_error(built):
         m.stop()                                        # the board disappears mid-run
         t0 = time.monotonic()
         with pytest.raises(DeviceError) as e:
-            d._wait_run(12, [None] * 12, None, 20.0, [], 0)
+            d._wait_run(12, [None] * 12, None, 20.0)
         assert time.monotonic() - t0 < 10.0
         assert any(w in str(e.value) for w in ("gone", "no reply", "failed"))
     finally:

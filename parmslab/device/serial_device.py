@@ -16,7 +16,7 @@ import numpy as np
 import serial
 
 from ..scan import Schedule, Step
-from .protocol import (PROTOCOL_VERSION, Deframer, DeviceError, Message, WireStep, command, frame_args,
+from .protocol import (PROTOCOL_VERSION, Deframer, DeviceError, Message, command, frame_args,
                        frame_steps, schedule_wire_steps, volts_to_mv)
 
 #: ``progress(k, n, step)``: step ``k`` of ``n`` (1-based) has started.
@@ -415,32 +415,55 @@ class SerialDevice:
             sent += 1
         self.request("RUN")
         t_limit = timeout if timeout is not None else schedule.duration + 5.0 + len(wires)
-        return self._wait_run(len(wires), list(schedule.steps), progress, t_limit, wires, sent)
+        state = {"sent": sent}
+
+        def feed(done: int) -> None:
+            # queue length now = steps sent - steps started (the events' own counts can be stale)
+            while state["sent"] < len(wires) and state["sent"] - done < cap - 1:
+                self.request("STEP", *wires[state["sent"]].args())
+                state["sent"] += 1
+        return self._wait_run(len(wires), list(schedule.steps), progress, t_limit, feed)
 
     def frame(self, V, dwell: float = 3.0, progress: Optional[Progress] = None,
-              timeout: Optional[float] = None) -> RunResult:
-        """Run one progressive-scan frame of pixel voltages ``V`` (V) with row time ``dwell`` (s).
+              timeout: Optional[float] = None, repeat: int = 1) -> RunResult:
+        """Run a progressive-scan frame of pixel voltages ``V`` (V) with row time ``dwell`` (s).
 
         The firmware expands it: a positive round (scan line at 0 V, data lines at
         ``V`` for ``V > 0``) then a negative round (scan line at 5 V, data lines at
         ``5 + V`` for ``V < 0``), all other lines floating: ``2 * rows`` steps.
+        ``repeat`` frames run back to back (the paper's PS loops to refresh the
+        pixels); further frames are queued while the first ones run.
         """
         V = np.asarray(V, dtype=float)
         self._check_shape(V.shape)
+        if not (isinstance(repeat, (int, np.integer)) and 1 <= repeat <= 100000):
+            raise ValueError(f"repeat must be an int in 1..100000 frames, got {repeat!r}")
         args = frame_args(V, dwell, *self.window)
-        steps = [w.to_step() for w in frame_steps(volts_to_mv(V, *self.window), int(args[0]))]
+        one = [w.to_step() for w in frame_steps(volts_to_mv(V, *self.window), int(args[0]))]
+        per = len(one)
+        cap = self.info.queue if self.info else 16
         self.events()
         self.request("FRAME", *args)
-        n = len(steps)
+        state = {"sent": 1, "queued": per}
+        while state["sent"] < repeat and state["queued"] + per <= cap:
+            self.request("FRAME", *args)
+            state["sent"] += 1
+            state["queued"] += per
+
+        def feed(done: int) -> None:
+            while state["sent"] < repeat and state["sent"] * per - done + per <= cap:
+                self.request("FRAME", *args)
+                state["sent"] += 1
+        n = per * repeat
         t_limit = timeout if timeout is not None else n * dwell + 5.0 + n
-        return self._wait_run(n, steps, progress, t_limit, [], 0)
+        return self._wait_run(n, one * repeat, progress, t_limit, feed)
 
     def apply(self, V_or_schedule: Union[Schedule, np.ndarray], progress: Optional[Progress] = None,
-              dwell: float = 3.0) -> RunResult:
-        """Apply pixel voltages (as a PS frame) or a schedule; see :meth:`frame`, :meth:`run`."""
+              dwell: float = 3.0, repeat: int = 1) -> RunResult:
+        """Apply pixel voltages (as ``repeat`` PS frames) or a schedule; see :meth:`frame`, :meth:`run`."""
         if isinstance(V_or_schedule, Schedule):
             return self.run(V_or_schedule, progress=progress)
-        return self.frame(V_or_schedule, dwell=dwell, progress=progress)
+        return self.frame(V_or_schedule, dwell=dwell, progress=progress, repeat=repeat)
 
     def _check_shape(self, shape) -> None:
         if self.info is None:
@@ -463,21 +486,21 @@ class SerialDevice:
         return getattr(self._port, "device", None)
 
     def _wait_run(self, n: int, steps: list, progress: Optional[Progress], t_limit: float,
-                  wires: list[WireStep], sent: int) -> RunResult:
+                  feed: Optional[Callable[[int], None]] = None) -> RunResult:
         stop = threading.Event()
         ka = None
         if self.keepalive:
             ka = threading.Thread(target=self._keepalive_loop, args=(stop,), daemon=True)
             ka.start()
         try:
-            return self._wait_run_inner(n, steps, progress, t_limit, wires, sent)
+            return self._wait_run_inner(n, steps, progress, t_limit, feed)
         finally:
             stop.set()
             if ka is not None:
                 ka.join(timeout=2.0)
 
     def _wait_run_inner(self, n: int, steps: list, progress: Optional[Progress], t_limit: float,
-                        wires: list[WireStep], sent: int) -> RunResult:
+                        feed: Optional[Callable[[int], None]]) -> RunResult:
         t0 = time.monotonic()
         done = 0
         events: list[Message] = []
@@ -496,13 +519,10 @@ class SerialDevice:
                 events.append(m)
                 if m.name == "STEP":
                     done = int(m.args[0])
-                    queued = int(m.args[1]) if len(m.args) > 1 else 0
                     if progress is not None:
                         progress(done, n, steps[done - 1] if 0 < done <= len(steps) else None)
-                    while sent < len(wires) and queued < (self.info.queue if self.info else 16) - 1:
-                        self.request("STEP", *wires[sent].args())
-                        sent += 1
-                        queued += 1
+                    if feed is not None:
+                        feed(done)
                 elif m.name == "DONE":
                     k = int(m.args[0]) if m.args else done
                     if k < n:

@@ -719,8 +719,10 @@ class VirtualDevice:
         self.float_all()
         return RunSummary(n, time.monotonic() - t0, self.t)
 
-    def apply(self, V_or_schedule: Union[Schedule, Array], progress=None, dwell: float = 3.0) -> "RunSummary":
-        """Apply pixel voltages (V, as a progressive-scan frame of row time ``dwell`` s) or a schedule.
+    def apply(self, V_or_schedule: Union[Schedule, Array], progress=None, dwell: float = 3.0,
+              repeat: int = 1) -> "RunSummary":
+        """Apply pixel voltages (V, as ``repeat`` progressive-scan frames of row time ``dwell`` s)
+        or a schedule.
 
         ``progress(k, n, step)`` is called as each step starts. Voltages outside
         [-1, 1] V are refused (ValueError), as the firmware would.
@@ -734,7 +736,9 @@ class VirtualDevice:
         V = self.geometry.check_voltages(V_or_schedule, V_MIN, V_MAX)
         if not (isinstance(dwell, (int, float)) and 0.001 <= dwell <= 3600):
             raise ValueError(f"dwell must be a row time in [0.001, 3600] s, got {dwell!r}")
-        wires = frame_steps(volts_to_mv(V), int(round(dwell * 1000)))
+        if not (isinstance(repeat, (int, np.integer)) and 1 <= repeat <= 100000):
+            raise ValueError(f"repeat must be an int in 1..100000 frames, got {repeat!r}")
+        wires = frame_steps(volts_to_mv(V), int(round(dwell * 1000))) * int(repeat)
         return self.run_wire(wires, progress)
 
     @property
