@@ -708,14 +708,15 @@ class VirtualDevice:
         n = len(wires)
         t0 = time.monotonic()
         for k, w in enumerate(wires, 1):
+            t_step = time.monotonic()
             self.begin_step(w)
             if progress is not None:
                 progress(k, n, steps_for_progress[k - 1] if steps_for_progress else w.to_step())
             dur = w.dwell_ms / 1000.0
-            wall = self.wall(dur)
-            if wall > 0:
-                time.sleep(wall)
             self.end_step(w, dur)
+            rest = self.wall(dur) - (time.monotonic() - t_step)    # the physics ran inside the dwell
+            if rest > 0:
+                time.sleep(rest)
         self.float_all()
         return RunSummary(n, time.monotonic() - t0, self.t)
 
