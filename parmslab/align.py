@@ -930,12 +930,17 @@ def clean(cloud: CloudLike, geometry: ArrayGeometry | None = None, *,
         qa = P[idx_above] @ R.T - o - np.array([0.0, 0.0, z_ref])
         rad = max(10.0, 5 * g.pin)
         qa = qa[qa[:, 0] ** 2 + qa[:, 1] ** 2 <= rad ** 2]
-        cx, cy, z0, found = _find_magnet(qa, rad, magnet_height, half)
-        if found:   # second pass centred on the magnet
+        for r in (rad, 0.6 * rad, 0.4 * rad):        # smaller when the sheet is sharply curved
+            cx, cy, z0, found = _find_magnet(qa, r, magnet_height, half)
+            if found:
+                break
+        if found:   # refine centred on the magnet; the pin height from a close ring
             q2 = qa - np.array([cx, cy, 0.0])
-            dx, dy, z0, found2 = _find_magnet(q2, max(6.0, 3 * g.pin), magnet_height, half, centred=True)
+            dx, dy, _, found2 = _find_magnet(q2, max(6.0, 3 * g.pin), magnet_height, half, centred=True)
             if found2:
                 cx, cy = cx + dx, cy + dy
+            q2 = qa - np.array([cx, cy, 0.0])
+            _, _, z0, _ = _find_magnet(q2, half + 4.0, magnet_height, half, centred=True)
     if not found:
         if centre == "magnet" and magnet_height > 0:
             warnings.warn("centre magnet not found: the pin is taken at the footprint centre", stacklevel=2)
