@@ -118,6 +118,14 @@ def lateral_conductance_estimate(geometry: ArrayGeometry, params: ActuatorParams
 #: Fraction of the applied voltage the far pixel gets in the paper's Fig. S7.
 FAR_PIXEL_FRACTION: float = 0.796
 
+#: Exploratory variant (not the default): ionic dead band, V, and lateral conductance, S,
+#: picked from a grid over V_th in 0.25..0.45 V and G in 0.5..4 mS against the 14
+#: Table 1 cells (RMS 6.3-7.7 % over the whole grid, 6.6 % here: weakly determined;
+#: Demo III's PS error and Demo IV's blocker effect are not reproduced at any point).
+#: ``Crossbar(ion_threshold=EXPLORATORY_THRESHOLD, lateral_conductance=EXPLORATORY_LATERAL)``.
+EXPLORATORY_THRESHOLD: float = 0.40
+EXPLORATORY_LATERAL: float = 2.0e-3
+
 
 @dataclass
 class CrossbarState:
@@ -956,4 +964,5 @@ def run_spice(crossbar: Crossbar, schedule: Schedule, v0: Union[None, CrossbarSt
 
 __all__ = ["Crossbar", "CrossbarState", "Trace", "IRDrop", "ir_drop_map", "fit_sheet_resistance",
            "AddressingStudy", "table1_study", "error_vs_size", "Diode", "SpiceResult", "to_spice", "run_spice",
-           "lateral_conductance_estimate", "SHEET_RESISTANCE", "BLOCKER_FACTOR", "FAR_PIXEL_FRACTION"]
+           "lateral_conductance_estimate", "SHEET_RESISTANCE", "BLOCKER_FACTOR", "FAR_PIXEL_FRACTION",
+           "EXPLORATORY_THRESHOLD", "EXPLORATORY_LATERAL"]
