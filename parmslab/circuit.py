@@ -58,6 +58,15 @@ Parameter choices (the paper's Section S2 / Fig. S7 values are not available):
   *lower* the PS errors of Demos I-III (they add discharge paths) instead of
   raising them, so no value reproduces the paper's blocker effect; see
   :func:`table1_study` and notebook 02.
+
+Finding: a linear RC crossbar cannot hold a non-additive pixel pattern. With every
+line floating, each loop of pixels (two rows x two columns) is an RC loop, and the
+pattern relaxes to its additive projection ``phi_col[j] - phi_row[i]`` within a
+few ``R_s C_1``; PS errors on such patterns are therefore large. The opt-in
+``ion_threshold`` (an ionic dead band per pixel, not measured in the paper) or a
+diode per pixel (SPICE path, :class:`Diode`) block these loops;
+:data:`EXPLORATORY_THRESHOLD` / :data:`EXPLORATORY_LATERAL` bring Demos I and II of
+Table 1 close to the paper, blocker effect included.
 """
 
 from __future__ import annotations
