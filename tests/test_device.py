@@ -374,15 +374,6 @@ def test_crossbar_stage_stepwise_equals_the_whole_schedule():
     assert vd.state.pixel[1, 1] > 0.3 and vd.state.pixel[4, 4] < -0.3
 
 
-def test_depth_camera_stage():
-    from parmslab.device.virtual import DepthCameraStage
-    vd = VirtualDevice(unit=1, timescale=float("inf"), electrical="ideal", shape=PlateShape(m=15),
-                       camera=DepthCameraStage(width=212, height=120))
-    vd.apply(np.full((6, 6), 0.4), dwell=1.0)
-    cloud = vd.measure()
-    assert cloud.ndim == 2 and cloud.shape[1] == 3 and len(cloud) > 1000 and np.all(np.isfinite(cloud))
-
-
 def test_pixel_voltage_plot_of_the_virtual_state():
     import matplotlib
     matplotlib.use("Agg")

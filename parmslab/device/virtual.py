@@ -310,27 +310,20 @@ class PlateShape:
         y = np.linspace(-hy, hy, m)
         dx, dy = x[1] - x[0], y[1] - y[0]
         idx = np.arange(m * m).reshape(m, m)        # [iy, ix]
-        rows, cols, vals = [], [], []
-
-        def op(entries, npts):
-            r, c, v = zip(*entries) if entries else ((), (), ())
-            return sp.csr_matrix((v, (r, c)), shape=(npts, m * m))
-
-        inner = [(iy, ix) for iy in range(1, m - 1) for ix in range(1, m - 1)]
-        exx, eyy = [], []
-        for k, (iy, ix) in enumerate(inner):
-            for d, w in ((-1, 1.0), (0, -2.0), (1, 1.0)):
-                exx.append((k, idx[iy, ix + d], w / dx ** 2))
-                eyy.append((k, idx[iy + d, ix], w / dy ** 2))
-        Dxx, Dyy = op(exx, len(inner)), op(eyy, len(inner))
-        exy = []
-        k = 0
-        for iy in range(m - 1):
-            for ix in range(m - 1):
-                for (a, b, w) in ((0, 0, 1.0), (1, 1, 1.0), (0, 1, -1.0), (1, 0, -1.0)):
-                    exy.append((k, idx[iy + a, ix + b], w / (dx * dy)))
-                k += 1
-        Dxy = op(exy, (m - 1) ** 2)
+        n_in = (m - 2) ** 2
+        k_in = np.arange(n_in)
+        c_in = idx[1:-1, 1:-1].ravel()
+        r3 = np.repeat(k_in, 3)
+        w3 = np.tile([1.0, -2.0, 1.0], n_in)
+        Dxx = sp.csr_matrix((w3 / dx ** 2, (r3, (c_in[:, None] + np.array([-1, 0, 1])).ravel())),
+                            shape=(n_in, m * m))
+        Dyy = sp.csr_matrix((w3 / dy ** 2, (r3, (c_in[:, None] + np.array([-m, 0, m])).ravel())),
+                            shape=(n_in, m * m))
+        n_c = (m - 1) ** 2
+        c00 = idx[:-1, :-1].ravel()
+        cols4 = np.stack([c00, c00 + m + 1, c00 + 1, c00 + m], axis=1).ravel()
+        Dxy = sp.csr_matrix((np.tile([1.0, 1.0, -1.0, -1.0], n_c) / (dx * dy), (np.repeat(np.arange(n_c), 4), cols4)),
+                            shape=(n_c, m * m))
         nu = self.nu
         K = (Dxx.T @ Dxx + Dyy.T @ Dyy + nu * (Dxx.T @ Dyy + Dyy.T @ Dxx)) + 2 * (1 - nu) * (Dxy.T @ Dxy)
         # pin: w(0) = 0 and no tilt (symmetric neighbours equal), as stiff penalties
@@ -378,8 +371,9 @@ class FEMShape:
 
     Examples
     --------
-    >>> type(default_shape()).__name__ in ("FEMShape", "PlateShape")   # the FEM when importable
-    True
+    >>> import inspect
+    >>> inspect.signature(FEMShape).parameters["n"].default      # output grid, n x n over the active area
+    33
     """
 
     def __init__(self, n: int = 33, **kwargs: Any) -> None:
