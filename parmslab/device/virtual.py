@@ -432,7 +432,11 @@ class ForwardModelShape:
 
 
 def default_shape() -> ShapeModel:
-    """The FEM when it can be imported, else :class:`PlateShape`."""
+    """The FEM when it can be imported, else :class:`PlateShape`; under ``PARMSLAB_FAST=1``
+    always the fast plate (the FEM takes tens of seconds per shape)."""
+    from .. import FAST
+    if FAST:
+        return PlateShape()
     try:
         return FEMShape()
     except Exception:  # the FEM is optional for the virtual device
@@ -537,7 +541,8 @@ class VirtualDevice:
         and ``pixel``.
     shape : {"auto", "fem", "plate", "mlp"} or callable
         Shape stage ``shape(V_eff, geometry, previous) -> ShapeResult``: the FEM
-        (``"auto"`` when importable; slow: about 20-60 s per new shape on 2 cores),
+        (``"auto"`` when importable and ``PARMSLAB_FAST`` is not set; slow: about
+        20-60 s per new shape on 2 cores),
         the fast linear :class:`PlateShape`, or the trained forward model
         (:class:`ForwardModelShape`, ``data/models/forward.pt``).
     camera : {"auto", "simple"} or callable
