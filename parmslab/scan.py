@@ -513,7 +513,23 @@ def _residual_curve(params: Any, area: float, tmax: float, n: int = 400) -> tupl
     return t, out
 
 
-def adaptive(target: Any, previous: Any = None, *, crossbar: Any = None, refine: int = 2,
+_CROSSBARS: dict = {}
+
+
+def _default_crossbar(nr: int, nc: int) -> Any:
+    """A cached default :class:`parmslab.circuit.Crossbar` of the given shape (LUs kept between calls)."""
+    key = (nr, nc)
+    if key not in _CROSSBARS:
+        from .circuit import Crossbar
+        from .geometry import ArrayGeometry
+
+        if len(_CROSSBARS) > 8:
+            _CROSSBARS.clear()
+        _CROSSBARS[key] = Crossbar(ArrayGeometry(rows=nr, cols=nc, pin=min(2.0, 9.0 * min(nr, nc))))
+    return _CROSSBARS[key]
+
+
+def adaptive(target: Any, previous: Any = None, *, crossbar: Any = "default", refine: int = 2,
              dwell_max: float = PS_DWELL, dwell_min: float = 0.2, change_tol: float = 0.02,
              v_limit: float = 1.25, params: Any = None, area: float = 56.25, vref: float = VREF) -> Schedule:
     """Adaptive progressive scan: only what changed, each dwell from the predicted charge.
@@ -544,8 +560,10 @@ def adaptive(target: Any, previous: Any = None, *, crossbar: Any = None, refine:
     previous : Trace, (rows, cols) array_like or None
         Present state: a Trace (its ``final`` and, for the refinement, its
         ``state``), pixel voltages (V), or None (discharged).
-    crossbar : parmslab.circuit.Crossbar, optional
-        Network for the level refinement.
+    crossbar : parmslab.circuit.Crossbar, "default" or None
+        Network for the level refinement: "default" builds
+        ``Crossbar(ArrayGeometry(rows, cols))`` (the paper's pixel and gap), None
+        skips the refinement (single-pixel prediction only).
     refine : int
         Refinement iterations (>= 0; only with ``crossbar``).
     dwell_max, dwell_min : float
@@ -568,7 +586,7 @@ def adaptive(target: Any, previous: Any = None, *, crossbar: Any = None, refine:
 
     Examples
     --------
-    >>> s = adaptive([[0.5, 0.0], [0.0, 0.0]])
+    >>> s = adaptive([[0.5, 0.0], [0.0, 0.0]], crossbar=None)
     >>> len(s), s.steps[0].cols, s.steps[0].dwell < 3.0
     (1, (0.5, None), True)
     """
@@ -594,6 +612,10 @@ def adaptive(target: Any, previous: Any = None, *, crossbar: Any = None, refine:
     if isinstance(refine, bool) or not isinstance(refine, (int, np.integer)) or refine < 0:
         raise ValueError(f"refine must be an integer >= 0, got {refine!r}")
     params = params or ActuatorParams()
+    if isinstance(crossbar, str):
+        if crossbar != "default":
+            raise ValueError(f"crossbar must be a Crossbar, 'default' or None, got {crossbar!r}")
+        crossbar = _default_crossbar(nr, nc)
     t_grid, miss = _residual_curve(params, float(area), dmax)
     eps = float(miss[-1])
     delta = V - P

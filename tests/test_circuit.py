@@ -160,6 +160,23 @@ def test_adaptive_is_shorter_than_ps_at_equal_or_lower_error_on_demo_sequences()
         assert total["adaptive"][1] <= total["ps"][1] + 1e-9, (name, total)
 
 
+def test_adaptive_default_refinement_helps_without_an_explicit_crossbar():
+    """previous = the last *target* (no state), default network refinement: still shorter and no worse."""
+    xb = Crossbar()
+    for name in ("wave", "grow"):
+        total = {}
+        for planner in ("ps", "adaptive"):
+            prev_tr, prev_v, dur, errs = None, None, 0.0, []
+            for V in demo_sequence(name, (6, 6), 4):
+                sch = progressive(V) if planner == "ps" else adaptive(V, previous=prev_v)
+                prev_tr = xb.simulate(sch, v0=None if prev_tr is None else prev_tr.state, record="steps")
+                prev_v, dur = V, dur + sch.duration
+                errs.append(voltage_error(prev_tr.final, V))
+            total[planner] = (dur, float(np.mean(errs)))
+        assert total["adaptive"][0] < 0.6 * total["ps"][0], (name, total)
+        assert total["adaptive"][1] <= total["ps"][1] + 1e-9, (name, total)
+
+
 # ------------------------------------------------------------ validation
 def test_bad_input_is_rejected_before_simulating():
     xb = Crossbar(ArrayGeometry(rows=2, cols=2))

@@ -132,12 +132,12 @@ def test_adaptive_skips_unchanged_and_empty_lines():
     V[2, 1] = 0.6
     s = adaptive(V, previous=V)
     assert len(s) == 1 and s.steps[0].label == "idle"
-    s = adaptive(V)
+    s = adaptive(V, crossbar=None)
     assert len(s) == 1 and s.steps[0].rows[2] == 0.0 and s.steps[0].cols[1] == pytest.approx(0.6)
     # a pixel going to 0 from a negative value is discharged in the negative round at DAC = vref
     P = V.copy()
     P[0, 0] = -0.5
-    s = adaptive(V, previous=P)
+    s = adaptive(V, previous=P, crossbar=None)
     assert len(s) == 1 and s.steps[0].rows[0] == VREF and s.steps[0].cols[0] == pytest.approx(VREF)
 
 
@@ -147,7 +147,7 @@ def test_adaptive_dwell_from_predicted_charge_cross_checked_with_actuator_simula
     params = ActuatorParams(r_p=1e12)        # leakage off: the prediction neglects it
     area = 56.25
     for change in (0.3, 0.6, 1.0):
-        s = adaptive([[change]], area=area, params=params)
+        s = adaptive([[change]], area=area, params=params, crossbar=None)
         d = s.steps[0].dwell
         assert d <= 3.0 + 1e-9
         assert (d < 2.9) == (change < 0.95)
@@ -165,6 +165,8 @@ def test_adaptive_bad_input():
         adaptive(np.zeros((2, 2)), dwell_min=5.0)
     with pytest.raises(ValueError, match="v_limit"):
         adaptive(np.zeros((2, 2)), v_limit=9.0)
+    with pytest.raises(ValueError, match="crossbar"):
+        adaptive(np.zeros((2, 2)), crossbar="mine")
 
 
 # ------------------------------------------------------------ helpers
