@@ -501,3 +501,17 @@ def test_virtual_repeat_refreshes_the_pixels():
     assert a.t == pytest.approx(36.0) and b.t == pytest.approx(108.0)
     assert np.all(b.state.pixel > a.state.pixel)            # closer to the 0.8 V target
     assert np.all(b.state.pixel < 0.8 + 1e-9)
+
+
+@pytest.mark.parametrize("electrical", ["ideal", "crossbar"])
+def test_units_relax_at_their_own_rate(electrical):
+    loss = {}
+    for leak in (0.6, 1.6):
+        vd = VirtualDevice(unit=None, timescale=float("inf"), electrical=electrical, shape=PlateShape(m=15))
+        vd.unit = Unit(np.ones((6, 6)), np.zeros((6, 6)), leak)
+        vd.reset()
+        vd.apply(np.full((6, 6), 0.8), dwell=3.0)
+        u0 = vd.state.pixel.mean()
+        vd.idle(600.0)
+        loss[leak] = 1 - vd.state.pixel.mean() / u0
+    assert loss[0.6] > loss[1.6] > 0                          # a leakier unit relaxes faster

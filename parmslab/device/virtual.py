@@ -190,17 +190,11 @@ class CrossbarPixels:
     """
 
     def __init__(self, geometry: ArrayGeometry, blockers: bool = True, leak: float = 1.0):
+        from dataclasses import replace
         from ..circuit import Crossbar
-        kw: dict = {}
-        if leak != 1.0:
-            try:
-                from dataclasses import replace
-                p = ActuatorParams()
-                kw["params"] = replace(p, r_p=p.r_p * leak)
-                Crossbar(geometry, blockers=blockers, **kw)
-            except TypeError:
-                kw = {}
-        self.crossbar = Crossbar(geometry, blockers=blockers, **kw)
+        p = ActuatorParams()
+        params = replace(p, r_p=p.r_p * leak) if leak != 1.0 else None
+        self.crossbar = Crossbar(geometry, blockers=blockers, params=params)
         self.geometry = geometry
         self.state: Any = None
         self._pixel = np.zeros(geometry.shape)
