@@ -1119,7 +1119,8 @@ def resample(cloud: CloudLike, grid, method: str = "nearest", *,
         (averages the depth noise down).
     max_distance : float or None
         A grid point farther than this from every cloud point (in x-y) has no data,
-        mm; default half the grid spacing (1.5 mm for scattered grids).
+        mm; default half the grid spacing (1.5 mm for scattered grids), but at least
+        twice the cloud's median point spacing.
     radius : float or None
         Neighbourhood of ``"local"``, mm (default ``max_distance``).
 
@@ -1131,11 +1132,16 @@ def resample(cloud: CloudLike, grid, method: str = "nearest", *,
     from scipy.spatial import cKDTree
     p = _as_cloud(cloud).points
     X, Y = _grid_arrays(grid)
-    md = _default_max_distance(X, Y) if max_distance is None else float(max_distance)
+    tree = cKDTree(p[:, :2])
+    if max_distance is None:     # half the grid step, but never below 2 x the point spacing
+        sub = p[:: max(1, len(p) // 2000), :2]
+        dd, _ = tree.query(sub, k=2) if len(p) > 1 else (np.zeros((1, 2)), None)
+        md = max(_default_max_distance(X, Y), 2.0 * float(np.median(dd[:, 1])))
+    else:
+        md = float(max_distance)
     if not md > 0:
         raise ValueError(f"max_distance must be > 0 mm, got {max_distance!r}")
     q = np.column_stack([X.ravel(), Y.ravel()])
-    tree = cKDTree(p[:, :2])
     dist, nn = tree.query(q, k=1)
     missing = dist > md
     if method == "nearest":

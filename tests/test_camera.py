@@ -211,3 +211,18 @@ def test_realsense_adapter_needs_pyrealsense2():
     else:   # the package is there: constructing must not need a camera yet
         cam = RealSenseCamera()
         assert hasattr(cam, "capture")
+
+
+@pytest.mark.parametrize("geom", [ArrayGeometry(rows=4, cols=4, pixel=10, gap=2, margin=5, pin=3),
+                                  ArrayGeometry(rows=6, cols=10)])
+def test_other_devices_and_grid_sizes(geom):
+    """Nothing is tied to the 6 x 6 device or the 20 x 20 grid."""
+    hw = geom.active_size[0] / 2
+    f = lambda x, y: -6 * (x * x + y * y) / hw ** 2 + 2 * np.sin(x / 8) * np.sin(y / 11)
+    frame = DepthCamera(pose=CameraPose(tilt=15)).capture(f, geom)
+    sigma = float(DepthCamera().noise_sigma(300.0))
+    for n in (12, 33):
+        X, Y = geom.sampling_grid(n)
+        z = to_grid(frame.points, geom, n)
+        assert z.shape == (n, n) and z.coverage == 1.0 and z.info.magnet_found
+        assert compare(z, f(X, Y)).rmse <= 1.5 * sigma
