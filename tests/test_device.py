@@ -515,3 +515,19 @@ def test_units_relax_at_their_own_rate(electrical):
         vd.idle(600.0)
         loss[leak] = 1 - vd.state.pixel.mean() / u0
     assert loss[0.6] > loss[1.6] > 0                          # a leakier unit relaxes faster
+
+
+def test_virtual_relay_sequence_of_a_ps_frame():
+    vd = VirtualDevice(unit=None, timescale=float("inf"), electrical="ideal", shape=PlateShape(m=15))
+    V = np.random.default_rng(4).uniform(-1, 1, (6, 6)).round(2)
+    with SerialDevice(vd.url) as d:
+        d.frame(V, dwell=3.0)
+    masks = [m for _, m in vd.history]
+    want = []
+    for rnd in (0, 1):
+        for i in range(6):
+            cols = V[i] > 0 if rnd == 0 else V[i] < 0
+            want.append(1 << i | sum(1 << (6 + j) for j in range(6) if cols[j]))
+    assert masks == want + [0]
+    times = [t for t, _ in vd.history]
+    assert np.allclose(np.diff(times), 3.0)

@@ -692,9 +692,11 @@ class VirtualDevice:
             self._advance(step, seconds)
 
     def float_all(self) -> None:
+        """Every line floats (recorded in ``history`` when it changes anything)."""
         with self._lock:
             self._relays = 0
-            self.history.append((self.t, 0))
+            if self.history and self.history[-1][1] != 0:
+                self.history.append((self.t, 0))
 
     # -------------------------------------------------------- Python API
     def run_wire(self, wires: list[WireStep], progress=None, steps_for_progress=None) -> "RunSummary":
