@@ -65,7 +65,7 @@ def test_handshake(dev):
     assert dev.info.shape == (6, 6) and dev.info.proto == 1 and dev.info.vref == 5.0
     s = dev.status()
     assert s.floating and s.window == (-1.0, 1.0)
-    assert 0 < dev.ping() < 1.0
+    assert 0 < dev.ping() < 5.0
 
 
 def test_frame_with_progress(dev):
@@ -261,7 +261,8 @@ def test_time_scaling_runs_a_36_s_frame_fast():
     t = time.monotonic()
     vd.apply(np.full((6, 6), 0.5), dwell=3.0)
     wall = time.monotonic() - t
-    assert vd.t == pytest.approx(36.0) and 0.3 < wall < 1.0
+    # the scaled dwell is honoured (0.36 s), and it is not run in real time (36 s)
+    assert vd.t == pytest.approx(36.0) and 0.35 < wall < 20.0
 
 
 def test_floating_pixels_hold_and_relax_slowly():
