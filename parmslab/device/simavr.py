@@ -203,3 +203,31 @@ class SimulatedMCU:
 
 
 __all__ = ["SimulatedMCU", "SimEvent", "build_firmware", "relay_timeline", "FIRMWARE_DIR"]
+
+
+def main(argv: Optional[list[str]] = None) -> int:
+    """``python -m parmslab.device.simavr [--dacs mixed] [--seconds S]``: run the firmware in
+    simavr, print its URL and the pin/DAC events until Ctrl-C (or S seconds)."""
+    import argparse
+    ap = argparse.ArgumentParser(description=main.__doc__)
+    ap.add_argument("--dacs", choices=("mux", "mixed"), default="mux")
+    ap.add_argument("--seconds", type=float, default=3600.0, help="stop after this long, s")
+    a = ap.parse_args(argv)
+    with SimulatedMCU(dacs=a.dacs, max_seconds=a.seconds + 5) as mcu:
+        print(f"PARMS firmware on a simulated ATmega2560: SerialDevice({mcu.url!r})", flush=True)
+        k = 0
+        t_end = time.monotonic() + a.seconds
+        try:
+            while mcu.alive and time.monotonic() < t_end:
+                for e in mcu.events(since=k):
+                    if e.kind != "RX":
+                        print(f"{e.t_us / 1e6:10.6f} s  {e.kind:10s} {' '.join(e.args)}", flush=True)
+                    k += 1
+                time.sleep(0.05)
+        except KeyboardInterrupt:
+            pass
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
