@@ -375,3 +375,10 @@ def test_lost_connection_is_a_device_error(built):
     finally:
         d._close_port()
         m.stop()
+
+
+def test_simavr_command_line(built, capsys):
+    from parmslab.device.simavr import main
+    assert main(["--seconds", "0.5"]) == 0
+    out = capsys.readouterr().out
+    assert "socket://127.0.0.1:" in out and "RELAY_ROWS 0x00" in out and "DAC" in out
