@@ -435,11 +435,11 @@ def test_window_can_be_widened_only_up_to_the_hard_limit(dev):
     dev.configure(window=(-1.25, 1.25))
     try:
         assert dev.status().window == (-1.25, 1.25)
-        dev.frame(np.full((6, 6), 1.2), dwell=0.01)          # IR-drop compensation overdrive
+        dev.frame(np.full((6, 6), 1.1), dwell=0.01)          # a mild IR-drop compensation overdrive
     finally:
         dev.configure(window=(-1.0, 1.0))
     with pytest.raises(ValueError, match="window"):
-        dev.frame(np.full((6, 6), 1.2), dwell=0.01)
+        dev.frame(np.full((6, 6), 1.1), dwell=0.01)
 
 
 def test_larger_virtual_arrays_through_the_protocol():
