@@ -1427,7 +1427,8 @@ def to_grid(cloud: CloudLike, geometry: ArrayGeometry | None = None, n: int = 20
     -------
     HeightGrid
         (n, n) heights, mm; NaN and ``missing`` at points without data (with a
-        warning); ``.info`` holds the :class:`CleanResult`.
+        warning); grid points on the clamped pin patch, hidden by the magnet, are
+        0 by definition; ``.info`` holds the :class:`CleanResult`.
     """
     g = geometry or ArrayGeometry()
     if level not in ("table", "fit"):
@@ -1447,6 +1448,11 @@ def to_grid(cloud: CloudLike, geometry: ArrayGeometry | None = None, n: int = 20
         max_distance = _default_max_distance(Xg, Yg)
     hg = resample(pts, (X, Y), method=method, max_distance=max_distance)
     hg.info = res
+    # grid points on the clamped pin patch are z = 0 by definition (the magnet hides them)
+    pin = g.in_pin(X, Y) & hg.missing
+    if pin.any():
+        hg[pin] = 0.0
+        hg.missing = hg.missing & ~pin
     cov = hg.coverage
     if cov < min_coverage:
         raise ValueError(f"the cloud covers only {100 * cov:.0f}% of the {X.shape} grid "

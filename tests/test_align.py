@@ -510,3 +510,13 @@ def test_plots_draw_the_numbers():
     plot_cloud(frame)
     plot_error_map(compare(meas, surface(X, Y)))
     plt.close("all")
+
+
+def test_pin_grid_point_is_zero_by_definition():
+    """n odd puts a grid point on the pin, under the magnet: z = 0 there, not a hole."""
+    rng = np.random.default_rng(19)
+    P, A, _ = synthetic_scan(rng, tilt=0.0, axis=(1, 0, 0))
+    z = to_grid(P, G, 21)
+    assert z.coverage == 1.0 and z[10, 10] == 0.0
+    X, Y = G.sampling_grid(21)
+    assert compare(z, surface(X, Y)).rmse <= 1.3 * floor(z, 0.2) + 0.05
