@@ -9,6 +9,7 @@ on one thread, as in the interactive lab on the shared CPU.
 from __future__ import annotations
 
 import json
+import os
 import time
 from pathlib import Path
 
@@ -66,26 +67,29 @@ def run() -> str:
     targets = {k: sample(t, g, 20) for k, t in static_targets(g).items()}
     for k in range(5):
         targets[f"reachable {k}"] = fwd.predict(project_voltages(rng.uniform(-1, 1, (6, 6))))
-    opt_rows, times = [], []
+    opt_rows, times, cpu = [], [], []
     for name, t in targets.items():
         inverse(t, "optimise", forward=fwd, inverse_model=inv)        # warm caches
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         r = inverse(t, "optimise", forward=fwd, inverse_model=inv, return_result=True)
-        dt = time.perf_counter() - t0
+        dt, dc = time.perf_counter() - t0, time.process_time() - c0
+        cpu.append(dc)
         rm = inverse(t, "mlp", forward=fwd, inverse_model=inv, return_result=True)
         times.append(dt)
         opt_rows.append(f"| {name} | {rm.residual_rmse:.3f} | {r.residual_rmse:.3f} | {r.iterations} | "
-                        f"{dt * 1e3:.1f} ms | {'yes' if r.constraints.satisfied else 'NO'} |")
+                        f"{dt * 1e3:.1f} ms ({dc * 1e3:.1f} ms CPU) | {'yes' if r.constraints.satisfied else 'NO'} |")
 
     fem_line = "not measured (no dataset with solve times)"
     ds = ROOT / "data" / "dataset"
-    if ds.is_dir() and any(ds.glob("*.h5")):
+    src_ds = ds if (ds.is_dir() and any(ds.glob("*.h5"))) else mdir / "fem_samples.h5"
+    if src_ds.exists():
         try:
             from parmslab.models.data import load_fem_data
-            d = load_fem_data(ds)
+            d = load_fem_data(src_ds)
             if d.seconds is not None:
                 s = d.seconds[np.isfinite(d.seconds)]
-                fem_line = f"{np.median(s):.1f} s median per sample ({len(s)} samples of data/dataset)"
+                fem_line = (f"{np.median(s):.0f} s median per sample ({len(s)} samples of "
+                            f"{src_ds.relative_to(ROOT)}, as recorded when they were solved)")
         except Exception as exc:  # pragma: no cover
             fem_line = f"dataset unreadable ({exc})"
 
@@ -101,8 +105,10 @@ def run() -> str:
            "not all reachable: their residual is the best the 6 x 6 sheet can do under the constraints).", "",
            "| target | MLP RMSE [mm] | optimised RMSE [mm] | SLSQP iterations | optimise time | constraints |",
            "| --- | ---: | ---: | ---: | ---: | --- |", *opt_rows, "",
-           f"Optimise time per target: median {np.median(times) * 1e3:.1f} ms, max {np.max(times) * 1e3:.1f} ms "
-           "(goal <= 20 ms).", ""]
+           f"Optimise time per target: median {np.median(times) * 1e3:.1f} ms wall "
+           f"({np.median(cpu) * 1e3:.1f} ms CPU), max {np.max(times) * 1e3:.1f} ms wall (goal <= 20 ms). "
+           f"Load average when measured: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores "
+           "(wall time on a shared machine includes waiting for a core).", ""]
     mfile = mdir / "metrics.json"
     if mfile.is_file():
         m = json.loads(mfile.read_text())
@@ -115,6 +121,17 @@ def run() -> str:
                 f"| inverse voltage R2 | {ev['inverse_r2']:.4f} | >= 0.98 |",
                 f"| inverse voltage RMSE | {ev['inverse_rmse']:.3f} V | |",
                 f"| surrogate surface RMSE of inverse voltages | {ev['inverse_surface_rmse']:.3f} mm | |", ""]
+    ms = mdir / "multistability.json"
+    if ms.is_file():
+        d = json.loads(ms.read_text())
+        out += ["### FEM sensitivity to tiny voltage changes (the multistability bound)", "",
+                f"`{d['command']}`: random patterns of the paper's sampler, each pixel moved by "
+                "+-0.01 V, FEM re-solved from flat; surface change against the unperturbed solve.", "",
+                "| pattern | height range [mm] | RMSE change [mm] | max change [mm] |", "| --- | ---: | --- | --- |"]
+        for k, r in enumerate(d["samples"]):
+            out.append(f"| {k} | {r['height_range']:.1f} | {', '.join(f'{v:.3f}' for v in r['rmse'])} | "
+                       f"{', '.join(f'{v:.2f}' for v in r['max_abs'])} |")
+        out.append("")
     return "\n".join(out)
 
 
