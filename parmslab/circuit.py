@@ -864,10 +864,12 @@ def to_spice(crossbar: Crossbar, schedule: Schedule, v0: Union[None, CrossbarSta
     """
     crossbar.check_schedule(schedule)
     xb = crossbar
-    if xb.ion_threshold > 0:
-        raise ValueError(f"ion_threshold = {xb.ion_threshold} V is not exported to SPICE; use ion_threshold=0")
     nr, nc = xb.geometry.shape
     npx = nr * nc
+    if xb.ion_threshold > 0:
+        # a behavioural dead band made ngspice 39 stop ("timestep too small") at the first
+        # topology switch; the PWL solver is checked by time-step convergence instead
+        raise ValueError(f"ion_threshold = {xb.ion_threshold} V is not exported to SPICE; use ion_threshold=0")
     G = sp.triu(xb.G, k=1).tocoo()
     Cm = sp.triu(xb.C, k=1).tocoo()
     lines = [f"* parmslab crossbar {nr}x{nc}, blockers={xb.blockers}, {len(schedule)} steps",
@@ -965,6 +967,9 @@ def run_spice(crossbar: Crossbar, schedule: Schedule, v0: Union[None, CrossbarSt
             raise RuntimeError(f"ngspice failed (rc={p.returncode}): {p.stderr[-500:] or p.stdout[-500:]}")
         data = np.loadtxt(out, skiprows=1)
     t = data[:, 0]
+    if t[-1] < schedule.duration * (1 - 1e-6):
+        raise RuntimeError(f"ngspice stopped at t = {t[-1]:.4g} s of {schedule.duration:.4g} s: "
+                           f"{p.stdout[-300:]}")
     v = data[:, 1:]
     vc, va, vb, vr = (v[:, k * npx:(k + 1) * npx] for k in range(4))
     pix = ((vc - va) + (vb - vr)).reshape(-1, nr, nc)

@@ -256,3 +256,12 @@ def test_ion_threshold_suppresses_sneak_paths():
         to_spice(Crossbar(ion_threshold=0.3), progressive(V))
     with pytest.raises(ValueError, match="ion_threshold"):
         Crossbar(ion_threshold=2.0)
+
+
+def test_ion_threshold_pwl_solver_converges_in_the_time_step():
+    g = ArrayGeometry(rows=3, cols=3)
+    V = np.array([[1.0, 0, 0], [0, -0.5, 0], [0, 0, 0.3]])
+    ends = [Crossbar(g, ion_threshold=0.3, dt=dt).simulate(progressive(V, offset=0.3)).step_end
+            for dt in (0.2, 0.1, 0.05)]
+    d1, d2 = np.max(np.abs(ends[0] - ends[2])), np.max(np.abs(ends[1] - ends[2]))
+    assert d2 < 0.01 and d2 < d1
