@@ -1449,7 +1449,7 @@ def to_grid(cloud: CloudLike, geometry: ArrayGeometry | None = None, n: int = 20
     hg = resample(pts, (X, Y), method=method, max_distance=max_distance)
     hg.info = res
     # grid points on the clamped pin patch are z = 0 by definition (the magnet hides them)
-    pin = g.in_pin(X, Y) & hg.missing
+    pin = g.in_pin(X, Y)
     if pin.any():
         hg[pin] = 0.0
         hg.missing = hg.missing & ~pin
