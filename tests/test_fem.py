@@ -146,7 +146,7 @@ def test_small_voltage_matches_linear_kirchhoff_plate_morley():
     rng = np.random.default_rng(3)
     V = 1e-4 * rng.choice([-1.0, -0.5, 0.5, 1.0], size=SMALL.shape)
     sol = solve_sheet(V, geometry=SMALL, stability=False, options=NewtonOptions(xtol=1e-11))
-    ms, wz = _morley_plate(SMALL, V, 0.0118, 0.25)
+    ms, wz = _morley_plate(SMALL, V, 0.0118, 0.375)
     from parmslab.fem.sheet import interpolate_nodal
     X, Y = SMALL.sampling_grid(15)
     z_fem = sol.grid(15)[..., 2]
@@ -188,30 +188,32 @@ def test_equilibrium_is_a_local_energy_minimum():
 
 def test_single_pixel_is_bistable_and_rolls_into_a_cylinder():
     # an isotropic natural curvature far past the misfit-plate bifurcation: the
-    # ramped (symmetric) dome is unstable; the stable shapes are cylinders with
-    # curvature (1 + nu) k (minimum of the bending energy at zero transverse curvature)
-    g = ArrayGeometry(rows=1, cols=1, pixel=20.0, gap=0.0, margin=0.0, pin=1.0)
-    k = LAM.natural_curvature(0.5)
-    ramp = solve_sheet([[0.5]], geometry=g, h=1.0)
-    stab = solve_sheet([[0.5]], geometry=g, h=1.0, stabilise=True)
-    assert ramp.stability < 0 < stab.stability
-    assert stab.energy < ramp.energy
-    assert stab.branch.endswith("+descent")
-    # curvature along the rolled direction from the mid-line nodes
-    from parmslab.fem.sheet import interpolate_nodal
-    xs = np.linspace(-9, 9, 19)
-    zx = interpolate_nodal(stab.mesh, stab.deformed, xs, np.zeros_like(xs))
-    zy = interpolate_nodal(stab.mesh, stab.deformed, np.zeros_like(xs), xs)
-    # the rolled direction bends much more than the other one
-    bend = [np.ptp(zx[:, 2]), np.ptp(zy[:, 2])]
-    roll = zx if bend[0] > bend[1] else zy
-    pts = roll[:, [0, 2]] if bend[0] > bend[1] else roll[:, [1, 2]]
-    # fit a circle through the mid-line: algebraic fit
-    A = np.column_stack([2 * pts, np.ones(len(pts))])
-    c = np.linalg.lstsq(A, (pts**2).sum(axis=1), rcond=None)[0]
-    R = np.sqrt(c[2] + c[0] ** 2 + c[1] ** 2)
-    assert 1 / R == pytest.approx((1 + LAM.nu_eff) * k, rel=0.05)
-    assert min(bend) < 0.2 * max(bend)
+    # stable shapes are cylinders with curvature (1 + nu) k (the minimum of the
+    # bending energy at zero transverse curvature), rolled along x or along y:
+    # two distinct stable equilibria of equal energy for the same voltage
+    g = ArrayGeometry(rows=1, cols=1, pixel=12.0, gap=0.0, margin=0.0, pin=1.0)
+    k = LAM.natural_curvature(1.0)
+    a = solve_sheet([[1.0]], geometry=g, h=1.0, stabilise=True)
+    assert a.stability > 0
+    from parmslab.fem.sheet import sheet_model
+    shell = sheet_model(g, 1.0).shell
+    bt = shell.curvature(a.deformed)
+    r = np.hypot(*shell.mesh.centroid.T)
+    bm = bt[r > 2.0].mean(axis=0)
+    kap = np.linalg.eigvalsh([[bm[0], bm[2]], [bm[2], bm[1]]])
+    k1, k2 = kap[np.argmax(np.abs(kap))], kap[np.argmin(np.abs(kap))]
+    # (free-edge boundary layers lower the mean a little)
+    assert k1 == pytest.approx((1 + LAM.nu_eff) * k, rel=0.07)
+    assert abs(k2) < 0.2 * abs(k1)
+    # the transposed shape is the other stable state
+    P = a.reference
+    key = {(round(x, 6), round(y, 6)): i for i, (x, y, _) in enumerate(P)}
+    perm = np.array([key[(round(y, 6), round(x, 6))] for x, y, _ in P])
+    xt = a.deformed[perm][:, [1, 0, 2]]
+    b = solve_sheet([[1.0]], geometry=g, h=1.0, initial=xt)
+    assert b.branch == "continued" and b.stability > 0
+    assert b.energy == pytest.approx(a.energy, rel=1e-5)
+    assert np.max(np.linalg.norm(b.deformed - a.deformed, axis=1)) > 1.0
 
 
 def test_bad_input_raises_clear_errors():
@@ -239,3 +241,27 @@ def test_convergence_failure_reports_load_fraction():
         solve_sheet(np.ones(SMALL.shape), geometry=SMALL, options=opts)
     assert 0.0 <= ei.value.load_fraction < 1.0
     assert "load fraction" in str(ei.value)
+
+
+def test_mesh_convergence_large_deformation_below_one_percent():
+    # default element size (1.5 mm, 2 elements per gap) against the halved mesh:
+    # the height range of a strongly bent 2 x 2 sheet changes by less than 1 %
+    g = ArrayGeometry(rows=2, cols=2, margin=3.0)
+    V = np.array([[1.0, -0.6], [0.3, 0.8]])
+    a = solve_sheet(V, geometry=g, stability=False)
+    b = solve_sheet(V, geometry=g, h=0.75, gap_elements=4, stability=False)
+    assert a.height_range() > 5.0
+    assert abs(a.height_range() - b.height_range()) < 0.01 * b.height_range()
+
+
+def test_mesh_convergence_rate_small_deformation():
+    g = ArrayGeometry(rows=2, cols=2, margin=1.5)
+    V = 1e-4 * np.array([[1.0, -0.6], [0.3, 0.8]])
+    opts = NewtonOptions(xtol=1e-12)
+    z = [solve_sheet(V, geometry=g, h=h, gap_elements=ge, stability=False, options=opts).grid(10)[..., 2]
+         for h, ge in ((3.0, 1), (1.5, 2), (0.75, 4))]
+    d1 = np.max(np.abs(z[0] - z[1]))
+    d2 = np.max(np.abs(z[1] - z[2]))
+    rate = np.log2(d1 / d2)
+    assert rate > 0.8          # observed ~1 (curvature jumps at the pixel edges)
+    assert d2 < 0.02 * np.max(np.abs(z[2]))

@@ -29,12 +29,15 @@ Array = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 
 
-def _axis_nodes(breaks: list[float], h: float) -> Array:
-    """Coordinates through sorted break points with uniform spacing <= h in each interval."""
+def _axis_nodes(breaks: list[float], h: float, short: float = 0.0, n_short: int = 1) -> Array:
+    """Coordinates through sorted break points with uniform spacing <= h in each interval
+    (and at least ``n_short`` elements in intervals no longer than ``short``)."""
     b = np.unique(np.round(np.asarray(breaks, dtype=float), 12))
     pts = [b[:1]]
     for a, c in zip(b[:-1], b[1:]):
         n = max(1, int(math.ceil((c - a) / h - 1e-9)))
+        if c - a <= short + 1e-9:
+            n = max(n, n_short)
         pts.append(np.linspace(a, c, n + 1)[1:])
     return np.concatenate(pts)
 
@@ -197,7 +200,7 @@ def default_element_size(geometry: ArrayGeometry) -> float:
     return h
 
 
-def sheet_mesh(geometry: ArrayGeometry, h: float | None = None) -> ShellMesh:
+def sheet_mesh(geometry: ArrayGeometry, h: float | None = None, gap_elements: int = 2) -> ShellMesh:
     """Mesh of the whole sheet (active area and margin) with nodes on pixel and pin edges.
 
     Parameters
@@ -205,12 +208,17 @@ def sheet_mesh(geometry: ArrayGeometry, h: float | None = None) -> ShellMesh:
     geometry : ArrayGeometry
     h : float, optional
         Largest element side, mm, > 0, at most half a pixel and twice the gap
-        (each gap has at least one element across, nodes on its edges). Default :func:`default_element_size`.
+        (each gap has at least one element across, nodes on its edges).
+    gap_elements : int
+        At least this many elements across each gap (>= 1; default 2: the
+        curvature changes there, see the convergence study in notebook 03). Default :func:`default_element_size`.
     """
     if not isinstance(geometry, ArrayGeometry):
         raise TypeError(f"geometry must be an ArrayGeometry, got {type(geometry).__name__}")
     if h is None:
         h = default_element_size(geometry)
+    if isinstance(gap_elements, bool) or not isinstance(gap_elements, (int, np.integer)) or gap_elements < 1:
+        raise ValueError(f"gap_elements must be an integer >= 1, got {gap_elements!r}")
     try:
         h = float(h)
     except (TypeError, ValueError):
@@ -234,7 +242,7 @@ def sheet_mesh(geometry: ArrayGeometry, h: float | None = None) -> ShellMesh:
         # the pin edge is always a break line (the clamp size matters for the whole shape)
         if min(abs(half_pin - v) for v in b) > 1e-6:
             b = sorted(b + [half_pin])
-        pos = _axis_nodes(b, h)
+        pos = _axis_nodes(b, h, geometry.gap if geometry.gap > 0 else 0.0, gap_elements)
         return np.concatenate([-pos[:0:-1], pos]) if pos[0] == 0.0 else np.concatenate([-pos[::-1], pos])
 
     xs = axis(geometry.column_x(), hx)

@@ -141,9 +141,9 @@ class SheetModel:
 
 @functools.lru_cache(maxsize=16)
 def sheet_model(geometry: ArrayGeometry = ArrayGeometry(), h: float | None = None,
-                laminate: Laminate = Laminate(), blockers: bool = True) -> SheetModel:
+                laminate: Laminate = Laminate(), blockers: bool = True, gap_elements: int = 2) -> SheetModel:
     """Build (and cache) the mesh, stiffness and voltage-field map of a sheet."""
-    mesh = sheet_mesh(geometry, h)
+    mesh = sheet_mesh(geometry, h, gap_elements)
     shell = ShellModel(mesh, laminate.membrane_stiffness, laminate.bending_stiffness, laminate.nu_eff)
     fmap = triangle_field_map(geometry, mesh, blockers=blockers)
     return SheetModel(geometry, laminate, shell, fmap, blockers, Factoriser())
@@ -152,7 +152,8 @@ def sheet_model(geometry: ArrayGeometry = ArrayGeometry(), h: float | None = Non
 def solve_sheet(V, geometry: ArrayGeometry = ArrayGeometry(), *, beta: float = DEFAULT_BETA,
                 h: float | None = None, laminate: Laminate = Laminate(), blockers: bool = True,
                 initial: SheetSolution | Array | None = None, stability: bool = True,
-                stabilise: bool = False, options: NewtonOptions | None = None) -> SheetSolution:
+                stabilise: bool = False, options: NewtonOptions | None = None,
+                gap_elements: int = 2) -> SheetSolution:
     """Large-deformation equilibrium of the sheet for pixel voltages ``V``.
 
     Parameters
@@ -180,6 +181,8 @@ def solve_sheet(V, geometry: ArrayGeometry = ArrayGeometry(), *, beta: float = D
         If the ramped equilibrium is unstable, descend along its unstable mode
         to a stable one.
     options : NewtonOptions, optional
+    gap_elements : int
+        Minimum number of elements across a gap (default 2).
 
     Returns
     -------
@@ -200,7 +203,7 @@ def solve_sheet(V, geometry: ArrayGeometry = ArrayGeometry(), *, beta: float = D
         raise ValueError(f"beta must be a finite number in [0, 1] 1/V, got {beta!r}")
     if h is None:
         h = default_element_size(geometry)
-    model = sheet_model(geometry, float(h), laminate, bool(blockers))
+    model = sheet_model(geometry, float(h), laminate, bool(blockers), int(gap_elements))
     shell = model.shell
     b0 = model.natural_curvature(Vc, float(beta))
     stats = SolverStats()

@@ -257,6 +257,14 @@ class ShellModel:
         xe = x.reshape(-1)[self._dofs]                                     # (m, 18)
         return np.einsum("mpa,ma->mp", self._B, xe)
 
+    def curvature(self, x: Array) -> Array:
+        """Second fundamental form of each triangle (m, 3) [b_xx, b_yy, b_xy], 1/mm, at x (n, 3) mm."""
+        u = self._unum(x)
+        f0, f1 = u[:, 0:6:2], u[:, 1:6:2]
+        c = np.cross(f0, f1)
+        n = c / np.linalg.norm(c, axis=1, keepdims=True)
+        return np.einsum("mi,mik->mk", n, u[:, 6:].reshape(-1, 3, 3))
+
     def element_energy(self, x: Array, b0: Array) -> Array:
         """Energy of each triangle (m,), N mm, at positions x (n, 3) mm."""
         e, _, _ = element_derivatives(self._unum(x), np.asarray(b0, float), self.mesh.area,
