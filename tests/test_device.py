@@ -532,3 +532,22 @@ def test_virtual_relay_sequence_of_a_ps_frame():
     assert masks == want + [0]
     times = [t for t, _ in vd.history]
     assert np.allclose(np.diff(times), 3.0)
+
+
+def test_parmssim_port_follows_pyserial_read_semantics():
+    import serial
+    from parmslab.device.protocol import encode
+    p = serial.serial_for_url("parmssim://?physics=0", timeout=0.3)
+    try:
+        p.reset_input_buffer()
+        assert p.read(5) == b"" and p.in_waiting == 0          # nothing: waits the timeout
+        p.write(encode("1 PING"))
+        line = p.readline()
+        assert line.startswith(b"$1 OK PING") and line.endswith(b"\n")
+        p.write(encode("2 PING"))
+        t = time.monotonic()
+        data = p.read(1000)                                    # fewer than asked: returns at the timeout
+        assert data.startswith(b"$2 OK PING") and time.monotonic() - t >= 0.25
+    finally:
+        p.close()
+    assert not p.is_open

@@ -352,12 +352,17 @@ class Serial(SerialBase):
         return len(self.controller.out)
 
     def read(self, size: int = 1) -> bytes:
+        """Up to ``size`` bytes: waits until ``size`` are there or the timeout passes (pyserial semantics)."""
         if not self.is_open:
             raise PortNotOpenError()
         c = self.controller
         deadline = None if self._timeout is None else time.monotonic() + self._timeout
+        out = bytearray()
         with c.cond:
-            while not c.out:
+            while True:
+                out += c.take(size - len(out))
+                if len(out) >= size:
+                    break
                 if deadline is not None:
                     rem = deadline - time.monotonic()
                     if rem <= 0:
@@ -365,7 +370,7 @@ class Serial(SerialBase):
                     c.cond.wait(rem)
                 else:
                     c.cond.wait(0.1)
-        return c.take(size)
+        return bytes(out)
 
     def write(self, data) -> int:
         if not self.is_open:
