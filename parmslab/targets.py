@@ -37,7 +37,7 @@ Array = NDArray[np.float64]
 HeightFunction = Callable[[Array, Array], Array]
 
 __all__ = ["Target", "dome", "saddle", "ridge", "wave", "letter", "sequence", "static_targets",
-           "all_targets", "sample", "write_stl", "read_stl", "write_all", "main"]
+           "all_targets", "sample", "write_stl", "read_stl", "write_all", "load_all", "main"]
 
 
 def _pos(name: str, v: Any, allow_zero: bool = False, signed: bool = False) -> float:
@@ -439,6 +439,26 @@ def write_all(out: str | Path = "data/targets", geometry: ArrayGeometry | None =
     w, h = g.sample_size
     (out / "README.md").write_text(_README.format(w=w, h=h, sp=spacing, rows="\n".join(rows)))
     return paths
+
+
+def load_all(folder: str | Path = "data/targets", geometry: ArrayGeometry | None = None,
+             n: int = 20) -> dict[str, Array]:
+    """Every ``*.stl`` target in ``folder`` sampled to the (n, n) grid, by file stem.
+
+    Parameters
+    ----------
+    folder : str or Path
+        Folder of STL height fields (default the shipped ``data/targets``).
+    geometry : ArrayGeometry
+        The device, default the paper's.
+    n : int
+        Grid points per side.
+    """
+    folder = Path(folder)
+    files = sorted(folder.glob("*.stl"))
+    if not files:
+        raise ValueError(f"{folder}: no .stl targets (make them with python -m parmslab.targets)")
+    return {p.stem: sample(p, geometry, n) for p in files}
 
 
 def main(argv: Sequence[str] | None = None) -> int:

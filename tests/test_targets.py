@@ -94,9 +94,13 @@ def test_shipped_files_are_remade_by_the_cli(tmp_path):
 
 
 def test_shipped_stl_sample_to_the_functions():
+    grids = T.load_all(DATA, G, 20)
+    assert sorted(grids) == sorted(T.all_targets(G))
     for name, t in T.all_targets(G).items():
-        z = T.sample(DATA / f"{name}.stl", G)
+        z = grids[name]
         assert np.abs(z - t.grid(G)).max() < 0.3, name                 # 1.5 mm triangulation
+    with pytest.raises(ValueError, match="no .stl"):
+        T.load_all(DATA.parent / "nonexistent_folder")
 
 
 def test_point_set_targets_and_bad_targets(tmp_path):
