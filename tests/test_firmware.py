@@ -94,6 +94,62 @@ def test_handshake_and_status(dev):
 
 
 # ---------------------------------------------------------- a PS frame
+def expected_events(intended, rr, rc, gp, dac, mux):
+    """The output events the firmware must produce for a list of steps, written from its rules:
+    break (lines that open or change level), set GPIO, write changed DAC codes of connected
+    columns (selecting the TCA9548A channel when it changes), make; at the end every line
+    floats and every DAC goes to the safe code 0. ``(kind, value...)`` tuples; unchanged
+    port writes produce no event."""
+    out = []
+    dac = list(dac)
+
+    def relays(nr, nc):
+        nonlocal rr, rc
+        if nr != rr:
+            out.append(("RELAY_ROWS", nr))
+            rr = nr
+        if nc != rc:
+            out.append(("RELAY_COLS", nc))
+            rc = nc
+
+    def write_dac(j, code):
+        nonlocal mux
+        if mux != j:
+            out.append(("MUX", 1 << j))
+            mux = j
+        out.append(("DAC", j, code))
+        dac[j] = code
+
+    for wr, wc, wg, codes in intended:
+        keep_r = rr & wr & ~(gp ^ wg)
+        keep_c = rc & wc & ~sum(1 << j for j, c in codes.items() if dac[j] != c)
+        relays(keep_r, keep_c)
+        g = wg & wr
+        if g != gp:
+            out.append(("GPIO_ROWS", g))
+            gp = g
+        for j in range(COLS):
+            if j in codes and dac[j] != codes[j]:
+                write_dac(j, codes[j])
+        relays(wr, wc)
+    relays(0, 0)
+    for j in range(COLS):
+        write_dac(j, 0)
+    if gp != 0:
+        out.append(("GPIO_ROWS", 0))
+    return out
+
+
+def _as_tuples(events):
+    out = []
+    for e in events:
+        if e.kind in ("RELAY_ROWS", "RELAY_COLS", "GPIO_ROWS", "MUX"):
+            out.append((e.kind, e.value))
+        elif e.kind == "DAC":
+            out.append(("DAC", int(e.args[0]), int(e.args[1])))
+    return out
+
+
 def test_ps_frame_exact_output_sequence(mcu, dev):
     V = np.array([[0.5, -0.5, 0.0, 1.0, -1.0, 0.25],
                   [0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
@@ -118,6 +174,14 @@ def test_ps_frame_exact_output_sequence(mcu, dev):
             cols = [j for j in range(COLS) if (mv[i, j] > 0 if rnd == 0 else mv[i, j] < 0)]
             codes = {j: (mv_to_code(mv[i, j]) if rnd == 0 else DAC_FULL - mv_to_code(-mv[i, j])) for j in cols}
             intended.append((1 << i, sum(1 << j for j in cols), (1 << i) if rnd else 0, codes))
+
+    # 0. the exact event sequence, from the state before the frame
+    before = mcu.events()[:since]
+    _, rr0, rc0, gp0, dac0 = replay(before)[-1]
+    mux_before = [e for e in before if e.kind == "MUX"]
+    mux0 = mux_before[-1].value.bit_length() - 1 if mux_before else -1
+    got = _as_tuples(mcu.events(OUTPUTS + ("MUX",), since))
+    assert got == expected_events(intended, rr0, rc0, gp0, dac0, mux0)
 
     # 1. the closed-relay states, in order, are exactly the intended steps; each one's levels are right
     states = []
