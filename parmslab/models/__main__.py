@@ -41,7 +41,10 @@ def _load(args):
     torch.set_num_threads(max(1, args.threads))
     data = load_fem_data(args.data)
     N = len(data)
-    n_test = args.n_test if args.n_test is not None else min(1000, max(1, N // 5))
+    n_test = args.n_test if args.n_test is not None else min(1000, max(2, N // 5))
+    if n_test < 2 or n_test > N - 4:
+        raise SystemExit(f"--n-test must be in [2, {N - 4}] for {N} samples (R2 needs 2 test samples, "
+                         f"training at least 4), got {n_test}")
     tr, te = split_indices(N, n_test, seed=args.seed)
     return data, tr, te
 

@@ -146,6 +146,8 @@ class SurrogateMLP:
         Seeds weight initialisation, the validation split and the shuffling.
     device : str, optional
         ``"cpu"``, ``"cuda"``, or ``"auto"`` (a GPU when present, else the CPU).
+    output : str, optional
+        Alias of ``field``.
 
     Examples
     --------
@@ -173,7 +175,10 @@ class SurrogateMLP:
         vmax: float = 1.0,
         seed: int = 0,
         device: str | None = "auto",
+        output: str | None = None,
     ) -> None:
+        if output is not None:          # alias: ForwardMLP(output="displacement")
+            field = output
         if geometry is None:
             geometry = ArrayGeometry()
         if not isinstance(geometry, ArrayGeometry):
@@ -289,6 +294,8 @@ class SurrogateMLP:
         val_fraction: float | None = None,
         seed: int | None = None,
         progress: bool = True,
+        verbose: bool | None = None,
+        validation_split: float | None = None,
         checkpoint: str | os.PathLike | None = None,
         checkpoint_every: int = 10,
         resume: bool = True,
@@ -309,7 +316,9 @@ class SurrogateMLP:
         lr, batch_size, patience, val_fraction, seed : optional
             Override the configured values for this call (see the class).
         progress : bool
-            Show a ``tqdm.auto`` bar (notebook widget or terminal).
+            Show a ``tqdm.auto`` bar (notebook widget or terminal); ``verbose`` is an alias.
+        validation_split : float, optional
+            Alias of ``val_fraction``.
         checkpoint : path, optional
             File to save the training state to every ``checkpoint_every`` epochs (and
             on interruption); with ``resume=True`` an existing checkpoint for the same
@@ -338,6 +347,10 @@ class SurrogateMLP:
             val = (Xv, Yv)
         elif Xf.shape[0] < 4:
             raise ValueError(f"need at least 4 training samples for a validation split, got {Xf.shape[0]}")
+        if verbose is not None:
+            progress = bool(verbose)
+        if validation_split is not None:
+            val_fraction = validation_split
         if max_epochs is not None and epochs is not None and max_epochs != epochs:
             raise ValueError(f"give max_epochs or epochs, not both ({max_epochs} != {epochs})")
         over = {k: v for k, v in dict(max_epochs=max_epochs if max_epochs is not None else epochs, lr=lr,
