@@ -18,20 +18,20 @@ Host to device: ``<seq> <CMD> <args...>`` with ``seq`` in 1..65535.
 Device to host: ``<seq> OK <CMD> <k=v ...>``, ``<seq> ERR <code> <NAME> <detail>``
 and unsolicited events ``0 EVT <NAME> <args>``.
 
-========  ==========================================  =============================
-command   arguments                                   reply
-========  ==========================================  =============================
-HELLO                                                 ``OK HELLO PARMS proto= fw= rows= cols= bits= vref_mv= qcap= line= mux=``
-PING                                                  ``OK PING ms=<uptime>``
-STATUS                                                state, step, queued, relays, gpio, error counters
-CFG       ``WDOG ms`` | ``WINDOW vmin_mv vmax_mv`` |  ``OK CFG <what>`` (window at most +-2000 mV)
-          ``MUX hex`` | ``DAC j hex ch`` | ``RELAY ms``
-          | ``SAFE code``
-STEP      ``relays gpio c0 .. c5 dwell_ms``           ``OK STEP queued=n``
-FRAME     ``dwell_ms v00 .. v55`` (mV, row-major)     ``OK FRAME queued=n``; starts the run
-RUN                                                   ``OK RUN queued=n``; events ``STEP k q`` .. ``DONE k``
-STOP, CLEAR                                           every line floats, queue emptied
-========  ==========================================  =============================
+Commands (reply after the arrow):
+
+* ``HELLO`` -> ``OK HELLO PARMS proto= fw= rows= cols= bits= vref_mv= qcap= line= mux=``
+* ``PING`` -> ``OK PING ms=<uptime>``
+* ``STATUS`` -> ``OK STATUS state= step= queued= relays= gpio= crc= frame= cmd= window= wdog=
+  i2c= ok= wdog_ms= relay_ms= vmin_mv= vmax_mv=`` (outputs now and error counters)
+* ``CFG WDOG ms`` | ``CFG WINDOW vmin_mv vmax_mv`` (at most +-2000 mV) | ``CFG MUX hex``
+  (0: none) | ``CFG DAC j hex ch`` (ch -1: no mux) | ``CFG RELAY ms`` | ``CFG SAFE code``
+  -> ``OK CFG <what>``; refused while running
+* ``STEP relays gpio c0 .. c5 dwell_ms`` -> ``OK STEP queued=n`` (window checked first)
+* ``FRAME dwell_ms v00 .. v55`` (pixel mV, row-major) -> ``OK FRAME queued=n``; a PS frame
+  (:func:`frame_steps`) is queued and the run starts
+* ``RUN`` -> ``OK RUN queued=n``; events ``STEP k queued`` as each step starts, ``DONE k``
+* ``STOP``, ``CLEAR`` -> every line floats, the queue is emptied
 
 ``relays`` is a hex mask, bit ``i`` = scan line (row) ``i``, bit ``6 + j`` = data
 line (column) ``j`` (for a 6 x 6 array); ``gpio`` a hex mask of rows at 5 V; a
