@@ -578,7 +578,6 @@ class _ImagePane:
             lim = 5.0 * math.ceil(top / 5.0)
         self.lim = lim
         self.image.value = heatmap_png(self.data, -lim, lim, cmap=self.cmap, scale=self.scale)
-        self.image.tooltip = f"colour range +-{lim:g} mm"
 
 
 class VoltagePanel:
