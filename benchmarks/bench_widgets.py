@@ -56,6 +56,8 @@ def _inverse_time() -> np.ndarray:
 
 
 def run() -> str:
+    import os
+    load0 = os.getloadavg()[0]
     rows = []
     for view in ("none", "static"):
         t, build = _slider_times(view)
@@ -68,7 +70,8 @@ def run() -> str:
         "## Widgets",
         "",
         "Slider change -> updated figure data (predicted surface, heat map PNG, 3-D view), "
-        "shipped forward MLP, one pixel changed per event, in the kernel's process.",
+        "shipped forward MLP, one pixel changed per event, in the kernel's process. "
+        f"Machine load average at the start: {load0:.1f} (on {os.cpu_count()} cores; other jobs share it).",
         "",
         "| 3-D view | events | median ms | p95 ms | max ms | p95 <= 50 ms | panel build s |",
         "|---|---|---|---|---|---|---|",

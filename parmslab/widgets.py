@@ -308,10 +308,29 @@ def _as_predictor(obj) -> Callable[[Voltages], Surface]:
     if obj is None:
         return None  # type: ignore[return-value]
     if hasattr(obj, "predict") and callable(obj.predict):
+        if hasattr(obj, "torch_module"):
+            return _single_thread(lambda V: np.asarray(obj.predict(V), dtype=float))
         return lambda V: np.asarray(obj.predict(V), dtype=float)
     if callable(obj):
         return lambda V: np.asarray(obj(V), dtype=float)
     raise TypeError(f"predictor must have predict(V) or be callable V -> z (mm), got {type(obj).__name__}")
+
+
+def _single_thread(fn):
+    """One sample through a small MLP: torch's intra-op threads only add latency (several
+    ms on a loaded 2-core machine instead of < 1 ms), so predict on one thread."""
+    import torch
+
+    def run(V):
+        n = torch.get_num_threads()
+        if n == 1:
+            return fn(V)
+        torch.set_num_threads(1)
+        try:
+            return fn(V)
+        finally:
+            torch.set_num_threads(n)
+    return run
 
 
 def _short(e: BaseException) -> str:

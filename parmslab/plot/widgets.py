@@ -144,7 +144,7 @@ def choose_backend(backend: str = "auto") -> str:
     if FAST or os.environ.get("PARMSLAB_FAST", "").strip() in ("1", "true", "yes", "on"):
         return "static"
     try:
-        import trame  # noqa: F401
+        import trame_pyvista  # noqa: F401  (pyvista's trame viewer; pip install trame-pyvista)
         import trame_vtk  # noqa: F401
     except ImportError:
         return "static"
@@ -219,10 +219,18 @@ class SurfaceView:
         # trame: build the plotter now, the viewer widget is created on first show
         self._ensure_plotter()
         try:
-            self._viewer = self._plotter.show(jupyter_backend="trame", return_viewer=True)
-            return self._viewer
-        except Exception as e:  # no server / no frontend: fall back to a static image
+            import warnings
+            with warnings.catch_warnings():
+                warnings.simplefilter("error", UserWarning)      # pyvista warns, then falls back to static
+                viewer = self._plotter.show(jupyter_backend="trame", return_viewer=True)
+            if not isinstance(viewer, w.Widget):
+                raise TypeError(f"pyvista returned a {type(viewer).__name__}, not a widget")
+            self._viewer = viewer
+            return viewer
+        except Exception as e:  # no trame server / no frontend: a static image instead
             self.error = f"trame viewer unavailable ({type(e).__name__}: {e}); static image instead"
+            self._plotter.close()
+            self._plotter = None
             self.backend = "static"
             img = w.Image(format="png", layout=w.Layout(width=f"{self.window_size[0]}px"))
             img.add_class("parms-surface3d")
