@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from .sheet import SheetSolution, sheet_model, solve_sheet
 from .strip import StripSolution, solve_strip
+from .calibrate import CalibrationResult, calibrate_beta
 from .solver import FEMConvergenceError, NewtonOptions
 
-__all__ = ["solve_sheet", "solve_strip", "StripSolution", "SheetSolution", "FEMConvergenceError", "NewtonOptions", "sheet_model"]
+__all__ = ["solve_sheet", "solve_strip", "calibrate_beta", "CalibrationResult", "StripSolution", "SheetSolution", "FEMConvergenceError", "NewtonOptions", "sheet_model"]

@@ -176,7 +176,7 @@ def _damped_newton(model: ShellModel, x: Array, b0: Array, opts: NewtonOptions, 
 
 def continuation(model: ShellModel, b0: Array, x0: Array | None = None,
                  opts: NewtonOptions | None = None, fac: Factoriser | None = None,
-                 stats: SolverStats | None = None) -> tuple[Array, float, SolverStats]:
+                 stats: SolverStats | None = None, callback=None) -> tuple[Array, float, SolverStats]:
     """Ramp the natural curvature ``lambda * b0`` from 0 to 1 starting at ``x0`` (flat by default).
 
     Returns (positions (n, 3) mm, energy N mm, stats). Raises FEMConvergenceError.
@@ -204,6 +204,8 @@ def continuation(model: ShellModel, b0: Array, x0: Array | None = None,
             x, lam, energy = xn, lt, e
             stats.load_steps += 1
             stats.load_path.append(lam)
+            if callback is not None:
+                callback(lam, x)
             if its <= 6:
                 dlam = min(opts.max_step, dlam * 1.5)
             elif its >= 14:
