@@ -60,6 +60,7 @@ from .plot.widgets import SurfaceView, heatmap_png, heatmap_rgb
 
 __all__ = [
     "VoltagePanel", "TargetSketch", "LabPanel", "DeviceLink", "FrameResult", "InverseOutcome",
+    "PlatePredictor", "lab_predictor",
     "PRESETS", "preset_voltages", "max_neighbour_step", "default_predictor", "default_fem",
     "default_inverse", "default_device_factory", "default_measure", "default_shapes", "default_sequence",
     "DEFAULT_URL", "MODELS_DIR",
@@ -231,6 +232,88 @@ def default_predictor(geometry: Optional[ArrayGeometry] = None, n: int = 20,
         raise FileNotFoundError(f"no forward model at {p}; train one with `python -m parmslab.models train` "
                                 "or pass predictor=... to the panel")
     return load_model(p, geometry=geometry, n=n, device="cpu")
+
+
+class PlatePredictor:
+    """Stand-in forward model while no trained model is shipped: the virtual device's linear plate.
+
+    :class:`parmslab.device.PlateShape` (a Kirchhoff plate with the laminate's natural
+    curvature per volt in each pixel, free edges, pinned centre) is linear in ``V``, so
+    its response is tabulated once (one solve per pixel) and ``predict`` is a matrix
+    product. Small-deflection physics: it overestimates large heights, where the FEM and
+    the MLP trained on it are the reference. :meth:`inverse` is the matching inverse
+    (least squares under the window and the neighbour limit, SLSQP).
+
+    Parameters
+    ----------
+    geometry : ArrayGeometry
+        The array.
+    n : int
+        Grid points per side.
+    m : int
+        Plate nodes per side (odd).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> p = PlatePredictor(m=15)
+    >>> z = p.predict(np.full((6, 6), 0.5))
+    >>> z.shape, bool(z[0, 0] > 0)
+    ((20, 20), True)
+    """
+
+    def __init__(self, geometry: Optional[ArrayGeometry] = None, n: int = 20, m: int = 25) -> None:
+        from .device import PlateShape
+        g = self.geometry = geometry or ArrayGeometry()
+        self.n = int(n)
+        X, Y = g.sampling_grid(self.n)
+        plate = PlateShape(m=m)
+        self.base = plate(np.zeros(g.shape), g, None).z(X, Y).ravel()
+        cols = []
+        for k in range(g.n_pixels):
+            e = np.zeros(g.n_pixels)
+            e[k] = 1.0
+            cols.append(plate(e.reshape(g.shape), g, None).z(X, Y).ravel() - self.base)
+        self.A = np.column_stack(cols)
+
+    def __repr__(self) -> str:
+        r, c = self.geometry.shape
+        return f"PlatePredictor(linear-plate stand-in for the forward MLP, {r} x {c}, n={self.n})"
+
+    def predict(self, V: ArrayLike) -> Surface:
+        """``(rows, cols)`` V -> ``(n, n)`` z, mm."""
+        v = self.geometry.check_voltages(V)
+        return (self.A @ v.ravel() + self.base).reshape(self.n, self.n)
+
+    def inverse(self, target: Surface, method: str = "optimise", neighbour_limit: float = 1.0) -> Voltages:
+        """Least-squares voltages for a target (mm) within [-1, 1] V and the strict neighbour limit."""
+        from scipy.optimize import minimize
+        from .control import neighbour_pairs
+
+        t = np.asarray(target, dtype=float).ravel() - self.base
+        g = self.geometry
+        P = neighbour_pairs(g.shape)
+        D = np.zeros((len(P), g.n_pixels))
+        D[np.arange(len(P)), P[:, 0]], D[np.arange(len(P)), P[:, 1]] = 1.0, -1.0
+        L = neighbour_limit - 1e-3
+        H, c = self.A.T @ self.A, self.A.T @ t          # 0.5 |A v - t|^2 = 0.5 v'Hv - c'v + const
+        scale = float(np.trace(H)) / len(H) or 1.0
+        H, c = H / scale, c / scale
+        r = minimize(lambda v: 0.5 * v @ H @ v - c @ v, np.zeros(g.n_pixels),
+                     jac=lambda v: H @ v - c, method="SLSQP", bounds=[(-1.0, 1.0)] * g.n_pixels,
+                     constraints=[{"type": "ineq", "fun": lambda v: np.concatenate([L - D @ v, L + D @ v]),
+                                   "jac": lambda v: np.vstack([-D, D])}], options={"maxiter": 200})
+        return np.clip(r.x, -1.0, 1.0).reshape(g.shape)
+
+
+def lab_predictor(geometry: Optional[ArrayGeometry] = None, n: int = 20):
+    """The panels' default forward model: the shipped MLP, or :class:`PlatePredictor` (with a warning)."""
+    try:
+        return default_predictor(geometry, n)
+    except FileNotFoundError as e:
+        import warnings
+        warnings.warn(f"{e}; the lab uses the linear-plate stand-in (PlatePredictor) meanwhile", stacklevel=2)
+        return PlatePredictor(geometry, n)
 
 
 def default_fem(geometry: Optional[ArrayGeometry] = None, n: int = 20) -> Callable[[Voltages], Surface]:
@@ -666,7 +749,8 @@ class VoltagePanel:
         if not (isinstance(zlim, (int, float)) and math.isfinite(zlim) and zlim > 0):
             raise ValueError(f"zlim must be finite and > 0 mm, got {zlim!r}")
         self.n, self.step, self.zlim = int(n), float(step), float(zlim)
-        self._predict = _as_predictor(predictor if predictor is not None else default_predictor(g, self.n))
+        self.predictor = predictor if predictor is not None else lab_predictor(g, self.n)
+        self._predict = _as_predictor(self.predictor)
         self._fem = fem if fem is not None else default_fem(g, self.n)
         self.link = link or DeviceLink(device_factory, device_url, geometry=g, n=self.n)
         self._rng = np.random.default_rng(seed)
@@ -937,8 +1021,13 @@ class TargetSketch:
         if method not in ("optimise", "mlp"):
             raise ValueError(f"method must be 'optimise' or 'mlp', got {method!r}")
         self.n, self.cells, self.zlim = int(n), int(cells), float(zlim)
-        self._predict = _as_predictor(predictor if predictor is not None else default_predictor(g, self.n))
-        self._inverse = inverse if inverse is not None else default_inverse
+        if predictor is None:
+            predictor = lab_predictor(g, self.n)
+        self.predictor = predictor
+        self._predict = _as_predictor(predictor)
+        if inverse is None:
+            inverse = predictor.inverse if isinstance(predictor, PlatePredictor) else default_inverse
+        self._inverse = inverse
         self.shapes = dict(default_shapes(g) if shapes is None else shapes)
         self.link = link or DeviceLink(device_factory, device_url, geometry=g, n=self.n)
         self.X, self.Y = g.sampling_grid(self.n)
@@ -1291,7 +1380,8 @@ class LabPanel:
 
         g = geometry or ArrayGeometry()
         if predictor is None:
-            predictor = default_predictor(g, n)
+            predictor = lab_predictor(g, n)
+        self.predictor = predictor
         self.link = DeviceLink(device_factory, device_url, measure=measure, geometry=g, n=n, dwell=dwell)
         self.voltage = VoltagePanel(g, predictor=predictor, fem=fem, link=self.link, n=n, view=view, zlim=zlim)
         self.sketch = TargetSketch(g, predictor=predictor, inverse=inverse, shapes=shapes, link=self.link,

@@ -386,6 +386,24 @@ def test_lab_panel_shares_one_device(forward, inv):
     assert not res.ok and "still usable" in lab.voltage.status.value
 
 
+def test_plate_stand_in_matches_the_device_plate():
+    """The stand-in used while no model is shipped is the device's plate, tabulated exactly."""
+    from parmslab.device import PlateShape
+    from parmslab.widgets import PlatePredictor
+    g = ArrayGeometry(rows=4, cols=5)
+    p = PlatePredictor(g, n=12, m=21)
+    X, Y = g.sampling_grid(12)
+    for seed in range(3):
+        V = preset_voltages("random", g, seed=seed)
+        np.testing.assert_allclose(p.predict(V), PlateShape(m=21)(V, g, None).z(X, Y), atol=1e-9)
+    target = p.predict(preset_voltages("random", g, seed=9))          # reachable by construction
+    v = p.inverse(target)
+    assert v.min() >= -1 and v.max() <= 1 and max_neighbour_step(v) < 1.0
+    assert np.sqrt(np.mean((p.predict(v) - target) ** 2)) < 0.05 * np.ptp(target)
+    with pytest.raises(ValueError, match=r"\[-1.0, 1.0\] V"):
+        p.predict(np.full(g.shape, 2.0))
+
+
 # ----------------------------------------------------------------- drawing
 def test_heatmap_orientation_and_nan():
     from PIL import Image
