@@ -1,0 +1,430 @@
+"""FEM datasets: voltage sampling, resumable chunked generation, HDF5 storage, loader, CLI.
+
+A dataset is a directory of HDF5 chunk files ``chunk_NNNNN.h5`` plus
+``manifest.json`` (the provenance: sampler, seed, geometry, laminate, beta,
+mesh, load path, code version, command). Sample ``i``'s voltages depend only on
+``(sampler, seed, i)``, and chunk ``c`` holds samples ``c*chunk .. (c+1)*chunk-1``;
+a chunk is written to a temporary file and renamed when complete, so a killed run
+resumes (same command) with no sample lost or repeated. Sample ``i`` belongs to
+the test split when ``i % 6 == 5`` (5 train : 1 test, stable under resumption).
+
+Every sample is solved by :func:`parmslab.fem.solve_sheet` ramped from flat (the
+load path of the paper's Abaqus runs); its stability (smallest eigenvalue of the
+constrained Hessian) and branch are stored with it.
+
+CLI::
+
+    python -m parmslab.dataset generate --n 6000 --sampler paper --seed 0 \\
+        --workers 1 --chunk 10 --out data/dataset
+    python -m parmslab.dataset info data/dataset
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import datetime as _dt
+import json
+import math
+import os
+import subprocess
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+
+from . import __version__
+from .geometry import ArrayGeometry
+from .laminate import DEFAULT_BETA, Laminate
+
+Array = NDArray[np.float64]
+SAMPLERS = ("paper", "uniform", "sobol")
+TEST_EVERY = 6
+PAPER_LEVELS = np.round(np.arange(-1.0, 1.0 + 1e-9, 0.05), 2)   # -1, -0.95, ..., 1 (41 levels)
+
+
+# ------------------------------------------------------------------ sampling
+def sample_voltages(n: int, sampler: str = "paper", seed: int = 0, geometry: ArrayGeometry = ArrayGeometry(),
+                    start: int = 0) -> Array:
+    """Voltages of samples ``start .. start+n-1``, shape (n, rows, cols), V in [-1, 1].
+
+    Parameters
+    ----------
+    n : int
+        Number of samples, >= 0.
+    sampler : {"paper", "uniform", "sobol"}
+        "paper": each pixel drawn from -1, -0.95, ..., 1 (the paper's dataset);
+        "uniform": continuous uniform in [-1, 1]; "sobol": scrambled Sobol points in [-1, 1]^N.
+    seed : int
+        Seed; sample ``i`` depends only on (sampler, seed, i).
+    """
+    if sampler not in SAMPLERS:
+        raise ValueError(f"sampler must be one of {SAMPLERS}, got {sampler!r}")
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 0:
+        raise ValueError(f"n must be an integer >= 0, got {n!r}")
+    d = geometry.n_pixels
+    if sampler == "sobol":
+        from scipy.stats import qmc
+        eng = qmc.Sobol(d=d, scramble=True, seed=seed)
+        if start:
+            eng.fast_forward(start)
+        u = eng.random(n) if n else np.zeros((0, d))
+        return (2 * u - 1).reshape(n, *geometry.shape)
+    out = np.empty((n, d))
+    for k in range(n):
+        rng = np.random.default_rng([seed, start + k, SAMPLERS.index(sampler)])
+        if sampler == "paper":
+            out[k] = rng.choice(PAPER_LEVELS, size=d)
+        else:
+            out[k] = rng.uniform(-1.0, 1.0, size=d)
+    return out.reshape(n, *geometry.shape)
+
+
+# ---------------------------------------------------------------- provenance
+def _git_commit() -> str:
+    try:
+        root = Path(__file__).resolve().parent.parent
+        return subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True,
+                              timeout=5).stdout.strip() or "unknown"
+    except Exception:  # pragma: no cover
+        return "unknown"
+
+
+@dataclass(frozen=True)
+class DatasetSpec:
+    """What a dataset is made of (stored as its manifest).
+
+    Examples
+    --------
+    >>> DatasetSpec(n_samples=12).n_chunks
+    2
+    """
+
+    n_samples: int
+    sampler: str = "paper"
+    seed: int = 0
+    chunk: int = 10
+    grid: int = 20
+    geometry: ArrayGeometry = ArrayGeometry()
+    beta: float = DEFAULT_BETA
+    h: float | None = None
+    blockers: bool = True
+
+    @property
+    def n_chunks(self) -> int:
+        return int(math.ceil(self.n_samples / self.chunk))
+
+    def to_json(self) -> dict:
+        lam = Laminate()
+        from .fem.mesh import default_element_size
+        return {
+            "n_samples": self.n_samples, "sampler": self.sampler, "seed": self.seed, "chunk": self.chunk,
+            "grid": self.grid, "geometry": dataclasses.asdict(self.geometry), "beta": self.beta,
+            "h": self.h if self.h is not None else default_element_size(self.geometry),
+            "gap_elements": 2, "blockers": self.blockers,
+            "laminate": [dataclasses.asdict(L) for L in lam.layers],
+            "load_path": "ramped from flat (Newton continuation), see parmslab.fem.solver",
+            "test_split": f"sample i is test when i % {TEST_EVERY} == {TEST_EVERY - 1}",
+            "units": {"V": "V", "disp": "mm", "stability": "N/mm", "energy": "N mm", "seconds": "s"},
+            "synthetic": "FEM results of parmslab.fem (not measurements)",
+        }
+
+
+def _check_manifest(out: Path, spec: DatasetSpec) -> None:
+    mf = out / "manifest.json"
+    new = spec.to_json()
+    if mf.exists():
+        old = json.loads(mf.read_text())
+        for k in ("sampler", "seed", "chunk", "grid", "geometry", "beta", "h", "blockers", "laminate"):
+            if old["spec"].get(k) != new.get(k):
+                raise ValueError(f"{out} holds a dataset with {k}={old['spec'].get(k)!r}; asked {k}={new.get(k)!r}")
+        if new["n_samples"] > old["spec"]["n_samples"]:
+            old["spec"]["n_samples"] = new["n_samples"]
+        old.setdefault("runs", []).append(_run_info())
+        mf.write_text(json.dumps(old, indent=1))
+    else:
+        out.mkdir(parents=True, exist_ok=True)
+        mf.write_text(json.dumps({"spec": new, "runs": [_run_info()]}, indent=1))
+
+
+def _run_info() -> dict:
+    return {"started": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+            "parmslab": __version__, "git_commit": _git_commit(), "command": " ".join(sys.argv),
+            "python": sys.version.split()[0], "numpy": np.__version__}
+
+
+# ---------------------------------------------------------------- generation
+def _chunk_path(out: Path, c: int) -> Path:
+    return out / f"chunk_{c:05d}.h5"
+
+
+def complete_chunks(out: str | Path) -> list[int]:
+    """Indices of the finished chunk files in ``out``."""
+    import h5py
+    done = []
+    for p in sorted(Path(out).glob("chunk_*.h5")):
+        try:
+            with h5py.File(p, "r") as f:
+                if f.attrs.get("complete", False):
+                    done.append(int(p.stem.split("_")[1]))
+        except OSError:
+            continue
+    return done
+
+
+def solve_chunk(spec_json: dict, c: int, out: str, progress=None) -> int:
+    """Solve chunk ``c`` of a dataset and write it atomically; returns the number of samples."""
+    import h5py
+
+    from .fem import FEMConvergenceError, solve_sheet
+
+    g = ArrayGeometry(**spec_json["geometry"])
+    n, chunk = spec_json["n_samples"], spec_json["chunk"]
+    start = c * chunk
+    m = min(chunk, n - start)
+    V = sample_voltages(m, spec_json["sampler"], spec_json["seed"], g, start=start)
+    ng = spec_json["grid"]
+    disp = np.full((m, ng, ng, 3), np.nan)
+    conv = np.zeros(m, bool)
+    stab = np.full(m, np.nan)
+    energy = np.full(m, np.nan)
+    iters = np.zeros(m, np.int32)
+    secs = np.zeros(m)
+    load = np.zeros(m)
+    branch = []
+    for k in range(m):
+        t0 = time.perf_counter()
+        try:
+            s = solve_sheet(V[k], geometry=g, beta=spec_json["beta"], h=spec_json["h"],
+                            blockers=spec_json["blockers"], stability=True)
+            disp[k] = s.grid(ng)
+            conv[k] = True
+            stab[k] = s.stability
+            energy[k] = s.energy
+            iters[k] = s.iterations
+            load[k] = 1.0
+            branch.append(s.branch)
+        except FEMConvergenceError as e:
+            load[k] = e.load_fraction
+            branch.append("failed")
+        secs[k] = time.perf_counter() - t0
+        if progress is not None:
+            progress(1)
+    idx = np.arange(start, start + m)
+    path = _chunk_path(Path(out), c)
+    tmp = path.with_suffix(".h5.part")
+    with h5py.File(tmp, "w") as f:
+        f.create_dataset("index", data=idx)
+        f.create_dataset("V", data=V)
+        f.create_dataset("disp", data=disp, compression="gzip", shuffle=True)
+        f.create_dataset("converged", data=conv)
+        f.create_dataset("stability", data=stab)
+        f.create_dataset("energy", data=energy)
+        f.create_dataset("iterations", data=iters)
+        f.create_dataset("seconds", data=secs)
+        f.create_dataset("load_fraction", data=load)
+        f.create_dataset("branch", data=np.array(branch, dtype="S16"))
+        f.create_dataset("test", data=(idx % TEST_EVERY) == TEST_EVERY - 1)
+        f.attrs["spec"] = json.dumps(spec_json)
+        f.attrs["run"] = json.dumps(_run_info())
+        f.attrs["complete"] = True
+    os.replace(tmp, path)
+    return m
+
+
+def generate(n_samples: int, sampler: str = "paper", seed: int = 0, workers: int = 1,
+             out: str | Path = "data/dataset", chunk: int = 10, scheduler: str | None = None,
+             geometry: ArrayGeometry = ArrayGeometry(), beta: float = DEFAULT_BETA, h: float | None = None,
+             max_chunks: int | None = None, progress: bool = True) -> Path:
+    """Generate (or resume) a dataset of FEM solutions.
+
+    Parameters
+    ----------
+    n_samples : int
+        Total samples (train and test), >= 1.
+    sampler : {"paper", "uniform", "sobol"}
+    seed : int
+    workers : int
+        Local processes (>= 1); ignored with ``scheduler``.
+    out : path
+        Dataset directory (created; resumed if it already holds this dataset).
+    chunk : int
+        Samples per chunk file (the unit of checkpointing), >= 1.
+    scheduler : str, optional
+        Address of a Dask scheduler (``tcp://host:8786``); needs ``dask.distributed``.
+    geometry, beta (1/V), h (mm)
+        Passed to :func:`parmslab.fem.solve_sheet`.
+    max_chunks : int, optional
+        Stop after this many new chunks (for bounded runs).
+
+    Returns
+    -------
+    Path of the dataset directory.
+    """
+    if isinstance(n_samples, bool) or not isinstance(n_samples, (int, np.integer)) or n_samples < 1:
+        raise ValueError(f"n_samples must be an integer >= 1, got {n_samples!r}")
+    if sampler not in SAMPLERS:
+        raise ValueError(f"sampler must be one of {SAMPLERS}, got {sampler!r}")
+    if isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or workers < 1:
+        raise ValueError(f"workers must be an integer >= 1, got {workers!r}")
+    if isinstance(chunk, bool) or not isinstance(chunk, (int, np.integer)) or chunk < 1:
+        raise ValueError(f"chunk must be an integer >= 1, got {chunk!r}")
+    out = Path(out)
+    spec = DatasetSpec(int(n_samples), sampler, int(seed), int(chunk), 20, geometry, float(beta), h)
+    _check_manifest(out, spec)
+    sj = spec.to_json()
+    done = set(complete_chunks(out))
+    todo = [c for c in range(spec.n_chunks) if c not in done]
+    if max_chunks is not None:
+        todo = todo[:max_chunks]
+    total = sum(min(chunk, n_samples - c * chunk) for c in todo)
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+        bar = tqdm(total=total, desc="FEM samples", unit="sample")
+    try:
+        if scheduler:
+            try:
+                from dask.distributed import Client
+            except ImportError:
+                raise ImportError("a Dask scheduler was given but dask.distributed is not installed: "
+                                  "pip install 'dask[distributed]'") from None
+            client = Client(scheduler)
+            futs = [client.submit(solve_chunk, sj, c, str(out), pure=False) for c in todo]
+            from dask.distributed import as_completed as das_completed
+            for f in das_completed(futs):
+                m = f.result()
+                if bar:
+                    bar.update(m)
+        elif workers == 1:
+            for c in todo:
+                solve_chunk(sj, c, str(out), progress=(bar.update if bar else None))
+        else:
+            with ProcessPoolExecutor(max_workers=workers) as ex:
+                futs = {ex.submit(solve_chunk, sj, c, str(out)): c for c in todo}
+                for f in as_completed(futs):
+                    m = f.result()
+                    if bar:
+                        bar.update(m)
+    finally:
+        if bar:
+            bar.close()
+    return out
+
+
+# -------------------------------------------------------------------- loading
+@dataclass
+class Dataset:
+    """A loaded FEM dataset (complete chunks only), sorted by sample index.
+
+    Attributes
+    ----------
+    V : (n, rows, cols) voltages, V.
+    disp : (n, g, g, 3) displacement on the sampling grid, mm (NaN where not converged).
+    converged, stability (N/mm), energy (N mm), iterations, seconds, branch, index.
+    test : (n,) bool, the test split.
+    spec : the manifest's spec.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> d = Dataset(V=np.zeros((2, 6, 6)), disp=np.zeros((2, 20, 20, 3)), converged=np.ones(2, bool),
+    ...             stability=np.ones(2), energy=np.ones(2), iterations=np.ones(2, int),
+    ...             seconds=np.ones(2), branch=np.array(["ramp"] * 2), index=np.arange(2),
+    ...             test=np.array([False, True]), spec={})
+    >>> d.z.shape, len(d.split("train")), len(d.split("test"))
+    ((2, 20, 20), 1, 1)
+    """
+
+    V: Array
+    disp: Array
+    converged: NDArray[np.bool_]
+    stability: Array
+    energy: Array
+    iterations: NDArray[np.int64]
+    seconds: Array
+    branch: NDArray
+    index: NDArray[np.int64]
+    test: NDArray[np.bool_]
+    spec: dict
+
+    def __len__(self) -> int:
+        return int(len(self.index))
+
+    @property
+    def z(self) -> Array:
+        """(n, g, g) z displacement, mm."""
+        return self.disp[..., 2]
+
+    def split(self, which: str = "train", converged_only: bool = True) -> "Dataset":
+        """The train or test subset (only converged samples by default)."""
+        if which not in ("train", "test"):
+            raise ValueError(f"which must be 'train' or 'test', got {which!r}")
+        m = self.test if which == "test" else ~self.test
+        if converged_only:
+            m = m & self.converged
+        return self.subset(m)
+
+    def subset(self, mask) -> "Dataset":
+        f = {k.name: getattr(self, k.name) for k in dataclasses.fields(self)}
+        return Dataset(**{k: (v[mask] if isinstance(v, np.ndarray) else v) for k, v in f.items()})
+
+
+def load(path: str | Path = "data/dataset") -> Dataset:
+    """Load the complete chunks of a dataset directory (or a single chunk file)."""
+    import h5py
+    p = Path(path)
+    files = [p] if p.is_file() else sorted(p.glob("chunk_*.h5"))
+    keys = ("index", "V", "disp", "converged", "stability", "energy", "iterations", "seconds", "branch", "test")
+    parts: dict[str, list] = {k: [] for k in keys}
+    spec: dict = {}
+    for fpath in files:
+        with h5py.File(fpath, "r") as f:
+            if not f.attrs.get("complete", False):
+                continue
+            for k in keys:
+                parts[k].append(f[k][...])
+            spec = json.loads(f.attrs["spec"])
+    if not parts["index"]:
+        raise ValueError(f"no complete dataset chunks in {path}")
+    arr = {k: np.concatenate(v) for k, v in parts.items()}
+    order = np.argsort(arr["index"])
+    arr = {k: v[order] for k, v in arr.items()}
+    arr["branch"] = arr["branch"].astype(str)
+    return Dataset(spec=spec, **arr)
+
+
+# ------------------------------------------------------------------------ CLI
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m parmslab.dataset", description=__doc__.split("\n")[0])
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    g = sub.add_parser("generate", help="generate or resume a dataset")
+    g.add_argument("--n", type=int, required=True, help="total samples (train + test)")
+    g.add_argument("--sampler", default="paper", choices=SAMPLERS)
+    g.add_argument("--seed", type=int, default=0)
+    g.add_argument("--workers", type=int, default=1)
+    g.add_argument("--chunk", type=int, default=10)
+    g.add_argument("--out", default="data/dataset")
+    g.add_argument("--scheduler", default=None, help="Dask scheduler address (optional)")
+    g.add_argument("--max-chunks", type=int, default=None)
+    i = sub.add_parser("info", help="summarise a dataset")
+    i.add_argument("path", nargs="?", default="data/dataset")
+    a = ap.parse_args(argv)
+    if a.cmd == "generate":
+        generate(a.n, a.sampler, a.seed, a.workers, a.out, a.chunk, a.scheduler, max_chunks=a.max_chunks)
+        return 0
+    d = load(a.path)
+    rng = np.nanmax(d.z.reshape(len(d), -1), 1) - np.nanmin(d.z.reshape(len(d), -1), 1)
+    print(f"{len(d)} samples ({int((~d.test).sum())} train, {int(d.test.sum())} test), "
+          f"{int(d.converged.sum())} converged, {int(np.sum(d.stability > 0))} stable; "
+          f"height range {np.nanmin(rng):.1f}-{np.nanmax(rng):.1f} mm (median {np.nanmedian(rng):.1f}); "
+          f"{np.mean(d.seconds):.1f} s per sample")
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    raise SystemExit(main())

@@ -1,0 +1,78 @@
+"""Dataset sampling, resumable chunked generation, storage and loading."""
+
+from __future__ import annotations
+
+import json
+
+import h5py
+import numpy as np
+import pytest
+
+from parmslab import ArrayGeometry
+from parmslab.dataset import PAPER_LEVELS, complete_chunks, generate, load, main, sample_voltages
+
+G = ArrayGeometry(rows=2, cols=2, margin=1.5)
+
+
+def test_samplers_are_deterministic_per_index_and_in_range():
+    a = sample_voltages(10, "paper", seed=3)
+    b = sample_voltages(4, "paper", seed=3, start=6)
+    assert np.array_equal(a[6:], b)
+    assert np.all(np.isin(np.round(a, 2), PAPER_LEVELS))
+    u = sample_voltages(50, "uniform", seed=1)
+    assert u.shape == (50, 6, 6) and u.min() >= -1 and u.max() <= 1 and len(np.unique(u)) == u.size
+    s = sample_voltages(8, "sobol", seed=2)
+    s2 = sample_voltages(4, "sobol", seed=2, start=4)
+    assert np.allclose(s[4:], s2) and np.all(np.abs(s) <= 1)
+    with pytest.raises(ValueError, match="sampler"):
+        sample_voltages(3, "gauss")
+
+
+def test_generate_resumes_without_loss_or_repeat(tmp_path):
+    out = tmp_path / "ds"
+    # a "killed" run: only the first chunk is finished, the second left half-written
+    generate(6, seed=5, out=out, chunk=2, geometry=G, max_chunks=1, progress=False)
+    (out / "chunk_00001.h5.part").write_bytes(b"partial")
+    assert complete_chunks(out) == [0]
+    generate(6, seed=5, out=out, chunk=2, geometry=G, progress=False)
+    d = load(out)
+    assert list(d.index) == list(range(6))
+    assert np.allclose(d.V, sample_voltages(6, "paper", 5, G))
+    assert d.disp.shape == (6, 20, 20, 3) and d.converged.all()
+    assert np.all(np.isfinite(d.stability))
+    assert list(d.test) == [i % 6 == 5 for i in range(6)]
+    assert len(d.split("train")) == 5 and len(d.split("test")) == 1
+    # stored displacement is the FEM's
+    from parmslab.fem import solve_sheet
+    s = solve_sheet(d.V[3], geometry=G, stability=False)
+    assert np.allclose(s.grid(20), d.disp[3], atol=1e-6)
+    man = json.loads((out / "manifest.json").read_text())
+    assert man["spec"]["seed"] == 5 and man["spec"]["geometry"]["rows"] == 2 and len(man["runs"]) == 2
+    with h5py.File(out / "chunk_00000.h5") as f:
+        assert json.loads(f.attrs["spec"])["sampler"] == "paper" and "git_commit" in json.loads(f.attrs["run"])
+    with pytest.raises(ValueError, match="seed"):
+        generate(6, seed=6, out=out, chunk=2, geometry=G, progress=False)
+
+
+def test_cli_info(tmp_path, capsys):
+    out = tmp_path / "ds"
+    generate(2, seed=1, out=out, chunk=2, geometry=G, progress=False)
+    assert main(["info", str(out)]) == 0
+    assert "2 samples" in capsys.readouterr().out
+
+
+def test_dask_missing_is_a_clear_error(tmp_path):
+    try:
+        import dask.distributed  # noqa: F401
+        pytest.skip("dask is installed here")
+    except ImportError:
+        pass
+    with pytest.raises(ImportError, match="dask"):
+        generate(2, out=tmp_path / "d", chunk=2, geometry=G, scheduler="tcp://127.0.0.1:1", progress=False)
+
+
+def test_bad_arguments():
+    with pytest.raises(ValueError, match="n_samples"):
+        generate(0)
+    with pytest.raises(ValueError, match="workers"):
+        generate(2, workers=0)
