@@ -1,0 +1,601 @@
+"""Closed-loop shape control (issue 6, beyond the paper's open loop).
+
+The paper actuates the inverse model's voltages once and measures (open loop). Here
+the measured surface is fed back: with ``V_0`` the open-loop voltages (by default
+``control.inverse(target, "optimise")`` through the forward model) and ``z_k`` the
+surface measured after applying ``V_k``,
+
+    r_k     = target - z_k                              (mm, n x n; no-data points weight 0)
+    J_k     = d f / d V at V_k                          (forward model's Jacobian, mm/V)
+    dV_k    = argmin ||J_k dV - r_k||^2 + lambda^2 ||dV||^2
+              subject to  vmin <= V_k + dV <= vmax
+                          |(V_k + dV)_a - (V_k + dV)_b| <= neighbour_limit - margin
+    V_{k+1} = V_k + dV_k
+
+(damped least squares, Levenberg-Marquardt style, solved as a small QP with SLSQP,
+then projected onto the constraints to remove round-off). The Jacobian is the
+model's, the residual is the device's: the loop corrects what the model does not
+know (per-pixel gain spread, pre-curvature, relaxation, IR drop), as long as the
+model's Jacobian points the right way. ``lambda = damping * sigma_max(J)``.
+
+The device is anything with ``apply(V_or_schedule, dwell=...)`` (the voltages are
+sent as a schedule from ``plan(V)``, default a progressive scan whose level offset is
+the device crossbar's ``ion_threshold``, 0 V if none) and a measurement: by default
+the whole camera chain ``align.to_grid(device.measure(), g, n)``; ``measure="grid"``
+uses ``device.measure_grid(n)``; or any callable ``measure(device) -> (n, n)`` mm.
+A :class:`~parmslab.device.DeviceError` during the loop is re-raised with the
+iteration reached (``err.iteration``) and the history so far (``err.partial``).
+
+Note (the circuit engineer's finding): in the linear crossbar, with every line
+floating, pixel voltages relax toward the additive form ``phi_col[j] - phi_row[i]``,
+so a device with the default electrical stage cannot hold an arbitrary pattern and
+no correction can make it; with ``Crossbar(ion_threshold=...)`` (an assumed redox
+dead band) it holds, and the loop then has something to correct. Notebook 07
+measures both.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+import warnings
+from dataclasses import dataclass, field
+from typing import Any, Callable, Optional, Union
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from .control import ConstraintReport, check_constraints, neighbour_pairs, project_voltages
+
+__all__ = ["closed_loop", "ClosedLoopResult", "model_jacobian", "dls_step", "device_offset", "measure_camera",
+           "PlateSurrogate", "demo_forward_model", "open_loop"]
+
+Array = NDArray[np.float64]
+Voltages = NDArray[np.float64]
+
+
+# ================================================================ surrogates
+class PlateSurrogate:
+    """The linear plate (:class:`parmslab.device.PlateShape`) as a forward model.
+
+    A stand-in forward model with the :class:`~parmslab.models.ForwardMLP` interface
+    (``predict``, ``n``, ``geometry``, ``vmin``/``vmax``) for when no trained model is
+    shipped: exact for the ideal linear plate, so on a device with a non-ideal unit it
+    is a model that differs from the device, as a trained surrogate does. Linear:
+    ``z = G V`` with the influence matrix ``G`` (n*n, rows*cols), mm/V.
+
+    Parameters
+    ----------
+    geometry : ArrayGeometry, optional
+        The device (default the paper's).
+    n : int
+        Sampling-grid points per side.
+    m : int
+        Plate nodes per side (odd), see :class:`~parmslab.device.PlateShape`.
+    kappa_per_volt : float, optional
+        Natural curvature per volt, 1/mm/V (default the laminate's).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> f = PlateSurrogate(m=23)
+    >>> z = f.predict(np.full((2, 6, 6), 0.5))
+    >>> z.shape, bool(z[0, 0, 0] > 0)
+    ((2, 20, 20), True)
+    """
+
+    kind = "forward"
+    field = "z"
+
+    def __init__(self, geometry: Any = None, n: int = 20, m: int = 45,
+                 kappa_per_volt: float | None = None) -> None:
+        from .device.stages import PlateShape
+        from .geometry import ArrayGeometry
+        self.geometry = geometry or ArrayGeometry()
+        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 2:
+            raise ValueError(f"n must be an int >= 2 (grid points per side), got {n!r}")
+        self.n = int(n)
+        self.vmin, self.vmax = -1.0, 1.0
+        plate = PlateShape(m=m, kappa_per_volt=kappa_per_volt)
+        X, Y = self.geometry.sampling_grid(self.n)
+        k = self.geometry.rows * self.geometry.cols
+        G = np.zeros((self.n * self.n, k))
+        for p in range(k):
+            e = np.zeros(k)
+            e[p] = 1.0
+            G[:, p] = plate(e.reshape(self.geometry.shape), self.geometry, None).z(X, Y).ravel()
+        self.G = G
+
+    def predict(self, V: ArrayLike) -> Array:
+        """Heights, mm, (B, n, n) for (B, rows, cols) voltages, V ((n, n) for one array)."""
+        a = np.asarray(V, dtype=float)
+        single = a.shape == self.geometry.shape
+        b = a.reshape(1, -1) if single else a.reshape(a.shape[0], -1)
+        if b.shape[1] != self.G.shape[1] or not np.all(np.isfinite(b)):
+            raise ValueError(f"V must be finite with shape {self.geometry.shape} or (B, "
+                             f"{self.geometry.rows}, {self.geometry.cols}) volts, got {a.shape}")
+        z = (b @ self.G.T).reshape(-1, self.n, self.n)
+        return z[0] if single else z
+
+    def jacobian(self, V: ArrayLike | None = None) -> Array:
+        """d z / d V, (n*n, rows*cols), mm/V (constant: the plate is linear)."""
+        return self.G.copy()
+
+
+def demo_forward_model(path: str | None = None, geometry: Any = None, n: int = 20) -> tuple[Any, str]:
+    """The shipped forward model if there is one, else a :class:`PlateSurrogate`; and which.
+
+    Parameters
+    ----------
+    path : str, optional
+        Model file (default ``data/models/forward.pt`` via :data:`parmslab.control.MODELS_DIR`).
+    geometry : ArrayGeometry, optional
+        Device of the fallback surrogate.
+    n : int
+        Grid of the fallback surrogate.
+
+    Returns
+    -------
+    (model, description)
+    """
+    from pathlib import Path
+    from .control import MODELS_DIR
+    p = Path(path) if path is not None else MODELS_DIR / "forward.pt"
+    if p.is_file():
+        from .models import load_model
+        return load_model(p, device="cpu"), f"trained ForwardMLP ({p.name})"
+    return PlateSurrogate(geometry, n), "PlateSurrogate (linear plate; no trained model shipped)"
+
+
+# ===================================================================== helpers
+def _predict(model: Any, V: Array) -> Array:
+    """Forward model heights for a batch of voltages, (B, n, n) mm."""
+    z = np.asarray(model.predict(np.asarray(V, dtype=float)), dtype=float)
+    return z
+
+
+def model_jacobian(model: Any, V: ArrayLike, *, step: float = 1e-3) -> Array:
+    """Jacobian of the forward model's surface with respect to the pixel voltages.
+
+    Parameters
+    ----------
+    model : object
+        Forward model with ``predict((B, rows, cols) V) -> (B, n, n)`` heights, mm. A
+        :class:`parmslab.models.ForwardMLP` (with ``torch_module``) is differentiated
+        exactly by torch autograd (float64); anything else by central differences.
+    V : array_like
+        ``(rows, cols)`` voltages, V, where to linearise.
+    step : float
+        Central-difference step, V (only for models without ``torch_module``);
+        near a window edge the differences are one-sided inside the window.
+
+    Returns
+    -------
+    ndarray
+        ``(n * n, rows * cols)`` sensitivities, mm/V (row-major grid and pixels).
+    """
+    V = np.asarray(V, dtype=float)
+    if V.ndim != 2 or not np.all(np.isfinite(V)):
+        raise ValueError(f"V must be a finite (rows, cols) array of volts, got shape {V.shape}")
+    if not (isinstance(step, (int, float)) and 0 < step <= 0.1):
+        raise ValueError(f"step must be in (0, 0.1] V, got {step!r}")
+    jac = getattr(model, "jacobian", None)
+    if callable(jac):
+        return np.asarray(jac(V), dtype=float)
+    tm = getattr(model, "torch_module", None)
+    if callable(tm):
+        try:
+            import torch
+            mod = tm(torch.float64)
+            x = torch.as_tensor(V.ravel(), dtype=torch.float64)
+            J = torch.autograd.functional.jacobian(lambda v: mod(v.reshape(1, -1))[0], x)
+            return J.detach().numpy().reshape(-1, V.size).astype(np.float64)
+        except Exception:  # not a plain module: fall back to differences
+            pass
+    k = V.size
+    vmin = float(getattr(model, "vmin", -np.inf))
+    vmax = float(getattr(model, "vmax", np.inf))
+    plus = np.repeat(V.ravel()[None], k, axis=0)
+    minus = plus.copy()
+    idx = np.arange(k)
+    hi = np.minimum(plus[idx, idx] + step, vmax)
+    lo = np.maximum(minus[idx, idx] - step, vmin)
+    plus[idx, idx], minus[idx, idx] = hi, lo
+    z = _predict(model, np.concatenate([plus, minus]).reshape((2 * k,) + V.shape)).reshape(2 * k, -1)
+    return ((z[:k] - z[k:]) / (hi - lo)[:, None]).T.copy()
+
+
+def dls_step(J: Array, residual: ArrayLike, V: ArrayLike, *, damping: float = 0.05,
+             weights: ArrayLike | None = None, vmin: float = -1.0, vmax: float = 1.0,
+             neighbour_limit: float | None = 1.0, margin: float = 1e-3,
+             gain: float = 1.0) -> Voltages:
+    """One damped-least-squares correction under the device constraints.
+
+    Parameters
+    ----------
+    J : ndarray
+        ``(m, k)`` Jacobian, mm/V (``m`` grid points, ``k`` pixels).
+    residual : array_like
+        Target minus measured heights, mm, ``m`` values (any shape); NaN = no data (weight 0).
+    V : array_like
+        ``(rows, cols)`` voltages now, V.
+    damping : float
+        ``lambda / sigma_max(J)``, >= 0 (0: plain least squares).
+    weights : array_like, optional
+        Non-negative weights of the grid points (``m`` values).
+    vmin, vmax : float
+        Voltage bounds, V.
+    neighbour_limit : float or None
+        Limit on ``|V_a - V_b|`` of edge-adjacent pixels, V (strict: ``margin`` below it).
+    margin : float
+        Safety margin under the neighbour limit, V.
+    gain : float
+        Fraction of the correction to take, in (0, 1] ... 2.
+
+    Returns
+    -------
+    ndarray
+        The corrected ``(rows, cols)`` voltages, V, inside the constraints.
+    """
+    from scipy.optimize import minimize
+
+    V = np.asarray(V, dtype=float)
+    J = np.asarray(J, dtype=float)
+    r = np.asarray(residual, dtype=float).ravel()
+    if J.ndim != 2 or J.shape != (r.size, V.size):
+        raise ValueError(f"J must have shape (residual size, pixels) = ({r.size}, {V.size}), got {J.shape}")
+    if not (math.isfinite(damping) and damping >= 0):
+        raise ValueError(f"damping must be a finite number >= 0 (fraction of sigma_max), got {damping!r}")
+    if not (math.isfinite(gain) and 0 < gain <= 2):
+        raise ValueError(f"gain must be in (0, 2], got {gain!r}")
+    w = np.ones(r.size) if weights is None else np.asarray(weights, dtype=float).ravel().copy()
+    if w.shape != r.shape or np.any(~np.isfinite(w)) or np.any(w < 0):
+        raise ValueError(f"weights must be {r.size} finite non-negative values")
+    w[~np.isfinite(r)] = 0.0
+    if w.sum() <= 0:
+        raise ValueError("no grid point with data to correct against (all residuals NaN or weight 0)")
+    r = np.where(np.isfinite(r), r, 0.0)
+    sw = np.sqrt(w / w.mean())
+    A = J * sw[:, None]
+    b = r * sw
+    smax = float(np.linalg.norm(A, 2)) if A.size else 0.0
+    lam2 = (damping * smax) ** 2 + 1e-12
+    H = A.T @ A + lam2 * np.eye(V.size)
+    c = A.T @ b
+    du_free = np.linalg.solve(H, c) * gain
+    x0 = V.ravel()
+    # constraints on x = x0 + d:  vmin <= x <= vmax, |D x| <= L
+    cons_A = [np.eye(V.size), -np.eye(V.size)]
+    cons_b = [np.full(V.size, vmax) - x0, x0 - np.full(V.size, vmin)]
+    if neighbour_limit is not None and V.size > 1:
+        P = neighbour_pairs(V.shape)
+        D = np.zeros((len(P), V.size))
+        D[np.arange(len(P)), P[:, 0]] = 1.0
+        D[np.arange(len(P)), P[:, 1]] = -1.0
+        Lm = float(neighbour_limit) - float(margin)
+        cons_A += [D, -D]
+        cons_b += [Lm - D @ x0, Lm + D @ x0]
+    C = np.vstack(cons_A)
+    dvec = np.concatenate(cons_b)
+    if np.all(C @ du_free <= dvec + 1e-12):
+        d = du_free
+    else:
+        # gain scales the target of the QP: minimise 1/2 d^T H d - gain c^T d
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            res = minimize(lambda d: 0.5 * d @ H @ d - gain * c @ d, np.zeros(V.size),
+                           jac=lambda d: H @ d - gain * c, method="SLSQP",
+                           constraints=[{"type": "ineq", "fun": lambda d: dvec - C @ d, "jac": lambda d: -C}],
+                           options={"maxiter": 200, "ftol": 1e-12})
+        d = res.x
+    out = project_voltages((x0 + d).reshape(V.shape), vmin=vmin, vmax=vmax,
+                           neighbour_limit=neighbour_limit, margin=margin)
+    return out
+
+
+def device_offset(device: Any) -> float:
+    """The level offset a controller calibrates out: the device crossbar's ``ion_threshold``, V (0 if none)."""
+    el = getattr(device, "electrical", None)
+    xb = getattr(el, "crossbar", None)
+    return float(getattr(xb, "ion_threshold", 0.0) or 0.0)
+
+
+def measure_camera(device: Any, n: int = 20, **to_grid_kwargs: Any) -> Array:
+    """Measure a virtual device with its camera stage and the whole align chain.
+
+    ``align.to_grid(device.measure(), device.geometry, n)``: (n, n) heights, mm, NaN
+    where the camera had no data (warnings about such holes are silenced: the NaNs
+    are the flag).
+    """
+    from .align import to_grid
+    cloud = device.measure()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        hg = to_grid(cloud, device.geometry, n, **to_grid_kwargs)
+    return np.asarray(hg, dtype=float).view(np.ndarray).copy()
+
+
+def open_loop(target: ArrayLike, forward_model: Any, method: str = "optimise", *, vmin: float = -1.0,
+              vmax: float = 1.0, neighbour_limit: float | None = 1.0, margin: float = 1e-3,
+              weights: ArrayLike | None = None, iterations: int = 10) -> Voltages:
+    """Open-loop voltages for a target through the forward model (what the paper does).
+
+    A :class:`~parmslab.models.ForwardMLP` goes through :func:`parmslab.control.inverse`
+    (``method`` "optimise" or "mlp"); any other model (e.g. :class:`PlateSurrogate`) by
+    constrained Gauss-Newton (:func:`dls_step` on the model's own residual, damping
+    1e-3, ``iterations`` steps; one is exact for a linear model). Returns (rows, cols) V.
+    """
+    t = np.asarray(target, dtype=float)
+    if callable(getattr(forward_model, "torch_module", None)):
+        from .control import inverse
+        return np.asarray(inverse(t, method, forward=forward_model, vmin=vmin, vmax=vmax,
+                                  neighbour_limit=neighbour_limit, margin=margin, weights=weights), dtype=float)
+    g = forward_model.geometry
+    V = np.zeros(g.shape)
+    for _ in range(int(iterations)):
+        z = _predict(forward_model, V[None])[0]
+        Vn = dls_step(model_jacobian(forward_model, V), t - z, V, damping=1e-3, weights=weights, vmin=vmin,
+                      vmax=vmax, neighbour_limit=neighbour_limit, margin=margin)
+        if np.abs(Vn - V).max() < 1e-6:
+            V = Vn
+            break
+        V = Vn
+    return V
+
+
+# ====================================================================== result
+@dataclass
+class ClosedLoopResult:
+    """History of a closed-loop run: iteration 0 is the open loop.
+
+    Attributes
+    ----------
+    target : ndarray
+        (n, n) target heights, mm.
+    V : ndarray
+        (n_iter + 1, rows, cols) voltages applied at each iteration, V.
+    measured : ndarray
+        (n_iter + 1, n, n) measured heights after each application, mm (NaN: no data).
+    predicted : ndarray
+        (n_iter + 1, n, n) forward-model heights for each ``V``, mm.
+    rmse : ndarray
+        (n_iter + 1,) RMSE of measured vs target over the points with data, mm.
+    mae : ndarray
+        (n_iter + 1,) mean absolute error, mm.
+    constraints : list of ConstraintReport
+        Bounds and neighbour limit of every applied ``V``.
+    seconds : float
+        Wall time of the run, s.
+    info : dict
+        Settings (damping, gain, offset, measurement).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> r = ClosedLoopResult(np.zeros((2, 2)), np.zeros((1, 1, 1)), np.ones((1, 2, 2)),
+    ...                      np.zeros((1, 2, 2)), np.array([1.0]), np.array([1.0]), [])
+    >>> r.open_loop_rmse, r.final_rmse, r.improvement
+    (1.0, 1.0, 1.0)
+    """
+
+    target: Array
+    V: Array
+    measured: Array
+    predicted: Array
+    rmse: Array
+    mae: Array
+    constraints: list[ConstraintReport]
+    seconds: float = 0.0
+    info: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def n_iter(self) -> int:
+        """Corrections made (iterations after the open loop)."""
+        return len(self.rmse) - 1
+
+    @property
+    def open_loop_rmse(self) -> float:
+        """RMSE of the open-loop application, mm."""
+        return float(self.rmse[0])
+
+    @property
+    def final_rmse(self) -> float:
+        """RMSE after the last correction, mm."""
+        return float(self.rmse[-1])
+
+    @property
+    def improvement(self) -> float:
+        """``final_rmse / open_loop_rmse`` (the issue asks for <= 0.5)."""
+        return float(self.rmse[-1] / self.rmse[0]) if self.rmse[0] > 0 else float("nan")
+
+    @property
+    def best(self) -> int:
+        """Iteration with the lowest measured RMSE."""
+        return int(np.argmin(self.rmse))
+
+    def summary(self) -> str:
+        steps = ", ".join(f"{r:.2f}" for r in self.rmse)
+        return (f"RMSE per iteration [{steps}] mm: open loop {self.open_loop_rmse:.2f} mm -> "
+                f"{self.final_rmse:.2f} mm after {self.n_iter} corrections ({100 * self.improvement:.0f} %)")
+
+
+# ================================================================= closed loop
+def closed_loop(target: ArrayLike, device: Any, forward_model: Any, n_iter: int = 3, *,
+                V0: ArrayLike | str = "optimise", measure: Union[str, Callable[[Any], Array]] = "camera",
+                plan: Optional[Callable[[Voltages], Any]] = None, dwell: float = 3.0,
+                damping: float = 0.05, gain: float = 1.0, weights: ArrayLike | None = None,
+                vmin: float = -1.0, vmax: float = 1.0, neighbour_limit: float | None = 1.0,
+                margin: float = 1e-3, reset: bool = False, settle: float = 0.0,
+                frames: int = 1) -> ClosedLoopResult:
+    """Measure, compare with the target, correct through the forward model's Jacobian, repeat.
+
+    Parameters
+    ----------
+    target : array_like
+        (n, n) target heights on ``geometry.sampling_grid(n)``, mm, relative to the pin
+        (``n`` the forward model's grid).
+    device : VirtualDevice or SerialDevice-like
+        Has ``apply(schedule)`` (and ``geometry``; ``measure()`` for the camera chain).
+    forward_model : object
+        ``predict((B, rows, cols) V) -> (B, n, n)`` heights, mm (e.g. a ForwardMLP).
+    n_iter : int
+        Corrections after the open-loop application, 0..50.
+    V0 : array_like or {"optimise", "mlp"}
+        Open-loop voltages, V, or the inverse method (:func:`parmslab.control.inverse`
+        through ``forward_model``; ``"mlp"`` uses the shipped inverse model).
+    measure : {"camera", "grid"} or callable
+        ``"camera"``: :func:`measure_camera` (depth camera + align chain); ``"grid"``:
+        ``device.measure_grid(n)``; a callable ``measure(device) -> (n, n)`` heights, mm.
+    plan : callable, optional
+        ``plan(V) -> Schedule``; default ``scan.progressive(V, dwell, offset=device_offset(device))``.
+    dwell : float
+        Row time of the default progressive scan, s.
+    damping : float
+        Damping ``lambda / sigma_max(J)`` of the least-squares correction, >= 0.
+    gain : float
+        Fraction of each correction to apply, in (0, 2].
+    weights : array_like, optional
+        (n, n) non-negative weights of the grid points.
+    vmin, vmax : float
+        Voltage bounds, V (default the paper's [-1, 1]).
+    neighbour_limit : float or None
+        Strict limit on ``|V_a - V_b|`` between edge-adjacent pixels, V (default 1).
+    margin : float
+        Margin under the neighbour limit, V.
+    reset : bool or "each"
+        Call ``device.reset()`` before the open-loop application (``"each"``: before
+        every application, so each starts discharged and flat).
+    frames : int
+        Scan frames per application, 1..20 (each frame moves the pixels a further
+        step toward their levels: the pixels carry charge from one frame to the next).
+    settle : float
+        Virtual seconds to let pass (``device.idle``) before each measurement, s.
+
+    Returns
+    -------
+    ClosedLoopResult
+
+    Raises
+    ------
+    DeviceError
+        From the device, with ``.iteration`` (0 = open loop) and ``.partial``
+        (a :class:`ClosedLoopResult` of the iterations completed, or None).
+    """
+    from .device import DeviceError
+    from .scan import progressive
+
+    t0 = time.perf_counter()
+    if isinstance(n_iter, bool) or not isinstance(n_iter, (int, np.integer)) or not 0 <= n_iter <= 50:
+        raise ValueError(f"n_iter must be an int in 0..50 corrections, got {n_iter!r}")
+    if not hasattr(forward_model, "predict"):
+        raise TypeError(f"forward_model must have predict(V_batch), got {type(forward_model).__name__}")
+    if not hasattr(device, "apply"):
+        raise TypeError(f"device must have apply(V_or_schedule), got {type(device).__name__}")
+    if not (isinstance(dwell, (int, float)) and 0.001 <= dwell <= 3600):
+        raise ValueError(f"dwell must be a row time in [0.001, 3600] s, got {dwell!r}")
+    if not (isinstance(settle, (int, float)) and 0 <= settle <= 1e6):
+        raise ValueError(f"settle must be in [0, 1e6] s, got {settle!r}")
+    if not (np.isfinite(vmin) and np.isfinite(vmax) and vmin < vmax):
+        raise ValueError(f"need finite vmin < vmax (V), got vmin={vmin!r}, vmax={vmax!r}")
+    g = getattr(device, "geometry", None) or getattr(forward_model, "geometry", None)
+    if g is None:
+        from .geometry import ArrayGeometry
+        g = ArrayGeometry()
+    try:
+        t = np.asarray(target, dtype=float)
+    except (TypeError, ValueError):
+        raise TypeError("target must be an array of heights (mm)") from None
+    n = int(getattr(forward_model, "n", t.shape[0] if t.ndim == 2 else 0))
+    if t.shape == (n, n, 3):
+        t = t[..., 2]
+    if t.shape != (n, n):
+        raise ValueError(f"target must be an ({n}, {n}) height map in mm for the forward model's grid, got {t.shape}")
+    if not np.all(np.isfinite(t)):
+        raise ValueError("target contains NaN or inf (mm)")
+    offset = device_offset(device) if plan is None else 0.0
+    if offset > 0:   # a level offset (dead band) leaves |V| <= 1 - offset for the 1 V DAC window
+        vmin, vmax = max(vmin, -(1.0 - offset)), min(vmax, 1.0 - offset)
+    # open-loop voltages
+    if isinstance(V0, str):
+        if V0 not in ("optimise", "optimize", "mlp"):
+            raise ValueError(f"V0 must be voltages (V) or 'optimise' / 'mlp', got {V0!r}")
+        V = open_loop(t, forward_model, V0, vmin=vmin, vmax=vmax, neighbour_limit=neighbour_limit,
+                      margin=margin, weights=weights)
+    else:
+        V = g.check_voltages(V0, -1.0, 1.0, name="V0")
+    V = project_voltages(V, vmin=vmin, vmax=vmax, neighbour_limit=neighbour_limit, margin=margin)
+    if plan is None:
+        def plan(v):
+            return progressive(v, dwell, offset=offset)
+    if measure == "camera":
+        def measure_fn(dev):
+            return measure_camera(dev, n)
+    elif measure == "grid":
+        def measure_fn(dev):
+            return np.asarray(dev.measure_grid(n), dtype=float)
+    elif callable(measure):
+        measure_fn = measure
+    else:
+        raise ValueError(f"measure must be 'camera', 'grid' or a callable(device) -> ({n}, {n}) mm, got {measure!r}")
+
+    Vs: list[Array] = []
+    zs: list[Array] = []
+    preds: list[Array] = []
+    rmses: list[float] = []
+    maes: list[float] = []
+    reports: list[ConstraintReport] = []
+    info = {"window_V": (vmin, vmax), "frames": frames, "reset": reset, "damping": damping, "gain": gain, "offset_V": offset, "dwell_s": dwell,
+            "measure": measure if isinstance(measure, str) else getattr(measure, "__name__", "callable")}
+
+    def partial():
+        k = len(zs)
+        if k == 0:
+            return None
+        return ClosedLoopResult(t, np.array(Vs[:k]), np.array(zs), np.array(preds[:k]), np.array(rmses),
+                                np.array(maes), reports[:k], time.perf_counter() - t0, info)
+
+    if reset not in (True, False, "each"):
+        raise ValueError(f"reset must be True, False or 'each', got {reset!r}")
+    if isinstance(frames, bool) or not isinstance(frames, (int, np.integer)) or not 1 <= frames <= 20:
+        raise ValueError(f"frames must be an int in 1..20, got {frames!r}")
+    if reset and hasattr(device, "reset"):
+        device.reset()
+    for k in range(n_iter + 1):
+        rep = check_constraints(V, vmin, vmax, neighbour_limit)
+        if not rep.satisfied:  # cannot happen after the projection; never send it
+            raise RuntimeError(f"internal error: voltages violate the constraints at iteration {k}: {rep}")
+        Vs.append(V.copy())
+        reports.append(rep)
+        preds.append(_predict(forward_model, V[None])[0])
+        try:
+            if reset == "each" and k > 0 and hasattr(device, "reset"):
+                device.reset()
+            sched = plan(V)
+            for _ in range(int(frames)):
+                device.apply(sched)
+            if settle > 0 and hasattr(device, "idle"):
+                device.idle(float(settle))
+            z = np.asarray(measure_fn(device), dtype=float)
+        except DeviceError as e:
+            err = DeviceError(f"closed loop stopped at iteration {k} of {n_iter} "
+                              f"({'open loop' if k == 0 else f'correction {k}'}): {e}", code=getattr(e, "code", None))
+            err.iteration = k
+            err.partial = partial()
+            raise err from e
+        if z.shape != (n, n):
+            raise ValueError(f"measure returned shape {z.shape}, expected ({n}, {n}) heights in mm")
+        ok = np.isfinite(z)
+        if not ok.any():
+            raise ValueError(f"measurement at iteration {k} has no grid point with data")
+        e_map = z - t
+        zs.append(z)
+        rmses.append(float(np.sqrt(np.mean(e_map[ok] ** 2))))
+        maes.append(float(np.mean(np.abs(e_map[ok]))))
+        if k == n_iter:
+            break
+        J = model_jacobian(forward_model, V)
+        # residual to correct: the model's own error at V is unknown; the measured one drives the step
+        V = dls_step(J, t - z, V, damping=damping, weights=weights, vmin=vmin, vmax=vmax,
+                     neighbour_limit=neighbour_limit, margin=margin, gain=gain)
+    return ClosedLoopResult(t, np.array(Vs), np.array(zs), np.array(preds), np.array(rmses), np.array(maes),
+                            reports, time.perf_counter() - t0, info)

@@ -1,0 +1,207 @@
+"""Closed-loop control (parmslab.feedback) on the virtual device."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from parmslab import ArrayGeometry
+from parmslab.control import check_constraints
+from parmslab.device import DeviceError, VirtualDevice
+from parmslab.device.stages import CrossbarPixels, PlateShape
+from parmslab.feedback import (ClosedLoopResult, PlateSurrogate, closed_loop, dls_step, model_jacobian,
+                               open_loop)
+from parmslab.targets import dome, saddle, wave
+
+G = ArrayGeometry()
+
+
+@pytest.fixture(scope="module")
+def plate_model():
+    return PlateSurrogate(G, n=20, m=31)
+
+
+def _device(unit=3, electrical="ideal", shape=None, **kw):
+    return VirtualDevice(G, unit=unit, timescale=float("inf"), electrical=electrical,
+                         shape=shape or PlateShape(m=31), **kw)
+
+
+class _PredictOnly:
+    """Hides everything but predict (forces the central-difference Jacobian)."""
+
+    def __init__(self, m):
+        self.m, self.n, self.geometry = m, m.n, m.geometry
+
+    def predict(self, V):
+        return self.m.predict(V)
+
+
+# ------------------------------------------------------------------ Jacobian
+def test_jacobian_torch_matches_central_differences():
+    from parmslab.models import ForwardMLP
+    fwd = ForwardMLP(G, n=8, hidden=(16, 16), device="cpu", seed=1)      # untrained: a smooth nonlinear map
+    V = np.random.default_rng(0).uniform(-0.5, 0.5, G.shape)
+    J = model_jacobian(fwd, V)
+    Jfd = model_jacobian(_PredictOnly(fwd), V, step=1e-3)
+    assert J.shape == (64, 36)
+    scale = np.abs(J).max()
+    assert scale > 0
+    assert np.abs(J - Jfd).max() < 2e-3 * scale       # float32 predict in the differences
+
+
+def test_plate_surrogate_is_the_plate_and_linear(plate_model):
+    V = np.random.default_rng(1).uniform(-0.6, 0.6, G.shape)
+    X, Y = G.sampling_grid(20)
+    z_plate = PlateShape(m=31)(V, G, None).z(X, Y)
+    assert np.allclose(plate_model.predict(V), z_plate, atol=1e-9 * max(1, np.abs(z_plate).max()))
+    Jfd = model_jacobian(_PredictOnly(plate_model), V)
+    assert np.allclose(Jfd, plate_model.jacobian(), atol=1e-8)
+
+
+# ------------------------------------------------------------------ DLS step
+def test_dls_step_unconstrained_is_least_squares():
+    rng = np.random.default_rng(2)
+    J = rng.standard_normal((50, 4))
+    r = rng.standard_normal(50) * 0.01
+    V = np.zeros((2, 2))
+    Vn = dls_step(J, r, V, damping=0.0, neighbour_limit=None)
+    ref = np.linalg.lstsq(J, r, rcond=None)[0]
+    assert np.allclose(Vn.ravel(), ref, atol=1e-8)
+    # damping shrinks the step
+    Vd = dls_step(J, r, V, damping=0.5, neighbour_limit=None)
+    assert np.linalg.norm(Vd) < np.linalg.norm(Vn)
+
+
+def test_dls_step_respects_bounds_and_neighbour_limit(plate_model):
+    J = plate_model.jacobian()
+    V = np.zeros(G.shape)
+    # an unreachable target: a checkerboard of +-50 mm pulls every pixel far out
+    r = 50.0 * np.sign(np.sin(np.arange(400)))
+    Vn = dls_step(J, r, V, damping=0.01)
+    rep = check_constraints(Vn, -1.0, 1.0, 1.0)
+    assert rep.satisfied, rep
+    assert rep.max_neighbour_step < 1.0
+    assert np.abs(Vn).max() > 0.5          # it did move
+
+
+def test_dls_step_ignores_missing_points():
+    rng = np.random.default_rng(3)
+    J = rng.standard_normal((30, 3))
+    x = np.array([0.1, -0.2, 0.05])
+    r = J @ x
+    r_bad = r.copy()
+    r_bad[:5] = np.nan
+    V = dls_step(J, r_bad, np.zeros((1, 3)), damping=0.0, neighbour_limit=None)
+    assert np.allclose(V.ravel(), x, atol=1e-8)
+    with pytest.raises(ValueError, match="no grid point"):
+        dls_step(J, np.full(30, np.nan), np.zeros((1, 3)))
+
+
+# ---------------------------------------------------------------- closed loop
+@pytest.mark.parametrize("target", [dome(8.0), saddle(6.0), wave(3.0)], ids=["dome", "saddle", "wave"])
+def test_closed_loop_reduces_rmse_on_a_different_unit(plate_model, target):
+    """The unit (gain spread, pre-curvature, leakage) and the pixel charging differ from the model."""
+    t = target.grid(G, 20)
+    dev = _device(unit=3)
+    r = closed_loop(t, dev, plate_model, n_iter=3, measure="grid")
+    assert isinstance(r, ClosedLoopResult)
+    assert r.V.shape == (4, 6, 6) and r.measured.shape == (4, 20, 20) and r.rmse.shape == (4,)
+    # the model alone reaches far better than the open-loop measurement: the device differs
+    model_rmse = np.sqrt(np.mean((r.predicted[0] - t) ** 2))
+    assert r.open_loop_rmse > 1.5 * model_rmse
+    assert r.final_rmse < 0.75 * r.open_loop_rmse
+    # what is left above the model's own floor (the target's unreachable part) at least halves
+    assert r.final_rmse - model_rmse < 0.5 * (r.open_loop_rmse - model_rmse), (r.summary(), model_rmse)
+    for rep, V in zip(r.constraints, r.V):
+        assert rep.satisfied and check_constraints(V, -1, 1, 1.0).satisfied
+        assert np.abs(V).max() <= 1.0 and rep.max_neighbour_step < 1.0
+
+
+def test_closed_loop_dome_at_least_halves_rmse(plate_model):
+    t = dome(8.0).grid(G, 20)
+    r = closed_loop(t, _device(unit=5), plate_model, n_iter=3, measure="grid")
+    assert r.improvement <= 0.5, r.summary()
+
+
+def test_closed_loop_through_camera_chain(plate_model):
+    from parmslab.device.stages import DepthCameraStage
+    t = dome(8.0).grid(G, 20)
+    cam = DepthCameraStage(width=320, height=200, clutter=1)
+    dev = _device(unit=2, camera=cam)
+    r = closed_loop(t, dev, plate_model, n_iter=2, measure="camera")
+    assert np.isfinite(r.rmse).all()
+    assert r.final_rmse < 0.6 * r.open_loop_rmse, r.summary()
+
+
+def test_closed_loop_with_trained_mlp_uses_inverse():
+    """A small ForwardMLP trained on plate shapes: V0 via control.inverse, Jacobian via autograd."""
+    from parmslab.models import ForwardMLP
+    plate = PlateSurrogate(G, n=10, m=31)
+    rng = np.random.default_rng(0)
+    X = rng.uniform(-1, 1, (400, 6, 6))
+    fwd = ForwardMLP(G, n=10, hidden=(64,), device="cpu", seed=0, max_epochs=60, patience=20)
+    fwd.fit(X, plate.predict(X), progress=False)
+    t = dome(8.0).grid(G, 10)
+    r = closed_loop(t, _device(unit=4), fwd, n_iter=3, measure="grid", V0="optimise")
+    assert all(rep.satisfied for rep in r.constraints)
+    assert r.final_rmse < 0.75 * r.open_loop_rmse, r.summary()
+
+
+def test_dead_band_device_shrinks_window(plate_model):
+    from parmslab.circuit import Crossbar
+    el = CrossbarPixels(G)
+    el.crossbar = Crossbar(G, blockers=True, ion_threshold=0.4)
+    dev = _device(unit=1, electrical=el)
+    r = closed_loop(saddle(6.0).grid(G, 20), dev, plate_model, n_iter=1, measure="grid")
+    assert r.info["offset_V"] == pytest.approx(0.4)
+    assert np.abs(r.V).max() <= 0.6 + 1e-9
+    assert r.final_rmse < r.open_loop_rmse
+
+
+class _FailingShape:
+    def __init__(self, ok_calls):
+        self.ok = ok_calls
+        self.calls = 0
+        self.plate = PlateShape(m=31)
+
+    def __call__(self, V, g, prev):
+        self.calls += 1
+        if self.calls > self.ok:
+            raise RuntimeError("snap-through: no convergence")
+        return self.plate(V, g, prev)
+
+
+def test_device_error_mid_loop_reports_iteration(plate_model):
+    dev = _device(unit=3, shape=_FailingShape(ok_calls=2))
+    with pytest.raises(DeviceError, match="iteration 2") as ei:
+        closed_loop(dome(8.0).grid(G, 20), dev, plate_model, n_iter=3, measure="grid")
+    err = ei.value
+    assert err.iteration == 2
+    assert err.partial is not None and len(err.partial.rmse) == 2
+
+
+def test_bad_input(plate_model):
+    dev = _device()
+    t = dome().grid(G, 20)
+    with pytest.raises(ValueError, match="target"):
+        closed_loop(np.zeros((10, 10)), dev, plate_model)
+    with pytest.raises(ValueError, match="NaN"):
+        closed_loop(np.full((20, 20), np.nan), dev, plate_model)
+    with pytest.raises(ValueError, match="n_iter"):
+        closed_loop(t, dev, plate_model, n_iter=-1)
+    with pytest.raises(TypeError, match="forward_model"):
+        closed_loop(t, dev, object())
+    with pytest.raises(ValueError, match="measure"):
+        closed_loop(t, dev, plate_model, measure="laser")
+    with pytest.raises(ValueError, match="V0"):
+        closed_loop(t, dev, plate_model, V0=np.full((6, 6), 2.0))
+    with pytest.raises(ValueError, match="damping"):
+        dls_step(np.ones((3, 1)), np.ones(3), np.zeros((1, 1)), damping=-1.0)
+
+
+def test_open_loop_linear_model_is_constrained_least_squares(plate_model):
+    V_true = np.random.default_rng(7).uniform(-0.4, 0.4, G.shape)
+    t = plate_model.predict(V_true)
+    V = open_loop(t, plate_model)
+    assert np.allclose(plate_model.predict(V), t, atol=0.05 * np.abs(t).max())
+    assert check_constraints(V).satisfied
