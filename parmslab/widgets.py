@@ -316,13 +316,17 @@ def lab_predictor(geometry: Optional[ArrayGeometry] = None, n: int = 20):
         return PlatePredictor(geometry, n)
 
 
-def default_fem(geometry: Optional[ArrayGeometry] = None, n: int = 20) -> Callable[[Voltages], Surface]:
-    """FEM on request: ``V -> solve_sheet(V, geometry).grid(n)[..., 2]``, z mm (seconds per call)."""
+def default_fem(geometry: Optional[ArrayGeometry] = None, n: int = 20, **options: Any) -> Callable[[Voltages], Surface]:
+    """FEM on request: ``V -> solve_sheet(V, geometry, **options).grid(n)[..., 2]``, z mm.
+
+    Seconds to a minute per call at the default mesh (``options`` such as ``h``, the
+    element size in mm, go to :func:`parmslab.fem.solve_sheet`).
+    """
     g = geometry or ArrayGeometry()
 
     def fem(V: Voltages) -> Surface:
         from .fem import solve_sheet
-        sol = solve_sheet(np.asarray(V, dtype=float), geometry=g)
+        sol = solve_sheet(np.asarray(V, dtype=float), geometry=g, **options)
         grid = np.asarray(sol.grid(n), dtype=float)
         return grid[..., 2] if grid.ndim == 3 else grid
     return fem

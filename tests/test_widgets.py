@@ -182,6 +182,23 @@ def test_sliders_cannot_leave_the_window(forward):
     np.testing.assert_allclose(p.z, forward.predict(V), atol=1e-12)
 
 
+def test_fem_on_request():
+    """The FEM button solves the current voltages with the real shell FEM (a 2 x 2 array, coarse mesh)."""
+    from parmslab.fem import solve_sheet
+    from parmslab.widgets import PlatePredictor, default_fem
+    g = ArrayGeometry(rows=2, cols=2)
+    p = VoltagePanel(g, predictor=PlatePredictor(g, n=8, m=15), fem=default_fem(g, 8, h=3.0), n=8,
+                     view="none", device_factory=_Factory())
+    p.set_voltages([[0.5, -0.3], [0.2, 0.4]])
+    z = p.solve_fem()
+    ref = solve_sheet(p.V, geometry=g, h=3.0).grid(8)[..., 2]
+    np.testing.assert_allclose(z, ref, atol=1e-9)
+    np.testing.assert_allclose(p.fem_map.data, ref, atol=1e-9)
+    assert "FEM done" in p.status.value and p.fem_map.box.layout.display is None
+    # small voltages: the linear plate and the nonlinear shell agree to within a fraction of the relief
+    assert np.sqrt(np.mean((z - p.z) ** 2)) < 0.5 * np.ptp(ref)
+
+
 def test_apply_reaches_the_virtual_device(panel):
     V = panel.preset("random", seed=5)
     res = panel.apply()
