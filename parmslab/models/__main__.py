@@ -4,7 +4,8 @@
     python -m parmslab.models study --data data/dataset --out docs/models_study.json
     python -m parmslab.models evaluate --models data/models --data data/dataset
 
-``train`` holds out a seeded test set (``--n-test``, default min(1000, N/5)), trains
+``train`` holds out the dataset's own test split (``parmslab.dataset`` marks one sample in
+six), or a seeded random test set of ``--n-test`` samples (default min(1000, N/5)), trains
 the forward and inverse MLPs (our architecture) on the rest with early stopping
 and resumable checkpoints (``<out>/.checkpoints``), scores them on the test set and
 writes ``forward.pt``, ``inverse.pt`` and ``metrics.json``. A model trained on fewer
@@ -41,11 +42,16 @@ def _load(args):
     torch.set_num_threads(max(1, args.threads))
     data = load_fem_data(args.data)
     N = len(data)
+    if args.n_test is None and data.test is not None and data.test.sum() >= 2 and (~data.test).sum() >= 4:
+        tr, te = np.flatnonzero(~data.test), np.flatnonzero(data.test)
+        data.provenance["split"] = "the dataset's own test flag"
+        return data, tr, te
     n_test = args.n_test if args.n_test is not None else min(1000, max(2, N // 5))
     if n_test < 2 or n_test > N - 4:
         raise SystemExit(f"--n-test must be in [2, {N - 4}] for {N} samples (R2 needs 2 test samples, "
                          f"training at least 4), got {n_test}")
     tr, te = split_indices(N, n_test, seed=args.seed)
+    data.provenance["split"] = f"seeded random split (seed {args.seed})"
     return data, tr, te
 
 
@@ -59,7 +65,7 @@ def cmd_train(args) -> int:
     ck = out / ".checkpoints"
     Vtr, Utr = data.V[tr], data.U[tr]
     n = data.n
-    prov = {**data.provenance, "train_indices_seed": args.seed, "n_test": int(len(te))}
+    prov = {**data.provenance, "n_test": int(len(te))}
     provisional = len(tr) < PROVISIONAL_BELOW
     note = (f"PROVISIONAL: trained on {len(tr)} FEM samples (< {PROVISIONAL_BELOW})" if provisional
             else f"trained on {len(tr)} FEM samples")
@@ -77,7 +83,7 @@ def cmd_train(args) -> int:
     results = {"evaluation": ev.as_dict(), "n_train": int(len(tr)), "n_test": int(len(te)),
                "provisional": provisional, "note": note, "seconds": time.perf_counter() - t0,
                "command": "python -m parmslab.models " + " ".join(sys.argv[1:]),
-               "dataset": prov}
+               "test_indices": [int(i) for i in te], "dataset": prov}
     meta = {"provisional": provisional, "note": note, "test_metrics": ev.as_dict(),
             "command": results["command"]}
     fwd.save(out / f"forward{suffix}.pt", **meta)
@@ -118,7 +124,7 @@ inv = load_model("data/models/inverse{suffix}.pt")   # (B, 20, 20) z, mm -> (B, 
 | `inverse{suffix}.pt` | `InverseMLP` | {inv.field} | {inv.hidden} {inv.activation} | {inv.n_parameters:,} | {inv.history.epochs} ({inv.history.best_epoch + 1}) | {inv.history.seconds:.0f} s |
 
 Held-out FEM test set: {res['n_test']} samples never used for training or early stopping
-(seeded split, seed {res['dataset'].get('train_indices_seed')}); training set {res['n_train']} samples
+({res['dataset'].get('split')}); training set {res['n_train']} samples
 (of which 10 % are the early-stopping validation split).
 
 | metric (held-out FEM test set) | value | issue-5 target |

@@ -1,10 +1,11 @@
 """Training data for the surrogates: read FEM datasets, derive fields, split train/test.
 
-FEM datasets are written by :mod:`parmslab.dataset` (HDF5: voltages ``V`` of shape
-``(n, rows, cols)`` in V and displacement ``(n, 20, 20, 3)`` in mm, z = ``[..., 2]``,
-possibly in several chunk files). :func:`load_fem_data` reads one or more files or
-directories through ``parmslab.dataset.load`` when that module is present, and
-directly with h5py otherwise.
+FEM datasets are written by :mod:`parmslab.dataset` (HDF5 chunk files: voltages ``V``
+of shape ``(n, rows, cols)`` in V, displacement ``disp`` ``(n, 20, 20, 3)`` in mm,
+z = ``[..., 2]``, ``converged``, ``seconds``, the dataset's own ``test`` split).
+:func:`load_fem_data` reads one or more such files or directories with h5py (also
+files naming the displacement ``displacement``), skips chunks not marked complete and
+samples that did not converge, and keeps the ``test`` flags.
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ __all__ = ["FEMData", "load_fem_data", "surface_field", "split_indices", "fem_fi
 Array = NDArray[np.float64]
 
 _V_KEYS = ("V", "voltages", "voltage")
-_U_KEYS = ("displacement", "U", "u", "disp")
+_U_KEYS = ("disp", "displacement", "U", "u")
 
 
 @dataclass
@@ -49,6 +50,7 @@ class FEMData:
     provenance: dict[str, Any] = field(default_factory=dict)
     geometry: ArrayGeometry | None = None
     seconds: Array | None = None
+    test: NDArray[np.bool_] | None = None
 
     def __len__(self) -> int:
         return int(self.V.shape[0])
@@ -62,7 +64,8 @@ class FEMData:
 
     def subset(self, idx) -> "FEMData":
         return FEMData(self.V[idx], self.U[idx], dict(self.provenance), self.geometry,
-                       None if self.seconds is None else self.seconds[idx])
+                       None if self.seconds is None else self.seconds[idx],
+                       None if self.test is None else self.test[idx])
 
 
 def surface_field(U: Array, field: str = "z") -> Array:
@@ -117,10 +120,13 @@ def fem_files(paths: str | os.PathLike | Sequence[str | os.PathLike]) -> list[Pa
     return uniq
 
 
-def _read_h5(path: Path) -> tuple[Array, Array, dict[str, Any], Array | None]:
+def _read_h5(path: Path):
+    """(V, U, attrs, seconds, test) of one file, or None for an incomplete chunk."""
     import h5py
 
     with h5py.File(path, "r") as f:
+        if "complete" in f.attrs and not bool(f.attrs["complete"]):
+            return None
         def find(keys):
             for k in keys:
                 if k in f:
@@ -141,6 +147,7 @@ def _read_h5(path: Path) -> tuple[Array, Array, dict[str, Any], Array | None]:
         sec = np.asarray(f[ks], dtype=float) if ks is not None else None
         attrs = {k: (v.item() if hasattr(v, "item") and np.ndim(v) == 0 else
                      (v.tolist() if hasattr(v, "tolist") else v)) for k, v in f.attrs.items()}
+        test = np.asarray(f["test"], dtype=bool) if "test" in f else None
         mask = None
         for k in ("converged", "ok", "valid"):
             if k in f:
@@ -149,7 +156,8 @@ def _read_h5(path: Path) -> tuple[Array, Array, dict[str, Any], Array | None]:
     if mask is not None:
         V, U = V[mask], U[mask]
         sec = sec[mask] if sec is not None and sec.shape[0] == mask.shape[0] else sec
-    return V, U, {k: (str(v) if isinstance(v, bytes) else v) for k, v in attrs.items()}, sec
+        test = test[mask] if test is not None and test.shape[0] == mask.shape[0] else test
+    return V, U, {k: (str(v) if isinstance(v, bytes) else v) for k, v in attrs.items()}, sec, test
 
 
 def _digest(path: Path) -> str:
@@ -176,31 +184,12 @@ def load_fem_data(paths, geometry: ArrayGeometry | None = None) -> FEMData:
         Samples that did not converge (if the file marks them) are left out.
     """
     files = fem_files(paths)
-    Vs, Us, secs, info = [], [], [], []
+    Vs, Us, secs, tests, info = [], [], [], [], []
     for p in files:
-        try:
-            from .. import dataset as _ds  # type: ignore[attr-defined]
-            loader = getattr(_ds, "load", None)
-        except Exception:
-            loader = None
-        V = U = sec = None
-        attrs: dict[str, Any] = {}
-        if loader is not None:
-            try:
-                d = loader(p)
-                V = np.asarray(getattr(d, "V"), dtype=float)
-                U = np.asarray(getattr(d, "displacement", None) if hasattr(d, "displacement") else d.U, dtype=float)
-                sec = getattr(d, "seconds", None)
-                attrs = dict(getattr(d, "provenance", {}) or getattr(d, "attrs", {}) or {})
-                ok = getattr(d, "converged", None)
-                if ok is not None:
-                    ok = np.asarray(ok, dtype=bool)
-                    V, U = V[ok], U[ok]
-                    sec = None if sec is None else np.asarray(sec, dtype=float)[ok]
-            except Exception:
-                V = None
-        if V is None:
-            V, U, attrs, sec = _read_h5(p)
+        r = _read_h5(p)
+        if r is None:            # an incomplete chunk of a running generation
+            continue
+        V, U, attrs, sec, test = r
         if V.ndim == 2:
             side = int(round(np.sqrt(V.shape[1])))
             V = V.reshape(V.shape[0], side, side)
@@ -209,14 +198,18 @@ def load_fem_data(paths, geometry: ArrayGeometry | None = None) -> FEMData:
         Vs.append(V)
         Us.append(U)
         secs.append(np.full(V.shape[0], np.nan) if sec is None else np.asarray(sec, dtype=float).reshape(-1)[:V.shape[0]])
+        tests.append(np.zeros(V.shape[0], bool) if test is None else test)
         info.append({"file": str(p), "sha1": _digest(p), "samples": int(V.shape[0]),
                      "attrs": {k: v for k, v in attrs.items() if isinstance(v, (int, float, str, bool, list))}})
+    if not Vs:
+        raise FileNotFoundError(f"no complete dataset files in {paths}")
     V, U = np.concatenate(Vs), np.concatenate(Us)
     if geometry is not None and V.shape[1:] != geometry.shape:
         raise ValueError(f"dataset voltages have shape {V.shape[1:]}, the geometry needs {geometry.shape}")
-    if not (np.all(np.isfinite(V)) and np.all(np.isfinite(U))):
-        keep = np.isfinite(V).all(axis=(1, 2)) & np.isfinite(U).all(axis=(1, 2, 3))
-        V, U = V[keep], U[keep]
     seconds = np.concatenate(secs)
+    test = np.concatenate(tests)
+    keep = np.isfinite(V).all(axis=(1, 2)) & np.isfinite(U).all(axis=(1, 2, 3))
+    V, U, seconds, test = V[keep], U[keep], seconds[keep], test[keep]
     prov = {"files": info, "samples": int(V.shape[0]), "n_grid": int(U.shape[1])}
-    return FEMData(V, U, prov, geometry, seconds if np.isfinite(seconds).any() else None)
+    return FEMData(V, U, prov, geometry, seconds if np.isfinite(seconds).any() else None,
+                   test if test.any() else None)
