@@ -48,7 +48,8 @@ from numpy.typing import ArrayLike, NDArray
 from .control import ConstraintReport, check_constraints, neighbour_pairs, project_voltages
 
 __all__ = ["closed_loop", "ClosedLoopResult", "model_jacobian", "dls_step", "device_offset", "measure_camera",
-           "PlateSurrogate", "demo_forward_model", "open_loop"]
+           "PlateSurrogate", "demo_forward_model", "open_loop", "random_voltages", "demo_device",
+           "ForwardDemo", "forward_demo", "reference_surface"]
 
 Array = NDArray[np.float64]
 Voltages = NDArray[np.float64]
@@ -145,6 +146,190 @@ def demo_forward_model(path: str | None = None, geometry: Any = None, n: int = 2
         from .models import load_model
         return load_model(p, device="cpu"), f"trained ForwardMLP ({p.name})"
     return PlateSurrogate(geometry, n), "PlateSurrogate (linear plate; no trained model shipped)"
+
+
+def random_voltages(k: int, geometry: Any = None, *, seed: int | np.random.Generator = 0,
+                    neighbour_limit: float = 1.0, step: float = 0.05, vmin: float = -1.0,
+                    vmax: float = 1.0) -> Voltages:
+    """``k`` random voltage arrays whose edge-adjacent pixels differ by less than ``neighbour_limit``.
+
+    The paper's sampling (a value from -1, -0.95, ..., 1 V per pixel) with its Fig. 4
+    restriction: pixels are drawn in row-major order, each uniformly from the levels
+    within ``neighbour_limit`` (strict) of its left and upper neighbours.
+
+    Parameters
+    ----------
+    k : int
+        Number of arrays, >= 1.
+    geometry : ArrayGeometry, optional
+        The device (default the paper's 6 x 6).
+    seed : int or Generator
+        Randomness.
+    neighbour_limit : float
+        Strict limit on neighbour differences, V.
+    step : float
+        Level spacing, V.
+    vmin, vmax : float
+        Window, V.
+
+    Returns
+    -------
+    ndarray
+        (k, rows, cols) volts.
+    """
+    from .geometry import ArrayGeometry
+    g = geometry or ArrayGeometry()
+    if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 1:
+        raise ValueError(f"k must be an int >= 1 (arrays), got {k!r}")
+    if not (0 < step <= vmax - vmin):
+        raise ValueError(f"step must be in (0, {vmax - vmin}] V, got {step!r}")
+    if not neighbour_limit > step:
+        raise ValueError(f"neighbour_limit must be > step ({step} V), got {neighbour_limit!r}")
+    rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
+    levels = np.round(np.arange(vmin, vmax + step / 2, step), 10)
+    out = np.zeros((int(k),) + g.shape)
+    for b in range(int(k)):
+        V = out[b]
+        for i in range(g.rows):
+            for j in range(g.cols):
+                ok = np.ones(levels.size, bool)
+                if j > 0:
+                    ok &= np.abs(levels - V[i, j - 1]) < neighbour_limit - 1e-9
+                if i > 0:
+                    ok &= np.abs(levels - V[i - 1, j]) < neighbour_limit - 1e-9
+                V[i, j] = rng.choice(levels[ok])
+    return out
+
+
+def demo_device(electrical: str = "deadband", unit: int | None = 1, *, shape: Any = "auto",
+                camera: tuple[int, int] | None = (424, 240), threshold: float | None = None,
+                geometry: Any = None, seed: int = 0) -> Any:
+    """A :class:`~parmslab.device.VirtualDevice` for the control demos (no waiting: ``timescale=inf``).
+
+    Parameters
+    ----------
+    electrical : {"deadband", "crossbar", "ideal"}
+        ``"crossbar"``: the default linear crossbar (cannot hold non-additive patterns);
+        ``"deadband"``: the crossbar with the assumed PPy redox dead band
+        ``ion_threshold`` (default :data:`parmslab.circuit.EXPLORATORY_THRESHOLD`, 0.4 V;
+        the scan then adds that level offset); ``"ideal"``: independent pixels.
+    unit : int or None
+        Seed of the unit's non-idealities (None: ideal unit).
+    shape : str or callable
+        Shape stage (see :class:`~parmslab.device.VirtualDevice`; "auto" is the FEM,
+        the plate under ``PARMSLAB_FAST=1``).
+    camera : (width, height) or None
+        Depth-camera image size, pixels (None: the camera's default 848 x 480).
+    threshold : float, optional
+        Dead band, V (``"deadband"`` only).
+    geometry : ArrayGeometry, optional
+    seed : int
+        Camera noise seed.
+    """
+    from .device import VirtualDevice
+    from .device.stages import CrossbarPixels, DepthCameraStage
+    from .geometry import ArrayGeometry
+    g = geometry or ArrayGeometry()
+    if electrical not in ("deadband", "crossbar", "ideal"):
+        raise ValueError(f"electrical must be 'deadband', 'crossbar' or 'ideal', got {electrical!r}")
+    el: Any = electrical
+    if electrical == "deadband":
+        from .circuit import EXPLORATORY_THRESHOLD, Crossbar
+        from .device.stages import Unit
+        leak = 1.0 if unit is None else Unit.from_seed(int(unit), g.shape).leak
+        el = CrossbarPixels(g, blockers=True, leak=leak)
+        th = EXPLORATORY_THRESHOLD if threshold is None else float(threshold)
+        el.crossbar = Crossbar(g, blockers=True, ion_threshold=th, params=getattr(el.crossbar, "params", None))
+    cam: Any = "auto"
+    if camera is not None:
+        cam = DepthCameraStage(width=int(camera[0]), height=int(camera[1]), clutter=1)
+    return VirtualDevice(g, unit=unit, timescale=float("inf"), electrical=el, shape=shape, camera=cam, seed=seed)
+
+
+def reference_surface(V: ArrayLike, geometry: Any = None, n: int = 20, *, kind: str = "fem") -> Array:
+    """The simulated surface for voltages ``V``: (n, n) heights z, mm, on ``sampling_grid(n)``.
+
+    ``kind="fem"``: :func:`parmslab.fem.solve_sheet` ramped from flat (slow: minutes per
+    call on a loaded 2-core machine), the FEM's own frame (pinned centre, z = 0 there,
+    which is also the frame of ``align.to_grid(..., level="table")``); ``kind="plate"``:
+    the fast linear :class:`~parmslab.device.PlateShape` (the stand-in under
+    ``PARMSLAB_FAST=1``).
+    """
+    from .geometry import ArrayGeometry
+    g = geometry or ArrayGeometry()
+    V = g.check_voltages(V)
+    if kind == "fem":
+        from .fem import solve_sheet
+        return np.asarray(solve_sheet(V, geometry=g).grid(n), dtype=float)[..., 2]
+    if kind == "plate":
+        from .device.stages import PlateShape
+        X, Y = g.sampling_grid(n)
+        return PlateShape()(V, g, None).z(X, Y)
+    raise ValueError(f"kind must be 'fem' or 'plate', got {kind!r}")
+
+
+@dataclass
+class ForwardDemo:
+    """One forward-control demo (the paper's Fig. 4 column).
+
+    Attributes
+    ----------
+    V : (rows, cols) voltages, V; fem, ml, measured : (n, n) heights, mm;
+    vs_fem, vs_ml : :class:`parmslab.align.Comparison` of measured vs FEM / vs ML;
+    reference : which simulation ("fem" or "plate").
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from parmslab.align import compare
+    >>> z = np.zeros((2, 2)); c = compare(z, z + np.eye(2))
+    >>> ForwardDemo(np.zeros((1, 1)), z, z, z, c, c, "plate").vs_fem.rmse
+    0.7071067811865476
+    """
+
+    V: Voltages
+    fem: Array
+    ml: Array
+    measured: Array
+    vs_fem: Any
+    vs_ml: Any
+    reference: str
+
+
+def forward_demo(V: ArrayLike, device: Any, forward_model: Any, *, reference: str = "fem",
+                 n: int = 20, dwell: float = 3.0, frames: int = 1) -> ForwardDemo:
+    """Apply ``V`` on the device (progressive scan), measure with its camera, and compare
+    with the simulation (``reference_surface``) and the forward model.
+
+    Parameters
+    ----------
+    V : array_like
+        (rows, cols) voltages, V.
+    device : VirtualDevice
+        Starts from its present state (call ``device.reset()`` for a flat start).
+    forward_model : object
+        ``predict`` -> (n, n) heights, mm.
+    reference : {"fem", "plate"}
+        Simulation to compare with.
+    n : int
+        Grid points per side.
+    dwell : float
+        Row time, s.
+    frames : int
+        Scan frames applied.
+    """
+    from .align import compare
+    from .scan import progressive
+    g = device.geometry
+    V = g.check_voltages(V)
+    off = device_offset(device)
+    sched = progressive(V, dwell, offset=off, limit=1.0)
+    for _ in range(int(frames)):
+        device.apply(sched)
+    z = measure_camera(device, n)
+    fem = reference_surface(V, g, n, kind=reference)
+    ml = _predict(forward_model, V[None])[0]
+    return ForwardDemo(V, fem, ml, z, compare(z, fem), compare(z, ml), reference)
 
 
 # ===================================================================== helpers
