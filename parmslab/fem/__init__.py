@@ -9,6 +9,7 @@ from __future__ import annotations
 from .sheet import SheetSolution, sheet_model, solve_sheet
 from .strip import StripSolution, solve_strip
 from .calibrate import CalibrationResult, calibrate_beta
+from .branches import AmplitudeSweep, amplitude_sweep
 from .solver import FEMConvergenceError, NewtonOptions
 
-__all__ = ["solve_sheet", "solve_strip", "calibrate_beta", "CalibrationResult", "StripSolution", "SheetSolution", "FEMConvergenceError", "NewtonOptions", "sheet_model"]
+__all__ = ["solve_sheet", "solve_strip", "calibrate_beta", "amplitude_sweep", "AmplitudeSweep", "CalibrationResult", "StripSolution", "SheetSolution", "FEMConvergenceError", "NewtonOptions", "sheet_model"]
