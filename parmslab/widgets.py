@@ -881,7 +881,8 @@ class VoltagePanel:
         self.z = z
         self.revision += 1
         self.pred_map.show(z)
-        self.view3d.update(z)
+        lim = self.pred_map.lim                  # the heat map's range (widened, never saturated)
+        self.view3d.update(z, clim=(-lim, lim), wait=False)   # the 3-D image follows on the render thread
         self.last_update_seconds = time.perf_counter() - t0
         if changed is not None:
             i, j = changed
@@ -1210,7 +1211,7 @@ class TargetSketch:
 
     def _redraw_target(self) -> None:
         self.target_map.show(self.target)
-        self.view3d.update(self.target)
+        self.view3d.update(self.target, wait=False)
         # colour the canvas cells by the target at their centres
         ix = np.clip(np.searchsorted(self.X[0], self.cell_x), 0, self.n - 1)
         iy = np.clip(np.searchsorted(self.Y[:, 0], self.cell_y), 0, self.n - 1)

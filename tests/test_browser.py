@@ -214,7 +214,7 @@ def test_notebook_08_in_chromium(lab_server):
             assert after["rev"] > before["rev"] and after["digest"] != before["digest"], \
                 f"surface data did not change: {before} -> {after}"
             # the 3-D view was redrawn by the drag (on the kernel's widget thread) and is an intact image
-            img = _kernel(page, "import io, json, numpy as np\nfrom PIL import Image\n"
+            img = _kernel(page, "import io, json, numpy as np\nfrom PIL import Image\nlab.voltage.view3d.flush()\n"
                                 "a = np.asarray(Image.open(io.BytesIO(lab.voltage.view3d.png)).convert('RGB')).astype(int)\n"
                                 "print(json.dumps({'shape': a.shape, 'white': float(np.mean(np.all(a > 245, axis=-1))), "
                                 "'error': lab.voltage.view3d.error}))")

@@ -52,15 +52,18 @@ _RENDER_POOL: Optional[concurrent.futures.ThreadPoolExecutor] = None
 _RENDER_LOCK = threading.Lock()
 
 
-def _on_render_thread(fn: Callable[[], Any]) -> Any:
+def _render_pool() -> concurrent.futures.ThreadPoolExecutor:
     global _RENDER_POOL
-    if threading.current_thread().name.startswith("parms-vtk"):
-        return fn()
     with _RENDER_LOCK:
         if _RENDER_POOL is None:
             _RENDER_POOL = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="parms-vtk")
-        pool = _RENDER_POOL
-    return pool.submit(fn).result()
+        return _RENDER_POOL
+
+
+def _on_render_thread(fn: Callable[[], Any]) -> Any:
+    if threading.current_thread().name.startswith("parms-vtk"):
+        return fn()
+    return _render_pool().submit(fn).result()
 _NAN_RGB = np.array([200, 200, 200], dtype=np.uint8)
 
 
@@ -199,6 +202,10 @@ class SurfaceView:
         self.error: str = ""
         self.renders = 0
         self._X, self._Y = X, Y
+        self._render_lock = threading.Lock()
+        self._dirty = False
+        self._new_cloud = False
+        self._job: Optional[concurrent.futures.Future] = None
         self._plotter = None
         self._mesh = None
         self._cloud_actor = None
@@ -255,8 +262,15 @@ class SurfaceView:
         self._plotter, self._mesh = p, grid
 
     # ----------------------------------------------------------------- update
-    def update(self, z: Array, cloud: Optional[Array] = None, clim: Optional[tuple[float, float]] = None) -> None:
-        """Set the heights (mm, ``(ny, nx)``) and optionally overlay points ``(M, 3)`` mm, then draw."""
+    def update(self, z: Array, cloud: Optional[Array] = None, clim: Optional[tuple[float, float]] = None,
+               wait: bool = True) -> None:
+        """Set the heights (mm, ``(ny, nx)``) and optionally overlay points ``(M, 3)`` mm, then draw.
+
+        The data (``points``, ``cloud``) are updated at once. With the static backend
+        the image is rendered on the render thread; ``wait=False`` returns without
+        waiting for it (renders requested meanwhile are coalesced into one of the
+        latest data: a slider drag never queues stale frames); :meth:`flush` waits.
+        """
         z = np.asarray(z, dtype=float)
         if z.shape != self.shape:
             raise ValueError(f"z must have shape {self.shape} (the view's grid), got {z.shape}")
@@ -269,14 +283,42 @@ class SurfaceView:
                 raise ValueError(f"cloud must be (M, 3) points in mm, got shape {c.shape}")
             self.cloud = c
         if self.backend == "static":
-            _on_render_thread(lambda: self._draw(cloud is not None))
-            if self.png:
-                self.widget.value = self.png
+            with self._render_lock:
+                self._dirty = True
+                self._new_cloud = self._new_cloud or cloud is not None
+                if self._job is None:
+                    self._job = _render_pool().submit(self._render_loop)
+            if wait:
+                self.flush()
         elif self.backend == "trame":
             self._draw(cloud is not None)
 
+    def _render_loop(self) -> None:
+        while True:
+            with self._render_lock:
+                if not self._dirty:
+                    self._job = None
+                    return
+                self._dirty = False
+                new_cloud, self._new_cloud = self._new_cloud, False
+            self._draw(new_cloud)
+            if self.png:
+                self.widget.value = self.png
+
+    def flush(self, timeout: float = 60.0) -> None:
+        """Wait until the pending render (if any) is done, at most ``timeout`` s."""
+        if threading.current_thread().name.startswith("parms-vtk"):
+            return
+        while True:
+            with self._render_lock:
+                job = self._job
+            if job is None:
+                return
+            job.result(timeout)
+
     def clear_cloud(self) -> None:
         """Remove the overlaid points."""
+        self.flush()
         self.cloud = None
         if self._plotter is not None and self._cloud_actor is not None:
             def drop() -> None:
@@ -323,6 +365,7 @@ class SurfaceView:
 
     def close(self) -> None:
         """Release the renderer."""
+        self.flush()
         if self._plotter is not None:
             p, self._plotter = self._plotter, None
             _on_render_thread(p.close) if self.backend == "static" else p.close()
