@@ -171,9 +171,10 @@ def solve_sheet(V, geometry: ArrayGeometry = ArrayGeometry(), *, beta: float = D
     blockers : bool
         Polymer blockers in the gaps (short voltage decay length, see :mod:`.field`).
     initial : SheetSolution or (n, 3) array, optional
-        Start from this shape (mm) instead of flat; the load is still ramped from
-        that shape's own voltages... here simply from the given positions
-        (branch "continued"); by default the load is ramped from flat.
+        Deformed node positions (mm) on the same mesh to start from: the full load
+        is applied at once and an energy-decreasing damped Newton finds the nearest
+        equilibrium (branch "continued": a history-dependent path, e.g. the previous
+        frame of a sequence). By default the load is ramped from flat (branch "ramp").
     stability : bool
         Compute the smallest eigenvalue of the constrained Hessian (costs one
         more factorisation and a few solves).
