@@ -285,3 +285,38 @@ def test_learning_curve_and_evaluation(data):
     rm = fem_resimulation(Z[:3], {"exact": V[:3], "zero": np.zeros((3, 6, 6))},
                           solver=lambda V, geometry: AnalyticSheet(V))
     assert np.allclose(rm["exact"], 0.0) and np.allclose(rm["zero"], np.sqrt((Z[:3] ** 2).mean(axis=(1, 2))))
+
+
+# ------------------------------------------------------- shipped models
+def test_shipped_models_load_and_reproduce_their_metrics():
+    """data/models/forward.pt and inverse.pt: loadable, checked, and their stated metrics reproducible."""
+    import json
+    from pathlib import Path
+
+    from parmslab.control import inverse
+    from parmslab.models.data import load_fem_data
+    from parmslab.models.study import evaluate
+
+    d = Path(__file__).resolve().parent.parent / "data" / "models"
+    fwd = load_model(d / "forward.pt", geometry=G, n=20)
+    inv = load_model(d / "inverse.pt", geometry=G, n=20)
+    assert fwd.predict(np.zeros((6, 6))).shape == (20, 20) and inv.predict(np.zeros((3, 20, 20))).shape == (3, 6, 6)
+    m = json.loads((d / "metrics.json").read_text())
+    assert fwd.metadata["provisional"] == (m["n_train"] < 5000) == m["provisional"]
+    assert fwd.metadata["n_train"] == m["n_train"]
+    # the stated held-out metrics are what these files give on the stated split
+    from parmslab.models.data import _digest
+
+    root = d.parent.parent
+    files = [root / f["file"] for f in m["dataset"]["files"]]
+    # exact reproduction while the training files are those the models were made from
+    if all(p.is_file() and _digest(p) == f["sha1"] for p, f in zip(files, m["dataset"]["files"])):
+        data = load_fem_data(files)
+        assert len(data) == m["dataset"]["samples"]
+        te = np.array(m["test_indices"])
+        assert len(te) == m["n_test"]
+        ev = evaluate(fwd, data.V[te], data.U[te], inv)
+        assert ev.forward_r2 == pytest.approx(m["evaluation"]["forward_r2"], abs=1e-6)
+        assert ev.inverse_r2 == pytest.approx(m["evaluation"]["inverse_r2"], abs=1e-6)
+    V = inverse(fwd.predict(np.zeros((6, 6))), "optimise")       # the shipped pair through control
+    assert V.shape == (6, 6) and V.constraints.satisfied
