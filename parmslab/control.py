@@ -362,7 +362,7 @@ class _Objective:
         r, _ = self.residual(v)
         f = (self.w * r * r).mean()
         (g,) = torch.autograd.grad(f, v)
-        self._x, self._f, self._g = x.copy(), float(f), g.numpy().astype(np.float64)
+        self._x, self._f, self._g = x.copy(), float(f.detach()), g.numpy().astype(np.float64)
 
     def fun(self, x: Array) -> float:
         self._eval(x)
@@ -444,9 +444,9 @@ def _blas_single_thread():
     return threadpool_limits(limits=1, user_api="blas")
 
 
-def _solve_slsqp(obj: "_Objective", module, x0: Array, w: Array, lo: float, hi: float,
-                 neighbour_limit: float | None, margin: float, shape: tuple[int, int],
-                 maxiter: int, ftol: float) -> tuple[Array, int, bool, str]:
+def _slsqp_whitened(obj: "_Objective", module, x0: Array, w: Array, lo: float, hi: float,
+                    neighbour_limit: float | None, margin: float, shape: tuple[int, int],
+                    maxiter: int, ftol: float) -> tuple[Array, int, bool, str]:
     """SLSQP in whitened coordinates ``V = x0 + M u`` with ``M^T H M = I``.
 
     ``H`` is the Gauss-Newton Hessian of the objective at ``x0``, so SLSQP's BFGS
@@ -476,6 +476,32 @@ def _solve_slsqp(obj: "_Objective", module, x0: Array, w: Array, lo: float, hi: 
                        # the objective is evaluated in float32: no tolerance below its round-off
                        options={"maxiter": int(maxiter), "ftol": max(float(ftol), 2e-6 * obj.fun(x0))})
     return x0 + M @ res.x, int(res.nit), bool(res.success), str(res.message)
+
+
+def _solve_slsqp(obj: "_Objective", module, x0: Array, w: Array, lo: float, hi: float,
+                 neighbour_limit: float | None, margin: float, shape: tuple[int, int],
+                 maxiter: int, ftol: float, inner: int = 6) -> tuple[Array, int, bool, str]:
+    """Whitened SLSQP restarted from its own result with a fresh Gauss-Newton whitening.
+
+    Short inner runs (``inner`` iterations) re-linearise often, so a poor warm start
+    far from the optimum costs a few cheap restarts instead of many BFGS updates.
+    """
+    x, total, ok, msg = x0, 0, False, ""
+    f = obj.fun(x0)
+    while total < maxiter:
+        n = min(inner, maxiter - total)
+        xn, it, ok, msg = _slsqp_whitened(obj, module, x, w, lo, hi, neighbour_limit, margin, shape, n, ftol)
+        total += max(it, 1)
+        fn = obj.fun(xn)
+        if fn <= f:
+            gain = f - fn
+            x, f = xn, fn
+        else:
+            gain = 0.0
+        converged = ok and it < n
+        if converged or gain <= max(float(ftol), 2e-6 * f):
+            return x, total, True, msg if ok else "no further decrease"
+    return x, total, False, "iteration limit reached"
 
 
 def inverse(
