@@ -49,7 +49,7 @@ from .control import ConstraintReport, check_constraints, neighbour_pairs, proje
 
 __all__ = ["closed_loop", "ClosedLoopResult", "model_jacobian", "dls_step", "device_offset", "measure_camera",
            "PlateSurrogate", "demo_forward_model", "open_loop", "random_voltages", "demo_device",
-           "ForwardDemo", "forward_demo", "reference_surface"]
+           "ForwardDemo", "forward_demo", "reference_surface", "InverseStep", "inverse_demo"]
 
 Array = NDArray[np.float64]
 Voltages = NDArray[np.float64]
@@ -123,8 +123,14 @@ class PlateSurrogate:
         return self.G.copy()
 
 
-def demo_forward_model(path: str | None = None, geometry: Any = None, n: int = 20) -> tuple[Any, str]:
-    """The shipped forward model if there is one, else a :class:`PlateSurrogate`; and which.
+def demo_forward_model(path: str | None = None, geometry: Any = None, n: int = 20,
+                       min_r2: float = 0.9) -> tuple[Any, str]:
+    """The shipped forward model if it is good enough, else a :class:`PlateSurrogate`; and which.
+
+    The shipped model is used when its ``metrics.json`` (next to it) reports a held-out
+    forward R2 of at least ``min_r2``: a surrogate that does not predict the FEM is no
+    model to control with (a provisional model trained on a handful of samples has
+    R2 < 0). Otherwise the linear plate stands in, and the description says why.
 
     Parameters
     ----------
@@ -134,18 +140,31 @@ def demo_forward_model(path: str | None = None, geometry: Any = None, n: int = 2
         Device of the fallback surrogate.
     n : int
         Grid of the fallback surrogate.
+    min_r2 : float
+        Smallest acceptable held-out forward R2 (``-inf`` accepts any shipped model).
 
     Returns
     -------
     (model, description)
     """
+    import json
     from pathlib import Path
     from .control import MODELS_DIR
     p = Path(path) if path is not None else MODELS_DIR / "forward.pt"
-    if p.is_file():
-        from .models import load_model
-        return load_model(p, device="cpu"), f"trained ForwardMLP ({p.name})"
-    return PlateSurrogate(geometry, n), "PlateSurrogate (linear plate; no trained model shipped)"
+    if not p.is_file():
+        return PlateSurrogate(geometry, n), "PlateSurrogate (linear plate; no trained model shipped)"
+    r2 = float("nan")
+    mfile = p.parent / "metrics.json"
+    if mfile.is_file():
+        try:
+            r2 = float(json.loads(mfile.read_text())["evaluation"]["forward_r2"])
+        except (KeyError, TypeError, ValueError):
+            pass
+    if not (r2 >= min_r2) and math.isfinite(min_r2):
+        return PlateSurrogate(geometry, n), (f"PlateSurrogate (linear plate): the shipped {p.name} has held-out "
+                                             f"forward R2 {r2:.3g} < {min_r2}")
+    from .models import load_model
+    return load_model(p, device="cpu"), f"trained ForwardMLP ({p.name}, held-out forward R2 {r2:.3g})"
 
 
 def random_voltages(k: int, geometry: Any = None, *, seed: int | np.random.Generator = 0,
@@ -246,6 +265,17 @@ def demo_device(electrical: str = "deadband", unit: int | None = 1, *, shape: An
     return VirtualDevice(g, unit=unit, timescale=float("inf"), electrical=el, shape=shape, camera=cam, seed=seed)
 
 
+_PLATE: list = []
+
+
+def _plate():
+    """One shared PlateShape (it caches its factorisation per geometry)."""
+    if not _PLATE:
+        from .device.stages import PlateShape
+        _PLATE.append(PlateShape())
+    return _PLATE[0]
+
+
 def reference_surface(V: ArrayLike, geometry: Any = None, n: int = 20, *, kind: str = "fem") -> Array:
     """The simulated surface for voltages ``V``: (n, n) heights z, mm, on ``sampling_grid(n)``.
 
@@ -262,9 +292,8 @@ def reference_surface(V: ArrayLike, geometry: Any = None, n: int = 20, *, kind: 
         from .fem import solve_sheet
         return np.asarray(solve_sheet(V, geometry=g).grid(n), dtype=float)[..., 2]
     if kind == "plate":
-        from .device.stages import PlateShape
         X, Y = g.sampling_grid(n)
-        return PlateShape()(V, g, None).z(X, Y)
+        return _plate()(V, g, None).z(X, Y)
     raise ValueError(f"kind must be 'fem' or 'plate', got {kind!r}")
 
 
@@ -330,6 +359,73 @@ def forward_demo(V: ArrayLike, device: Any, forward_model: Any, *, reference: st
     fem = reference_surface(V, g, n, kind=reference)
     ml = _predict(forward_model, V[None])[0]
     return ForwardDemo(V, fem, ml, z, compare(z, fem), compare(z, ml), reference)
+
+
+@dataclass
+class InverseStep:
+    """One inverse-control step (a Fig. 5 row).
+
+    Attributes
+    ----------
+    name : str; target, simulated, measured : (n, n) heights, mm; V : (rows, cols) V;
+    method : inverse method; vs_sim, vs_target : :class:`parmslab.align.Comparison`
+    (measured vs the simulation of ``V``, the paper's per-step error; measured vs target).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from parmslab.align import compare
+    >>> z = np.zeros((2, 2)); c = compare(z + 1, z + np.eye(2))
+    >>> InverseStep("dome", z, np.zeros((1, 1)), z, z, "optimise", c, c).vs_sim.mae
+    0.5
+    """
+
+    name: str
+    target: Array
+    V: Voltages
+    simulated: Array
+    measured: Array
+    method: str
+    vs_sim: Any
+    vs_target: Any
+
+
+def inverse_demo(targets: dict[str, ArrayLike], device: Any, forward_model: Any, *, method: str = "optimise",
+                 reference: str = "fem", n: int = 20, dwell: float = 3.0, frames: int = 1) -> list[InverseStep]:
+    """Targets -> inverse -> actuate (progressive scan) -> measure (camera) -> compare.
+
+    Parameters
+    ----------
+    targets : dict
+        Name -> (n, n) target heights, mm (e.g. ``targets.load_all()``), in order.
+    device : VirtualDevice or callable
+        One device for all steps, which carries its state from step to step (a dynamic
+        sequence), or a factory ``device()`` called for each step (each from flat).
+    forward_model : object
+        For ``method="optimise"`` (and the fallback of :func:`open_loop`).
+    method : {"optimise", "mlp"}
+        Inverse (:func:`open_loop`).
+    reference : {"fem", "plate"}
+        Simulation of the voltages (:func:`reference_surface`).
+    n, dwell, frames
+        Grid points per side; row time, s; scan frames per step.
+    """
+    from .align import compare
+    from .scan import progressive
+    out = []
+    for name, t in targets.items():
+        dev = device() if callable(device) and not hasattr(device, "apply") else device
+        off = device_offset(dev)
+        lim = 1.0 - off
+        t = np.asarray(t, dtype=float)
+        V = open_loop(t, forward_model, method, vmin=-lim, vmax=lim)
+        sched = progressive(V, dwell, offset=off)
+        for _ in range(int(frames)):
+            dev.apply(sched)
+        z = measure_camera(dev, n)
+        sim = reference_surface(V, dev.geometry, n, kind=reference)
+        out.append(InverseStep(name, t, V, sim, z, method, compare(z, sim), compare(z, t)))
+    return out
 
 
 # ===================================================================== helpers
@@ -443,9 +539,10 @@ def dls_step(J: Array, residual: ArrayLike, V: ArrayLike, *, damping: float = 0.
     sw = np.sqrt(w / w.mean())
     A = J * sw[:, None]
     b = r * sw
-    smax = float(np.linalg.norm(A, 2)) if A.size else 0.0
-    lam2 = (damping * smax) ** 2 + 1e-12
-    H = A.T @ A + lam2 * np.eye(V.size)
+    AtA = A.T @ A
+    smax2 = float(np.linalg.eigvalsh(AtA)[-1]) if A.size else 0.0     # sigma_max(A)^2
+    lam2 = damping ** 2 * max(smax2, 0.0) + 1e-12
+    H = AtA + lam2 * np.eye(V.size)
     c = A.T @ b
     du_free = np.linalg.solve(H, c) * gain
     x0 = V.ravel()
@@ -512,9 +609,15 @@ def open_loop(target: ArrayLike, forward_model: Any, method: str = "optimise", *
     """
     t = np.asarray(target, dtype=float)
     if callable(getattr(forward_model, "torch_module", None)):
-        from .control import inverse
-        return np.asarray(inverse(t, method, forward=forward_model, vmin=vmin, vmax=vmax,
+        from .control import default_models, inverse
+        inv = None
+        if method == "mlp":
+            inv = default_models()[1]
+        return np.asarray(inverse(t, method, forward=forward_model, inverse_model=inv, vmin=vmin, vmax=vmax,
                                   neighbour_limit=neighbour_limit, margin=margin, weights=weights), dtype=float)
+    if method not in ("optimise", "optimize"):
+        raise ValueError(f"method {method!r} needs a ForwardMLP and the shipped inverse model; "
+                         f"{type(forward_model).__name__} supports only 'optimise'")
     g = forward_model.geometry
     V = np.zeros(g.shape)
     for _ in range(int(iterations)):
@@ -611,7 +714,7 @@ def closed_loop(target: ArrayLike, device: Any, forward_model: Any, n_iter: int 
                 damping: float = 0.05, gain: float = 1.0, weights: ArrayLike | None = None,
                 vmin: float = -1.0, vmax: float = 1.0, neighbour_limit: float | None = 1.0,
                 margin: float = 1e-3, reset: bool = False, settle: float = 0.0,
-                frames: int = 1) -> ClosedLoopResult:
+                frames: int = 1, safeguard: bool = False) -> ClosedLoopResult:
     """Measure, compare with the target, correct through the forward model's Jacobian, repeat.
 
     Parameters
@@ -653,6 +756,10 @@ def closed_loop(target: ArrayLike, device: Any, forward_model: Any, n_iter: int 
     frames : int
         Scan frames per application, 1..20 (each frame moves the pixels a further
         step toward their levels: the pixels carry charge from one frame to the next).
+    safeguard : bool
+        If a correction made the measured RMSE worse, the next one starts again from
+        the best voltages so far with half the step (the history still records every
+        application; ``final_rmse`` is the last measurement, ``best`` the best one).
     settle : float
         Virtual seconds to let pass (``device.idle``) before each measurement, s.
 
@@ -729,7 +836,7 @@ def closed_loop(target: ArrayLike, device: Any, forward_model: Any, n_iter: int 
     rmses: list[float] = []
     maes: list[float] = []
     reports: list[ConstraintReport] = []
-    info = {"window_V": (vmin, vmax), "frames": frames, "reset": reset, "damping": damping, "gain": gain, "offset_V": offset, "dwell_s": dwell,
+    info = {"window_V": (vmin, vmax), "frames": frames, "reset": reset, "safeguard": safeguard, "damping": damping, "gain": gain, "offset_V": offset, "dwell_s": dwell,
             "measure": measure if isinstance(measure, str) else getattr(measure, "__name__", "callable")}
 
     def partial():
@@ -745,6 +852,8 @@ def closed_loop(target: ArrayLike, device: Any, forward_model: Any, n_iter: int 
         raise ValueError(f"frames must be an int in 1..20, got {frames!r}")
     if reset and hasattr(device, "reset"):
         device.reset()
+    best = (V.copy(), None, math.inf)
+    scale = 1.0
     for k in range(n_iter + 1):
         rep = check_constraints(V, vmin, vmax, neighbour_limit)
         if not rep.satisfied:  # cannot happen after the projection; never send it
@@ -778,9 +887,16 @@ def closed_loop(target: ArrayLike, device: Any, forward_model: Any, n_iter: int 
         maes.append(float(np.mean(np.abs(e_map[ok]))))
         if k == n_iter:
             break
-        J = model_jacobian(forward_model, V)
-        # residual to correct: the model's own error at V is unknown; the measured one drives the step
-        V = dls_step(J, t - z, V, damping=damping, weights=weights, vmin=vmin, vmax=vmax,
-                     neighbour_limit=neighbour_limit, margin=margin, gain=gain)
+        # safeguard: a correction that made the measured surface worse is retried from the
+        # best voltages so far with half the step (a trust region on the device's own answer)
+        if not safeguard or rmses[-1] <= best[2]:
+            best = (V.copy(), z, rmses[-1])
+            scale = 1.0 if not safeguard else min(1.0, scale * 1.5)
+        else:
+            scale *= 0.5
+        Vb, zb, _ = best
+        J = model_jacobian(forward_model, Vb)
+        V = dls_step(J, t - zb, Vb, damping=damping, weights=weights, vmin=vmin, vmax=vmax,
+                     neighbour_limit=neighbour_limit, margin=margin, gain=min(2.0, gain * scale))
     return ClosedLoopResult(t, np.array(Vs), np.array(zs), np.array(preds), np.array(rmses), np.array(maes),
                             reports, time.perf_counter() - t0, info)
