@@ -205,3 +205,56 @@ def test_open_loop_linear_model_is_constrained_least_squares(plate_model):
     V = open_loop(t, plate_model)
     assert np.allclose(plate_model.predict(V), t, atol=0.05 * np.abs(t).max())
     assert check_constraints(V).satisfied
+
+
+# ------------------------------------------------------------- demo helpers
+def test_random_voltages_obey_the_neighbour_limit_and_levels():
+    from parmslab.feedback import random_voltages
+    V = random_voltages(20, G, seed=5, vmin=-0.6, vmax=0.6)
+    assert V.shape == (20, 6, 6)
+    for v in V:
+        rep = check_constraints(v, -0.6, 0.6, 1.0)
+        assert rep.satisfied, rep
+    assert np.allclose(np.round(V / 0.05) * 0.05, V, atol=1e-9)       # the paper's 0.05 V levels
+    assert V.min() < -0.4 and V.max() > 0.4                            # spans the window
+    assert not np.allclose(V[0], V[1])
+    with pytest.raises(ValueError, match="k"):
+        random_voltages(0, G)
+
+
+def test_demo_forward_model_refuses_a_poor_shipped_model(tmp_path):
+    import json
+    from parmslab.feedback import demo_forward_model
+    from parmslab.models import ForwardMLP
+    p = ForwardMLP(G, hidden=(8,), device="cpu").save(tmp_path / "forward.pt")
+    (tmp_path / "metrics.json").write_text(json.dumps({"evaluation": {"forward_r2": -1.0}}))
+    m, why = demo_forward_model(str(p))
+    assert isinstance(m, PlateSurrogate) and "R2" in why
+    (tmp_path / "metrics.json").write_text(json.dumps({"evaluation": {"forward_r2": 0.99}}))
+    m, why = demo_forward_model(str(p))
+    assert not isinstance(m, PlateSurrogate) and hasattr(m, "torch_module")
+    m, why = demo_forward_model(str(tmp_path / "none.pt"))
+    assert isinstance(m, PlateSurrogate)
+
+
+def test_forward_and_inverse_demo_on_the_plate_device(plate_model):
+    from parmslab.feedback import forward_demo, inverse_demo
+    V = np.random.default_rng(8).uniform(-0.5, 0.5, G.shape)
+    # ideal unit and ideal pixels charged by 3 frames: the measurement approaches the plate
+    d = forward_demo(V, _device(unit=None), plate_model, reference="plate", frames=3)
+    assert d.vs_fem.rmse < 0.2 * (d.fem.max() - d.fem.min())
+    assert np.corrcoef(d.fem.ravel(), d.ml.ravel())[0, 1] > 0.98      # plate m=45 vs the m=31 model
+    steps = inverse_demo({"dome": dome(8.0).grid(G, 20), "wave": wave(3.0).grid(G, 20)},
+                         lambda: _device(unit=2), plate_model, reference="plate")
+    assert [s.name for s in steps] == ["dome", "wave"]
+    for s in steps:
+        assert check_constraints(s.V).satisfied
+        assert np.isfinite(s.vs_sim.mae) and s.vs_target.rmse < np.sqrt(np.mean(s.target ** 2))
+
+
+def test_safeguard_run_keeps_constraints_and_improves(plate_model):
+    t = saddle(6.0).grid(G, 20)
+    r = closed_loop(t, _device(unit=6), plate_model, n_iter=3, measure="grid", safeguard=True, gain=0.8)
+    assert all(c.satisfied for c in r.constraints)
+    assert r.rmse.min() < 0.8 * r.open_loop_rmse
+    assert r.info["safeguard"] is True
