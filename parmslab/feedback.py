@@ -819,6 +819,10 @@ def closed_loop(target: ArrayLike, device: Any, forward_model: Any, n_iter: int 
     if plan is None:
         def plan(v):
             return progressive(v, dwell, offset=offset)
+    if isinstance(measure, str) and measure in ("camera", "grid") and \
+            not hasattr(device, "measure" if measure == "camera" else "measure_grid"):
+        raise TypeError(f"device {type(device).__name__} has no {'measure' if measure == 'camera' else 'measure_grid'}(); "
+                        "pass measure=callable(device) -> (n, n) heights in mm (e.g. a RealSense capture)")
     if measure == "camera":
         def measure_fn(dev):
             return measure_camera(dev, n)

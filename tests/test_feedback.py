@@ -193,6 +193,14 @@ def test_bad_input(plate_model):
         closed_loop(t, dev, object())
     with pytest.raises(ValueError, match="measure"):
         closed_loop(t, dev, plate_model, measure="laser")
+
+    class NoCamera:
+        geometry = G
+
+        def apply(self, schedule):
+            pass
+    with pytest.raises(TypeError, match="measure"):
+        closed_loop(t, NoCamera(), plate_model)
     with pytest.raises(ValueError, match="V0"):
         closed_loop(t, dev, plate_model, V0=np.full((6, 6), 2.0))
     with pytest.raises(ValueError, match="damping"):
