@@ -67,8 +67,10 @@ def cmd_train(args) -> int:
     n = data.n
     prov = {**data.provenance, "n_test": int(len(te))}
     provisional = len(tr) < PROVISIONAL_BELOW
-    note = (f"PROVISIONAL: trained on {len(tr)} FEM samples (< {PROVISIONAL_BELOW})" if provisional
-            else f"trained on {len(tr)} FEM samples")
+    src = args.source
+    note = (f"PROVISIONAL: trained on {len(tr)} {src} samples" + (f" (< {PROVISIONAL_BELOW})" if src == "FEM" else "")
+            if provisional or src != "FEM" else f"trained on {len(tr)} FEM samples")
+    provisional = provisional or src != "FEM"
     kw = {} if args.max_epochs is None else {"max_epochs": args.max_epochs}
     suffix = "" if args.field == "z" else f"_{args.field}"
     results = {}
@@ -198,6 +200,30 @@ def cmd_spread(args) -> int:
     return 0
 
 
+def cmd_standin(args) -> int:
+    """Stand-in training data from the virtual device's LINEAR plate (not the FEM)."""
+    import h5py
+
+    from ..device import PlateShape
+    from ..geometry import ArrayGeometry
+
+    g = ArrayGeometry()
+    X, Y = g.sampling_grid(20)
+    ps = PlateShape(m=args.m)
+    rng = np.random.default_rng(args.seed)
+    V = rng.choice(np.round(np.arange(-20, 21) / 20, 2), size=(args.n,) + g.shape)
+    z = np.stack([ps(v, g, None).z(X, Y) for v in V])
+    U = np.stack([np.zeros_like(z), np.zeros_like(z), z], axis=-1)
+    with h5py.File(args.out, "w") as h:
+        h["V"] = V
+        h["disp"] = U
+        h["test"] = (np.arange(args.n) % 6) == 5
+        h.attrs["solver"] = f"STAND-IN, NOT FEM: parmslab.device.PlateShape(m={args.m}) small-deflection linear plate"
+        h.attrs["sampler"] = f"paper (-1, -0.95, ..., 1), seed {args.seed}"
+    print(f"{args.n} stand-in samples -> {args.out}")
+    return 0
+
+
 def cmd_evaluate(args) -> int:
     from .mlp import load_model
     from .study import evaluate
@@ -218,6 +244,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", default="data/models", help="output directory")
     p.add_argument("--field", default="z", choices=("z", "total", "displacement"))
     p.add_argument("--fresh", action="store_true", help="ignore checkpoints of an interrupted run")
+    p.add_argument("--source", default="FEM",
+                   help="what the data are, for the metadata (anything but FEM marks the models provisional)")
     p.add_argument("--readme", action=argparse.BooleanOptionalAction, default=True,
                    help="write <out>/README.md with the metrics and the command")
     p.set_defaults(func=cmd_train)
@@ -237,6 +265,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--out", default="data/models/multistability.json")
     p.set_defaults(func=cmd_spread)
+    p = sub.add_parser("standin", help="stand-in data from the virtual device's linear plate (NOT FEM)")
+    p.add_argument("--n", type=int, default=3000)
+    p.add_argument("--m", type=int, default=25, help="plate nodes per side (odd)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default="plate_standin.h5")
+    p.set_defaults(func=cmd_standin)
     p = sub.add_parser("evaluate", help="score shipped models on the held-out test split")
     _common(p)
     p.add_argument("--models", default="data/models")
