@@ -16,6 +16,7 @@ dependencies:
   - trame>=3.5
   - trame-vtk>=2.8
   - trame-vuetify>=2.4
+  - trame-pyvista>=0.3
   - pyserial>=3.5
   - h5py>=3.9
   - tqdm>=4.66
