@@ -113,8 +113,8 @@ def run() -> str:
     if mfile.is_file():
         m = json.loads(mfile.read_text())
         ev = m["evaluation"]
-        out += ["### Held-out FEM test set", "",
-                f"{m['note']}; test set {m['n_test']} FEM samples.", "",
+        out += ["### Held-out test set of the shipped models' data", "",
+                f"{m['note']}; test set {m['n_test']} samples of the same data (not FEM unless the note says so).", "",
                 "| metric | value | target |", "| --- | ---: | ---: |",
                 f"| forward R2 (z) | {ev['forward_r2']:.4f} | >= 0.995 |",
                 f"| forward RMSE | {ev['forward_rmse']:.3f} mm | |",
