@@ -109,7 +109,7 @@ def _write_readme(out: Path, res: dict, fwd, inv, suffix: str) -> None:
               "samples and 1000 test samples." if res["provisional"] else res["note"] + ".")
     text = f"""# data/models/
 
-Trained surrogates of the FEM (issue 5), loaded by `parmslab.control.inverse`, the
+Trained surrogates of the sheet (issue 5; meant to be trained on the FEM), loaded by `parmslab.control.inverse`, the
 virtual device and the interactive notebooks:
 
 ```python
