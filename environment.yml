@@ -20,6 +20,7 @@ dependencies:
   - pyserial>=3.5
   - h5py>=3.9
   - tqdm>=4.66
+  - threadpoolctl>=3.1
   - pytest>=8
   - pytest-timeout>=2.2
   - nbval>=0.11
