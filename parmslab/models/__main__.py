@@ -107,6 +107,7 @@ def _write_readme(out: Path, res: dict, fwd, inv, suffix: str) -> None:
                       for f in res["dataset"].get("files", []))
     status = (f"**{res['note']}**: a provisional model; the issue asks for at least {PROVISIONAL_BELOW} training "
               "samples and 1000 test samples." if res["provisional"] else res["note"] + ".")
+    src = "stand-in (NOT FEM)" if "STAND-IN" in str(res.get("note", "")).upper() else "FEM"
     text = f"""# data/models/
 
 Trained surrogates of the sheet (issue 5; meant to be trained on the FEM), loaded by `parmslab.control.inverse`, the
@@ -125,11 +126,11 @@ inv = load_model("data/models/inverse{suffix}.pt")   # (B, 20, 20) z, mm -> (B, 
 | `forward{suffix}.pt` | `ForwardMLP` | {fwd.field} | {fwd.hidden} {fwd.activation} | {fwd.n_parameters:,} | {fwd.history.epochs} ({fwd.history.best_epoch + 1}) | {fwd.history.seconds:.0f} s |
 | `inverse{suffix}.pt` | `InverseMLP` | {inv.field} | {inv.hidden} {inv.activation} | {inv.n_parameters:,} | {inv.history.epochs} ({inv.history.best_epoch + 1}) | {inv.history.seconds:.0f} s |
 
-Held-out FEM test set: {res['n_test']} samples never used for training or early stopping
+Held-out {src} test set: {res['n_test']} samples never used for training or early stopping
 ({res['dataset'].get('split')}); training set {res['n_train']} samples
 (of which 10 % are the early-stopping validation split).
 
-| metric (held-out FEM test set) | value | issue-5 target |
+| metric (held-out {src} test set) | value | issue-5 target |
 | --- | ---: | ---: |
 | forward R2 (z, uniform average over the 400 outputs) | {ev['forward_r2']:.4f} | >= 0.995 |
 | forward RMSE | {ev['forward_rmse']:.3f} mm | |
