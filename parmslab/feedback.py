@@ -55,6 +55,27 @@ Array = NDArray[np.float64]
 Voltages = NDArray[np.float64]
 
 
+def _one_blas_thread(func):
+    """Run ``func`` with BLAS on one thread (see :func:`_single_thread`)."""
+    import functools
+
+    @functools.wraps(func)
+    def wrapper(*args, **kwargs):
+        with _single_thread():
+            return func(*args, **kwargs)
+    return wrapper
+
+
+def _single_thread():
+    """BLAS on one thread (small dense algebra slows down badly when spread over busy cores)."""
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:  # pragma: no cover
+        import contextlib
+        return contextlib.nullcontext()
+    return threadpool_limits(limits=1, user_api="blas")
+
+
 # ================================================================ surrogates
 class PlateSurrogate:
     """The linear plate (:class:`parmslab.device.PlateShape`) as a forward model.
@@ -325,6 +346,7 @@ class ForwardDemo:
     reference: str
 
 
+@_one_blas_thread
 def forward_demo(V: ArrayLike, device: Any, forward_model: Any, *, reference: str = "fem",
                  n: int = 20, dwell: float = 3.0, frames: int = 1) -> ForwardDemo:
     """Apply ``V`` on the device (progressive scan), measure with its camera, and compare
@@ -390,6 +412,7 @@ class InverseStep:
     vs_target: Any
 
 
+@_one_blas_thread
 def inverse_demo(targets: dict[str, ArrayLike], device: Any, forward_model: Any, *, method: str = "optimise",
                  reference: str = "fem", n: int = 20, dwell: float = 3.0, frames: int = 1) -> list[InverseStep]:
     """Targets -> inverse -> actuate (progressive scan) -> measure (camera) -> compare.
@@ -518,6 +541,11 @@ def dls_step(J: Array, residual: ArrayLike, V: ArrayLike, *, damping: float = 0.
     ndarray
         The corrected ``(rows, cols)`` voltages, V, inside the constraints.
     """
+    with _single_thread():
+        return _dls_step(J, residual, V, damping, weights, vmin, vmax, neighbour_limit, margin, gain)
+
+
+def _dls_step(J, residual, V, damping, weights, vmin, vmax, neighbour_limit, margin, gain) -> Voltages:
     from scipy.optimize import minimize
 
     V = np.asarray(V, dtype=float)
@@ -597,6 +625,7 @@ def measure_camera(device: Any, n: int = 20, **to_grid_kwargs: Any) -> Array:
     return np.asarray(hg, dtype=float).view(np.ndarray).copy()
 
 
+@_one_blas_thread
 def open_loop(target: ArrayLike, forward_model: Any, method: str = "optimise", *, vmin: float = -1.0,
               vmax: float = 1.0, neighbour_limit: float | None = 1.0, margin: float = 1e-3,
               weights: ArrayLike | None = None, iterations: int = 10) -> Voltages:
@@ -708,6 +737,7 @@ class ClosedLoopResult:
 
 
 # ================================================================= closed loop
+@_one_blas_thread
 def closed_loop(target: ArrayLike, device: Any, forward_model: Any, n_iter: int = 3, *,
                 V0: ArrayLike | str = "optimise", measure: Union[str, Callable[[Any], Array]] = "camera",
                 plan: Optional[Callable[[Voltages], Any]] = None, dwell: float = 3.0,
