@@ -633,3 +633,17 @@ def _inverse(target, method, forward, inverse_model, models_dir, vmin, vmax, nei
                            success=ok, message=msg, seconds=time.perf_counter() - t0,
                            info={"function_calls": obj.calls})
     return result if return_result else InverseVoltages(result)
+
+
+# The closed loop (measure -> compare -> correct through the forward model's Jacobian)
+# lives in parmslab.feedback, which builds on the projections above; it is re-exported
+# here lazily (feedback imports this module) so that `from parmslab.control import
+# closed_loop` works as DESIGN.md describes.
+_FEEDBACK_NAMES = ("closed_loop", "ClosedLoopResult", "open_loop")
+
+
+def __getattr__(name: str):
+    if name in _FEEDBACK_NAMES:
+        from . import feedback
+        return getattr(feedback, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
