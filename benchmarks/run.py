@@ -2,6 +2,7 @@
 
     python benchmarks/run.py            # every benchmarks/bench_*.py
     python benchmarks/run.py fem circuit
+    python benchmarks/run.py --assemble   # only rebuild docs/benchmarks.md from the sections
 
 Each ``benchmarks/bench_<area>.py`` defines ``run() -> str`` returning a Markdown
 section (a ``## <Area>`` heading, then tables). The section is kept in
@@ -54,7 +55,8 @@ def main(argv: list[str]) -> int:
     sys.path.insert(0, str(ROOT))
     SECTIONS.mkdir(parents=True, exist_ok=True)
     here = Path(__file__).resolve().parent
-    names = argv or sorted(p.stem[len("bench_"):] for p in here.glob("bench_*.py"))
+    assemble_only = argv == ["--assemble"]
+    names = [] if assemble_only else (argv or sorted(p.stem[len("bench_"):] for p in here.glob("bench_*.py")))
     for name in names:
         path = here / f"bench_{name}.py"
         if not path.exists():
