@@ -158,6 +158,16 @@ class SurrogateMLP:
     kind: str = ""
     _arch = "ours"
 
+    @classmethod
+    def _paper(cls, default_hidden: Sequence[int], **kwargs: Any):
+        """A model with the paper's hidden sizes and our assumed Table S2 settings
+        (ReLU, Adam lr 1e-3, batch 200, no weight decay); kwargs override them."""
+        kw = dict(hidden=default_hidden, activation="relu", lr=1e-3, weight_decay=0.0, batch_size=200)
+        kw.update(kwargs)
+        m = cls(**kw)
+        m._arch = "paper"
+        return m
+
     def __init__(
         self,
         geometry: ArrayGeometry | None = None,
@@ -508,11 +518,7 @@ class ForwardMLP(SurrogateMLP):
         scikit-learn ``MLPRegressor``'s defaults, which the paper's hidden-size notation
         suggests). Keyword arguments override these.
         """
-        kw = dict(hidden=PAPER_FORWARD_HIDDEN, activation="relu", lr=1e-3, weight_decay=0.0, batch_size=200)
-        kw.update(kwargs)
-        m = cls(**kw)
-        m._arch = "paper"
-        return m
+        return cls._paper(PAPER_FORWARD_HIDDEN, **kwargs)
 
     @property
     def _in_dim(self) -> int:
@@ -564,11 +570,7 @@ class InverseMLP(SurrogateMLP):
         As for :meth:`ForwardMLP.paper`, the activation and optimiser settings are our
         assumption (Table S2 is not available).
         """
-        kw = dict(hidden=PAPER_INVERSE_HIDDEN, activation="relu", lr=1e-3, weight_decay=0.0, batch_size=200)
-        kw.update(kwargs)
-        m = cls(**kw)
-        m._arch = "paper"
-        return m
+        return cls._paper(PAPER_INVERSE_HIDDEN, **kwargs)
 
     @property
     def _in_dim(self) -> int:
