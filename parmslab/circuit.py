@@ -92,7 +92,7 @@ Array = NDArray[np.float64]
 
 #: Fitted sheet resistance of an electrode line (Pt/Pd + PPy), ohm per square
 #: (:func:`fit_sheet_resistance` on the default device; test_circuit re-fits it).
-SHEET_RESISTANCE: float = 0.4543
+SHEET_RESISTANCE: float = 3.762
 #: PVDF separator thickness, mm (Fig. 1D).
 SEPARATOR_THICKNESS: float = 0.090
 #: Ratio of diagonal (through the separator outside the pixels) to 4-neighbour conductance.
@@ -134,6 +134,51 @@ FAR_PIXEL_FRACTION: float = 0.796
 #: ``Crossbar(ion_threshold=EXPLORATORY_THRESHOLD, lateral_conductance=EXPLORATORY_LATERAL)``.
 EXPLORATORY_THRESHOLD: float = 0.40
 EXPLORATORY_LATERAL: float = 2.0e-3
+
+
+#: Thermal voltage used by ngspice's diode model at its default 27 degC, V.
+SPICE_VT: float = 1.380649e-23 * 300.15 / 1.602176634e-19
+
+
+@dataclass(frozen=True)
+class ChargeTransfer:
+    """Faradaic charge transfer of a PPy / electrolyte interface (Butler-Volmer, symmetric).
+
+    ``i = i0 * 2 sinh(eta / (2 v_t))`` with ``i0 = j0 * area`` and ``eta`` the
+    overpotential across the interface. Each pixel has two interfaces (one per
+    face), each in series with its double layer. Small overpotentials pass almost
+    no current (small-signal resistance ``v_t / i0``), large ones pass it with a
+    Tafel slope of ``2 v_t ln 10`` per decade; in SPICE it is exactly a pair of
+    antiparallel ideal diodes (``IS = i0``, ``N = 2 v_t / V_T``).
+
+    Parameters
+    ----------
+    j0 : float
+        Exchange current density, A/mm^2.
+    v_t : float
+        Effective thermal voltage ``n k T / e`` of the transfer, V (kT/e = 25.7 mV
+        at room temperature; ``n`` > 1 lumps the distribution of redox sites of PPy).
+    """
+
+    j0: float
+    v_t: float
+
+    def __post_init__(self) -> None:
+        for f, lo, hi in (("j0", 0.0, 1.0), ("v_t", 1e-3, 1.0)):
+            v = getattr(self, f)
+            if not isinstance(v, (int, float, np.floating)) or not math.isfinite(v) or not (lo < v <= hi):
+                raise ValueError(f"ChargeTransfer.{f} must be in ({lo}, {hi}], got {v!r}")
+
+    def current(self, eta: Array, area: float) -> Array:
+        """Current, A, through one interface of ``area`` mm^2 at overpotential ``eta``, V."""
+        return 2.0 * self.j0 * area * np.sinh(np.clip(np.asarray(eta, float) / (2 * self.v_t), -60, 60))
+
+
+#: Default charge transfer of the pixel interfaces (fitted, see :func:`fit_charge_transfer`).
+CHARGE_TRANSFER: ChargeTransfer = ChargeTransfer(j0=1.0e-7, v_t=round(SPICE_VT, 5))
+#: Default lateral ionic conductance between 4-neighbour pixels without blockers, S (fitted with
+#: :data:`CHARGE_TRANSFER` to Table 1; ~5000 x the through-separator estimate, see notebook 02).
+LATERAL_CONDUCTANCE: float = 1.0e-2
 
 
 @dataclass
@@ -248,7 +293,8 @@ class Crossbar:
                  blocker_factor: float = BLOCKER_FACTOR,
                  dac_resistance: float = 1.0, gpio_resistance: float = 1.0,
                  isolation: float = 1e-9, dt: float = 0.1, quantise: bool = True,
-                 ion_threshold: float = 0.0) -> None:
+                 ion_threshold: float = 0.0,
+                 charge_transfer: Union[ChargeTransfer, None, str] = "default") -> None:
         if geometry is None:
             geometry = ArrayGeometry()
         if not isinstance(geometry, ArrayGeometry):
@@ -262,7 +308,7 @@ class Crossbar:
         self.params = params
         self.sheet_resistance = _positive("sheet_resistance (ohm/sq)", sheet_resistance, allow_zero=True)
         if lateral_conductance is None:
-            lateral_conductance = lateral_conductance_estimate(geometry, params)
+            lateral_conductance = LATERAL_CONDUCTANCE
         self.lateral_conductance = _positive("lateral_conductance (S)", lateral_conductance, allow_zero=True)
         self.diagonal_ratio = _positive("diagonal_ratio", diagonal_ratio, allow_zero=True)
         bf = _positive("blocker_factor", blocker_factor, allow_zero=True)
@@ -277,9 +323,20 @@ class Crossbar:
         self.ion_threshold = _positive("ion_threshold (V)", ion_threshold, allow_zero=True)
         if self.ion_threshold > 1.0:
             raise ValueError(f"ion_threshold must be in [0, 1] V, got {ion_threshold!r}")
+        if isinstance(charge_transfer, str):
+            if charge_transfer != "default":
+                raise ValueError(f"charge_transfer must be a ChargeTransfer, 'default' or None, got {charge_transfer!r}")
+            charge_transfer = None if self.ion_threshold > 0 else CHARGE_TRANSFER
+        if charge_transfer is not None and not isinstance(charge_transfer, ChargeTransfer):
+            raise TypeError(f"charge_transfer must be a ChargeTransfer or None, got {type(charge_transfer).__name__}")
+        if charge_transfer is not None and self.ion_threshold > 0:
+            raise ValueError("ion_threshold (the exploratory dead band) replaces the charge transfer: "
+                             "pass charge_transfer=None with it")
+        self.charge_transfer: Optional[ChargeTransfer] = charge_transfer
         self.pixel_circuit: PixelCircuit = params.circuit(geometry.pixel ** 2)
         self._build()
         self._lu: dict = {}
+        self._cal: dict = {}
 
     # ------------------------------------------------------------ assembly
     def _build(self) -> None:
@@ -287,7 +344,8 @@ class Crossbar:
         nr, nc = g.shape
         npx = nr * nc
         # node blocks per pixel: c (col electrode), a, e, b, r (row electrode), dT, dB
-        names = ("c", "a", "e", "b", "r", "dT", "dB")
+        ct = self.charge_transfer is not None
+        names = ("c", "a", "e", "b", "r", "dT", "dB") + (("t", "s") if ct else ())
         self._blk = {n: k for k, n in enumerate(names)}
         self.n_pixel_nodes = len(names) * npx
         # contact pads: one per row line, one per column line
@@ -323,7 +381,9 @@ class Crossbar:
 
         I, J = np.meshgrid(np.arange(nr), np.arange(nc), indexing="ij")
         # pixel stacks: two symmetric halves
-        for top, (outer, inner, res) in (("T", ("c", "a", "dT")), ("B", ("b", "r", "dB"))):
+        # with charge transfer the double layers hang from t (top) and s (bottom), behind the interfaces
+        self._outer = ("t", "s") if ct else ("c", "r")
+        for top, (outer, inner, res) in (("T", (self._outer[0], "a", "dT")), ("B", ("b", self._outer[1], "dB"))):
             n_out, n_in, n_res = node(outer, I, J), node(inner, I, J), node(res, I, J)
             C(n_out, n_in, 2 * pc.C_1)
             G(n_out, n_in, 2.0 / pc.R_p)
@@ -354,6 +414,16 @@ class Crossbar:
             if gd > 0 and nr > 1 and nc > 1:
                 G(node("e", I[:-1, :-1], J[:-1, :-1]), node("e", I[1:, 1:], J[1:, 1:]), gd)
                 G(node("e", I[:-1, 1:], J[:-1, 1:]), node("e", I[1:, :-1], J[1:, :-1]), gd)
+        if ct:
+            # small-signal part of each interface (its conductance at zero overpotential) in the linear
+            # matrix, so that the double-layer islands between the interfaces stay tied to the lines
+            g0 = 2.0 * self.charge_transfer.j0 * g.pixel ** 2 / (2.0 * self.charge_transfer.v_t)
+            G(node("c", I, J), node("t", I, J), g0)
+            G(node("s", I, J), node("r", I, J), g0)
+            k0 = len(rows_g) - 8
+            self._G_ct = sp.csc_matrix((np.concatenate(vals_g[k0:]), (np.concatenate(rows_g[k0:]),
+                                                                      np.concatenate(cols_g[k0:]))),
+                                       shape=(self.n_nodes, self.n_nodes))
         n = self.n_nodes
         pads = np.concatenate([self._row_pad, self._col_pad])
         rows_g.append(pads)
@@ -363,14 +433,26 @@ class Crossbar:
                                shape=(n, n))
         self.C = sp.csc_matrix((np.concatenate(vals_c), (np.concatenate(rows_c), np.concatenate(cols_c))),
                                shape=(n, n))
-        # pixel voltage = (v_c - v_a) + (v_b - v_r)
+        # pixel voltage = (v_T - v_a) + (v_b - v_B) over the two double layers (T, B = outer nodes)
         k = np.arange(npx)
+        oT, oB = self._outer
         P = sp.coo_matrix((np.concatenate([np.ones(npx), -np.ones(npx), np.ones(npx), -np.ones(npx)]),
-                           (np.tile(k, 4), np.concatenate([node("c", I, J).ravel(), node("a", I, J).ravel(),
-                                                           node("b", I, J).ravel(), node("r", I, J).ravel()]))),
+                           (np.tile(k, 4), np.concatenate([node(oT, I, J).ravel(), node("a", I, J).ravel(),
+                                                           node("b", I, J).ravel(), node(oB, I, J).ravel()]))),
                           shape=(npx, n))
         self.P = P.tocsr()
         self._pads = pads
+        # nonlinear interfaces: current F(v_p - v_q) from p to q (top: c -> t, bottom: s -> r)
+        if ct:
+            self._nl_p = np.concatenate([node("c", I, J).ravel(), node("s", I, J).ravel()])
+            self._nl_q = np.concatenate([node("t", I, J).ravel(), node("r", I, J).ravel()])
+            self._i0 = self.charge_transfer.j0 * g.pixel ** 2
+            self._a = 2.0 * self.charge_transfer.v_t
+            self._g0 = 2.0 * self._i0 / self._a
+            # overpotential above which an interface conducts more than 2 % of 1 / R_s (solved implicitly)
+            self._u_on = self._a * math.acosh(1.0 + 0.02 / (self.pixel_circuit.R_s * self._g0))
+        else:
+            self._nl_p = self._nl_q = np.zeros(0, dtype=np.int64)
 
     # ------------------------------------------------------------ drivers
     def _drivers(self, step: Step, hardware: str, vref: float) -> tuple[Array, Array]:
@@ -435,6 +517,122 @@ class Crossbar:
                     return y - W @ y[pads_on]
             self._lu[key] = sol
         return sol
+
+    # ------------------------------------------------------------ calibration
+    def level_offset(self, dwell: float = 3.0, level: float = 1.0) -> float:
+        """Level offset, V, that a controller calibrates on one pixel of this crossbar.
+
+        With the charge transfer: the overdrive ``off`` for which one isolated pixel
+        (same pixel, drivers and ``dt``, no neighbours) driven at ``level + off`` for
+        ``dwell`` s from rest reaches what the foundation's linear pixel reaches at
+        ``level`` (the interfaces' overpotential at the end of the dwell). With the
+        exploratory dead band: ``ion_threshold``. Linear network: 0.
+        """
+        if self.ion_threshold > 0:
+            return self.ion_threshold
+        if self.charge_transfer is None:
+            return 0.0
+        key = ("offset", round(float(dwell), 9), round(float(level), 9))
+        if key not in self._cal:
+            from dataclasses import replace as _replace
+
+            g1 = _replace(self.geometry, rows=1, cols=1, pin=min(self.geometry.pin, 1.0))
+            kw = dict(params=self.params, sheet_resistance=0.0, lateral_conductance=0.0,
+                      dac_resistance=self.dac_resistance, gpio_resistance=self.gpio_resistance,
+                      isolation=self.isolation, dt=self.dt, quantise=False)
+            lin = Crossbar(g1, charge_transfer=None, **kw)
+            nl = Crossbar(g1, charge_transfer=self.charge_transfer, **kw)
+
+            def reach(xb: "Crossbar", v: float) -> float:
+                sch = Schedule([Step(rows=(0.0,), cols=(v,), dwell=dwell)], shape=(1, 1), hardware="ideal")
+                return float(xb.simulate(sch, record="steps").final[0, 0])
+
+            target = reach(lin, level)
+            self._cal[key] = float(brentq(lambda o: reach(nl, level + o) - target, 0.0, 2.0, xtol=1e-4))
+        return self._cal[key]
+
+    # ------------------------------------------------------------ charge transfer
+    def _F(self, u: Array) -> Array:
+        """Nonlinear remainder of the interface current, A (the part beyond its small-signal conductance)."""
+        return 2.0 * self._i0 * np.sinh(np.minimum(np.maximum(u / self._a, -60.0), 60.0)) - self._g0 * u
+
+    def _dF(self, u: Array) -> Array:
+        return self._g0 * (np.cosh(np.minimum(np.maximum(u / self._a, -60.0), 60.0)) - 1.0)
+
+    def _zcols(self, key, sol, ks: NDArray[np.int64]) -> Array:
+        """``A^-1 E_k`` for the interfaces ``ks`` under one linear topology (cached per column)."""
+        cache = self._lu.setdefault(("Z",) + key, {})
+        missing = [int(k) for k in ks if int(k) not in cache]
+        if missing:
+            E = np.zeros((self.n_nodes, len(missing)))
+            cols = np.arange(len(missing))
+            E[self._nl_p[missing], cols] = 1.0
+            E[self._nl_q[missing], cols] = -1.0
+            Zm = sol(E)
+            for c, k in enumerate(missing):
+                cache[k] = Zm[:, c]
+        return np.column_stack([cache[int(k)] for k in ks])
+
+    def _nl_solve(self, sol, key, rhs: Array, x_guess: Array, tol: float = 1e-9) -> Array:
+        """Solve ``A x + E F(E^T x) = rhs`` for the interface currents ``F`` (the linear part's solver ``sol``).
+
+        Interfaces whose small-signal conductance at ``x_guess`` is below 2 % of the
+        pixel's ``1 / R_s`` carry their current at ``x_guess`` (explicit: they pass
+        micro-amperes and change slowly); the others are solved by Newton's method on
+        the reduced system ``w + K F(w) = w_lin`` (``K = E_S^T A^-1 E_S``, dense,
+        one column per conducting interface, cached per topology). An interface that
+        turns on during the step is moved to the implicit set and the step re-solved;
+        one that is on stays in the implicit set until the end of the schedule step.
+        """
+        p, q = self._nl_p, self._nl_q
+        u0 = x_guess[p] - x_guess[q]
+        u_on = self._u_on
+        on = self._on | (np.abs(u0) > u_on)
+        lim = 4 * self._a
+        inva, i0, g0 = 1.0 / self._a, self._i0, self._g0
+        for _ in range(p.size + 1):
+            off = ~on
+            b = rhs.copy()
+            if off.any():
+                jo = self._F(u0[off])
+                b[p[off]] -= jo
+                b[q[off]] += jo
+            y = sol(b)
+            if on.any():
+                zk = ("ZK",) + key + (on.tobytes(),)
+                ZK = self._lu.get(zk)
+                if ZK is None:
+                    S = np.nonzero(on)[0]
+                    Z = self._zcols(key, sol, S)
+                    ZK = (Z, Z[p[S], :] - Z[q[S], :], p[S], q[S], np.diag_indices(S.size))
+                    if len(self._lu) > 4096:
+                        self._lu.clear()
+                    self._lu[zk] = ZK
+                Z, K, pS, qS, dg = ZK
+                wy = y[pS] - y[qS]
+                w = u0[on]
+                for _it in range(60):
+                    e = np.exp(np.minimum(np.maximum(w * inva, -60.0), 60.0))
+                    ei = 1.0 / e
+                    f = i0 * (e - ei) - g0 * w
+                    r = w + K @ f - wy
+                    if np.abs(r).max() < tol:
+                        break
+                    J = K * (g0 * (0.5 * (e + ei) - 1.0))
+                    J[dg] += 1.0
+                    w = w + np.minimum(np.maximum(np.linalg.solve(J, -r), -lim), lim)
+                x = y - Z @ f
+            else:
+                x = y
+            u1 = x[p] - x[q]
+            new = off & (np.abs(u1) > u_on)
+            if not new.any():
+                self._on = on
+                return x
+            on = on | new
+            u0 = np.where(new, u1, u0)
+        self._on = on
+        return x
 
     def _pwl_solve(self, gdrv: Array, h: float, order: int, rhs: Array, ion: NDArray[np.int64]):
         """Active-set solve with the ionic dead band: states -1 / 0 / +1 per pixel."""
@@ -510,6 +708,9 @@ class Crossbar:
         x[node("dT", I, J).ravel()] = vc.ravel()
         x[node("b", I, J).ravel()] = (vr + V / 2).ravel()
         x[node("dB", I, J).ravel()] = (vr + V / 2).ravel()
+        if self.charge_transfer is not None:
+            x[node("t", I, J).ravel()] = vc.ravel()
+            x[node("s", I, J).ravel()] = vr.ravel()
         x[node("e", I, J).ravel()] = ((vc - V / 2 + vr + V / 2) / 2).ravel()
         x[self._row_pad] = r
         x[self._col_pad] = c
@@ -577,6 +778,7 @@ class Crossbar:
         sidx = [-1]
         step_end = []
         pwl = self.ion_threshold > 0
+        nl = self.charge_transfer is not None
         ion = None
         if pwl:
             ion = (st.ion_state.copy() if st.ion_state is not None
@@ -597,15 +799,23 @@ class Crossbar:
                     nonlocal ion
                     x_, ion = self._pwl_solve(gdrv, h, 2, rhs, ion)
                     return x_
+            elif nl:
+                self._on = np.zeros(self._nl_p.size, dtype=bool)
+                s1, s2 = self._factor(gdrv, h, 1), self._factor(gdrv, h, 2)
+                k1 = (tuple(np.round(gdrv, 12)), round(h, 12), 1)
+                k2 = (tuple(np.round(gdrv, 12)), round(h, 12), 2)
+                lu1 = lambda rhs, g=None, s1=s1, k1=k1: self._nl_solve(s1, k1, rhs, g)   # noqa: E731
+                lu2 = lambda rhs, g=None, s2=s2, k2=k2: self._nl_solve(s2, k2, rhs, g)   # noqa: E731
             else:
                 lu1 = self._factor(gdrv, h, 1)
                 lu2 = self._factor(gdrv, h, 2)
             x_prev = x
             # backward Euler start, then BDF2
-            x = lu1(C @ (x / h) + b)
+            x = lu1(C @ (x / h) + b, x) if nl else lu1(C @ (x / h) + b)
             for m in range(1, n + 1):
                 if m > 1:
-                    x_new = lu2(C @ ((2.0 * x - 0.5 * x_prev) / h) + b)
+                    rhs = C @ ((2.0 * x - 0.5 * x_prev) / h) + b
+                    x_new = lu2(rhs, x) if nl else lu2(rhs)
                     x_prev, x = x, x_new
                 if record == "all" or m == n:
                     ts.append(t + m * h)
@@ -669,6 +879,8 @@ def ir_drop_map(crossbar: Crossbar) -> IRDrop:
         raise TypeError(f"crossbar must be a Crossbar, got {type(crossbar).__name__}")
     xb = crossbar
     nr, nc = xb.geometry.shape
+    if xb.charge_transfer is not None:
+        return _ir_drop_nonlinear(xb)
     A = (xb.G + xb.C * 1e9).tolil()
     ref = int(xb._row_pad[0])
     A[ref, ref] += 1.0                        # one ground: balanced injections draw no current through it
@@ -684,6 +896,34 @@ def ir_drop_map(crossbar: Crossbar) -> IRDrop:
             v_pad = z[xb._col_pad[j]] - z[xb._row_pad[i]]
             v_dev = z[xb._node("c", i, j)] - z[xb._node("r", i, j)]
             frac[i, j] = v_dev / v_pad
+    k = int(np.argmin(frac))
+    far = (k // nc, k % nc)
+    return IRDrop(fraction=frac, far_pixel=far, far_fraction=float(frac[far]))
+
+
+def _ir_drop_nonlinear(xb: Crossbar, g_src: float = 1e6) -> IRDrop:
+    """:func:`ir_drop_map` with the charge-transfer interfaces: one nonlinear DC solve per pixel.
+
+    Double layers shorted (the ohmic state), 1 V and 0 V behind ``1 / g_src`` at the
+    two pads, the interfaces at their operating point (Newton, as in the transient).
+    """
+    nr, nc = xb.geometry.shape
+    base = xb.G + xb.C * 1e9
+    frac = np.empty((nr, nc))
+    saved = getattr(xb, "_on", None)
+    for i in range(nr):
+        for j in range(nc):
+            pr, pc_ = int(xb._row_pad[i]), int(xb._col_pad[j])
+            A = (base + sp.csc_matrix(([g_src, g_src], ([pr, pc_], [pr, pc_])), shape=base.shape)).tocsc()
+            sol = spla.splu(A).solve
+            rhs = np.zeros(xb.n_nodes)
+            rhs[pc_] = g_src * 1.0
+            xb._on = np.zeros(xb._nl_p.size, dtype=bool)
+            x = xb._nl_solve(sol, ("ir", i, j, id(A)), rhs, np.zeros(xb.n_nodes))
+            xb._lu = {k: v for k, v in xb._lu.items() if not (isinstance(k, tuple) and "ir" in k)}
+            v_pad = x[pc_] - x[pr]
+            frac[i, j] = (x[xb._node("c", i, j)] - x[xb._node("r", i, j)]) / v_pad
+    xb._on = saved
     k = int(np.argmin(frac))
     far = (k // nc, k % nc)
     return IRDrop(fraction=frac, far_pixel=far, far_fraction=float(frac[far]))
@@ -775,9 +1015,11 @@ def table1_study(geometry: Optional[ArrayGeometry] = None, dwell: float = 3.0,
     achieved, error, possible = {}, {}, {}
     for blk in (False, True):
         xb = Crossbar(g, blockers=blk, **crossbar_kwargs)
-        off = xb.ion_threshold if offset is None else float(offset)
+        off = xb.level_offset(dwell) if offset is None else float(offset)
+        dpa_dwell = 2 * g.rows * dwell
+        off_dpa = xb.level_offset(dpa_dwell) if offset is None else float(offset)
         for name, V in targets.items():
-            d = direct_passive(V, hardware=dpa_hardware, offset=off)
+            d = direct_passive(V, hardware=dpa_hardware, dwell=dpa_dwell, offset=off_dpa)
             possible[name] = bool(d.meta["possible"])
             if possible[name]:
                 a = xb.simulate(d, record="steps").final
@@ -870,7 +1112,10 @@ def to_spice(crossbar: Crossbar, schedule: Schedule, v0: Union[None, CrossbarSta
         # a behavioural dead band made ngspice 39 stop ("timestep too small") at the first
         # topology switch; the PWL solver is checked by time-step convergence instead
         raise ValueError(f"ion_threshold = {xb.ion_threshold} V is not exported to SPICE; use ion_threshold=0")
-    G = sp.triu(xb.G, k=1).tocoo()
+    ct = xb.charge_transfer is not None
+    # the interfaces are written as antiparallel diodes (their whole current), not as their small-signal part
+    G = sp.triu(xb.G - xb._G_ct if ct else xb.G, k=1).tocoo()
+    G.eliminate_zeros()
     Cm = sp.triu(xb.C, k=1).tocoo()
     lines = [f"* parmslab crossbar {nr}x{nc}, blockers={xb.blockers}, {len(schedule)} steps",
              ".option reltol=1e-5 abstol=1e-12 vntol=1e-8"]
@@ -881,7 +1126,9 @@ def to_spice(crossbar: Crossbar, schedule: Schedule, v0: Union[None, CrossbarSta
     if diode is not None:
         for k in c_nodes:
             remap[k] = f"x{k}"
-    dl_top = {xb._blk["a"], xb._blk["dT"]}
+    # linear pixel: the double layer's elements (to a and dT) hang from c; with the charge transfer
+    # only the interface does (written below)
+    dl_top = set() if ct else {xb._blk["a"], xb._blk["dT"]}
     npix_block = npx
 
     def term(k_from: int, k_to: int) -> str:
@@ -906,6 +1153,13 @@ def to_spice(crossbar: Crossbar, schedule: Schedule, v0: Union[None, CrossbarSta
         lines.append(diode.model_card("dpix"))
         for k in sorted(c_nodes):
             lines.append(f"D{k} n{k} x{k} dpix")
+    if ct:
+        # Butler-Volmer 2 i0 sinh(eta / (2 v_t)) = a pair of antiparallel ideal diodes (IS = i0, N VT = 2 v_t)
+        n_ideal = 2.0 * xb.charge_transfer.v_t / SPICE_VT
+        lines.append(f".model dct D(IS={_fmt(xb._i0)} N={_fmt(n_ideal)} RS=0 CJO=0)")
+        for k, (p_, q_) in enumerate(zip(xb._nl_p, xb._nl_q)):
+            an = remap.get(int(p_), name(int(p_)))
+            lines += [f"Dct{k}f {an} {name(int(q_))} dct", f"Dct{k}r {name(int(q_))} {an} dct"]
     # drivers: a behavioural current source per line, I = g(t) * (v_src(t) - v(pad)),
     # with PWL g(t) (relay on: 1 / R_driver, off: 0) and PWL v_src(t)
     pads = np.concatenate([xb._row_pad, xb._col_pad])
@@ -935,7 +1189,7 @@ def to_spice(crossbar: Crossbar, schedule: Schedule, v0: Union[None, CrossbarSta
     lines.append(f".tran {_fmt(h / 10)} {_fmt(t_edges[-1])} 0 {_fmt(h)} uic")
     I, J = np.meshgrid(np.arange(nr), np.arange(nc), indexing="ij")
     vecs = []
-    for nm in ("c", "a", "b", "r"):
+    for nm in (xb._outer[0], "a", "b", xb._outer[1]):
         for k in xb._node(nm, I, J).ravel():
             vecs.append(f"v({remap.get(int(k), f'n{int(k)}') if nm == 'c' and diode is not None else f'n{int(k)}'})")
     lines += [".control", "set wr_singlescale", "set wr_vecnames", "option numdgt=10", "run",
@@ -976,7 +1230,7 @@ def run_spice(crossbar: Crossbar, schedule: Schedule, v0: Union[None, CrossbarSt
     return SpiceResult(t=t, pixel=pix, final=pix[-1].copy(), netlist=net)
 
 
-__all__ = ["Crossbar", "CrossbarState", "Trace", "IRDrop", "ir_drop_map", "fit_sheet_resistance",
+__all__ = ["Crossbar", "ChargeTransfer", "CHARGE_TRANSFER", "CrossbarState", "Trace", "IRDrop", "ir_drop_map", "fit_sheet_resistance",
            "AddressingStudy", "table1_study", "error_vs_size", "Diode", "SpiceResult", "to_spice", "run_spice",
            "lateral_conductance_estimate", "SHEET_RESISTANCE", "BLOCKER_FACTOR", "FAR_PIXEL_FRACTION",
            "EXPLORATORY_THRESHOLD", "EXPLORATORY_LATERAL"]

@@ -288,8 +288,8 @@ def _check_offset(offset: Any) -> float:
         o = float(offset)
     except (TypeError, ValueError):
         raise TypeError(f"offset must be a number of volts, got {offset!r}") from None
-    if not (math.isfinite(o) and 0.0 <= o <= 1.0):
-        raise ValueError(f"offset must be in [0, 1] V, got {offset!r}")
+    if not (math.isfinite(o) and 0.0 <= o <= 2.0):
+        raise ValueError(f"offset must be in [0, 2] V, got {offset!r}")
     return o
 
 
@@ -335,7 +335,7 @@ def progressive(target: Any, dwell: float = PS_DWELL, *, vref: float = VREF, lim
     skip_empty : bool
         Leave out steps in which no data line is connected.
     offset : float
-        Added to the magnitude of every connected pixel's level, V, in [0, 1]
+        Added to the magnitude of every connected pixel's level, V, in [0, 2]
         (calibrates out a pixel threshold, see ``Crossbar(ion_threshold=...)``).
 
     Returns
@@ -408,7 +408,7 @@ def direct_passive(target: Any, hardware: str = "ideal", dwell: Optional[float] 
     strict : bool
         Raise ValueError when DPA cannot make the target.
     offset : float
-        Added to the magnitude of every non-zero pixel before solving, V, in [0, 1]
+        Added to the magnitude of every non-zero pixel before solving, V, in [0, 2]
         (calibrates out a pixel threshold, see ``Crossbar(ion_threshold=...)``).
 
     Returns
