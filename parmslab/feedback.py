@@ -48,6 +48,7 @@ from numpy.typing import ArrayLike, NDArray
 from .control import ConstraintReport, check_constraints, neighbour_pairs, project_voltages
 
 __all__ = ["closed_loop", "ClosedLoopResult", "model_jacobian", "dls_step", "device_offset", "measure_camera",
+           "UnitEstimate", "equivalent_voltages", "DeviceResponse", "Achievable", "achievable",
            "PlateSurrogate", "demo_forward_model", "open_loop", "random_voltages", "demo_device",
            "ForwardDemo", "forward_demo", "reference_surface", "InverseStep", "inverse_demo"]
 
@@ -373,7 +374,7 @@ def forward_demo(V: ArrayLike, device: Any, forward_model: Any, *, reference: st
     from .scan import progressive
     g = device.geometry
     V = g.check_voltages(V)
-    off = device_offset(device)
+    off = device_offset(device, dwell)
     sched = progressive(V, dwell, offset=off, limit=1.0)
     for _ in range(int(frames)):
         device.apply(sched)
@@ -438,7 +439,7 @@ def inverse_demo(targets: dict[str, ArrayLike], device: Any, forward_model: Any,
     out = []
     for name, t in targets.items():
         dev = device() if callable(device) and not hasattr(device, "apply") else device
-        off = device_offset(dev)
+        off = device_offset(dev, dwell)
         lim = 1.0 - off
         t = np.asarray(t, dtype=float)
         V = open_loop(t, forward_model, method, vmin=-lim, vmax=lim)
@@ -491,6 +492,9 @@ def model_jacobian(model: Any, V: ArrayLike, *, step: float = 1e-3) -> Array:
         try:
             import torch
             mod = tm(torch.float64)
+            if all(hasattr(mod, a) for a in ("net", "x_mean", "x_std", "y_std")):
+                from .control import _jacobian
+                return _jacobian(mod, V.ravel())       # forward mode, one pass
             x = torch.as_tensor(V.ravel(), dtype=torch.float64)
             J = torch.autograd.functional.jacobian(lambda v: mod(v.reshape(1, -1))[0], x)
             return J.detach().numpy().reshape(-1, V.size).astype(np.float64)
@@ -512,7 +516,7 @@ def model_jacobian(model: Any, V: ArrayLike, *, step: float = 1e-3) -> Array:
 def dls_step(J: Array, residual: ArrayLike, V: ArrayLike, *, damping: float = 0.05,
              weights: ArrayLike | None = None, vmin: float = -1.0, vmax: float = 1.0,
              neighbour_limit: float | None = 1.0, margin: float = 1e-3,
-             gain: float = 1.0) -> Voltages:
+             gain: float = 1.0, lower: ArrayLike | None = None, upper: ArrayLike | None = None) -> Voltages:
     """One damped-least-squares correction under the device constraints.
 
     Parameters
@@ -535,6 +539,8 @@ def dls_step(J: Array, residual: ArrayLike, V: ArrayLike, *, damping: float = 0.
         Safety margin under the neighbour limit, V.
     gain : float
         Fraction of the correction to take, in (0, 1] ... 2.
+    lower, upper : array_like, optional
+        Per-pixel bounds, (rows, cols) V, inside ``[vmin, vmax]`` (equal bounds fix a pixel).
 
     Returns
     -------
@@ -542,10 +548,12 @@ def dls_step(J: Array, residual: ArrayLike, V: ArrayLike, *, damping: float = 0.
         The corrected ``(rows, cols)`` voltages, V, inside the constraints.
     """
     with _single_thread():
-        return _dls_step(J, residual, V, damping, weights, vmin, vmax, neighbour_limit, margin, gain)
+        return _dls_step(J, residual, V, damping, weights, vmin, vmax, neighbour_limit, margin, gain,
+                         lower, upper)
 
 
-def _dls_step(J, residual, V, damping, weights, vmin, vmax, neighbour_limit, margin, gain) -> Voltages:
+def _dls_step(J, residual, V, damping, weights, vmin, vmax, neighbour_limit, margin, gain,
+              lower=None, upper=None) -> Voltages:
     from scipy.optimize import minimize
 
     V = np.asarray(V, dtype=float)
@@ -574,9 +582,12 @@ def _dls_step(J, residual, V, damping, weights, vmin, vmax, neighbour_limit, mar
     c = A.T @ b
     du_free = np.linalg.solve(H, c) * gain
     x0 = V.ravel()
-    # constraints on x = x0 + d:  vmin <= x <= vmax, |D x| <= L
+    lo = np.full(V.size, float(vmin)) if lower is None else np.clip(np.broadcast_to(lower, V.shape).ravel(), vmin, vmax)
+    hi = np.full(V.size, float(vmax)) if upper is None else np.clip(np.broadcast_to(upper, V.shape).ravel(), vmin, vmax)
+    hi = np.maximum(hi, lo)
+    # constraints on x = x0 + d:  lo <= x <= hi, |D x| <= L
     cons_A = [np.eye(V.size), -np.eye(V.size)]
-    cons_b = [np.full(V.size, vmax) - x0, x0 - np.full(V.size, vmin)]
+    cons_b = [hi - x0, x0 - lo]
     if neighbour_limit is not None and V.size > 1:
         P = neighbour_pairs(V.shape)
         D = np.zeros((len(P), V.size))
@@ -598,15 +609,31 @@ def _dls_step(J, residual, V, damping, weights, vmin, vmax, neighbour_limit, mar
                            constraints=[{"type": "ineq", "fun": lambda d: dvec - C @ d, "jac": lambda d: -C}],
                            options={"maxiter": 200, "ftol": 1e-12})
         d = res.x
-    out = project_voltages((x0 + d).reshape(V.shape), vmin=vmin, vmax=vmax,
+    x = x0 + d
+    if lower is not None or upper is not None:
+        x = np.clip(x, lo, hi)
+    out = project_voltages(x.reshape(V.shape), vmin=vmin, vmax=vmax,
                            neighbour_limit=neighbour_limit, margin=margin)
     return out
 
 
-def device_offset(device: Any) -> float:
-    """The level offset a controller calibrates out: the device crossbar's ``ion_threshold``, V (0 if none)."""
+def device_offset(device: Any, dwell: float = 3.0) -> float:
+    """The level offset a controller calibrates out, V (0 if none).
+
+    The device crossbar's own calibration ``level_offset(dwell)`` when it has one
+    (whatever its electrical model), else its ``ion_threshold``; 0 for a device
+    without a crossbar stage.
+    """
     el = getattr(device, "electrical", None)
     xb = getattr(el, "crossbar", None)
+    if xb is None:
+        return 0.0
+    cal = getattr(xb, "level_offset", None)
+    if callable(cal):
+        try:
+            return float(cal(dwell))
+        except TypeError:
+            return float(cal())
     return float(getattr(xb, "ion_threshold", 0.0) or 0.0)
 
 
@@ -660,6 +687,255 @@ def open_loop(target: ArrayLike, forward_model: Any, method: str = "optimise", *
     return V
 
 
+# ============================================================ identification
+@dataclass
+class UnitEstimate:
+    """Per-pixel response of the device identified from its measurements.
+
+    The state of a pixel is expressed as its **model-equivalent voltage** ``u``: the
+    voltages for which the forward model predicts the measured surface
+    (:func:`equivalent_voltages`). One application of the commanded voltages ``V``
+    moves it as a first-order system
+
+        u_next = memory * u + gain * V + bias          (per pixel; ``memory`` shared)
+
+    which covers a static unit with its own per-pixel gain and pre-curvature
+    (``memory = 0``: ``u = gain V + bias``) as well as pixels that charge only part of
+    the way in one frame and hold their charge (``memory = 1 - alpha``, the charged
+    fraction ``alpha``). The parameters are fitted by ridge-regularised least
+    squares to every transition ``(u, V, u_next)`` seen so far (older ones weighted
+    by ``forget`` per application), with priors: ``gain`` close to ``1 - memory``
+    (a unit's gain near 1; sd ``prior_gain_sd``), ``bias`` near 0 (sd ``prior_bias_sd`` V)
+    and ``memory`` weakly near ``prior_memory``. The common shortfall of the first
+    application is so attributed to the charging (memory), the per-pixel spread to
+    the gain; from the second application on the data separate them.
+
+    Attributes
+    ----------
+    memory : float
+        Fraction of the state kept through one application, in [0, 0.95].
+    gain : ndarray
+        (rows, cols) response to the commanded voltage, dimensionless, >= 0.05.
+    bias : ndarray
+        (rows, cols) constant term, V.
+    transitions : list of (u, V, u_next, mask)
+        The data, each (rows, cols) V (``mask``: the pixels used).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> est = UnitEstimate.prior((2, 2))
+    >>> rng = np.random.default_rng(0)
+    >>> u = np.zeros((2, 2))
+    >>> for _ in range(3):                                # a static unit: u_next = 0.8 V + 0.05
+    ...     V = rng.uniform(-0.5, 0.5, (2, 2)); un = 0.8 * V + 0.05
+    ...     est = est.update(u, V, un); u = un
+    >>> bool(np.allclose(est.predict(u, V), 0.8 * V + 0.05, atol=0.02))
+    True
+    """
+
+    memory: float
+    gain: Array
+    bias: Array
+    transitions: list = field(default_factory=list)
+    prior_memory: float = 0.3
+    prior_memory_sd: float = 0.5
+    prior_gain_sd: float = 0.1
+    prior_bias_sd: float = 0.05
+    noise_sd: float = 0.02
+    forget: float = 0.7
+
+    @classmethod
+    def prior(cls, shape: tuple[int, int], **kw: Any) -> "UnitEstimate":
+        """The estimate before any measurement: a static ideal unit."""
+        return cls(0.0, np.ones(shape), np.zeros(shape), [], **kw)
+
+    def predict(self, u: ArrayLike, V: ArrayLike) -> Array:
+        """State after applying ``V`` from state ``u``, V."""
+        return self.memory * np.asarray(u, float) + self.gain * np.asarray(V, float) + self.bias
+
+    def hold(self, u: ArrayLike) -> Array:
+        """The commanded voltages that keep state ``u``, V."""
+        return ((1.0 - self.memory) * np.asarray(u, float) - self.bias) / self.gain
+
+    def update(self, u: ArrayLike, V: ArrayLike, u_next: ArrayLike, mask: ArrayLike | None = None) -> "UnitEstimate":
+        """A new estimate with the transition ``(u, V, u_next)`` added and the fit redone.
+
+        ``mask`` (rows, cols) bool: the pixels whose transition is data (False: left
+        out, e.g. pixels that were not driven and held).
+        """
+        from dataclasses import replace
+        m = np.ones(np.shape(V), bool) if mask is None else np.asarray(mask, bool)
+        tr = list(self.transitions) + [(np.array(u, float), np.array(V, float), np.array(u_next, float), m)]
+        est = replace(self, transitions=tr)
+        est._fit()
+        return est
+
+    def _fit(self) -> None:
+        shape = self.gain.shape
+        k = int(np.prod(shape))
+        # unknowns theta = [memory, gain_1..k, bias_1..k]
+        rows, rhs, wts = [], [], []
+        n_tr = len(self.transitions)
+        for j, (u, V, un, m) in enumerate(self.transitions):
+            w = self.forget ** (n_tr - 1 - j) / self.noise_sd ** 2 * m.ravel()
+            A = np.zeros((k, 1 + 2 * k))
+            A[:, 0] = u.ravel()
+            A[np.arange(k), 1 + np.arange(k)] = V.ravel()
+            A[np.arange(k), 1 + k + np.arange(k)] = 1.0
+            rows.append(A)
+            rhs.append(un.ravel())
+            wts.append(np.broadcast_to(w, (k,)).astype(float))
+        # priors: gain_i + memory = 1, bias_i = 0, memory = prior
+        Pg = np.zeros((k, 1 + 2 * k))
+        Pg[:, 0] = 1.0
+        Pg[np.arange(k), 1 + np.arange(k)] = 1.0
+        Pb = np.zeros((k, 1 + 2 * k))
+        Pb[np.arange(k), 1 + k + np.arange(k)] = 1.0
+        Pm = np.zeros((1, 1 + 2 * k))
+        Pm[0, 0] = 1.0
+        rows += [Pg, Pb, Pm]
+        rhs += [np.ones(k), np.zeros(k), np.array([self.prior_memory])]
+        wts += [np.full(k, 1 / self.prior_gain_sd ** 2), np.full(k, 1 / self.prior_bias_sd ** 2),
+                np.array([1 / self.prior_memory_sd ** 2])]
+        A = np.vstack(rows)
+        b = np.concatenate(rhs)
+        sw = np.sqrt(np.concatenate(wts))
+        theta = np.linalg.lstsq(A * sw[:, None], b * sw, rcond=None)[0]
+        self.memory = float(np.clip(theta[0], 0.0, 0.95))
+        self.gain = np.clip(theta[1:1 + k], 0.05, None).reshape(shape)
+        self.bias = theta[1 + k:].reshape(shape)
+
+
+def equivalent_voltages(model: Any, z: ArrayLike, u0: ArrayLike | None = None, *, iterations: int = 5,
+                        damping: float = 1e-5) -> Array:
+    """The model-equivalent voltages of a measured surface: ``argmin_u ||f(u) - z||^2``.
+
+    Gauss-Newton through the forward model ``f`` (Levenberg damping ``damping`` x
+    sigma_max, no neighbour limit, ``u`` inside the model's window ``vmin..vmax``),
+    from ``u0`` (default 0). NaN heights (no data) are ignored. Returns (rows, cols) V.
+    """
+    z = np.asarray(z, dtype=float)
+    g = forward_geometry(model)
+    bounds = (float(getattr(model, "vmin", -1.0)), float(getattr(model, "vmax", 1.0)))
+    u = np.zeros(g.shape) if u0 is None else np.clip(np.asarray(u0, dtype=float), *bounds)
+    ok = np.isfinite(z).ravel()
+    if not ok.any():
+        raise ValueError("no grid point with data to estimate the pixel state from")
+    zf = np.where(ok, z.ravel(), 0.0)
+    for _ in range(int(iterations)):
+        f = _predict(model, u[None])[0].ravel()
+        J = model_jacobian(model, u)[ok]
+        r = (zf - f)[ok]
+        H = J.T @ J
+        lam = damping * float(np.linalg.eigvalsh(H)[-1]) + 1e-12
+        du = np.linalg.solve(H + lam * np.eye(H.shape[0]), J.T @ r)
+        u = np.clip(u + du.reshape(u.shape), *bounds)
+        if np.abs(du).max() < 1e-4:
+            break
+    return u
+
+
+def forward_geometry(model: Any) -> Any:
+    g = getattr(model, "geometry", None)
+    if g is None:
+        from .geometry import ArrayGeometry
+        g = ArrayGeometry()
+    return g
+
+
+class DeviceResponse:
+    """The virtual device's own steady response as a forward model: ``V -> shape(unit.effective(V))``.
+
+    What the device would show if every pixel reached its commanded voltage (no
+    charging lag, no crosstalk): the unit's gain and pre-curvature through its shape
+    stage, sampled on ``sampling_grid(n)``. Used for the **achievable floor** of a
+    target (:func:`achievable`). A linear shape stage (:class:`~parmslab.device.PlateShape`)
+    is tabulated exactly (one solve per pixel); any other stage is called per
+    prediction and differentiated by central differences (slow for the FEM).
+    """
+
+    kind = "forward"
+    field = "z"
+
+    def __init__(self, device: Any, n: int = 20) -> None:
+        from .device.stages import PlateShape
+        self.device = device
+        self.geometry = device.geometry
+        self.n = int(n)
+        self.vmin, self.vmax = -1.0, 1.0
+        self.unit = device.unit
+        self._X, self._Y = self.geometry.sampling_grid(self.n)
+        shape = device.shape_model
+        self._linear = isinstance(shape, PlateShape)
+        if self._linear:
+            k = self.geometry.rows * self.geometry.cols
+            G = np.zeros((self.n * self.n, k))
+            for p in range(k):
+                e = np.zeros(k)
+                e[p] = 1.0
+                G[:, p] = shape(e.reshape(self.geometry.shape), self.geometry, None).z(self._X, self._Y).ravel()
+            self._G = G
+            self._z0 = G @ self.unit.offset.ravel()
+            self._Gu = G * self.unit.gain.ravel()[None, :]
+
+    def predict(self, V: ArrayLike) -> Array:
+        a = np.asarray(V, dtype=float)
+        single = a.ndim == 2
+        b = a.reshape(1, -1) if single else a.reshape(a.shape[0], -1)
+        if self._linear:
+            z = (b @ self._Gu.T + self._z0).reshape(-1, self.n, self.n)
+        else:
+            sm = self.device.shape_model
+            z = np.stack([sm(self.unit.effective(v.reshape(self.geometry.shape)), self.geometry, None)
+                          .z(self._X, self._Y) for v in b])
+        return z[0] if single else z
+
+    def jacobian(self, V: ArrayLike | None = None) -> Array:
+        if self._linear:
+            return self._Gu.copy()
+        V = np.asarray(V, dtype=float)
+
+        class _P:   # central differences through predict
+            pass
+        p = _P()
+        p.predict, p.vmin, p.vmax = self.predict, self.vmin, self.vmax
+        return model_jacobian(p, V, step=1e-2)
+
+
+@dataclass
+class Achievable:
+    """The best a device can do for a target: voltages, surface and its RMSE (the floor), mm."""
+
+    V: Voltages
+    surface: Array
+    rmse: float
+
+
+def achievable(target: ArrayLike, device: Any, *, n: int | None = None, vmin: float = -1.0, vmax: float = 1.0,
+               neighbour_limit: float | None = 1.0, margin: float = 1e-3, iterations: int = 10) -> Achievable:
+    """The achievable floor of a target on a virtual device: the best RMSE any admissible voltages reach.
+
+    Constrained Gauss-Newton (:func:`open_loop`) on the device's own response
+    (:class:`DeviceResponse`: its unit and shape stage, every pixel at its commanded
+    voltage), inside the window the closed loop uses (shrunk by the device's level
+    offset, see :func:`device_offset`) and under the neighbour limit. For a linear
+    shape stage the problem is a convex QP, solved exactly. Targets no voltage can
+    make (letters, steps) have a floor > 0; this is what a fair comparison subtracts
+    (:attr:`ClosedLoopResult.excess`).
+    """
+    t = np.asarray(target, dtype=float)
+    nn = int(n if n is not None else t.shape[0])
+    resp = DeviceResponse(device, nn)
+    offset = device_offset(device)
+    if offset > 0:
+        vmin, vmax = max(vmin, -(1.0 - offset)), min(vmax, 1.0 - offset)
+    V = open_loop(t, resp, vmin=vmin, vmax=vmax, neighbour_limit=neighbour_limit, margin=margin,
+                  iterations=iterations)
+    z = resp.predict(V)
+    return Achievable(V, z, float(np.sqrt(np.mean((z - t) ** 2))))
+
+
 # ====================================================================== result
 @dataclass
 class ClosedLoopResult:
@@ -704,6 +980,8 @@ class ClosedLoopResult:
     constraints: list[ConstraintReport]
     seconds: float = 0.0
     info: dict[str, Any] = field(default_factory=dict)
+    floor: float = float("nan")
+    estimate: Any = None
 
     @property
     def n_iter(self) -> int:
@@ -730,10 +1008,33 @@ class ClosedLoopResult:
         """Iteration with the lowest measured RMSE."""
         return int(np.argmin(self.rmse))
 
+    @property
+    def excess(self) -> Array:
+        """RMSE above the achievable floor per iteration, mm: ``sqrt(max(rmse^2 - floor^2, 0))``.
+
+        For a convex achievable set (a linear shape stage under the window and
+        neighbour constraints) and its best surface ``z*`` (:func:`achievable`),
+        ``||t - z||^2 >= floor^2 + ||z - z*||^2``, so this is a lower bound on the
+        distance between the measured surface and the best achievable one. NaN
+        when no floor was given (``closed_loop(..., floor=...)``).
+        """
+        f = float(self.floor)
+        return np.sqrt(np.maximum(np.asarray(self.rmse, float) ** 2 - f * f, 0.0))
+
+    @property
+    def fair_improvement(self) -> float:
+        """``excess[-1] / excess[0]``: the improvement over what the device can achieve at all."""
+        e = self.excess
+        return float(e[-1] / e[0]) if e[0] > 0 else float("nan")
+
     def summary(self) -> str:
         steps = ", ".join(f"{r:.2f}" for r in self.rmse)
-        return (f"RMSE per iteration [{steps}] mm: open loop {self.open_loop_rmse:.2f} mm -> "
-                f"{self.final_rmse:.2f} mm after {self.n_iter} corrections ({100 * self.improvement:.0f} %)")
+        s = (f"RMSE per iteration [{steps}] mm: open loop {self.open_loop_rmse:.2f} mm -> "
+             f"{self.final_rmse:.2f} mm after {self.n_iter} corrections ({100 * self.improvement:.0f} %)")
+        if math.isfinite(self.floor):
+            s += (f"; floor {self.floor:.2f} mm, excess {self.excess[0]:.2f} -> {self.excess[-1]:.2f} mm "
+                  f"({100 * self.fair_improvement:.0f} %)")
+        return s
 
 
 # ================================================================= closed loop
@@ -743,9 +1044,22 @@ def closed_loop(target: ArrayLike, device: Any, forward_model: Any, n_iter: int 
                 plan: Optional[Callable[[Voltages], Any]] = None, dwell: float = 3.0,
                 damping: float = 0.05, gain: float = 1.0, weights: ArrayLike | None = None,
                 vmin: float = -1.0, vmax: float = 1.0, neighbour_limit: float | None = 1.0,
-                margin: float = 1e-3, reset: bool = False, settle: float = 0.0,
-                frames: int = 1, safeguard: bool = False) -> ClosedLoopResult:
+                margin: float = 1e-3, reset: bool | str = False, settle: float = 0.0,
+                frames: int = 1, safeguard: bool = True, identify: bool = True,
+                estimate: Optional[UnitEstimate] = None, ratchet: Optional[bool] = None,
+                floor: Union[None, float, str] = None) -> ClosedLoopResult:
     """Measure, compare with the target, correct through the forward model's Jacobian, repeat.
+
+    With ``identify=True`` (default) every measurement is also turned into the
+    pixels' model-equivalent voltages (:func:`equivalent_voltages`) and the device's
+    per-pixel response is identified from them (:class:`UnitEstimate`: per-pixel
+    gain and offset, and how much of the previous state one application keeps,
+    which is what a charging lag and the mechanical memory look like). The
+    correction is then a damped least-squares step on the measured error through
+    the model's Jacobian scaled by the identified gains, taken from the voltages that
+    would hold the present state (not from the last command: the device carries its
+    state from frame to frame). ``identify=False`` is the plain scheme (model
+    Jacobian, step from the last command).
 
     Parameters
     ----------
@@ -783,15 +1097,33 @@ def closed_loop(target: ArrayLike, device: Any, forward_model: Any, n_iter: int 
     reset : bool or "each"
         Call ``device.reset()`` before the open-loop application (``"each"``: before
         every application, so each starts discharged and flat).
+    settle : float
+        Virtual seconds to let pass (``device.idle``) before each measurement, s.
     frames : int
         Scan frames per application, 1..20 (each frame moves the pixels a further
         step toward their levels: the pixels carry charge from one frame to the next).
     safeguard : bool
-        If a correction made the measured RMSE worse, the next one starts again from
-        the best voltages so far with half the step (the history still records every
-        application; ``final_rmse`` is the last measurement, ``best`` the best one).
-    settle : float
-        Virtual seconds to let pass (``device.idle``) before each measurement, s.
+        Line search on the measured error: a correction that made the measured RMSE
+        worse makes the next one half as long (and, with ``identify=False``, start
+        again from the best voltages so far); each improvement lets it grow back.
+    identify : bool
+        Identify the device's per-pixel response from the measurements (see above).
+    estimate : UnitEstimate, optional
+        Start from this identification (e.g. ``previous_result.estimate`` in a
+        dynamic sequence on the same device); default the prior of an ideal unit.
+    ratchet : bool, optional
+        The pixels hold their charge and move only toward a level driven beyond
+        their present state from the zero side (a positive level raises a pixel, a
+        negative one lowers it; a pixel at 0 V is not connected and holds), as with
+        a calibrated level offset (a redox dead band or a charge-transfer
+        overpotential). The correction then lowers a positive pixel by driving it
+        just below 0 V or holds it, whichever is nearer the least-squares step, and
+        the identification uses only the pixels that moved. Default: True when the
+        device has a level offset (:func:`device_offset` > 0).
+    floor : float, "device" or None
+        The target's achievable floor, mm (stored in the result for
+        :attr:`ClosedLoopResult.excess`); ``"device"`` computes it with
+        :func:`achievable` (virtual devices only).
 
     Returns
     -------
@@ -819,6 +1151,8 @@ def closed_loop(target: ArrayLike, device: Any, forward_model: Any, n_iter: int 
         raise ValueError(f"settle must be in [0, 1e6] s, got {settle!r}")
     if not (np.isfinite(vmin) and np.isfinite(vmax) and vmin < vmax):
         raise ValueError(f"need finite vmin < vmax (V), got vmin={vmin!r}, vmax={vmax!r}")
+    if estimate is not None and not isinstance(estimate, UnitEstimate):
+        raise TypeError(f"estimate must be a UnitEstimate (e.g. result.estimate), got {type(estimate).__name__}")
     g = getattr(device, "geometry", None) or getattr(forward_model, "geometry", None)
     if g is None:
         from .geometry import ArrayGeometry
@@ -834,9 +1168,31 @@ def closed_loop(target: ArrayLike, device: Any, forward_model: Any, n_iter: int 
         raise ValueError(f"target must be an ({n}, {n}) height map in mm for the forward model's grid, got {t.shape}")
     if not np.all(np.isfinite(t)):
         raise ValueError("target contains NaN or inf (mm)")
-    offset = device_offset(device) if plan is None else 0.0
+    offset = device_offset(device, dwell) if plan is None else 0.0
+    if offset >= 0.95:
+        raise ValueError(f"the device's level offset {offset:.3f} V leaves no window under the 1 V limit; "
+                         "pass plan=callable(V) -> Schedule")
     if offset > 0:   # a level offset (dead band) leaves |V| <= 1 - offset for the 1 V DAC window
         vmin, vmax = max(vmin, -(1.0 - offset)), min(vmax, 1.0 - offset)
+    if ratchet is None:
+        ratchet = bool(device_offset(device, dwell) > 0)
+    if reset not in (True, False, "each"):
+        raise ValueError(f"reset must be True, False or 'each', got {reset!r}")
+    if isinstance(frames, bool) or not isinstance(frames, (int, np.integer)) or not 1 <= frames <= 20:
+        raise ValueError(f"frames must be an int in 1..20, got {frames!r}")
+    if isinstance(floor, str):
+        if floor != "device":
+            raise ValueError(f"floor must be a number (mm), 'device' or None, got {floor!r}")
+        if not (hasattr(device, "unit") and hasattr(device, "shape_model")):
+            raise TypeError(f"floor='device' needs a VirtualDevice (unit and shape stage), got {type(device).__name__}")
+        floor_mm = achievable(t, device, n=n, vmin=vmin, vmax=vmax, neighbour_limit=neighbour_limit,
+                              margin=margin).rmse
+    elif floor is None:
+        floor_mm = float("nan")
+    else:
+        floor_mm = float(floor)
+        if not (math.isfinite(floor_mm) and floor_mm >= 0):
+            raise ValueError(f"floor must be a finite RMSE >= 0 mm, got {floor!r}")
     # open-loop voltages
     if isinstance(V0, str):
         if V0 not in ("optimise", "optimize", "mlp"):
@@ -870,22 +1226,43 @@ def closed_loop(target: ArrayLike, device: Any, forward_model: Any, n_iter: int 
     rmses: list[float] = []
     maes: list[float] = []
     reports: list[ConstraintReport] = []
-    info = {"window_V": (vmin, vmax), "frames": frames, "reset": reset, "safeguard": safeguard, "damping": damping, "gain": gain, "offset_V": offset, "dwell_s": dwell,
+    info = {"window_V": (vmin, vmax), "frames": frames, "reset": reset, "safeguard": safeguard,
+            "damping": damping, "gain": gain, "offset_V": offset, "dwell_s": dwell, "identify": identify, "ratchet": ratchet,
             "measure": measure if isinstance(measure, str) else getattr(measure, "__name__", "callable")}
+    est = estimate if estimate is not None else UnitEstimate.prior(g.shape)
 
     def partial():
         k = len(zs)
         if k == 0:
             return None
         return ClosedLoopResult(t, np.array(Vs[:k]), np.array(zs), np.array(preds[:k]), np.array(rmses),
-                                np.array(maes), reports[:k], time.perf_counter() - t0, info)
+                                np.array(maes), reports[:k], time.perf_counter() - t0, info, floor_mm,
+                                est if identify else None)
 
-    if reset not in (True, False, "each"):
-        raise ValueError(f"reset must be True, False or 'each', got {reset!r}")
-    if isinstance(frames, bool) or not isinstance(frames, (int, np.integer)) or not 1 <= frames <= 20:
-        raise ValueError(f"frames must be an int in 1..20, got {frames!r}")
+    def checked(z, k):
+        z = np.asarray(z, dtype=float)
+        if z.shape != (n, n):
+            raise ValueError(f"measure returned shape {z.shape}, expected ({n}, {n}) heights in mm")
+        if not np.isfinite(z).any():
+            raise ValueError(f"measurement at iteration {k} has no grid point with data")
+        return z
+
+    def device_call(k, fn):
+        try:
+            return fn()
+        except DeviceError as e:
+            err = DeviceError(f"closed loop stopped at iteration {k} of {n_iter} "
+                              f"({'open loop' if k == 0 else f'correction {k}'}): {e}", code=getattr(e, "code", None))
+            err.iteration = k
+            err.partial = partial()
+            raise err from e
+
     if reset and hasattr(device, "reset"):
         device.reset()
+    u_prev = None
+    u_start = None
+    if identify:      # the state before the open loop (flat after a reset; a previous shape in a sequence)
+        u_prev = u_start = equivalent_voltages(forward_model, checked(device_call(0, lambda: measure_fn(device)), 0))
     best = (V.copy(), None, math.inf)
     scale = 1.0
     for k in range(n_iter + 1):
@@ -895,7 +1272,8 @@ def closed_loop(target: ArrayLike, device: Any, forward_model: Any, n_iter: int 
         Vs.append(V.copy())
         reports.append(rep)
         preds.append(_predict(forward_model, V[None])[0])
-        try:
+
+        def actuate_and_measure():
             if reset == "each" and k > 0 and hasattr(device, "reset"):
                 device.reset()
             sched = plan(V)
@@ -903,34 +1281,101 @@ def closed_loop(target: ArrayLike, device: Any, forward_model: Any, n_iter: int 
                 device.apply(sched)
             if settle > 0 and hasattr(device, "idle"):
                 device.idle(float(settle))
-            z = np.asarray(measure_fn(device), dtype=float)
-        except DeviceError as e:
-            err = DeviceError(f"closed loop stopped at iteration {k} of {n_iter} "
-                              f"({'open loop' if k == 0 else f'correction {k}'}): {e}", code=getattr(e, "code", None))
-            err.iteration = k
-            err.partial = partial()
-            raise err from e
-        if z.shape != (n, n):
-            raise ValueError(f"measure returned shape {z.shape}, expected ({n}, {n}) heights in mm")
+            return measure_fn(device)
+        z = checked(device_call(k, actuate_and_measure), k)
         ok = np.isfinite(z)
-        if not ok.any():
-            raise ValueError(f"measurement at iteration {k} has no grid point with data")
         e_map = z - t
         zs.append(z)
         rmses.append(float(np.sqrt(np.mean(e_map[ok] ** 2))))
         maes.append(float(np.mean(np.abs(e_map[ok]))))
+        if identify:
+            u_k = equivalent_voltages(forward_model, z, u0=u_prev)
+            u_from = u_start if reset == "each" else u_prev
+            moved = _moves(V, est.hold(u_from)) if ratchet and reset != "each" else None
+            est = est.update(u_from, V, u_k, moved)
+            u_prev = u_k
         if k == n_iter:
             break
-        # safeguard: a correction that made the measured surface worse is retried from the
-        # best voltages so far with half the step (a trust region on the device's own answer)
-        if not safeguard or rmses[-1] <= best[2]:
+        # safeguard (a line search on the measured error): a correction that made the
+        # measured surface worse makes the next step half as long
+        improved = rmses[-1] <= best[2]
+        if improved:
             best = (V.copy(), z, rmses[-1])
-            scale = 1.0 if not safeguard else min(1.0, scale * 1.5)
+        if safeguard:
+            scale = min(1.0, scale * 1.5) if improved else scale * 0.5
+        step_gain = min(2.0, gain * scale)
+        if identify:
+            if reset == "each":
+                base, J = est.hold(u_start), model_jacobian(forward_model, _clip_model(forward_model, u_start))
+            else:
+                base, J = est.hold(u_k), model_jacobian(forward_model, _clip_model(forward_model, u_k))
+            J = J * est.gain.ravel()[None, :]
+            if reset == "each":     # from flat: the model of the whole application, not of the step
+                resid = t - z + (J @ (V - base).ravel()).reshape(t.shape)
+            else:
+                resid = t - z
+            V = dls_step(J, resid, base, damping=damping, weights=weights, vmin=vmin, vmax=vmax,
+                         neighbour_limit=neighbour_limit, margin=margin, gain=step_gain)
+            if ratchet and reset != "each":
+                V = _ratchet_step(J, resid, base, V, damping=damping, weights=weights, vmin=vmin, vmax=vmax,
+                                  neighbour_limit=neighbour_limit, margin=margin, gain=step_gain)
         else:
-            scale *= 0.5
-        Vb, zb, _ = best
-        J = model_jacobian(forward_model, Vb)
-        V = dls_step(J, t - zb, Vb, damping=damping, weights=weights, vmin=vmin, vmax=vmax,
-                     neighbour_limit=neighbour_limit, margin=margin, gain=min(2.0, gain * scale))
+            Vb, zb, _ = best if safeguard else (V, z, None)
+            J = model_jacobian(forward_model, Vb)
+            V = dls_step(J, t - zb, Vb, damping=damping, weights=weights, vmin=vmin, vmax=vmax,
+                         neighbour_limit=neighbour_limit, margin=margin, gain=step_gain)
     return ClosedLoopResult(t, np.array(Vs), np.array(zs), np.array(preds), np.array(rmses), np.array(maes),
-                            reports, time.perf_counter() - t0, info)
+                            reports, time.perf_counter() - t0, info, floor_mm, est if identify else None)
+
+
+_MOVE_TOL = 2e-3      # V: a level closer to 0 is not connected by the scan (half an LSB is 1.2 mV)
+_CROSS = 0.02         # V: the level just across 0 that lowers a positive pixel (raises a negative one)
+
+
+def _moves(V: Array, s: Array, tol: float = _MOVE_TOL) -> NDArray[np.bool_]:
+    """Pixels that a ratchet device moves: a positive level above the state, or a negative one below it."""
+    V = np.asarray(V, float)
+    s = np.asarray(s, float)
+    return ((V > tol) & (V > s)) | ((V < -tol) & (V < s))
+
+
+def _ratchet_step(J: Array, resid: Array, s: Array, V_lin: Array, **kw: Any) -> Voltages:
+    """The least-squares correction made realisable on a ratchet device.
+
+    ``V_lin`` is the step of the (two-way) lag model from the holding voltages ``s``.
+    A pixel it would not move (a positive level below a positive state, or a
+    negative one above a negative state) is either held (0 V: not connected) or
+    driven just across 0 V (``-sign(s) * _CROSS``: moves it toward 0), whichever
+    state change is nearer the model's; the others are then re-solved, kept on their
+    moving side, with the held pixels' columns out of the model.
+    """
+    s = np.asarray(s, float)
+    mov = _moves(V_lin, s)
+    lo = np.full(s.shape, kw["vmin"])
+    hi = np.full(s.shape, kw["vmax"])
+    Jq = J.copy()
+    for idx in zip(*np.nonzero(~mov)):
+        f = np.ravel_multi_index(idx, s.shape)
+        si = s[idx]
+        want = V_lin[idx] - si                        # state change of the lag model, in command volts
+        vc = -math.copysign(_CROSS, si) if abs(si) > _CROSS else 0.0
+        cross = vc - si
+        if vc != 0.0 and abs(want - cross) < abs(want):
+            lo[idx] = hi[idx] = vc                     # drive just across 0 V: the pixel moves toward 0
+        else:
+            lo[idx] = hi[idx] = 0.0                    # not connected: holds
+            Jq[:, f] = 0.0
+    for idx in zip(*np.nonzero(mov)):                  # moving pixels stay on their moving side
+        if V_lin[idx] > 0:
+            lo[idx] = max(s[idx], 0.0) + 2 * _MOVE_TOL
+        else:
+            hi[idx] = min(s[idx], 0.0) - 2 * _MOVE_TOL
+        if lo[idx] > hi[idx]:
+            lo[idx] = hi[idx] = 0.0
+            Jq[:, np.ravel_multi_index(idx, s.shape)] = 0.0
+    return dls_step(Jq, resid, s, lower=lo, upper=hi, **kw)
+
+
+def _clip_model(model: Any, V: Array) -> Array:
+    """``V`` clipped to the model's input window (where its Jacobian is meaningful)."""
+    return np.clip(V, float(getattr(model, "vmin", -1.0)), float(getattr(model, "vmax", 1.0)))

@@ -172,7 +172,8 @@ class _FailingShape:
 
 
 def test_device_error_mid_loop_reports_iteration(plate_model):
-    dev = _device(unit=3, shape=_FailingShape(ok_calls=2))
+    # shape solves: the state before the open loop, the open loop, correction 1; correction 2 fails
+    dev = _device(unit=3, shape=_FailingShape(ok_calls=3))
     with pytest.raises(DeviceError, match="iteration 2") as ei:
         closed_loop(dome(8.0).grid(G, 20), dev, plate_model, n_iter=3, measure="grid")
     err = ei.value
@@ -266,3 +267,158 @@ def test_safeguard_run_keeps_constraints_and_improves(plate_model):
     assert all(c.satisfied for c in r.constraints)
     assert r.rmse.min() < 0.8 * r.open_loop_rmse
     assert r.info["safeguard"] is True
+
+
+# ------------------------------------------- identification and the fair criterion
+def test_unit_estimate_identifies_lag_gain_and_offset():
+    """A synthetic plant u' = m u + b V + c: the fit recovers memory and the per-pixel terms."""
+    from parmslab.feedback import UnitEstimate
+    rng = np.random.default_rng(4)
+    m, b, c = 0.45, (1 - 0.45) * rng.uniform(0.85, 1.15, (6, 6)), rng.normal(0.0, 0.02, (6, 6))
+    est = UnitEstimate.prior((6, 6))
+    u = np.zeros((6, 6))
+    for _ in range(4):
+        V = rng.uniform(-0.8, 0.8, (6, 6))
+        un = m * u + b * V + c + rng.normal(0, 0.003, (6, 6))
+        est = est.update(u, V, un)
+        u = un
+    assert est.memory == pytest.approx(m, abs=0.05)
+    assert np.abs(est.gain - b).max() < 0.05
+    V = rng.uniform(-0.5, 0.5, (6, 6))
+    assert np.abs(est.predict(u, V) - (m * u + b * V + c)).max() < 0.03
+    # hold() gives the command that keeps the state
+    assert np.allclose(est.predict(u, est.hold(u)), u, atol=1e-9)
+    # masked pixels are no data: a wild value there changes nothing
+    V2 = rng.uniform(-0.5, 0.5, (6, 6))
+    un2 = m * u + b * V2 + c
+    bad = un2.copy()
+    bad[0, 0] = 50.0
+    mask = np.ones((6, 6), bool)
+    mask[0, 0] = False
+    e1, e2 = est.update(u, V2, un2, mask), est.update(u, V2, bad, mask)
+    assert np.allclose(e1.gain, e2.gain) and e1.memory == pytest.approx(e2.memory)
+
+
+def test_equivalent_voltages_invert_the_model(plate_model):
+    from parmslab.feedback import equivalent_voltages
+    V = np.random.default_rng(5).uniform(-0.6, 0.6, G.shape)
+    z = plate_model.predict(V)
+    assert np.abs(equivalent_voltages(plate_model, z) - V).max() < 0.03
+    z[:3, :3] = np.nan                                   # holes in the measurement: fitted where there is data
+    u = equivalent_voltages(plate_model, z)
+    ok = np.isfinite(z)
+    assert np.sqrt(np.mean((plate_model.predict(u) - z)[ok] ** 2)) < 0.02 * np.abs(z[ok]).max()
+
+
+def test_achievable_floor_is_zero_for_a_makeable_target_and_positive_for_a_letter():
+    from parmslab.feedback import DeviceResponse, achievable
+    from parmslab.targets import letter
+    dev = _device(unit=7)
+    resp = DeviceResponse(dev, 20)
+    V = np.random.default_rng(6).uniform(-0.4, 0.4, G.shape)
+    V = np.clip(V, -0.45, 0.45)
+    t = resp.predict(V)                                  # made by this very unit
+    a = achievable(t, dev)
+    assert a.rmse < 0.02 * np.abs(t).max()
+    assert check_constraints(a.V).satisfied
+    tl = letter("P").grid(G, 20)
+    al = achievable(tl, dev)
+    assert 0.3 < al.rmse < np.sqrt(np.mean(tl ** 2))
+    # the unit's own response differs from the ideal plate (gain spread, pre-curvature)
+    ideal = PlateSurrogate(G, n=20, m=31)
+    assert np.abs(resp.predict(V) - ideal.predict(V)).max() > 0.05
+
+
+def _mismatched_model(factor=0.85):
+    """The plate as a model whose curvature per volt is off by ``factor`` (like a surrogate of another sheet)."""
+    from parmslab.laminate import DEFAULT_BETA, Laminate
+    k = Laminate().curvature_per_volt(DEFAULT_BETA, mode="plate")
+    return PlateSurrogate(G, n=20, m=31, kappa_per_volt=factor * k)
+
+
+DEMO = ["dome", "saddle", "ridge", "wave", "letter_P", "letter_U"]
+
+
+@pytest.fixture(scope="module")
+def demo_targets():
+    from pathlib import Path
+    from parmslab.targets import load_all
+    return load_all(Path(__file__).resolve().parents[1] / "data" / "targets", G, 20)
+
+
+def _fair(r):
+    """The criterion of the issue, made fair for targets no voltage can make.
+
+    ``excess_k = sqrt(rmse_k^2 - floor^2)`` with ``floor`` the best RMSE any
+    admissible voltages reach on this very unit (``feedback.achievable``): after 3
+    corrections the excess is at most half the open loop's. For reachable targets
+    (floor ~ 0) it is the plain ratio final / open-loop RMSE.
+    """
+    assert np.isfinite(r.floor) and r.floor >= 0
+    return r.fair_improvement
+
+
+@pytest.mark.parametrize("unit,factor", [(11, 0.85), (12, 1.15), (13, 1.0)])
+def test_closed_loop_halves_the_excess_on_every_static_demo_target(demo_targets, unit, factor):
+    """Each unit (gain spread, pre-curvature, leakage, charging lag), a model 15 % off or exact."""
+    model = _mismatched_model(factor)
+    for name in DEMO:
+        t = demo_targets[name]
+        r = closed_loop(t, _device(unit=unit), model, n_iter=3, measure="grid", floor="device")
+        assert r.n_iter == 3 and all(c.satisfied for c in r.constraints)
+        assert r.final_rmse < r.open_loop_rmse, (name, r.summary())
+        assert _fair(r) <= 0.5, (name, unit, r.summary())
+        if r.floor < 0.1:                               # reachable: the plain criterion of the issue
+            assert r.improvement <= 0.5, (name, r.summary())
+
+
+@pytest.mark.parametrize("seq,unit", [("sequence1", 14), ("sequence2", 15)])
+def test_closed_loop_on_a_dynamic_sequence_carries_state_and_estimate(demo_targets, seq, unit):
+    """One device through the six steps: each step starts from the previous shape."""
+    model = _mismatched_model(0.9)
+    dev = _device(unit=unit)
+    est = None
+    for k in range(1, 7):
+        t = demo_targets[f"{seq}_step{k}"]
+        r = closed_loop(t, dev, model, n_iter=3, measure="grid", floor="device", estimate=est)
+        assert _fair(r) <= 0.5, (seq, k, r.summary())
+        if est is not None:                             # the open loop and 3 corrections added
+            assert len(r.estimate.transitions) == len(est.transitions) + 4
+        est = r.estimate
+
+
+def test_closed_loop_camera_chain_halves_the_excess(demo_targets):
+    from parmslab.device.stages import DepthCameraStage
+    model = _mismatched_model(0.9)
+    for unit, name in ((16, "ridge"), (17, "letter_U")):
+        dev = _device(unit=unit, camera=DepthCameraStage(width=256, height=160, clutter=1))
+        r = closed_loop(demo_targets[name], dev, model, n_iter=3, measure="camera", floor="device")
+        assert np.isfinite(r.rmse).all()
+        assert _fair(r) <= 0.5, (name, r.summary())
+
+
+def test_identification_beats_the_plain_scheme_on_a_lagging_device(demo_targets):
+    """Pixels charged part of the way per frame: stepping from the last command overshoots."""
+    model = _mismatched_model(1.0)
+    t = demo_targets["dome"]
+    new = closed_loop(t, _device(unit=18), model, n_iter=3, measure="grid")
+    old = closed_loop(t, _device(unit=18), model, n_iter=3, measure="grid", identify=False, safeguard=False)
+    assert new.final_rmse < old.final_rmse
+    assert new.estimate is not None and 0.0 <= new.estimate.memory <= 0.95
+    assert old.estimate is None
+
+
+def test_ratchet_step_holds_or_crosses_zero():
+    """On a ratchet device a positive pixel is lowered only by a level just below 0 V."""
+    from parmslab.feedback import _CROSS, _moves, _ratchet_step
+    J = np.eye(4)
+    s = np.array([[0.5, 0.5], [-0.3, 0.0]])
+    # the lag model wants: pixel 0 a little lower, pixel 1 much lower, pixel 2 higher, pixel 3 up
+    V_lin = np.array([[0.45, 0.05], [0.2, 0.3]])
+    resid = (V_lin - s).ravel()
+    V = _ratchet_step(J, resid, s, V_lin, damping=0.0, weights=None, vmin=-0.6, vmax=0.6,
+                      neighbour_limit=None, margin=1e-3, gain=1.0)
+    assert V[0, 0] == 0.0                                 # held (crossing would lower it far too much)
+    assert V[0, 1] == pytest.approx(-_CROSS)              # crosses 0 V: moves toward 0
+    assert V[1, 0] > 0 and V[1, 1] > 0                    # positive levels raise them
+    assert _moves(V, s)[1].all()
