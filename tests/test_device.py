@@ -551,3 +551,52 @@ def test_parmssim_port_follows_pyserial_read_semantics():
     finally:
         p.close()
     assert not p.is_open
+
+
+@pytest.mark.parametrize("kind", ["crossbar", "deadband", "ideal"])
+def test_reset_resets_an_injected_electrical_stage(kind):
+    """reset() discharges every stage, an injected electrical stage included (kept as the same object)."""
+    from parmslab.device.stages import CrossbarPixels
+    g = ArrayGeometry()
+
+    def stage():
+        if kind == "ideal":
+            return IdealPixels(g)
+        el = CrossbarPixels(g)
+        if kind == "deadband":
+            from parmslab.circuit import Crossbar
+            el.crossbar = Crossbar(g, blockers=True, ion_threshold=0.4, charge_transfer=None) \
+                if "charge_transfer" in Crossbar.__init__.__code__.co_varnames else Crossbar(g, ion_threshold=0.4)
+        return el
+    V = np.where(np.indices((6, 6)).sum(0) % 2 == 0, 0.5, 0.2)
+    el = stage()
+    vd = VirtualDevice(g, unit=3, timescale=float("inf"), electrical=el, shape=PlateShape(m=15))
+    vd.apply(V, dwell=3.0)
+    z_first = vd.measure_grid(10, noise=0.0)
+    assert np.abs(vd.state.pixel).max() > 0.01                # charged (by however much this circuit passes)
+    vd.reset()
+    assert vd.electrical is el
+    assert np.abs(vd.state.pixel).max() == 0.0
+    assert np.allclose(vd.measure_grid(10, noise=0.0), VirtualDevice(g, unit=3, timescale=float("inf"),
+                       electrical=stage(), shape=PlateShape(m=15)).measure_grid(10, noise=0.0))
+    vd.apply(V, dwell=3.0)                                   # from discharged again: the same as the first time
+    assert np.allclose(vd.measure_grid(10, noise=0.0), z_first, atol=1e-9)
+
+
+def test_reset_restores_an_injected_stage_without_reset_method():
+    class Counter:
+        """An electrical stage with state and no reset(): charges 0.1 V per step."""
+
+        def __init__(self):
+            self.pixel = np.zeros((6, 6))
+
+        def step(self, step, duration):
+            if step is not None:
+                self.pixel = self.pixel + 0.1
+
+    el = Counter()
+    vd = VirtualDevice(unit=None, timescale=float("inf"), electrical=el, shape=PlateShape(m=15))
+    vd.apply(np.full((6, 6), 0.5), dwell=1.0)
+    assert vd.state.pixel.max() > 0.5
+    vd.reset()
+    assert vd.electrical is el and np.all(vd.state.pixel == 0.0)

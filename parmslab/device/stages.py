@@ -109,6 +109,13 @@ class IdealPixels:
         self.s = np.zeros(shape)
         self._cache: dict = {}
 
+    def reset(self) -> None:
+        """Discharge every pixel (the circuit's state back to zero)."""
+        shape = self.geometry.shape
+        self.v1 = np.zeros(shape)
+        self.v2 = np.zeros(shape)
+        self.s = np.zeros(shape)
+
     def _disc(self, driven: bool, dt: float):
         key = (driven, round(dt, 9))
         if key not in self._cache:
@@ -177,6 +184,12 @@ class CrossbarPixels:
         self.geometry = geometry
         self.state: Any = None
         self._pixel = np.zeros(geometry.shape)
+
+    def reset(self) -> None:
+        """Discharge every pixel: the circuit's state back to the crossbar's initial state
+        (whatever electrical model the crossbar has; its parameters are kept)."""
+        self.state = None
+        self._pixel = np.zeros(self.geometry.shape)
 
     def step(self, step: Optional[Step], duration: float) -> None:
         if duration <= 0:

@@ -30,6 +30,7 @@ The same device speaks the firmware's protocol through the pyserial URL handler
 
 from __future__ import annotations
 
+import copy
 import math
 import threading
 import time
@@ -145,6 +146,14 @@ class VirtualDevice:
         self.blockers = blockers
         self._electrical_spec = electrical
         self._electrical = self._make_electrical(electrical) if self.physics else None
+        # an injected electrical stage without reset(): its state at creation, restored by reset()
+        self._electrical_snapshot = None
+        if (self.physics and not isinstance(electrical, str) and not callable(getattr(electrical, "reset", None))
+                and hasattr(electrical, "__dict__")):
+            try:
+                self._electrical_snapshot = copy.deepcopy(electrical.__dict__)
+            except Exception:   # not copyable: reset() leaves it as it is
+                self._electrical_snapshot = None
         self._shape_spec = shape
         self._shape: Optional[ShapeModel] = None if isinstance(shape, str) else shape
         if isinstance(shape, str) and shape not in ("auto", "fem", "plate", "mlp"):
@@ -347,9 +356,29 @@ class VirtualDevice:
         return self.shape().z(X, Y) + noise * self._rng.standard_normal(X.shape)
 
     def reset(self) -> None:
-        """Discharge every pixel and flatten the sheet."""
+        """Discharge every pixel and flatten the sheet: every stage's state back to its start.
+
+        A built-in electrical stage is made anew; an injected one is reset with its own
+        ``reset()`` (kept as the same object, with its parameters) or, if it has none,
+        restored to the state it had when the device was created. The mechanical state
+        (the previous shape the FEM continues from) is dropped, and a shape or camera
+        stage with a ``reset()`` has it called. The unit and the virtual clock stay.
+        """
         with self._lock:
-            self._electrical = self._make_electrical(self._electrical_spec) if self.physics else None
+            if not self.physics:
+                self._electrical = None
+            elif isinstance(self._electrical_spec, str):
+                self._electrical = self._make_electrical(self._electrical_spec)
+            else:
+                el = self._electrical_spec
+                if callable(getattr(el, "reset", None)):
+                    el.reset()
+                elif self._electrical_snapshot is not None:
+                    el.__dict__.update(copy.deepcopy(self._electrical_snapshot))
+                self._electrical = el
+            for stage in (self._shape, self._camera):
+                if stage is not None and callable(getattr(stage, "reset", None)):
+                    stage.reset()
             self._shape_result = None
             self._shape_for = None
             self._relays = 0
