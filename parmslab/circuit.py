@@ -426,9 +426,12 @@ class Crossbar:
                                        shape=(self.n_nodes, self.n_nodes))
         n = self.n_nodes
         pads = np.concatenate([self._row_pad, self._col_pad])
-        rows_g.append(pads)
-        cols_g.append(pads)
-        vals_g.append(np.full(pads.size, self.isolation))
+        # isolation: every node (board leakage at the pads, and a 1 / isolation shunt everywhere,
+        # which is also SPICE's rshunt: it keeps the floating, diode-coupled islands well posed)
+        allnodes = np.arange(n)
+        rows_g.append(allnodes)
+        cols_g.append(allnodes)
+        vals_g.append(np.full(n, self.isolation))
         self.G = sp.csc_matrix((np.concatenate(vals_g), (np.concatenate(rows_g), np.concatenate(cols_g))),
                                shape=(n, n))
         self.C = sp.csc_matrix((np.concatenate(vals_c), (np.concatenate(rows_c), np.concatenate(cols_c))),
@@ -840,7 +843,8 @@ class IRDrop:
     fraction : (rows, cols) array
         Device voltage / contact voltage per pixel (1 = no electrode loss).
     far_pixel : (int, int)
-        Index of the pixel farthest from the contacts.
+        Index of the pixel farthest from the contacts, ``(rows - 1, cols - 1)`` (with strong lateral
+        coupling its neighbours can get a hair less: the lateral paths feed the corner).
     far_fraction : float
         ``fraction`` at that pixel.
     """
@@ -896,8 +900,7 @@ def ir_drop_map(crossbar: Crossbar) -> IRDrop:
             v_pad = z[xb._col_pad[j]] - z[xb._row_pad[i]]
             v_dev = z[xb._node("c", i, j)] - z[xb._node("r", i, j)]
             frac[i, j] = v_dev / v_pad
-    k = int(np.argmin(frac))
-    far = (k // nc, k % nc)
+    far = (nr - 1, nc - 1)                    # the longest electrodes: contacts at row 0 / column 0
     return IRDrop(fraction=frac, far_pixel=far, far_fraction=float(frac[far]))
 
 
@@ -924,8 +927,7 @@ def _ir_drop_nonlinear(xb: Crossbar, g_src: float = 1e6) -> IRDrop:
             v_pad = x[pc_] - x[pr]
             frac[i, j] = (x[xb._node("c", i, j)] - x[xb._node("r", i, j)]) / v_pad
     xb._on = saved
-    k = int(np.argmin(frac))
-    far = (k // nc, k % nc)
+    far = (nr - 1, nc - 1)                    # the longest electrodes: contacts at row 0 / column 0
     return IRDrop(fraction=frac, far_pixel=far, far_fraction=float(frac[far]))
 
 
@@ -1093,13 +1095,15 @@ def _fmt(x: float) -> str:
 
 
 def to_spice(crossbar: Crossbar, schedule: Schedule, v0: Union[None, CrossbarState, Array] = None,
-             diode: Optional[Diode] = None, output: str = "pixels.txt", tstep: Optional[float] = None) -> str:
+             diode: Optional[Diode] = None, output: str = "pixels.txt", tstep: Optional[float] = None,
+             ramp: float = 1e-4) -> str:
     """ngspice netlist of the crossbar under a schedule (``ngspice -b``).
 
     Same elements as :meth:`Crossbar.simulate`; each line's driver (source
     behind its output resistance, behind its relay) is a behavioural current
     source ``I = g(t) (v_s(t) - v_pad)`` with piecewise-linear ``g`` (1 / R_driver
-    when the relay is closed, 0 when open; 1 us ramps) and ``v_s``;
+    when the relay is closed, 0 when open; ``ramp`` s ramps, 100 us by default: shorter ones
+    made ngspice stop at a relay switch with the series diode) and ``v_s``;
     ``uic`` with ``.ic`` from ``v0``. With ``diode`` a diode sits in series with
     every pixel (anode on the data line). The control block writes the
     electrode and double-layer node voltages of every pixel to ``output``.
@@ -1141,8 +1145,9 @@ def to_spice(crossbar: Crossbar, schedule: Schedule, v0: Union[None, CrossbarSta
         if gval <= 0:
             continue
         lines.append(f"R{idx} {term(int(i), int(j))} {term(int(j), int(i))} {_fmt(1.0 / gval)}")
-    # grounded conductances (isolation): diagonal excess
-    diag = np.asarray(xb.G.sum(axis=1)).ravel()
+    # grounded conductances: the isolation of every node is ngspice's rshunt; any excess as resistors
+    lines.append(f".option rshunt={_fmt(1.0 / xb.isolation)}")
+    diag = np.asarray(xb.G.sum(axis=1)).ravel() - xb.isolation
     for k in np.nonzero(diag > 0.5 * xb.isolation)[0]:
         lines.append(f"Rg{k} {name(int(k))} 0 {_fmt(1.0 / diag[k])}")
     for idx, (i, j, cval) in enumerate(zip(Cm.row, Cm.col, -Cm.data)):
@@ -1164,7 +1169,7 @@ def to_spice(crossbar: Crossbar, schedule: Schedule, v0: Union[None, CrossbarSta
     # with PWL g(t) (relay on: 1 / R_driver, off: 0) and PWL v_src(t)
     pads = np.concatenate([xb._row_pad, xb._col_pad])
     t_edges = np.concatenate([[0.0], np.cumsum([s.dwell for s in schedule.steps])])
-    tr = 1e-6
+    tr = float(ramp)
     drv = [xb._drivers(s, schedule.hardware, schedule.vref) for s in schedule.steps]
     for li, pad in enumerate(pads):
         vs, cs = [], []

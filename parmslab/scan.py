@@ -705,7 +705,8 @@ def compensate(target: Any, crossbar: Any, *, dwell: float = PS_DWELL, method: s
 
     ``method="network"``: fixed-point iteration on the network itself,
     ``u <- clip(u + (target - achieved(u)))`` with ``achieved`` from
-    ``crossbar.simulate(progressive(u, dwell), v0).final``; it corrects the IR
+    ``crossbar.simulate(progressive(u, dwell, offset), v0).final`` (``offset`` the
+    crossbar's calibrated :meth:`~parmslab.circuit.Crossbar.level_offset`); it corrects the IR
     drop, the incomplete charging in one dwell and the sneak-path crosstalk.
     ``method="ir_map"``: the paper's static correction, ``u = target / f`` with
     ``f`` the Fig. S7 fraction of each pixel (:func:`parmslab.circuit.ir_drop_map`).
@@ -743,8 +744,10 @@ def compensate(target: Any, crossbar: Any, *, dwell: float = PS_DWELL, method: s
     if isinstance(iterations, bool) or not isinstance(iterations, (int, np.integer)) or iterations < 1:
         raise ValueError(f"iterations must be an integer >= 1, got {iterations!r}")
 
+    off = float(crossbar.level_offset(dwell)) if hasattr(crossbar, "level_offset") else 0.0
+
     def run(u: np.ndarray) -> np.ndarray:
-        return crossbar.simulate(progressive(u, dwell, limit=v_limit), v0=v0, record="steps").final
+        return crossbar.simulate(progressive(u, dwell, limit=v_limit, offset=off), v0=v0, record="steps").final
 
     base = run(V)
     if method == "ir_map":
@@ -769,7 +772,7 @@ def compensate(target: Any, crossbar: Any, *, dwell: float = PS_DWELL, method: s
     unreach = (np.abs(u) >= v_limit - 1e-9) & (err > tol)
     lines = [f"pixel ({i}, {j}): target {V[i, j]:+.3f} V, reached {ach[i, j]:+.3f} V at the input limit "
              f"{u[i, j]:+.3f} V" for i, j in zip(*np.nonzero(unreach))]
-    return Compensation(inputs=u, schedule=progressive(u, dwell, limit=v_limit), achieved=ach,
+    return Compensation(inputs=u, schedule=progressive(u, dwell, limit=v_limit, offset=off), achieved=ach,
                         error=voltage_error(ach, V), uncompensated_error=voltage_error(base, V),
                         unreachable=unreach, iterations=it,
                         report="\n".join(lines) if lines else "all pixels within tolerance")

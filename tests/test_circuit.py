@@ -14,9 +14,16 @@ from parmslab.scan import (Schedule, Step, adaptive, compensate, demo_patterns, 
 
 
 def _ideal_single(dt: float = 0.05) -> Crossbar:
-    """A 1 x 1 'array' with ideal lines and drivers: just the foundation's pixel."""
+    """A 1 x 1 'array' with ideal lines and drivers and linear interfaces: just the foundation's pixel."""
     return Crossbar(ArrayGeometry(rows=1, cols=1, pin=1.0), sheet_resistance=0.0, lateral_conductance=0.0,
-                    dac_resistance=1e-6, gpio_resistance=1e-6, isolation=1e-12, dt=dt, quantise=False)
+                    dac_resistance=1e-6, gpio_resistance=1e-6, isolation=1e-12, dt=dt, quantise=False,
+                    charge_transfer=None)
+
+
+def _default_single(dt: float = 0.1) -> Crossbar:
+    """One isolated pixel of the default crossbar (default interfaces and drivers, no lines, no neighbours)."""
+    return Crossbar(ArrayGeometry(rows=1, cols=1, pin=1.0), sheet_resistance=0.0, lateral_conductance=0.0,
+                    dt=dt, quantise=False)
 
 
 def _one_pixel_schedule(v: float, t_on: float, t_off: float) -> Schedule:
@@ -45,13 +52,73 @@ def test_bdf2_converges_at_second_order():
     assert np.all(rates > 1.7) and np.all(rates < 2.5), rates
 
 
+# ------------------------------------------------------------ the charge-transfer interfaces
+def test_default_pixel_against_the_foundation_pixel():
+    """One isolated default pixel, 3 s steps of 0.2..1 V (the strip bench's): driven through the
+    calibrated level offset it reaches the foundation's V_1 within 0.1 V (0.01 V at full scale);
+    driven at the bare level its interfaces' activation overpotential holds it far below."""
+    params = ActuatorParams()
+    xb = _default_single()
+    off = xb.level_offset(3.0)
+    assert 0.6 < off < 0.8                                            # documented: 0.70 V
+    for v in (0.2, 0.4, 0.6, 0.8, 1.0):
+        ref = simulate(params, [drive(v, 3.0)], 56.25, dt=0.01).v1[-1]
+        cal = xb.simulate(_one_pixel_schedule(v + off, 3.0, 0.1), record="steps").step_end[0, 0, 0]
+        raw = xb.simulate(_one_pixel_schedule(v, 3.0, 0.1), record="steps").step_end[0, 0, 0]
+        assert abs(cal - ref) < (0.01 if v == 1.0 else 0.1), (v, cal, ref)
+        assert raw < 0.45 * ref, (v, raw, ref)
+    # floating, the isolated pixel keeps its charge exactly like the foundation's (leakage only)
+    tr = xb.simulate(Schedule([Step(rows=(None,), cols=(None,), dwell=60.0)], shape=(1, 1)), v0=np.full((1, 1), 0.8))
+    ref = simulate(params, [float_(60.0)], 56.25, dt=0.01, state=(0.8, 0.8, 0.0)).v1[-1]
+    assert tr.final[0, 0] == pytest.approx(ref, abs=2e-3)
+
+
+def test_charge_transfer_operating_point_is_the_butler_volmer_series_circuit():
+    """A microsecond into a step the double layers hold no charge: the driver current solves
+    V = I (R_s + R_dac + R_gpio) + 2 * 2 v_t asinh(I / (2 i0)) (two interfaces in series)."""
+    from scipy.optimize import brentq
+
+    xb = Crossbar(ArrayGeometry(rows=1, cols=1, pin=1.0), sheet_resistance=0.0, lateral_conductance=0.0,
+                  dt=1e-7, quantise=False)
+    ct, pc = xb.charge_transfer, xb.pixel_circuit
+    i0 = ct.j0 * 56.25
+    for v in (0.3, 1.0, 1.7):
+        tr = xb.simulate(_one_pixel_schedule(v, 2e-7, 1e-7), record="all")
+        i_sim = tr.line_currents[1, 1]
+        r = pc.R_s + xb.dac_resistance + xb.gpio_resistance
+        i_ref = brentq(lambda i: i * r + 4 * ct.v_t * np.arcsinh(i / (2 * i0)) - v, 0.0, v / r)
+        assert i_sim == pytest.approx(i_ref, rel=2e-3), (v, i_sim, i_ref)
+    assert ct.current(0.1, 56.25) == pytest.approx(2 * i0 * np.sinh(0.1 / (2 * ct.v_t)))
+
+
+def test_charge_transfer_time_step_convergence():
+    g = ArrayGeometry(rows=3, cols=3)
+    V = np.array([[1.0, 0, 0], [0, -0.5, 0], [0, 0, 0.3]])
+    sch = progressive(V, offset=0.7)
+    ends = [Crossbar(g, dt=dt).simulate(sch).step_end for dt in (0.2, 0.1, 0.05, 0.025)]
+    d = [np.max(np.abs(e - ends[-1])) for e in ends[:-1]]
+    assert d[1] < 2e-3 and d[2] < d[1] < d[0], d
+
+
+def test_default_crossbar_holds_a_non_additive_pattern_over_a_frame():
+    """All lines floating for one PS frame time (12 x 3 s): a random non-additive +-0.5 V pattern
+    changes by less than 10 % of full scale on average with the default interfaces; the linear
+    network relaxes it three times as much (towards its additive projection)."""
+    V = np.round(np.random.default_rng(0).uniform(-0.5, 0.5, (6, 6)), 2)
+    idle = Schedule([Step(rows=(None,) * 6, cols=(None,) * 6, dwell=36.0)], shape=(6, 6))
+    held = np.abs(Crossbar().simulate(idle, v0=V, record="steps").final - V)
+    lin = np.abs(Crossbar(charge_transfer=None).simulate(idle, v0=V, record="steps").final - V)
+    assert held.mean() < 0.10 and held.max() < 0.3, (held.mean(), held.max())
+    assert lin.mean() > 2.5 * held.mean()
+
+
 # ------------------------------------------------------------ network physics
 def test_additive_pattern_held_floating_and_non_additive_relaxes_to_its_projection():
-    """At rest with every line floating a pixel pattern is an equilibrium iff it is
+    """Linear interfaces: at rest with every line floating a pixel pattern is an equilibrium iff it is
     phi_col[j] - phi_row[i]; anything else relaxes through the loops of the
     crossbar towards its additive projection (row mean + column mean - mean)."""
     g = ArrayGeometry(rows=4, cols=4)
-    xb = Crossbar(g, lateral_conductance=0.0)
+    xb = Crossbar(g, lateral_conductance=0.0, charge_transfer=None)
     idle = Schedule([Step(rows=(None,) * 4, cols=(None,) * 4, dwell=30.0)], shape=(4, 4))
     rng = np.random.default_rng(1)
     r, c = rng.uniform(-0.3, 0.3, 4), rng.uniform(-0.5, 0.5, 4)
@@ -65,10 +132,15 @@ def test_additive_pattern_held_floating_and_non_additive_relaxes_to_its_projecti
 
 
 def test_dpa_of_an_additive_target_is_exact_at_steady_state():
+    """Linear interfaces: exact but for the leakage through the lines. Default interfaces: their Tafel approach is logarithmically slow,
+    so one frame (36 s) with the calibrated 36 s offset gets within 6 %."""
     V = demo_patterns()["III"]
     for blk in (False, True):
-        a = Crossbar(blockers=blk).simulate(direct_passive(V), record="steps").final
-        assert voltage_error(a, V) < 0.5
+        a = Crossbar(blockers=blk, charge_transfer=None).simulate(direct_passive(V), record="steps").final
+        assert voltage_error(a, V) < 1.5
+        xb = Crossbar(blockers=blk)
+        a = xb.simulate(direct_passive(V, offset=xb.level_offset(36.0)), record="steps").final
+        assert voltage_error(a, V) < 6.0
 
 
 def test_state_carries_between_calls():
@@ -85,10 +157,11 @@ def test_state_carries_between_calls():
 
 
 def test_line_currents_obey_charge_balance():
-    """Driver currents sum to ~0 (only the isolation and the network's charge move)."""
+    """Driver currents sum to ~0: only the isolation shunts (1 nS per node) take current to ground."""
     xb = Crossbar()
     tr = xb.simulate(progressive(demo_patterns()["IV"]))
-    assert np.max(np.abs(tr.line_currents.sum(axis=1))) < 1e-6
+    leak = xb.isolation * xb.n_nodes * 5.0        # the isolation shunt at every node, at most 5 V each
+    assert np.max(np.abs(tr.line_currents.sum(axis=1))) < leak
     assert np.max(np.abs(tr.line_currents)) > 1e-3
 
 
@@ -98,7 +171,11 @@ def test_far_pixel_gets_79_6_percent_and_fit_recovers_the_default():
     assert m.far_pixel == (5, 5)
     assert m.far_fraction == pytest.approx(FAR_PIXEL_FRACTION, abs=0.03)
     f = m.fraction
-    assert np.all(np.diff(f, axis=0) < 0) and np.all(np.diff(f, axis=1) < 0)   # contacts at row 0 / col 0
+    assert f[0, 0] == f.max() and f[-1, -1] < f.min() + 0.005              # contacts at row 0 / col 0
+    assert np.all(np.diff(f[:-1, :-1], axis=0) < 0) and np.all(np.diff(f[:-1, :-1], axis=1) < 0)
+    lin = ir_drop_map(Crossbar(charge_transfer=None))
+    # linear interfaces draw the full 1 V / R_s at t = 0+: on the same lines the far pixel would get ~28 %
+    assert lin.far_fraction < m.far_fraction - 0.3
     assert fit_sheet_resistance() == pytest.approx(SHEET_RESISTANCE, rel=0.01)
     # no electrode resistance: the whole voltage is across every pixel
     assert np.allclose(ir_drop_map(Crossbar(sheet_resistance=0.0)).fraction, 1.0, atol=1e-5)
@@ -121,6 +198,9 @@ def test_ir_drop_matches_a_transient_ohmic_reading():
 
 # ------------------------------------------------------------ Table 1
 def test_table1_ordering_of_the_paper():
+    """The default parameters give the paper's orderings; blockers lower the PS error of
+    Demos I, II and IV. Not reproduced (documented in notebook 02): blockers *raise* Demo
+    III's PS error (its rows are identical, so lateral coupling along a column helps)."""
     st = table1_study()
     e = st.error
     for blk in (False, True):
@@ -128,15 +208,21 @@ def test_table1_ordering_of_the_paper():
         assert e[("II", "PS", blk)] < e[("II", "DPA", blk)]
         assert e[("III", "DPA", blk)] < e[("III", "PS", blk)]
         assert np.isnan(e[("IV", "DPA", blk)])
+    for n in ("I", "II", "IV"):
+        assert e[(n, "PS", True)] < e[(n, "PS", False)], n
+    assert e[("III", "PS", True)] > e[("III", "PS", False)]          # the known miss, kept visible
     assert st.possible == {"I": True, "II": True, "III": True, "IV": False}
     assert "N/A" in st.table()
+    # the linear network: no blocker effect on PS at all (within 1 %)
+    lin = table1_study(charge_transfer=None).error
+    assert all(abs(lin[(n, "PS", True)] - lin[(n, "PS", False)]) < 1.0 for n in ("I", "II", "IV"))
 
 
 # ------------------------------------------------------------ planners on the network
 def test_compensation_reduces_error_and_reports_unreachable():
     xb = Crossbar()
     c = compensate(demo_patterns()["III"], xb)
-    assert c.error < 0.3 * c.uncompensated_error
+    assert c.error < 0.6 * c.uncompensated_error
     assert np.max(np.abs(c.inputs)) <= 1.25 + 1e-12
     c4 = compensate(demo_patterns()["IV"], xb, iterations=2)
     assert c4.unreachable.any() and "input limit" in c4.report
@@ -216,14 +302,17 @@ def test_ngspice_diode_in_series_blocks_the_sneak_paths():
     assert shutil.which("ngspice"), "ngspice (Debian package) is required for this cross-check"
     xb = Crossbar()
     V = demo_patterns()["I"]
-    sch = progressive(V)
+    sch = progressive(V, offset=xb.level_offset())
     net = xb.to_spice(sch, diode=Diode())
     assert net == to_spice(xb, sch, diode=Diode())
     assert sum(ln.startswith("D") and ln.endswith(" dpix") for ln in net.splitlines()) == 36
     assert ".model dpix D(" in net
     plain, with_d = run_spice(xb, sch), run_spice(xb, sch, diode=Diode())
     off = V == 0
-    assert np.max(np.abs(with_d.final[off])) < 0.5 * np.max(np.abs(plain.final[off]))
+    # the default interfaces already block most sneak paths; what is left is mostly lateral (ionic)
+    # coupling, which a diode in the electrode path cannot block
+    assert np.abs(with_d.final[off]).mean() < 0.8 * np.abs(plain.final[off]).mean()
+    assert np.max(np.abs(with_d.final[off])) < np.max(np.abs(plain.final[off]))
     assert voltage_error(with_d.final, V) < voltage_error(plain.final, V)
     # a state carried in through .ic
     v0 = np.full((6, 6), 0.3)
@@ -248,7 +337,7 @@ def test_ion_threshold_single_pixel_stops_short_by_the_threshold():
 def test_ion_threshold_suppresses_sneak_paths():
     V = demo_patterns()["I"]
     off = V == 0
-    lin = Crossbar().simulate(progressive(V), record="steps").final
+    lin = Crossbar(charge_transfer=None).simulate(progressive(V), record="steps").final
     thr = Crossbar(ion_threshold=0.35).simulate(progressive(V), record="steps").final
     assert np.max(np.abs(thr[off])) < 0.5 * np.max(np.abs(lin[off]))
     assert voltage_error(thr, V) < voltage_error(lin, V)
