@@ -228,7 +228,7 @@ def solve_sheet(V, geometry: ArrayGeometry = ArrayGeometry(), *, beta: float = D
     if stability or stabilise:
         _, _, K = shell.gradient_hessian(x, b0)
         stats.factorizations += 1
-        lam_min, mode = lowest_mode(K)
+        lam_min, mode = lowest_mode(K, model.factoriser)
         tries = 0
         while stabilise and lam_min < 0 and tries < 4:
             tries += 1
@@ -243,7 +243,7 @@ def solve_sheet(V, geometry: ArrayGeometry = ArrayGeometry(), *, beta: float = D
             x = xm
             energy = shell.energy(x, b0)
             _, _, K = shell.gradient_hessian(x, b0)
-            lam_min, mode = lowest_mode(K)
+            lam_min, mode = lowest_mode(K, model.factoriser)
             if "+descent" not in branch:
                 branch += "+descent"
             stats.events.append("left an unstable equilibrium along its lowest mode")

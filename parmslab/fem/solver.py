@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import scipy.sparse as sp
@@ -84,11 +84,15 @@ class NewtonOptions:
     min_step: float = 1e-3
     blowup: float = 20.0
     allow_snap: bool = True
+    predictor: str = "tangent"
+    trust: float = 2.0
+    grow: float = 1.5
 
 
 def _newton(model: ShellModel, x: Array, b0: Array, opts: NewtonOptions, fac: Factoriser,
-            stats: SolverStats, xtol: float | None = None) -> tuple[bool, Array, int, float]:
-    """Newton at fixed load with full steps. Returns (converged, x, iterations, energy).
+            stats: SolverStats, xtol: float | None = None, return_solve: bool = False):
+    """Newton at fixed load with full steps. Returns (converged, x, iterations, energy)
+    (and the last factorised Hessian's solve function with ``return_solve``).
 
     A factorisation is reused (chord steps: one gradient and one solve each) while
     the corrections shrink at least by ``opts.chord_rate`` per step; otherwise the
@@ -112,11 +116,11 @@ def _newton(model: ShellModel, x: Array, b0: Array, opts: NewtonOptions, fac: Fa
             chords += 1
         gf = g[free]
         if not np.all(np.isfinite(gf)):
-            return False, x, it, math.inf
+            return (False, x, it, math.inf, None) if return_solve else (False, x, it, math.inf)
         dx = -solve(gf)
         step = float(np.max(np.abs(dx)))
         if not math.isfinite(step) or step > opts.blowup:
-            return False, x, it, math.inf
+            return (False, x, it, math.inf, None) if return_solve else (False, x, it, math.inf)
         if chords and step > opts.chord_rate * last:
             # the stale factorisation is not good enough: refactorise here
             solve = None
@@ -127,20 +131,106 @@ def _newton(model: ShellModel, x: Array, b0: Array, opts: NewtonOptions, fac: Fa
             dx = -solve(g[free])
             step = float(np.max(np.abs(dx)))
             if not math.isfinite(step) or step > opts.blowup:
-                return False, x, it, math.inf
+                return (False, x, it, math.inf, None) if return_solve else (False, x, it, math.inf)
         xf[free] += dx
         stats.iterations += 1
         if _DEBUG:
             print(f"    it {it} chord {chords} step {step:.3e}")
         last = step
         if step < xtol:
-            return True, x, it, model.energy(x, b0)
-    return False, x, opts.max_iter, math.inf
+            out = (True, x, it, model.energy(x, b0))
+            return out + (solve,) if return_solve else out
+    out = (False, x, opts.max_iter, math.inf)
+    return out + (None,) if return_solve else out
 
 
 def _damped_newton(model: ShellModel, x: Array, b0: Array, opts: NewtonOptions, fac: Factoriser,
                    stats: SolverStats, max_iter: int = 300) -> tuple[bool, Array]:
-    """Energy-decreasing Newton with a Levenberg-Marquardt shift (passes limit points)."""
+    """Energy-decreasing Newton: passes limit points (snap-through) to a stable equilibrium.
+
+    When the factoriser reports definiteness (PARDISO inertia, CHOLMOD success) this is an
+    inertia-controlled modified Newton: the Hessian is shifted by the smallest ``mu`` that
+    makes it positive definite, and the step is accepted by a backtracking (Armijo) line
+    search on the energy, capped at ``opts.trust`` mm. Otherwise (SuperLU only) it is a
+    Levenberg-Marquardt iteration on the energy.
+    """
+    probe = fac.factor(model.gradient_hessian(x, b0)[2])
+    stats.factorizations += 1
+    if fac.last_positive_definite is None:
+        return _lm_newton(model, x, b0, opts, fac, stats, max_iter)
+    del probe
+    free = model.free
+    x = x.copy()
+    e, g, K = model.gradient_hessian(x, b0)
+    diag = float(np.abs(K.diagonal()).mean())
+    I = sp.identity(K.shape[0], format="csr")
+    mu = 0.0
+    for _ in range(max_iter):
+        gf = g[free]
+        # smallest shift (from mu) that makes the Hessian positive definite
+        while True:
+            solve = fac.factor(K if mu == 0.0 else (K + mu * I).tocsr())
+            stats.factorizations += 1
+            if fac.last_positive_definite:
+                break
+            mu = max(8.0 * mu, 1e-8 * diag)
+            if mu > 1e6 * diag:
+                return False, x
+        dx = -solve(gf)
+        slope = float(dx @ gf)
+        step = float(np.max(np.abs(dx)))
+        stats.iterations += 1
+        if mu == 0.0 and step < opts.xtol:
+            x.reshape(-1)[free] += dx
+            return True, x
+        t = min(1.0, opts.trust / step) if step > 0 else 1.0
+        best = None
+        for _ls in range(12):
+            xt = x.copy()
+            xt.reshape(-1)[free] += t * dx
+            et = model.energy(xt, b0)
+            if math.isfinite(et) and et <= e + 1e-4 * t * slope:
+                best = (et, xt, t)
+                break
+            t *= 0.5
+        if mu > 0.0:
+            # indefinite Hessian: also try the direction of negative curvature (the snap
+            # direction), the lowest eigenvector by inverse iteration on the shifted factor
+            v = np.random.default_rng(0).standard_normal(len(gf))
+            for _ in range(8):
+                v = solve(v)
+                v /= np.linalg.norm(v)
+            sgn = -1.0 if float(v @ gf) > 0 else 1.0
+            d = sgn * v * (opts.trust / float(np.max(np.abs(v))))
+            tn = 1.0
+            for _ls in range(8):
+                xt = x.copy()
+                xt.reshape(-1)[free] += tn * d + (best[2] * dx if best is not None else 0.0)
+                et = model.energy(xt, b0)
+                if math.isfinite(et) and et < (best[0] if best is not None else e):
+                    best = (et, xt, 1.0 if best is None else best[2])
+                    break
+                tn *= 0.5
+        if best is None:
+            mu = max(8.0 * mu, 1e-6 * diag)
+            continue
+        et, x, t = best
+        if _DEBUG:
+            print(f"    damped mu/diag {mu / diag:.1e} t {t:.3g} step {step:.3e} e {et:.6g}")
+        e, g, K = model.gradient_hessian(x, b0)
+        was_pd = mu == 0.0
+        mu = 0.0 if mu < 1e-6 * diag else mu / 16.0
+        if was_pd and t == 1.0 and step < 1e-3:
+            # close to a stable minimum: finish with plain Newton (quadratic convergence)
+            ok, xn, _, _ = _newton(model, x, b0, replace(opts, max_iter=8), fac, stats)
+            if ok:
+                return True, xn
+    return False, x
+
+
+def _lm_newton(model: ShellModel, x: Array, b0: Array, opts: NewtonOptions, fac: Factoriser,
+               stats: SolverStats, max_iter: int = 300) -> tuple[bool, Array]:
+    """Energy-decreasing Newton with a Levenberg-Marquardt shift (no inertia information)."""
     free = model.free
     x = x.copy()
     e, g, K = model.gradient_hessian(x, b0)
@@ -187,27 +277,42 @@ def continuation(model: ShellModel, b0: Array, x0: Array | None = None,
     x = model.reference() if x0 is None else np.array(x0, dtype=float)
     lam, dlam = 0.0, opts.first_step
     x_prev, lam_prev = None, None
+    tangent = None            # dx/dlambda at (x, lam) on the free DOFs
+    last_solve = None
     energy = model.energy(x, 0 * b0)
     stats.load_path.append(0.0)
+    free = model.free
+    if opts.predictor == "tangent":
+        _, _, K0 = model.gradient_hessian(x, 0 * b0)
+        stats.factorizations += 1
+        dg = (model.gradient(x, b0) - model.gradient(x, 0 * b0))[free]
+        tangent = -fac.factor(K0)(dg)
     while lam < 1.0 - 1e-12:
         lt = min(1.0, lam + dlam)
-        if x_prev is not None:
+        if opts.predictor == "tangent" and tangent is not None:
+            xp = x.copy()
+            xp.reshape(-1)[free] += (lt - lam) * tangent
+        elif x_prev is not None:
             xp = x + (lt - lam) / (lam - lam_prev) * (x - x_prev)
         else:
             xp = x
         tol = opts.xtol if lt >= 1.0 else opts.xtol_path
         if _DEBUG:
             print(f"  load {lt:.4f}")
-        ok, xn, its, e = _newton(model, xp, lt * b0, opts, fac, stats, tol)
+        ok, xn, its, e, last_solve = _newton(model, xp, lt * b0, opts, fac, stats, tol, return_solve=True)
         if ok:
             x_prev, lam_prev = x, lam
             x, lam, energy = xn, lt, e
+            if opts.predictor == "tangent" and lam < 1.0 and last_solve is not None:
+                # d(grad)/d(lambda) = grad(x, b0) - grad(x, 0): the energy is quadratic in lambda
+                dg = (model.gradient(x, b0) - model.gradient(x, 0 * b0))[free]
+                tangent = -last_solve(dg)
             stats.load_steps += 1
             stats.load_path.append(lam)
             if callback is not None:
                 callback(lam, x)
             if its <= 6:
-                dlam = min(opts.max_step, dlam * 1.5)
+                dlam = min(opts.max_step, dlam * opts.grow)
             elif its >= 14:
                 dlam *= 0.7
             continue
@@ -223,6 +328,7 @@ def continuation(model: ShellModel, b0: Array, x0: Array | None = None,
                 raise FEMConvergenceError("Newton continuation stalled and damped Newton failed", lam)
             stats.events.append(f"snap at load {lam:.4f}")
             x_prev, lam_prev = None, None
+            tangent = None
             x, lam = xn, lt
             energy = model.energy(x, lt * b0)
             stats.load_steps += 1
@@ -242,7 +348,20 @@ def smallest_eigenvalues(K: sp.spmatrix, k: int = 2) -> Array:
     return np.sort(vals)
 
 
-def lowest_mode(K: sp.spmatrix) -> tuple[float, Array]:
+def lowest_mode(K: sp.spmatrix, fac: Factoriser | None = None) -> tuple[float, Array]:
+    """Smallest eigenvalue (N/mm) and its mode of the symmetric matrix K (shift-invert Lanczos).
+
+    With a factoriser (PARDISO or CHOLMOD) the shifted matrix is factorised by it, which
+    is several times faster than SciPy's default SuperLU inside ``eigsh``.
+    """
     d = float(np.abs(K.diagonal()).mean())
-    vals, vecs = spla.eigsh(K.tocsc(), k=1, sigma=-1e-9 * d, which="LM", tol=1e-8)
+    sigma = -1e-9 * d
+    if fac is not None and fac.backend != "superlu":
+        n = K.shape[0]
+        Ks = (K - sigma * sp.identity(n, format="csr")).tocsr()
+        solve = fac.factor(Ks)
+        op = spla.LinearOperator((n, n), matvec=lambda v: solve(np.asarray(v).ravel()), dtype=float)
+        vals, vecs = spla.eigsh(K, k=1, sigma=sigma, which="LM", OPinv=op, tol=1e-8)
+    else:
+        vals, vecs = spla.eigsh(K.tocsc(), k=1, sigma=sigma, which="LM", tol=1e-8)
     return float(vals[0]), vecs[:, 0]
