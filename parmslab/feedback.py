@@ -1,37 +1,60 @@
 """Closed-loop shape control (issue 6, beyond the paper's open loop).
 
 The paper actuates the inverse model's voltages once and measures (open loop). Here
-the measured surface is fed back: with ``V_0`` the open-loop voltages (by default
-``control.inverse(target, "optimise")`` through the forward model) and ``z_k`` the
-surface measured after applying ``V_k``,
+the measured surface is fed back. ``V_0`` are the open-loop voltages (by default
+``control.inverse(target, "optimise")`` through the forward model ``f``), ``z_k`` the
+surface measured after applying ``V_k``. After each measurement
 
-    r_k     = target - z_k                              (mm, n x n; no-data points weight 0)
-    J_k     = d f / d V at V_k                          (forward model's Jacobian, mm/V)
-    dV_k    = argmin ||J_k dV - r_k||^2 + lambda^2 ||dV||^2
-              subject to  vmin <= V_k + dV <= vmax
-                          |(V_k + dV)_a - (V_k + dV)_b| <= neighbour_limit - margin
-    V_{k+1} = V_k + dV_k
+1. the pixels' **model-equivalent voltages** ``u_k = argmin ||f(u) - z_k||`` are
+   estimated (:func:`equivalent_voltages`);
+2. the device's per-pixel response is **identified** from the transitions seen so far
+   (:class:`UnitEstimate`): ``u_{k+1} = m u_k + b * V_{k+1} + c`` with a per-pixel
+   gain ``b`` and offset ``c`` (gain spread, pre-curvature, IR drop) and a shared
+   memory ``m`` (how much of the previous state an application keeps: partial
+   charging of pixels that hold their charge), ridge-regularised toward an ideal
+   unit, so one application already gives an estimate;
+3. the correction is a damped least-squares step on the *measured* error through the
+   model's Jacobian scaled by the identified gains, taken from the voltages that
+   hold the present state ``s_k = ((1 - m) u_k - c) / b`` (not from the last
+   command: the device carries its state, electrical and mechanical, from frame to
+   frame)::
 
-(damped least squares, Levenberg-Marquardt style, solved as a small QP with SLSQP,
-then projected onto the constraints to remove round-off). The Jacobian is the
-model's, the residual is the device's: the loop corrects what the model does not
-know (per-pixel gain spread, pre-curvature, relaxation, IR drop), as long as the
-model's Jacobian points the right way. ``lambda = damping * sigma_max(J)``.
+       V_{k+1} = argmin ||J(u_k) diag(b) (V - s_k) - (target - z_k)||^2 + lambda^2 ||V - s_k||^2
+                 subject to  vmin <= V <= vmax,  |V_a - V_b| <= neighbour_limit - margin
+
+   (SLSQP on the small QP, then projected onto the constraints);
+4. a line search on the measured error (``safeguard``): a correction that made the
+   surface worse halves the next step.
+
+On a device with a level offset (a dead band or a charge-transfer overpotential,
+:func:`device_offset`) the pixels only move toward a level driven from the zero side
+(a **ratchet**); a pixel the step would not move is held (0 V) or driven just across
+0 V, whichever is nearer the step (:func:`_ratchet_step`).
+
+**Fair criterion** (targets no voltage can make: letters, steps): the *floor* of a
+target is the best RMSE this unit can reach at all (:func:`achievable`: constrained
+least squares on the device's own response, pixels anywhere in the actuator's +-1 V
+window, neighbour limit kept); the *excess* ``sqrt(rmse^2 - floor^2)`` is a lower
+bound on the distance to the best achievable surface; the criterion is
+``excess after 3 corrections <= 0.5 x excess of the open loop``
+(:attr:`ClosedLoopResult.fair_improvement`), which for reachable targets (floor ~ 0)
+is the plain ``final / open-loop RMSE <= 0.5``.
 
 The device is anything with ``apply(V_or_schedule, dwell=...)`` (the voltages are
 sent as a schedule from ``plan(V)``, default a progressive scan whose level offset is
-the device crossbar's ``ion_threshold``, 0 V if none) and a measurement: by default
-the whole camera chain ``align.to_grid(device.measure(), g, n)``; ``measure="grid"``
-uses ``device.measure_grid(n)``; or any callable ``measure(device) -> (n, n)`` mm.
-A :class:`~parmslab.device.DeviceError` during the loop is re-raised with the
-iteration reached (``err.iteration``) and the history so far (``err.partial``).
+the device crossbar's ``level_offset`` calibration or ``ion_threshold``, 0 V if none)
+and a measurement: by default the whole camera chain
+``align.to_grid(device.measure(), g, n)``; ``measure="grid"`` uses
+``device.measure_grid(n)``; or any callable ``measure(device) -> (n, n)`` mm. A
+:class:`~parmslab.device.DeviceError` during the loop is re-raised with the iteration
+reached (``err.iteration``) and the history so far (``err.partial``).
 
 Note (the circuit engineer's finding): in the linear crossbar, with every line
 floating, pixel voltages relax toward the additive form ``phi_col[j] - phi_row[i]``,
-so a device with the default electrical stage cannot hold an arbitrary pattern and
-no correction can make it; with ``Crossbar(ion_threshold=...)`` (an assumed redox
-dead band) it holds, and the loop then has something to correct. Notebook 07
-measures both.
+so such a device cannot hold an arbitrary pattern and no correction can make it;
+with a dead band (``Crossbar(ion_threshold=...)``) or a charge transfer it holds,
+and mixed-sign patterns still lose charge to the other round of the scan. Notebook 07
+measures the settings side by side.
 """
 
 from __future__ import annotations
@@ -48,7 +71,8 @@ from numpy.typing import ArrayLike, NDArray
 from .control import ConstraintReport, check_constraints, neighbour_pairs, project_voltages
 
 __all__ = ["closed_loop", "ClosedLoopResult", "model_jacobian", "dls_step", "device_offset", "measure_camera",
-           "UnitEstimate", "equivalent_voltages", "DeviceResponse", "Achievable", "achievable",
+           "UnitEstimate", "equivalent_voltages", "DeviceResponse", "Achievable", "achievable", "level_window",
+           "closed_loop_demo", "closed_loop_table",
            "PlateSurrogate", "demo_forward_model", "open_loop", "random_voltages", "demo_device",
            "ForwardDemo", "forward_demo", "reference_surface", "InverseStep", "inverse_demo"]
 
@@ -227,7 +251,10 @@ def random_voltages(k: int, geometry: Any = None, *, seed: int | np.random.Gener
     if not neighbour_limit > step:
         raise ValueError(f"neighbour_limit must be > step ({step} V), got {neighbour_limit!r}")
     rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
-    levels = np.round(np.arange(vmin, vmax + step / 2, step), 10)
+    # the multiples of step inside [vmin, vmax] (the paper's 0.05 V levels)
+    levels = np.round(np.arange(math.ceil(vmin / step - 1e-9), math.floor(vmax / step + 1e-9) + 1) * step, 10)
+    if levels.size < 2:
+        raise ValueError(f"the window [{vmin}, {vmax}] V holds fewer than 2 levels of {step} V")
     out = np.zeros((int(k),) + g.shape)
     for b in range(int(k)):
         V = out[b]
@@ -250,7 +277,9 @@ def demo_device(electrical: str = "deadband", unit: int | None = 1, *, shape: An
     Parameters
     ----------
     electrical : {"deadband", "crossbar", "ideal"}
-        ``"crossbar"``: the default linear crossbar (cannot hold non-additive patterns);
+        ``"crossbar"``: the crossbar with :class:`parmslab.circuit.Crossbar`'s default
+        electrical model, whatever it is (the scan's level offset is then the
+        crossbar's own ``level_offset`` calibration when it has one);
         ``"deadband"``: the crossbar with the assumed PPy redox dead band
         ``ion_threshold`` (default :data:`parmslab.circuit.EXPLORATORY_THRESHOLD`, 0.4 V;
         the scan then adds that level offset); ``"ideal"``: independent pixels.
@@ -440,9 +469,9 @@ def inverse_demo(targets: dict[str, ArrayLike], device: Any, forward_model: Any,
     for name, t in targets.items():
         dev = device() if callable(device) and not hasattr(device, "apply") else device
         off = device_offset(dev, dwell)
-        lim = 1.0 - off
+        lo, hi = level_window(dev, off)
         t = np.asarray(t, dtype=float)
-        V = open_loop(t, forward_model, method, vmin=-lim, vmax=lim)
+        V = open_loop(t, forward_model, method, vmin=lo, vmax=hi)
         sched = progressive(V, dwell, offset=off)
         for _ in range(int(frames)):
             dev.apply(sched)
@@ -635,6 +664,31 @@ def device_offset(device: Any, dwell: float = 3.0) -> float:
         except TypeError:
             return float(cal())
     return float(getattr(xb, "ion_threshold", 0.0) or 0.0)
+
+
+#: Margin under the drive limit left for the DAC's quantisation (two LSBs of 5 V / 4095), V.
+DRIVE_MARGIN = 2.5e-3
+
+
+def level_window(device: Any, offset: float, vmin: float = -1.0, vmax: float = 1.0) -> tuple[float, float]:
+    """The pixel levels a scan with level ``offset`` can send, V: ``|V| + offset`` inside the drive window.
+
+    The drive window is the device's ``window`` (a :class:`~parmslab.device.SerialDevice`'s
+    configured one) or the actuator's +-1 V, less :data:`DRIVE_MARGIN`; intersected
+    with ``[vmin, vmax]``. ValueError when the offset leaves no window.
+    """
+    from .actuator import V_MAX, V_MIN
+    lo_d, hi_d = getattr(device, "window", (V_MIN, V_MAX))
+    off = float(offset)
+    if off > 0:
+        lo = max(float(vmin), float(lo_d) + off + DRIVE_MARGIN)
+        hi = min(float(vmax), float(hi_d) - off - DRIVE_MARGIN)
+    else:
+        lo, hi = max(float(vmin), float(lo_d)), min(float(vmax), float(hi_d))
+    if not hi - lo > 0.05:
+        raise ValueError(f"the device's level offset {off:.3f} V leaves no pixel window inside its drive window "
+                         f"[{lo_d:g}, {hi_d:g}] V (got [{lo:.3f}, {hi:.3f}] V); pass plan=callable(V) -> Schedule")
+    return lo, hi
 
 
 def measure_camera(device: Any, n: int = 20, **to_grid_kwargs: Any) -> Array:
@@ -913,23 +967,28 @@ class Achievable:
 
 
 def achievable(target: ArrayLike, device: Any, *, n: int | None = None, vmin: float = -1.0, vmax: float = 1.0,
-               neighbour_limit: float | None = 1.0, margin: float = 1e-3, iterations: int = 10) -> Achievable:
+               neighbour_limit: float | None = 1.0, margin: float = 1e-3, iterations: int = 10,
+               dwell: float = 3.0, window: str = "actuator") -> Achievable:
     """The achievable floor of a target on a virtual device: the best RMSE any admissible voltages reach.
 
     Constrained Gauss-Newton (:func:`open_loop`) on the device's own response
-    (:class:`DeviceResponse`: its unit and shape stage, every pixel at its commanded
-    voltage), inside the window the closed loop uses (shrunk by the device's level
-    offset, see :func:`device_offset`) and under the neighbour limit. For a linear
-    shape stage the problem is a convex QP, solved exactly. Targets no voltage can
-    make (letters, steps) have a floor > 0; this is what a fair comparison subtracts
-    (:attr:`ClosedLoopResult.excess`).
+    (:class:`DeviceResponse`: its unit and shape stage, every pixel at the given
+    voltage) under the neighbour limit, with the pixel voltages in
+    ``window="actuator"``: ``[vmin, vmax]`` (the actuator's +-1 V by default: what
+    any addressing could give the pixels, so the floor is a lower bound for every
+    device whose pixels stay in that window), or ``window="levels"``: the levels the
+    closed loop may command (shrunk by the device's level offset, see
+    :func:`level_window`). For a linear shape stage the problem is a convex QP,
+    solved exactly. Targets no voltage can make (letters, steps) have a floor > 0;
+    it is what a fair comparison subtracts (:attr:`ClosedLoopResult.excess`).
     """
     t = np.asarray(target, dtype=float)
     nn = int(n if n is not None else t.shape[0])
     resp = DeviceResponse(device, nn)
-    offset = device_offset(device)
-    if offset > 0:
-        vmin, vmax = max(vmin, -(1.0 - offset)), min(vmax, 1.0 - offset)
+    if window == "levels":
+        vmin, vmax = level_window(device, device_offset(device, dwell), vmin, vmax)
+    elif window != "actuator":
+        raise ValueError(f"window must be 'actuator' or 'levels', got {window!r}")
     V = open_loop(t, resp, vmin=vmin, vmax=vmax, neighbour_limit=neighbour_limit, margin=margin,
                   iterations=iterations)
     z = resp.predict(V)
@@ -1123,7 +1182,8 @@ def closed_loop(target: ArrayLike, device: Any, forward_model: Any, n_iter: int 
     floor : float, "device" or None
         The target's achievable floor, mm (stored in the result for
         :attr:`ClosedLoopResult.excess`); ``"device"`` computes it with
-        :func:`achievable` (virtual devices only).
+        :func:`achievable` (virtual devices only): the best RMSE of this unit with its
+        pixel voltages anywhere in the actuator's +-1 V window (a lower bound).
 
     Returns
     -------
@@ -1169,11 +1229,7 @@ def closed_loop(target: ArrayLike, device: Any, forward_model: Any, n_iter: int 
     if not np.all(np.isfinite(t)):
         raise ValueError("target contains NaN or inf (mm)")
     offset = device_offset(device, dwell) if plan is None else 0.0
-    if offset >= 0.95:
-        raise ValueError(f"the device's level offset {offset:.3f} V leaves no window under the 1 V limit; "
-                         "pass plan=callable(V) -> Schedule")
-    if offset > 0:   # a level offset (dead band) leaves |V| <= 1 - offset for the 1 V DAC window
-        vmin, vmax = max(vmin, -(1.0 - offset)), min(vmax, 1.0 - offset)
+    vmin, vmax = level_window(device, offset, vmin, vmax)
     if ratchet is None:
         ratchet = bool(device_offset(device, dwell) > 0)
     if reset not in (True, False, "each"):
@@ -1185,8 +1241,7 @@ def closed_loop(target: ArrayLike, device: Any, forward_model: Any, n_iter: int 
             raise ValueError(f"floor must be a number (mm), 'device' or None, got {floor!r}")
         if not (hasattr(device, "unit") and hasattr(device, "shape_model")):
             raise TypeError(f"floor='device' needs a VirtualDevice (unit and shape stage), got {type(device).__name__}")
-        floor_mm = achievable(t, device, n=n, vmin=vmin, vmax=vmax, neighbour_limit=neighbour_limit,
-                              margin=margin).rmse
+        floor_mm = achievable(t, device, n=n, neighbour_limit=neighbour_limit, margin=margin).rmse
     elif floor is None:
         floor_mm = float("nan")
     else:
@@ -1379,3 +1434,60 @@ def _ratchet_step(J: Array, resid: Array, s: Array, V_lin: Array, **kw: Any) -> 
 def _clip_model(model: Any, V: Array) -> Array:
     """``V`` clipped to the model's input window (where its Jacobian is meaningful)."""
     return np.clip(V, float(getattr(model, "vmin", -1.0)), float(getattr(model, "vmax", 1.0)))
+
+
+# =============================================================== demo helpers
+def closed_loop_demo(targets: dict[str, ArrayLike], device: Any, forward_model: Any, *, sequence: bool = False,
+                     n_iter: int = 3, measure: Union[str, Callable[[Any], Array]] = "camera",
+                     floor: Union[None, float, str] = "device", **kwargs: Any) -> dict[str, ClosedLoopResult]:
+    """The closed loop on several targets: each on a fresh device, or as one dynamic sequence.
+
+    Parameters
+    ----------
+    targets : dict
+        Name -> (n, n) target heights, mm, in order.
+    device : callable or device
+        A factory ``device()`` (a fresh device per target; once for a sequence) or one
+        device (used for every target, which then carries its state).
+    forward_model : object
+        The controller's model.
+    sequence : bool
+        One device through all targets in order, each step starting from the previous
+        shape and from the previous step's identification (:class:`UnitEstimate`).
+    n_iter, measure, floor, **kwargs
+        Passed to :func:`closed_loop`.
+
+    Returns
+    -------
+    dict
+        Name -> :class:`ClosedLoopResult`.
+    """
+    factory = callable(device) and not hasattr(device, "apply")
+    dev = device() if (factory and sequence) else device
+    out: dict[str, ClosedLoopResult] = {}
+    est = None
+    for name, t in targets.items():
+        d = device() if (factory and not sequence) else dev
+        r = closed_loop(t, d, forward_model, n_iter, measure=measure, floor=floor,
+                        estimate=est if sequence else None, **kwargs)
+        if sequence:
+            est = r.estimate
+        out[name] = r
+    return out
+
+
+def closed_loop_table(results: dict[Any, ClosedLoopResult], limit: float = 0.5) -> str:
+    """A markdown table of closed-loop results (key -> result): RMSE, floor, both ratios, pass/fail.
+
+    ``pass`` is the fair criterion: ``excess[-1] <= limit * excess[0]`` (see
+    :attr:`ClosedLoopResult.excess`), or the plain ratio when no floor is known.
+    """
+    rows = ["| run | open loop RMSE (mm) | after corrections (mm) | floor (mm) | final / open | "
+            "excess final / open | criterion |", "| --- | ---: | ---: | ---: | ---: | ---: | --- |"]
+    for key, r in results.items():
+        name = " ".join(str(k) for k in key) if isinstance(key, tuple) else str(key)
+        fair = r.fair_improvement if math.isfinite(r.floor) else r.improvement
+        ok = fair <= limit
+        rows.append(f"| {name} | {r.open_loop_rmse:.2f} | {r.final_rmse:.2f} | "
+                    f"{r.floor:.2f} | {r.improvement:.2f} | {fair:.2f} | {'pass' if ok else 'FAIL'} |")
+    return "\n".join(rows)
