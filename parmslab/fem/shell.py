@@ -101,7 +101,7 @@ def element_derivatives(u: Array, b0: Array, area: Array, A: float, D: float, nu
     ht = np.einsum("mik,mk->mi", H, M)                  # sum_k M_k H_k
     P = np.eye(3)[None] - n[:, :, None] * n[:, None, :]
     Jc = np.concatenate([-_skew(f1), _skew(f0)], axis=2)  # dc/d[f0, f1]  (m, 3, 6)
-    N = np.einsum("mij,mjk->mik", P, Jc) / r[:, None, None]   # dn/d[f0, f1]
+    N = np.matmul(P, Jc) / r[:, None, None]             # dn/d[f0, f1]
     gfb = np.einsum("mi,mik->mk", ht, N)                # (m, 6) in [f0, f1] order
     gH = M[:, None, :] * n[:, :, None]                  # dWb/dH[:, i, k] = M_k n_i
     gf = np.concatenate([gf0, gf1], axis=1) + gfb       # [f0, f1] order
@@ -123,20 +123,20 @@ def element_derivatives(u: Array, b0: Array, area: Array, A: float, D: float, nu
     Hff[:, 3:, :3] = Hff[:, :3, 3:].transpose(0, 2, 1)
     Hff[:, 3:, 3:] = S11[:, None, None] * I3 + Af * (1 - nu) / 2 * o(f0, f0) + Af * o(f1, f1)
     Q = D * ((1 - nu) * np.diag(w) + nu * np.array([[1.0, 1, 0], [1, 1, 0], [0, 0, 0]]))
-    HN = np.einsum("mik,mi6->mk6".replace("6", "j"), H, N)   # (m, 3, 6): H_k^T N
-    Hff += np.einsum("mkj,kl,mlq->mjq", HN, Q, HN)
+    HN = np.matmul(H.transpose(0, 2, 1), N)            # (m, 3, 6): H_k^T N
+    QH = np.matmul(Q, HN)                               # (m, 3, 6)
+    Hff += np.matmul(HN.transpose(0, 2, 1), QH)
     # curvature of h~ . n(c(f)) with h~ fixed
     hn = np.einsum("mi,mi->m", ht, n)
     Ph = ht - hn[:, None] * n
     Scc = -(o(Ph, n) + o(n, Ph) + hn[:, None, None] * P) / (r**2)[:, None, None]
-    Hff += np.einsum("mij,mik,mkl->mjl", Jc, Scc, Jc)
+    Hff += np.matmul(Jc.transpose(0, 2, 1), np.matmul(Scc, Jc))
     gc = Ph / r[:, None]
     X = -_skew(gc)
     Hff[:, :3, 3:] += X
     Hff[:, 3:, :3] += X.transpose(0, 2, 1)
     # H-H and H-f blocks; H flattened as (i, k) -> 3 i + k
-    Hhh = np.einsum("kl,mi,mj->mikjl", Q, n, n).reshape(m, 9, 9)
-    QH = np.einsum("kl,mlq->mkq", Q, HN)                # (m, 3, 6)
+    Hhh = ((n[:, :, None] * n[:, None, :])[:, :, None, :, None] * Q[None, None, :, None, :]).reshape(m, 9, 9)
     Hhf = (M[:, None, :, None] * N[:, :, None, :] + n[:, :, None, None] * QH[:, None, :, :]).reshape(m, 9, 6)
     Hu = np.empty((m, 15, 15))
     Hf_u = Hff[:, perm][:, :, perm]
@@ -206,6 +206,18 @@ class ShellModel:
                 for j in range(6):
                     B[:, 6 + 3 * i + k, 3 * j + i] = msh.hess[:, k, j]
         self._B = B
+        # per-component operator: the 5 element quantities of coordinate i
+        # (F_i0, F_i1, r_,xx i, r_,yy i, r_,xy i) = G (5 x 6) @ (x_i of the 6 stencil nodes)
+        G = np.zeros((m, 5, 6))
+        G[:, 0, :3] = msh.grad[:, :, 0]
+        G[:, 1, :3] = msh.grad[:, :, 1]
+        G[:, 2:, :] = msh.hess
+        self._G = G
+        self._Gt = np.ascontiguousarray(G.transpose(0, 2, 1))
+        idx5 = np.array([[2 * i, 2 * i + 1, 6 + 3 * i, 7 + 3 * i, 8 + 3 * i] for i in range(3)])
+        self._idx5 = idx5
+        # (i, p, q, r) -> flat index of Hu (15 x 15)
+        self._hq = (idx5[:, None, :, None] * 15 + idx5[None, :, None, :]).ravel()
         self._Bt = torch.from_numpy(B)
         self._Bt_np = np.ascontiguousarray(B.transpose(0, 2, 1))
         self._dofs = (3 * msh.stencil[:, :, None] + np.arange(3)[None, None, :]).reshape(m, 18)
@@ -232,6 +244,18 @@ class ShellModel:
         self._entry = np.nonzero(keep)[0]
         self._pos = inv
         self._nnz = len(ukey)
+        # scatter matrix for element Hessians in the (m, i, p, j, l) layout of _hessian5:
+        # entry (i, p, j, l) of element e is Ke18[e, 3 j + i, 3 l + p]
+        m = ld.shape[0]
+        i, p, j, l = np.meshgrid(np.arange(3), np.arange(3), np.arange(6), np.arange(6), indexing="ij")
+        loc18 = ((3 * j + i) * 18 + (3 * l + p)).ravel()                 # (324,)
+        flat18 = (np.arange(m)[:, None] * 324 + loc18[None, :]).ravel()  # K5 flat -> Ke18 flat
+        inv18 = -np.ones(m * 324, dtype=np.int64)
+        inv18[self._entry] = self._pos
+        pos5 = inv18[flat18]
+        k5 = np.nonzero(pos5 >= 0)[0]
+        pos5[pos5 < 0] = self._nnz                                         # fixed DOFs -> a dropped bin
+        self._pos5 = pos5
         rows = ukey // nfree
         cols = ukey % nfree
         indptr = np.zeros(nfree + 1, dtype=np.int64)
@@ -254,8 +278,16 @@ class ShellModel:
 
     # ---------------------------------------------------------------- public
     def _unum(self, x: Array) -> Array:
-        xe = x.reshape(-1)[self._dofs]                                     # (m, 18)
-        return np.einsum("mpa,ma->mp", self._B, xe)
+        xe = x[self.mesh.stencil]                                          # (m, 6, 3)
+        uq = np.matmul(self._G, xe)                                        # (m, 5, 3): [q, i]
+        u = np.empty((xe.shape[0], 15))
+        u[:, self._idx5.ravel()] = uq.transpose(0, 2, 1).reshape(-1, 15)
+        return u
+
+    def _element_gradient(self, gu: Array) -> Array:
+        gq = gu[:, self._idx5]                                             # (m, 3, 5): [i, q]
+        ge = np.matmul(self._Gt, gq.transpose(0, 2, 1))                    # (m, 6, 3): [j, i]
+        return np.bincount(self._dofs.ravel(), ge.reshape(-1), minlength=self.mesh.n_dof)
 
     def curvature(self, x: Array) -> Array:
         """Second fundamental form of each triangle (m, 3) [b_xx, b_yy, b_xy], 1/mm, at x (n, 3) mm."""
@@ -285,17 +317,16 @@ class ShellModel:
         """Gradient of the energy w.r.t. all nodal positions (n*3,), N."""
         _, gu, _ = element_derivatives(self._unum(x), np.asarray(b0, float), self.mesh.area,
                                        self.A, self.D, self.nu, order=1)
-        ge = np.einsum("mpa,mp->ma", self._B, gu)
-        return np.bincount(self._dofs.ravel(), ge.ravel(), minlength=self.mesh.n_dof)
+        return self._element_gradient(gu)
 
     def gradient_hessian(self, x: Array, b0: Array) -> tuple[float, Array, sp.csr_matrix]:
         """Energy (N mm), full gradient (n*3,) N, and the Hessian on the free DOFs (CSR), N/mm."""
         e, gu, hu = element_derivatives(self._unum(x), np.asarray(b0, float), self.mesh.area,
                                         self.A, self.D, self.nu, order=2)
-        B = self._B
-        ge = np.einsum("mpa,mp->ma", B, gu)
-        g = np.bincount(self._dofs.ravel(), ge.ravel(), minlength=self.mesh.n_dof)
-        Ke = np.matmul(self._Bt_np, np.matmul(hu, B))                      # (m, 18, 18)
-        data = np.bincount(self._pos, Ke.reshape(-1)[self._entry], minlength=self._nnz)
+        g = self._element_gradient(gu)
+        m = hu.shape[0]
+        Hq = hu.reshape(m, 225)[:, self._hq].reshape(m, 3, 3, 5, 5)        # [i, p, q, r]
+        K5 = np.matmul(np.matmul(self._Gt[:, None, None], Hq), self._G[:, None, None])   # (m, 3, 3, 6, 6)
+        data = np.bincount(self._pos5, K5.reshape(-1), minlength=self._nnz + 1)[:self._nnz]
         K = sp.csr_matrix((data, self._indices, self._indptr), shape=(self._nfree, self._nfree))
         return float(e.sum()), g, K
