@@ -30,4 +30,5 @@ dependencies:
   - pip:
       - open3d>=0.18
       - playwright>=1.45
+      - pypardiso>=0.4.6   # the "fast" extra (MKL PARDISO for the FEM)
       - -e .

@@ -1,0 +1,45 @@
+"""The sparse factorisation backends agree, and PARDISO reports the inertia."""
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+
+from parmslab.fem import linalg
+from parmslab.fem.linalg import Factoriser
+
+
+def _laplacian(n: int, shift: float) -> sp.csr_matrix:
+    T = sp.diags([-np.ones(n - 1), 2 * np.ones(n), -np.ones(n - 1)], [-1, 0, 1])
+    K = sp.kronsum(T, T).tocsr()
+    return (K + shift * sp.identity(K.shape[0])).tocsr()
+
+
+BACKENDS = ["superlu"] + (["cholmod"] if linalg.HAVE_CHOLMOD else []) + (["pardiso"] if linalg.HAVE_PARDISO else [])
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("shift", [0.5, -0.3])
+def test_backends_solve_spd_and_indefinite(backend, shift):
+    K = _laplacian(12, shift)
+    b = np.random.default_rng(0).standard_normal(K.shape[0])
+    f = Factoriser(backend=backend)
+    for scale in (1.0, 2.0):                     # same pattern, new values: analysis reused
+        x = f.factor(scale * K)(b)
+        assert np.linalg.norm(scale * K @ x - b) < 1e-9 * np.linalg.norm(b)
+    assert f.backend == backend
+    if backend != "superlu":
+        assert f.last_positive_definite is (shift > 0)
+
+
+@pytest.mark.skipif(not linalg.HAVE_PARDISO, reason="pypardiso not installed")
+def test_pardiso_inertia_counts_negative_eigenvalues():
+    K = _laplacian(10, -0.3)
+    neg = int(np.sum(np.linalg.eigvalsh(K.toarray()) < 0))
+    f = Factoriser(backend="pardiso")
+    f.factor(K)
+    assert neg > 0 and f.last_negative == neg
+
+
+def test_unknown_backend_is_a_clear_error():
+    with pytest.raises(ValueError, match="backend must be"):
+        Factoriser(backend="umfpack")
