@@ -363,16 +363,19 @@ def test_crossbar_stage_stepwise_equals_the_whole_schedule():
     that must equal simulating the whole PS schedule at once."""
     from parmslab.circuit import Crossbar
     from parmslab.scan import progressive
+    from parmslab.feedback import device_offset, level_window
     g = ArrayGeometry()
-    V = np.zeros((6, 6))
-    V[1, 1] = 0.8
-    V[4, 4] = -0.8
-    V[2, 5] = 0.4
     vd = VirtualDevice(g, unit=None, timescale=float("inf"), electrical="crossbar", shape=PlateShape(m=15))
-    vd.apply(progressive(V, dwell=3.0))
-    ref = Crossbar(g, blockers=True).simulate(progressive(V, dwell=3.0)).final
+    off = device_offset(vd)                  # the crossbar's own level offset (whatever its electrical model)
+    lim = level_window(vd, off)[1]
+    V = np.zeros((6, 6))
+    V[1, 1] = lim
+    V[4, 4] = -lim
+    V[2, 5] = lim / 2
+    vd.apply(progressive(V, dwell=3.0, offset=off))
+    ref = Crossbar(g, blockers=True).simulate(progressive(V, dwell=3.0, offset=off)).final
     assert np.allclose(vd.state.pixel, ref, atol=1e-9)
-    assert vd.state.pixel[1, 1] > 0.3 and vd.state.pixel[4, 4] < -0.3
+    assert vd.state.pixel[1, 1] > 0.3 * lim and vd.state.pixel[4, 4] < -0.3 * lim
 
 
 def test_pixel_voltage_plot_of_the_virtual_state():
