@@ -13,11 +13,70 @@ def _rigid_residual(X, Y, d):
     return d.ravel() - A @ c
 
 
-def run(n_samples: int = 2) -> str:
+def _backends(m, V) -> list[str]:
+    """Time one assembly and one numeric factorisation per available backend."""
+    from parmslab.fem import linalg
+
+    sh = m.shell
+    b0 = m.natural_curvature(V, 0.0118)
+    x = sh.reference()
+    t = time.perf_counter()
+    for _ in range(3):
+        _, g_, K = sh.gradient_hessian(x, b0)
+    ta = (time.perf_counter() - t) / 3
+    rows = [f"Assembly of energy, gradient and Hessian: {ta * 1e3:.0f} ms.", "",
+            "| backend | numeric factorisation [ms] | solve [ms] |", "|---|---|---|"]
+    names = ["superlu"] + (["cholmod"] if linalg.HAVE_CHOLMOD else []) + (["pardiso"] if linalg.HAVE_PARDISO else [])
+    for name in names:
+        f = linalg.Factoriser(backend=name)
+        f.factor(K)
+        t = time.perf_counter()
+        solve = f.factor(K)
+        tf = time.perf_counter() - t
+        t = time.perf_counter()
+        solve(g_[sh.free])
+        rows.append(f"| {name} | {tf * 1e3:.0f} | {(time.perf_counter() - t) * 1e3:.1f} |")
+    return rows
+
+
+def _dataset_stats(path: str = "data/dataset") -> list[str]:
+    """Per-sample cost as recorded by the dataset generator (production conditions)."""
+    from pathlib import Path
+
+    from parmslab.dataset import load
+
+    if not Path(path, "manifest.json").exists():
+        return []
+    try:
+        ds = load(path)
+    except Exception:  # pragma: no cover
+        return []
+    if len(ds) == 0:
+        return []
+    sec = np.asarray(ds.seconds, float)
+    its = np.asarray(ds.iterations, float)
+    br = [b.decode() if isinstance(b, bytes) else str(b) for b in ds.branch]
+    snap = np.array(["snap" in b for b in br])
+    conv = np.asarray(ds.converged, bool)
+    stab = np.asarray(ds.stability, float)
+    return ["", f"### Dataset generation ({path}: {len(ds)} samples so far; 2 worker processes, one thread each, "
+            "sharing the 2 cores with other jobs)", "",
+            "| quantity | median | mean | max |", "|---|---|---|---|",
+            f"| wall time per sample [s] | {np.median(sec):.1f} | {sec.mean():.1f} | {sec.max():.1f} |",
+            f"| Newton iterations | {np.median(its):.0f} | {its.mean():.0f} | {its.max():.0f} |",
+            f"| iterations, samples without a snap | {np.median(its[~snap]) if (~snap).any() else float('nan'):.0f} | "
+            f"{its[~snap].mean() if (~snap).any() else float('nan'):.0f} | - |",
+            f"| iterations, samples with a snap | {np.median(its[snap]) if snap.any() else float('nan'):.0f} | "
+            f"{its[snap].mean() if snap.any() else float('nan'):.0f} | - |", "",
+            f"Converged: {conv.mean():.1%}; passed a limit point (snap-through): {snap.mean():.1%}; "
+            f"stable (smallest eigenvalue > 0): {np.mean(stab[conv] > 0):.1%}."]
+
+
+def run(n_samples: int = 4, mesh_check: bool = True) -> str:
     from parmslab import ArrayGeometry
     from parmslab.dataset import sample_voltages
     from parmslab.fem import calibrate_beta, solve_sheet, solve_strip
-    from parmslab.fem.linalg import HAVE_CHOLMOD
+    from parmslab.fem.linalg import default_backend
     from parmslab.fem.reference import solve_sheet_ccx, solve_strip_ccx
     from parmslab.fem.sheet import sheet_model
 
@@ -25,18 +84,32 @@ def run(n_samples: int = 2) -> str:
     m = sheet_model(g, 1.5)
     out = ["## FEM", "",
            f"Default mesh: h = 1.5 mm, 2 elements per gap, {m.shell.mesh.n_nodes} nodes, "
-           f"{m.shell.mesh.n_tris} triangles, {len(m.shell.free)} free DOFs; sparse factorisation: "
-           f"{'CHOLMOD (scikit-sparse)' if HAVE_CHOLMOD else 'SuperLU'} with SuperLU fallback. "
-           "The paper's Abaqus: about 30 min per sample. Target: 2 s per sample.", "",
-           "### Random 6 x 6 samples (paper sampler, seed 123), ramped from flat", "",
-           "| sample | wall time [s] | Newton iterations | factorisations | load steps | height range [mm] | "
-           "smallest eigenvalue [N/mm] | branch |", "|---|---|---|---|---|---|---|---|"]
+           f"{m.shell.mesh.n_tris} triangles, {len(m.shell.free)} free DOFs; sparse factorisation backend: "
+           f"{default_backend()}. The paper's Abaqus: about 30 min per sample. Target: 2 s per sample.", ""]
     V = sample_voltages(n_samples, "paper", 123, g)
+    out += ["### Cost of one Newton iteration (default mesh, one thread)", ""] + _backends(m, V[0])
+    out += ["", "### Random 6 x 6 samples (paper sampler, seed 123), ramped from flat", "",
+            "| sample | wall time [s] | Newton iterations | factorisations | load steps | height range [mm] | "
+            "smallest eigenvalue [N/mm] | branch |", "|---|---|---|---|---|---|---|---|"]
+    sols = []
     for k in range(n_samples):
         t = time.perf_counter()
         s = solve_sheet(V[k], geometry=g)
+        sols.append(s)
         out.append(f"| {k} | {time.perf_counter() - t:.1f} | {s.iterations} | {s.factorizations} | "
                    f"{len(s.load_path) - 1} | {s.height_range():.2f} | {s.stability:.3g} | {s.branch} |")
+    out += _dataset_stats()
+    if mesh_check:
+        a = sols[0]
+        t = time.perf_counter()
+        b = solve_sheet(V[0], geometry=g, h=0.75, gap_elements=4, stability=False)
+        tb = time.perf_counter() - t
+        za, zb = a.grid(20)[..., 2], b.grid(20)[..., 2]
+        out += ["", "### Mesh convergence at full amplitude (sample 0, h = 1.5 mm against h = 0.75 mm)", "",
+                f"Height range {a.height_range():.3f} mm against {b.height_range():.3f} mm "
+                f"({abs(a.height_range() - b.height_range()) / b.height_range():.2%}); max |dz| on the 20 x 20 grid "
+                f"{np.abs(za - zb).max():.3f} mm ({np.abs(za - zb).max() / np.ptp(zb):.2%} of the height range); "
+                f"fine mesh {b.mesh.n_nodes} nodes, {tb:.0f} s, {b.iterations} iterations, branch {b.branch}."]
     out += ["", "### Strip with uniaxial natural curvature (L = 54 mm, W = 4.5 mm, h = 1 mm)", "",
             "| kL | tip error / L (shell) | CalculiX S8R eigenstrain tip error / L | shell time [s] |",
             "|---|---|---|---|"]

@@ -86,6 +86,10 @@ class NewtonOptions:
     allow_snap: bool = True
     predictor: str = "tangent"
     trust: float = 2.0
+    #: energy backtracking on full Newton steps (PD Hessians only). Off by default: it
+    #: changes the branch a ramp reaches on some samples (measured: 1 of 4 random patterns),
+    #: and the shipped dataset is defined by the full-step path.
+    line_search: bool = False
     grow: float = 1.5
 
 
@@ -132,6 +136,21 @@ def _newton(model: ShellModel, x: Array, b0: Array, opts: NewtonOptions, fac: Fa
             step = float(np.max(np.abs(dx)))
             if not math.isfinite(step) or step > opts.blowup:
                 return (False, x, it, math.inf, None) if return_solve else (False, x, it, math.inf)
+        if opts.line_search and chords == 0 and fac.last_positive_definite and step > 10 * xtol:
+            # backtracking (Armijo) on the energy along a descent direction
+            slope = float(dx @ g[free])
+            t = 1.0
+            for _ls in range(6):
+                xt = x.copy()
+                xt.reshape(-1)[free] += t * dx
+                et = model.energy(xt, b0)
+                if math.isfinite(et) and et <= e + 1e-4 * t * slope:
+                    break
+                t *= 0.5
+            if t < 1.0:
+                dx = t * dx
+                step *= t
+                solve = None          # refactorise at the new point
         xf[free] += dx
         stats.iterations += 1
         if _DEBUG:
