@@ -88,24 +88,64 @@ def test_strip_arc_geometry():
     assert s.trajectory_length(np.array([1e-3]))[0] == pytest.approx(s.tip_displacement(np.array([1e-3]))[0], rel=1e-3)
 
 
-def test_fit_strip_sweep_recovers_ground_truth():
+def test_fit_strip_sweep_recovers_arc_data():
+    # data made by the circular-arc model itself: the arc fit recovers beta exactly
+    beta = 0.0118
+    v = np.linspace(0.1, 1.0, 10)
+    k = STRIP.curvature(v, beta)
+    sw = act.StripSweep(v, STRIP.tip_displacement(k), STRIP.trajectory_length(k), STRIP.length, STRIP.width)
+    for q in ("trajectory_length", "tip_displacement"):
+        f = act.fit_strip_sweep(sw, q)
+        assert f.params == pytest.approx(beta, rel=1e-6) and f.r2 > 1 - 1e-10
+
+
+def test_fit_strip_sweep_on_shipped_data_has_documented_bias():
+    """The shipped sweep is made with the FEM shell strip (parmslab.strip_bench): the arc model,
+    cylindrical curvature (1 + nu) k0 over the whole strip, overestimates the curvature (the FEM
+    strip's effective curvature goes from k0 at small voltage to 1.19 k0 at 1 V), so it
+    underestimates beta by 11.5 % (trajectory length) and 13.5 % (tip displacement), and
+    misses the shape of the curve (R2 0.993)."""
     truth = json.loads((DATA / "ground_truth.json").read_text())["params"]["beta"]
     sw = act.load_strip_sweep()
     f = act.fit_strip_sweep(sw)
-    assert f.r2 > 0.999
-    assert abs(f.params - truth) < 5 * f.stderr["beta"] + 1e-4 * truth
+    assert f.params / truth - 1 == pytest.approx(-0.115, abs=0.01)
+    assert 0.99 < f.r2 < 0.995
     f2 = act.fit_strip_sweep(sw, "tip_displacement")
-    assert f2.params == pytest.approx(truth, rel=0.01)
+    assert f2.params / truth - 1 == pytest.approx(-0.135, abs=0.01)
 
 
-def test_fit_actuator_recovers_ground_truth():
-    truth = json.loads((DATA / "ground_truth.json").read_text())["params"]
+def _recordings(strip=None):
     recs = [act.load_recording(DATA / f"{n}.csv")
             for n in ("current_decay", "intermittent", "float_hold", "ground_discharge")]
-    f = act.fit_actuator(recs, beta=truth["beta"])
-    assert f.r2 > 0.999
-    for k in ("c_1", "c_2", "r_s", "r_2", "r_p", "rho", "tau_set", "tau_recover"):
-        assert getattr(f.params, k) == pytest.approx(truth[k], rel=0.06), k
+    if strip is not None:
+        for r in recs:
+            r.strip = strip
+    return recs
+
+
+def test_fit_actuator_recovers_ground_truth_with_fem_strip():
+    # the bench's strip physics (its FEM table) as the strip model: every parameter is recovered
+    from parmslab.strip_bench import bench_strip
+    truth = json.loads((DATA / "ground_truth.json").read_text())["params"]
+    strip = bench_strip(response=DATA / "fem_strip_response.csv")
+    f = act.fit_actuator(_recordings(strip), beta=truth["beta"])
+    assert f.r2 > 0.9999
+    for k in ("c_1", "c_2", "r_s", "r_2", "r_p", "rho", "tau_set"):
+        assert getattr(f.params, k) == pytest.approx(truth[k], rel=0.02), k
+    # tau_recover (1800 s) is weakly seen in 3-minute recordings
+    assert abs(f.params.tau_recover - truth["tau_recover"]) < max(0.1 * truth["tau_recover"],
+                                                                  3 * f.stderr["tau_recover"])
+
+
+def test_fit_actuator_with_arc_strip_recovers_circuit():
+    # the analytic arc with its own (biased) beta: the circuit seen by the current is recovered,
+    # the tip-shape parameters are not (documented in notebook 01)
+    truth = json.loads((DATA / "ground_truth.json").read_text())["params"]
+    beta_arc = act.fit_strip_sweep(act.load_strip_sweep()).params
+    f = act.fit_actuator(_recordings(), beta=beta_arc)
+    assert f.r2 > 0.998
+    for k in ("c_1", "c_2", "r_s", "r_2"):
+        assert getattr(f.params, k) == pytest.approx(truth[k], rel=0.03), k
 
 
 def test_dwell_from_shipped_current_decay():
@@ -147,7 +187,16 @@ def test_bad_inputs():
 
 
 def test_bench_remakes_identical_data(tmp_path):
+    # the FEM table is reused from the shipped data (the FEM itself is checked in test_fem_calibrate)
     from parmslab.strip_bench import make_all
-    make_all(tmp_path, seed=2024)
-    for name in ("voltage_sweep.csv", "current_decay.csv", "float_hold.csv"):
-        assert (tmp_path / name).read_text() == (DATA / name).read_text()
+    make_all(tmp_path, seed=2024, response=DATA / "fem_strip_response.csv")
+    for name in ("voltage_sweep.csv", "current_decay.csv", "intermittent.csv", "float_hold.csv",
+                 "ground_discharge.csv"):
+        new, old = (tmp_path / name).read_text(), (DATA / name).read_text()
+        assert [ln for ln in new.splitlines() if ln.startswith("#")] == \
+            [ln for ln in old.splitlines() if ln.startswith("#")], name
+        a, b = (np.array([[float(v) for v in ln.split(",")] for ln in
+                          [ln for ln in txt.splitlines() if ln and not ln.startswith("#")][1:]])
+                for txt in (new, old))
+        np.testing.assert_allclose(a, b, rtol=2e-6, atol=1e-12, err_msg=name)
+    assert "SYNTHETIC" in (DATA / "voltage_sweep.csv").read_text().splitlines()[0]
