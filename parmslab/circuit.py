@@ -174,6 +174,10 @@ class ChargeTransfer:
         return 2.0 * self.j0 * area * np.sinh(np.clip(np.asarray(eta, float) / (2 * self.v_t), -60, 60))
 
 
+#: An interface whose small-signal conductance exceeds G_ON / R_s is solved implicitly (Newton);
+#: the others carry their current explicitly (lagged by one time step): see Crossbar._nl_solve.
+G_ON: float = 0.02
+
 #: Default charge transfer of the pixel interfaces (fitted, see :func:`fit_charge_transfer`).
 CHARGE_TRANSFER: ChargeTransfer = ChargeTransfer(j0=1.0e-7, v_t=round(SPICE_VT, 5))
 #: Default lateral ionic conductance between 4-neighbour pixels without blockers, S (fitted with
@@ -336,6 +340,7 @@ class Crossbar:
         self.pixel_circuit: PixelCircuit = params.circuit(geometry.pixel ** 2)
         self._build()
         self._lu: dict = {}
+        self._zc: dict = {}
         self._cal: dict = {}
 
     # ------------------------------------------------------------ assembly
@@ -453,7 +458,7 @@ class Crossbar:
             self._a = 2.0 * self.charge_transfer.v_t
             self._g0 = 2.0 * self._i0 / self._a
             # overpotential above which an interface conducts more than 2 % of 1 / R_s (solved implicitly)
-            self._u_on = self._a * math.acosh(1.0 + 0.02 / (self.pixel_circuit.R_s * self._g0))
+            self._u_on = self._a * math.acosh(1.0 + G_ON / (self.pixel_circuit.R_s * self._g0))
         else:
             self._nl_p = self._nl_q = np.zeros(0, dtype=np.int64)
 
@@ -564,7 +569,9 @@ class Crossbar:
 
     def _zcols(self, key, sol, ks: NDArray[np.int64]) -> Array:
         """``A^-1 E_k`` for the interfaces ``ks`` under one linear topology (cached per column)."""
-        cache = self._lu.setdefault(("Z",) + key, {})
+        if len(self._zc) > 256:
+            self._zc.clear()
+        cache = self._zc.setdefault(("Z",) + key, {})
         missing = [int(k) for k in ks if int(k) not in cache]
         if missing:
             E = np.zeros((self.n_nodes, len(missing)))
@@ -603,14 +610,12 @@ class Crossbar:
             y = sol(b)
             if on.any():
                 zk = ("ZK",) + key + (on.tobytes(),)
-                ZK = self._lu.get(zk)
+                ZK = self._zc.get(zk)
                 if ZK is None:
                     S = np.nonzero(on)[0]
                     Z = self._zcols(key, sol, S)
                     ZK = (Z, Z[p[S], :] - Z[q[S], :], p[S], q[S], np.diag_indices(S.size))
-                    if len(self._lu) > 4096:
-                        self._lu.clear()
-                    self._lu[zk] = ZK
+                    self._zc[zk] = ZK
                 Z, K, pS, qS, dg = ZK
                 wy = y[pS] - y[qS]
                 w = u0[on]
@@ -923,7 +928,7 @@ def _ir_drop_nonlinear(xb: Crossbar, g_src: float = 1e6) -> IRDrop:
             rhs[pc_] = g_src * 1.0
             xb._on = np.zeros(xb._nl_p.size, dtype=bool)
             x = xb._nl_solve(sol, ("ir", i, j, id(A)), rhs, np.zeros(xb.n_nodes))
-            xb._lu = {k: v for k, v in xb._lu.items() if not (isinstance(k, tuple) and "ir" in k)}
+            xb._zc.clear()
             v_pad = x[pc_] - x[pr]
             frac[i, j] = (x[xb._node("c", i, j)] - x[xb._node("r", i, j)]) / v_pad
     xb._on = saved
