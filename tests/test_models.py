@@ -243,7 +243,7 @@ def test_cli_trains_and_ships_from_hdf5(tmp_path, data):
     assert len(np.intersect1d(tr, te)) == 0 and len(tr) + len(te) == 250
     out = tmp_path / "models"
     assert main(["train", "--data", str(tmp_path), "--out", str(out), "--n-test", "50",
-                 "--max-epochs", "3", "--no-progress"]) == 0
+                 "--max-epochs", "3", "--no-progress", "--augment", "none"]) == 0   # synthetic map: no symmetry
     fwd, inv = load_model(out / "forward.pt"), load_model(out / "inverse.pt")
     assert fwd.metadata["provisional"] is True and "PROVISIONAL: trained on 200" in fwd.metadata["note"]
     assert inv.kind == "inverse" and fwd.metadata["n_train"] == 200

@@ -75,19 +75,36 @@ def cmd_train(args) -> int:
     suffix = "" if args.field == "z" else f"_{args.field}"
     results = {}
     t0 = time.perf_counter()
+    # early-stopping validation: 10 % of the training *originals* (their mirror images stay
+    # with them), then the exact symmetry augmentation of both parts
+    from .data import augment_symmetry
+
+    rng = np.random.default_rng(args.seed)
+    perm = rng.permutation(len(tr))
+    n_val = max(1, int(round(0.1 * len(tr))))
+    fit_i, val_i = tr[np.sort(perm[n_val:])], tr[np.sort(perm[:n_val])]
+    S = data.surface(args.field)
+    Vf, Sf = augment_symmetry(data.V[fit_i], S[fit_i], args.augment)
+    Vv, Sv = augment_symmetry(data.V[val_i], S[val_i], args.augment)
+    prov["augment"] = args.augment
+    prov["n_fit"], prov["n_val"] = int(len(fit_i)), int(len(val_i))
     fwd = ForwardMLP(n=n, field=args.field, seed=args.seed, **kw)
-    fwd.fit(Vtr, data.surface(args.field)[tr], progress=not args.no_progress,
+    fwd.fit(Vf, Sf, X_val=Vv, Y_val=Sv, progress=not args.no_progress,
             checkpoint=ck / f"forward{suffix}.ckpt", resume=not args.fresh, dataset=prov)
     inv = InverseMLP(n=n, field=args.field, seed=args.seed, **kw)
-    inv.fit(data.surface(args.field)[tr], Vtr, progress=not args.no_progress,
+    inv.fit(Sf, Vf, X_val=Sv, Y_val=Vv, progress=not args.no_progress,
             checkpoint=ck / f"inverse{suffix}.ckpt", resume=not args.fresh, dataset=prov)
     ev = evaluate(fwd, data.V[te], data.U[te], inv)
     results = {"evaluation": ev.as_dict(), "n_train": int(len(tr)), "n_test": int(len(te)),
+               "augment": args.augment, "n_train_augmented": int(len(Vf) + len(Vv)),
                "provisional": provisional, "note": note, "seconds": time.perf_counter() - t0,
                "command": "python -m parmslab.models " + " ".join(sys.argv[1:]),
                "test_indices": [int(i) for i in te], "dataset": prov}
     meta = {"provisional": provisional, "note": note, "test_metrics": ev.as_dict(),
-            "command": results["command"]}
+            "command": results["command"], "augment": args.augment}
+    for mdl in (fwd, inv):      # count FEM samples, not their mirror images
+        mdl.metadata["n_train_augmented"] = mdl.metadata.get("n_train")
+        mdl.metadata["n_train"] = int(len(tr))
     fwd.save(out / f"forward{suffix}.pt", **meta)
     inv.save(out / f"inverse{suffix}.pt", **meta)
     (out / f"metrics{suffix}.json").write_text(json.dumps(results, indent=2, default=str) + "\n")
@@ -245,6 +262,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", default="data/models", help="output directory")
     p.add_argument("--field", default="z", choices=("z", "total", "displacement"))
     p.add_argument("--fresh", action="store_true", help="ignore checkpoints of an interrupted run")
+    p.add_argument("--augment", default="d4", choices=("none", "mirror", "d4"),
+                   help="add the exact mirror images of the training samples (default d4: 8x)")
     p.add_argument("--source", default="FEM",
                    help="what the data are, for the metadata (anything but FEM marks the models provisional)")
     p.add_argument("--readme", action=argparse.BooleanOptionalAction, default=True,

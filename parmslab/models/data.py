@@ -22,9 +22,10 @@ from numpy.typing import NDArray
 
 from ..geometry import ArrayGeometry
 
-__all__ = ["FEMData", "load_fem_data", "surface_field", "split_indices", "fem_files"]
+__all__ = ["FEMData", "load_fem_data", "surface_field", "split_indices", "fem_files", "augment_symmetry"]
 
 Array = NDArray[np.float64]
+ArrayLikeV = Array
 
 _V_KEYS = ("V", "voltages", "voltage")
 _U_KEYS = ("disp", "displacement", "U", "u")
@@ -213,3 +214,61 @@ def load_fem_data(paths, geometry: ArrayGeometry | None = None) -> FEMData:
     prov = {"files": info, "samples": int(V.shape[0]), "n_grid": int(U.shape[1])}
     return FEMData(V, U, prov, geometry, seconds if np.isfinite(seconds).any() else None,
                    test if test.any() else None)
+
+
+def augment_symmetry(V: ArrayLikeV, U: Array, group: str = "d4") -> tuple[Array, Array]:
+    """Add the mirror images of FEM samples: exact physics, 4x or 8x the data.
+
+    The sheet, its centre pin, its mesh and the sampling grid are symmetric under
+    x -> -x and y -> -y (and x <-> y when square), so the mirror image of an
+    equilibrium is the equilibrium of the mirrored voltage pattern, with the same
+    energy and stability (the tests check this against the FEM). Voltages ``V``
+    ``(N, rows, cols)`` (row index along y, column along x) and displacements ``U``
+    ``(N, n, n, 3)`` (grid rows along y) or heights ``(N, n, n)`` are transformed
+    together; displacement components change sign / swap as the vectors do.
+
+    ``group``: "none", "mirror" (x, y and both: 4x) or "d4" (also the transposes when
+    rows == cols and the grid is square: 8x). Returns ``(V', U')`` with the originals first.
+
+    Examples
+    --------
+    >>> V = np.arange(4.0).reshape(1, 2, 2); U = np.zeros((1, 3, 3, 3))
+    >>> Va, Ua = augment_symmetry(V, U)
+    >>> Va.shape, Ua.shape, Va[1].tolist()
+    ((8, 2, 2), (8, 3, 3, 3), [[1.0, 0.0], [3.0, 2.0]])
+    """
+    if group not in ("none", "mirror", "d4"):
+        raise ValueError(f"group must be 'none', 'mirror' or 'd4', got {group!r}")
+    V = np.asarray(V, dtype=float)
+    U = np.asarray(U, dtype=float)
+    if V.ndim != 3 or U.ndim not in (3, 4) or U.shape[0] != V.shape[0] or U.shape[1] != U.shape[2]:
+        raise ValueError(f"V must be (N, rows, cols) and U (N, n, n[, 3]) with the same N, got {V.shape} and {U.shape}")
+    if group == "none":
+        return V, U
+    vec = U.ndim == 4
+
+    def flip(V, U, axis_v, axis_u, comp):
+        V2 = np.flip(V, axis=axis_v)
+        U2 = np.flip(U, axis=axis_u).copy()
+        if vec:
+            U2[..., comp] *= -1
+        return V2, U2
+
+    outV, outU = [V], [U]
+    for fx, fy in ((True, False), (False, True), (True, True)):
+        v, u = V, U
+        if fx:
+            v, u = flip(v, u, 2, 2, 0)
+        if fy:
+            v, u = flip(v, u, 1, 1, 1)
+        outV.append(v)
+        outU.append(u)
+    if group == "d4" and V.shape[1] == V.shape[2]:
+        for v, u in list(zip(outV, outU)):
+            vt = np.swapaxes(v, 1, 2)
+            ut = np.swapaxes(u, 1, 2)
+            if vec:
+                ut = ut[..., [1, 0, 2]]
+            outV.append(vt)
+            outU.append(ut)
+    return np.concatenate(outV), np.concatenate(outU)
