@@ -1040,7 +1040,7 @@ def table1_study(geometry: Optional[ArrayGeometry] = None, dwell: float = 3.0,
 
 def error_vs_size(sizes=(6, 12, 18, 24), pattern: str = "IV", dwell: float = 3.0,
                   blockers: bool = True, **crossbar_kwargs) -> dict[int, float]:
-    """PS error (% of 1 V) of one demo pattern on N x N arrays of the default pixel and gap.
+    """PS error (% of 1 V) of one demo pattern on N x N arrays of the default pixel and gap (calibrated offset).
 
     Parameters
     ----------
@@ -1058,7 +1058,8 @@ def error_vs_size(sizes=(6, 12, 18, 24), pattern: str = "IV", dwell: float = 3.0
         g = ArrayGeometry(rows=int(n), cols=int(n))
         V = demo_patterns(g.shape)[pattern]
         xb = Crossbar(g, blockers=blockers, **crossbar_kwargs)
-        out[int(n)] = voltage_error(xb.simulate(progressive(V, dwell), record="steps").final, V)
+        sch = progressive(V, dwell, offset=xb.level_offset(dwell))
+        out[int(n)] = voltage_error(xb.simulate(sch, record="steps").final, V)
     return out
 
 

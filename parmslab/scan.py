@@ -531,7 +531,8 @@ def _default_crossbar(nr: int, nc: int) -> Any:
 
 def adaptive(target: Any, previous: Any = None, *, crossbar: Any = "default", refine: int = 2,
              dwell_max: float = PS_DWELL, dwell_min: float = 0.2, change_tol: float = 0.02,
-             v_limit: float = 1.25, params: Any = None, area: float = 56.25, vref: float = VREF) -> Schedule:
+             v_limit: float = 1.25, params: Any = None, area: float = 56.25, vref: float = VREF,
+             offset: Optional[float] = None) -> Schedule:
     """Adaptive progressive scan: only what changed, each dwell from the predicted charge.
 
     Beyond the paper. Compared with :func:`progressive`:
@@ -578,6 +579,9 @@ def adaptive(target: Any, previous: Any = None, *, crossbar: Any = "default", re
         Pixel overlap area, mm^2 (default 7.5 x 7.5 mm).
     vref : float
         DAC / GPIO full scale, V.
+    offset : float, optional
+        Added to the magnitude of every connected level, V, in [0, 2] (see :func:`progressive`);
+        default the crossbar's calibrated ``level_offset(dwell_max)``, 0 without a crossbar.
 
     Returns
     -------
@@ -616,6 +620,9 @@ def adaptive(target: Any, previous: Any = None, *, crossbar: Any = "default", re
         if crossbar != "default":
             raise ValueError(f"crossbar must be a Crossbar, 'default' or None, got {crossbar!r}")
         crossbar = _default_crossbar(nr, nc)
+    if offset is None:
+        offset = crossbar.level_offset(dmax) if hasattr(crossbar, "level_offset") else 0.0
+    off = _check_offset(offset)
     t_grid, miss = _residual_curve(params, float(area), dmax)
     eps = float(miss[-1])
     delta = V - P
@@ -638,7 +645,7 @@ def adaptive(target: Any, previous: Any = None, *, crossbar: Any = "default", re
         steps = []
         for s, i, js, d in plan:
             level = 0.0 if s > 0 else vref
-            cols = tuple(level + float(U[i, j]) if j in js else None for j in range(nc))
+            cols = tuple(level + float(U[i, j]) + s * off if j in js else None for j in range(nc))
             rows = tuple(level if k == i else None for k in range(nr))
             steps.append(Step(rows=rows, cols=cols, dwell=d, label=f"row {i} {'+' if s > 0 else '-'}"))
         if not steps:
