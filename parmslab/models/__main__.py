@@ -77,17 +77,11 @@ def cmd_train(args) -> int:
     t0 = time.perf_counter()
     # early-stopping validation: 10 % of the training *originals* (their mirror images stay
     # with them), then the exact symmetry augmentation of both parts
-    from .data import augment_symmetry
+    from .data import augmented_split
 
-    rng = np.random.default_rng(args.seed)
-    perm = rng.permutation(len(tr))
-    n_val = max(1, int(round(0.1 * len(tr))))
-    fit_i, val_i = tr[np.sort(perm[n_val:])], tr[np.sort(perm[:n_val])]
     S = data.surface(args.field)
-    Vf, Sf = augment_symmetry(data.V[fit_i], S[fit_i], args.augment)
-    Vv, Sv = augment_symmetry(data.V[val_i], S[val_i], args.augment)
+    Vf, Sf, Vv, Sv = augmented_split(data.V[tr], S[tr], 0.1, args.seed, args.augment)
     prov["augment"] = args.augment
-    prov["n_fit"], prov["n_val"] = int(len(fit_i)), int(len(val_i))
     fwd = ForwardMLP(n=n, field=args.field, seed=args.seed, **kw)
     fwd.fit(Vf, Sf, X_val=Vv, Y_val=Sv, progress=not args.no_progress,
             checkpoint=ck / f"forward{suffix}.ckpt", resume=not args.fresh, dataset=prov)

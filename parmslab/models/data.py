@@ -22,7 +22,7 @@ from numpy.typing import NDArray
 
 from ..geometry import ArrayGeometry
 
-__all__ = ["FEMData", "load_fem_data", "surface_field", "split_indices", "fem_files", "augment_symmetry"]
+__all__ = ["FEMData", "load_fem_data", "surface_field", "split_indices", "fem_files", "augment_symmetry", "augmented_split"]
 
 Array = NDArray[np.float64]
 ArrayLikeV = Array
@@ -272,3 +272,31 @@ def augment_symmetry(V: ArrayLikeV, U: Array, group: str = "d4") -> tuple[Array,
             outV.append(vt)
             outU.append(ut)
     return np.concatenate(outV), np.concatenate(outU)
+
+
+def augmented_split(V: Array, S: Array, val_fraction: float = 0.1, seed: int = 0,
+                    group: str = "d4") -> tuple[Array, Array, Array, Array]:
+    """Early-stopping split of whole FEM samples, then :func:`augment_symmetry` of each part.
+
+    The mirror images of a validation sample stay in the validation set, so early stopping
+    never sees a reflection of a training sample. Returns ``(V_fit, S_fit, V_val, S_val)``.
+
+    Examples
+    --------
+    >>> V = np.zeros((10, 2, 2)); S = np.zeros((10, 4, 4))
+    >>> [a.shape[0] for a in augmented_split(V, S)]
+    [72, 72, 8, 8]
+    """
+    if not (0 < val_fraction <= 0.5):
+        raise ValueError(f"val_fraction must be in (0, 0.5], got {val_fraction!r}")
+    V = np.asarray(V, float)
+    S = np.asarray(S, float)
+    N = V.shape[0]
+    if N < 2:
+        raise ValueError(f"need at least 2 samples to split, got {N}")
+    perm = np.random.default_rng(seed).permutation(N)
+    n_val = max(1, int(round(val_fraction * N)))
+    fit_i, val_i = np.sort(perm[n_val:]), np.sort(perm[:n_val])
+    Vf, Sf = augment_symmetry(V[fit_i], S[fit_i], group)
+    Vv, Sv = augment_symmetry(V[val_i], S[val_i], group)
+    return Vf, Sf, Vv, Sv
