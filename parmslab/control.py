@@ -536,7 +536,10 @@ def inverse(
         forward MLP with SLSQP under the constraints, warm-started from ``"mlp"``.
     forward, inverse_model : ForwardMLP, InverseMLP, optional
         Models to use; default the shipped ``data/models/forward.pt`` / ``inverse.pt``.
-        The forward model must predict ``z`` and the inverse take ``z`` input.
+        The forward model must predict ``z`` and the inverse take ``z`` input. For
+        ``"optimise"`` any model with ``predict``, ``n`` and ``geometry`` also works
+        (e.g. ``feedback.PlateSurrogate`` or a device's own response
+        ``feedback.DeviceResponse``), by constrained Gauss-Newton.
     models_dir : path, optional
         Directory of the shipped models (default ``parmslab.control.MODELS_DIR``).
     vmin, vmax : float
@@ -587,6 +590,9 @@ def _inverse(target, method, forward, inverse_model, models_dir, vmin, vmax, nei
         forward = fwd0
         if inverse_model is None:
             inverse_model = inv0
+    if method == "optimise" and not callable(getattr(forward, "torch_module", None)) \
+            and callable(getattr(forward, "predict", None)) and hasattr(forward, "geometry"):
+        return _inverse_generic(target, forward, vmin, vmax, neighbour_limit, margin, weights, return_result, t0)
     if getattr(forward, "kind", None) != "forward" or forward.field != "z":
         raise ValueError("forward must be a ForwardMLP with field='z'")
     if inverse_model is not None and (getattr(inverse_model, "kind", None) != "inverse" or inverse_model.field != "z"
@@ -632,6 +638,31 @@ def _inverse(target, method, forward, inverse_model, models_dir, vmin, vmax, nei
                            constraints=rep, method=method, warm_start_rmse=rmse0, iterations=it,
                            success=ok, message=msg, seconds=time.perf_counter() - t0,
                            info={"function_calls": obj.calls})
+    return result if return_result else InverseVoltages(result)
+
+
+def _inverse_generic(target, forward, vmin, vmax, neighbour_limit, margin, weights, return_result, t0):
+    """``method="optimise"`` through any forward model with ``predict`` (and optionally
+    ``jacobian``), e.g. :class:`parmslab.feedback.PlateSurrogate` or a device's own
+    response (:class:`parmslab.feedback.DeviceResponse`): constrained Gauss-Newton
+    (:func:`parmslab.feedback.open_loop`)."""
+    from .feedback import open_loop
+    g = forward.geometry
+    n = int(forward.n)
+    t = _target_z(target, n)
+    w = _weights(weights, n)
+    lo = max(vmin, float(getattr(forward, "vmin", vmin)))
+    hi = min(vmax, float(getattr(forward, "vmax", vmax)))
+    z0 = np.asarray(forward.predict(np.zeros((1,) + g.shape)), dtype=float)[0]
+    rmse0 = float(np.sqrt(np.mean(w * (z0 - t) ** 2)))
+    V = open_loop(t, forward, vmin=lo, vmax=hi, neighbour_limit=neighbour_limit, margin=margin, weights=w)
+    surf = np.asarray(forward.predict(V[None]), dtype=float)[0]
+    rmse = float(np.sqrt(np.mean(w * (surf - t) ** 2)))
+    result = InverseResult(V=V, surface=surf, target=t, residual_rmse=rmse, offset=0.0,
+                           constraints=check_constraints(V, lo, hi, neighbour_limit), method="optimise",
+                           warm_start_rmse=rmse0, iterations=10, success=True,
+                           message="constrained Gauss-Newton (model without torch)",
+                           seconds=time.perf_counter() - t0, info={"model": type(forward).__name__})
     return result if return_result else InverseVoltages(result)
 
 

@@ -971,7 +971,8 @@ def achievable(target: ArrayLike, device: Any, *, n: int | None = None, vmin: fl
                dwell: float = 3.0, window: str = "actuator") -> Achievable:
     """The achievable floor of a target on a virtual device: the best RMSE any admissible voltages reach.
 
-    Constrained Gauss-Newton (:func:`open_loop`) on the device's own response
+    ``control.inverse(target, "optimise", forward=DeviceResponse(device))``
+    (constrained Gauss-Newton, :func:`open_loop`) on the device's own response
     (:class:`DeviceResponse`: its unit and shape stage, every pixel at the given
     voltage) under the neighbour limit, with the pixel voltages in
     ``window="actuator"``: ``[vmin, vmax]`` (the actuator's +-1 V by default: what
@@ -989,8 +990,9 @@ def achievable(target: ArrayLike, device: Any, *, n: int | None = None, vmin: fl
         vmin, vmax = level_window(device, device_offset(device, dwell), vmin, vmax)
     elif window != "actuator":
         raise ValueError(f"window must be 'actuator' or 'levels', got {window!r}")
-    V = open_loop(t, resp, vmin=vmin, vmax=vmax, neighbour_limit=neighbour_limit, margin=margin,
-                  iterations=iterations)
+    from .control import inverse
+    V = np.asarray(inverse(t, "optimise", forward=resp, vmin=vmin, vmax=vmax, neighbour_limit=neighbour_limit,
+                           margin=margin), dtype=float)
     z = resp.predict(V)
     return Achievable(V, z, float(np.sqrt(np.mean((z - t) ** 2))))
 

@@ -162,3 +162,18 @@ def test_inverse_bad_input():
         inverse(np.zeros((20, 20)), "optimise", forward=f, vmin=1, vmax=-1)
     with pytest.raises(ValueError, match="weights"):
         inverse(np.zeros((20, 20)), "optimise", forward=f, weights=np.zeros((20, 20)))
+
+
+def test_optimise_through_any_model_with_predict():
+    """inverse(..., "optimise") also takes a model without torch (the plate, a device's own response)."""
+    from parmslab.feedback import PlateSurrogate
+    plate = PlateSurrogate(G, n=20, m=23)
+    V_true = np.random.default_rng(3).uniform(-0.4, 0.4, G.shape)
+    t = plate.predict(V_true)
+    r = inverse(t, "optimise", forward=plate, return_result=True)
+    assert r.constraints.satisfied and r.residual_rmse < 0.02 * np.abs(t).max()
+    assert r.residual_rmse < r.warm_start_rmse
+    V = inverse(t, "optimise", forward=plate, vmin=-0.2, vmax=0.2)
+    assert np.abs(V).max() <= 0.2 + 1e-9 and check_constraints(V, -0.2, 0.2).satisfied
+    with pytest.raises(ValueError, match="target"):
+        inverse(np.zeros((5, 5)), "optimise", forward=plate)
