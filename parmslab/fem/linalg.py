@@ -61,31 +61,42 @@ class PardisoError(RuntimeError):
 
 
 class _Pardiso:
-    """MKL PARDISO for a sequence of real symmetric matrices with one pattern (upper CSR)."""
+    """MKL PARDISO for a sequence of real symmetric matrices with one pattern (upper CSR).
 
-    def __init__(self, mtype: int = -2) -> None:
-        self.mtype = int(mtype)
+    Each matrix is first factorised by Cholesky (``mtype=2``, the fast path: most Newton
+    Hessians are positive definite); if that fails the symmetric indefinite LDL^T with
+    Bunch-Kaufman pivoting and weighted matching (``mtype=-2``) is used, which also gives
+    the inertia. Symbolic analyses are done once per pattern and reused.
+    """
+
+    def __init__(self) -> None:
         f = _MKL.pardiso
         f.restype = None
         self._f = f
-        self.pt = np.zeros(64, dtype=np.int64)
-        self.iparm = np.zeros(64, dtype=np.int32)
-        self.iparm[0] = 1       # user-supplied iparm
-        self.iparm[1] = 2       # METIS nested dissection ordering
-        self.iparm[7] = 2       # up to two steps of iterative refinement
-        self.iparm[9] = 13      # pivot perturbation 1e-13 (the floppy sheet has eigenvalues ~1e-8 of the diagonal)
-        self.iparm[10] = 1      # symmetric scaling
-        self.iparm[12] = 1      # symmetric weighted matching (robust for indefinite Hessians)
-        self.iparm[17] = -1     # report non-zeros in the factor
-        self.iparm[20] = 1      # Bunch-Kaufman pivoting
-        self.iparm[23] = 0
-        self.iparm[34] = 1      # zero-based indexing
+        self._pt = {2: np.zeros(64, dtype=np.int64), -2: np.zeros(64, dtype=np.int64)}
+        self._iparm = {}
+        for mt in (2, -2):
+            ip = np.zeros(64, dtype=np.int32)
+            ip[0] = 1           # user-supplied iparm
+            ip[1] = 2           # METIS nested dissection ordering
+            ip[34] = 1          # zero-based indexing
+            if mt == -2:
+                ip[7] = 2       # up to two steps of iterative refinement
+                ip[9] = 13      # pivot perturbation 1e-13 (the floppy sheet: eigenvalues ~1e-8 of the diagonal)
+                ip[10] = 1      # symmetric scaling
+                ip[12] = 1      # symmetric weighted matching
+                ip[20] = 1      # Bunch-Kaufman pivoting
+            self._iparm[mt] = ip
+        self._analysed = {2: False, -2: False}
         self.perm = np.zeros(1, dtype=np.int32)
         self._pattern = None
+        self._upper = None
+        self._src = None
         self.n = 0
         self.inertia: tuple[int, int] | None = None
+        self.mtype = 2
 
-    def _call(self, phase: int, data: np.ndarray, b: np.ndarray | None = None) -> np.ndarray | None:
+    def _call(self, mtype: int, phase: int, data: np.ndarray, b: np.ndarray | None = None):
         err = ctypes.c_int32(0)
         i32 = ctypes.POINTER(ctypes.c_int32)
         d64 = ctypes.POINTER(ctypes.c_double)
@@ -98,47 +109,74 @@ class _Pardiso:
             xx = np.zeros_like(bb)
             nrhs = 1 if bb.ndim == 1 else bb.shape[1]
         ia, ja = self._pattern
-        self._f(self.pt.ctypes.data_as(ctypes.POINTER(ctypes.c_int64)),
+        self._f(self._pt[mtype].ctypes.data_as(ctypes.POINTER(ctypes.c_int64)),
                 ctypes.byref(ctypes.c_int32(1)), ctypes.byref(ctypes.c_int32(1)),
-                ctypes.byref(ctypes.c_int32(self.mtype)), ctypes.byref(ctypes.c_int32(phase)),
+                ctypes.byref(ctypes.c_int32(mtype)), ctypes.byref(ctypes.c_int32(phase)),
                 ctypes.byref(ctypes.c_int32(self.n)), data.ctypes.data_as(d64),
                 ia.ctypes.data_as(i32), ja.ctypes.data_as(i32), self.perm.ctypes.data_as(i32),
-                ctypes.byref(ctypes.c_int32(nrhs)), self.iparm.ctypes.data_as(i32),
+                ctypes.byref(ctypes.c_int32(nrhs)), self._iparm[mtype].ctypes.data_as(i32),
                 ctypes.byref(ctypes.c_int32(0)), bb.ctypes.data_as(d64), xx.ctypes.data_as(d64),
                 ctypes.byref(err))
         if err.value != 0:
-            raise PardisoError(f"PARDISO phase {phase} failed with error {err.value}")
+            raise PardisoError(f"PARDISO (mtype {mtype}) phase {phase} failed with error {err.value}")
         return None if b is None else np.ascontiguousarray(xx)
 
-    def factor(self, K: sp.spmatrix):
-        U = sp.triu(K, format="csr")
-        U.sort_indices()
-        data = np.ascontiguousarray(U.data, dtype=np.float64)
-        key = (U.shape[0], U.nnz)
-        if self._pattern is None or self._key != key or not (
-                np.array_equal(self._pattern[1], U.indices) and np.array_equal(self._pattern[0], U.indptr)):
-            if self._pattern is not None:
-                self.release()
-            self.n = U.shape[0]
+    def _upper_data(self, K: sp.spmatrix) -> np.ndarray:
+        """Values of the upper triangle of K (CSR), with the pattern cached."""
+        K = K.tocsr()
+        same = (self._src is not None and self._src[0].shape == K.indptr.shape
+                and self._src[1].shape == K.indices.shape
+                and np.array_equal(self._src[0], K.indptr) and np.array_equal(self._src[1], K.indices))
+        if not same:
+            if not K.has_sorted_indices:
+                K = K.sorted_indices()
+            rows = np.repeat(np.arange(K.shape[0]), np.diff(K.indptr))
+            mask = K.indices >= rows
+            U = sp.csr_matrix((np.arange(1, K.nnz + 1, dtype=float)[mask], K.indices[mask],
+                               np.concatenate([[0], np.cumsum(np.bincount(rows[mask], minlength=K.shape[0]))])),
+                              shape=K.shape)
+            self.release()
+            self.n = K.shape[0]
             self._pattern = (np.ascontiguousarray(U.indptr, dtype=np.int32),
                              np.ascontiguousarray(U.indices, dtype=np.int32))
-            self._key = key
-            self._call(11, data)
-        self._call(22, data)
-        self.inertia = (int(self.iparm[21]), int(self.iparm[22]))   # (positive, negative)
+            self._upper = np.flatnonzero(mask)
+            self._src = (K.indptr.copy(), K.indices.copy())
+            self._sorted = K.has_sorted_indices
+        return np.ascontiguousarray(K.data[self._upper], dtype=np.float64)
+
+    def factor(self, K: sp.spmatrix):
+        data = self._upper_data(K)
+        for mt in (2, -2):
+            if not self._analysed[mt]:
+                self._call(mt, 11, data)
+                self._analysed[mt] = True
+            try:
+                self._call(mt, 22, data)
+            except PardisoError:
+                if mt == 2:
+                    continue          # not positive definite: the indefinite factorisation
+                raise
+            self.mtype = mt
+            ip = self._iparm[mt]
+            self.inertia = (self.n, 0) if mt == 2 else (int(ip[21]), int(ip[22]))
+            break
         keep = data
+        mt = self.mtype
 
         def solve(b: np.ndarray) -> np.ndarray:
-            return self._call(33, keep, b)
+            return self._call(mt, 33, keep, b)
 
         return solve
 
     def release(self) -> None:
         if self._pattern is not None:
-            try:
-                self._call(-1, np.zeros(1))
-            except Exception:  # pragma: no cover
-                pass
+            for mt in (2, -2):
+                if self._analysed[mt]:
+                    try:
+                        self._call(mt, -1, np.zeros(1))
+                    except Exception:  # pragma: no cover
+                        pass
+                    self._analysed[mt] = False
         self._pattern = None
 
     def __del__(self) -> None:  # pragma: no cover - interpreter shutdown order
