@@ -3,7 +3,7 @@
 Network (one node set per pixel ``(i, j)``, ``i`` = row = scan line, ``j`` =
 column = data line)::
 
-    data line j (top face) ... c_ij --[DL_top]-- a --R_s/2-- e --R_s/2-- b --[DL_bot]-- r_ij ... scan line i (bottom face)
+    data line j ... c_ij --[CT]-- t --[DL_top]-- a --R_s/2-- e --R_s/2-- b --[DL_bot]-- s --[CT]-- r_ij ... scan line i
                                                              |
                                           lateral ionic conductances to the
                                           electrolyte nodes e of the neighbours
@@ -42,31 +42,43 @@ topology switches there); one sparse LU per time step size (the driver-free
 matrix, symmetric positive definite: symmetric ordering, no pivoting) and a
 Woodbury low-rank update per distinct driver topology, both cached and reused.
 
+Charge transfer (the default pixel): each PPy / electrolyte interface (two per pixel)
+is a Faradaic charge transfer in series with its double layer, Butler-Volmer with a
+symmetric barrier, ``i = i0 * 2 sinh(eta / (2 v_t))`` (:class:`ChargeTransfer`):
+nearly open for small overpotentials, so floating loops of pixels hold their pattern,
+conducting at working overpotentials. Its small-signal conductance sits in the linear
+matrix; the rest is solved per time step by Newton's method on the reduced system of the
+conducting interfaces (:meth:`Crossbar._nl_solve`). In SPICE it is a pair of
+antiparallel ideal diodes. ``charge_transfer=None`` gives the linear network.
+
 Parameter choices (the paper's Section S2 / Fig. S7 values are not available):
 
 * pixel elements: the foundation's :class:`~parmslab.actuator.ActuatorParams`;
-* ``sheet_resistance``: **fitted** (:func:`fit_sheet_resistance`) so that the
-  far pixel gets 79.6 % of the contact voltage in the Fig. S7 protocol
-  (:func:`ir_drop_map`); the result, 0.454 ohm/sq, is at the low end for
-  sputtered Pt/Pd (a few 100 nm) in parallel with 12 um PPy; it scales with the
-  assumed pixel R_s (the sneak currents of the other pixels load the lines too,
-  so the "quarter of R_s" estimate of a single path gives about twice this);
-* lateral conductances: a **physical estimate** from the separator
-  (:func:`lateral_conductance_estimate`, ~2 uS, 10^4 x below 1 / R_s); blockers
-  divide them by 10 (:data:`BLOCKER_FACTOR`, an assumption). Table 1 was tried
-  as a fit target for them, but in this linear network stronger lateral paths
-  *lower* the PS errors of Demos I-III (they add discharge paths) instead of
-  raising them, so no value reproduces the paper's blocker effect; see
-  :func:`table1_study` and notebook 02.
+* interfaces: ``v_t = kT/e`` at 27 degC (a one-electron transfer, alpha = 0.5: not free);
+  ``j0 = 1e-7 A/mm^2`` and the lateral conductance ``10 mS`` **fitted jointly** to the 14
+  cells of Table 1 (coarse grid over j0 = 3e-9..3e-7 A/mm^2 and 1..10 mS, sheet resistance
+  re-fitted to Fig. S7 at every point; RMS 7.9 %); blockers divide the lateral conductances
+  by 10 (:data:`BLOCKER_FACTOR`, an assumption). The fitted lateral value is ~1000 x what the
+  separator can carry (:func:`lateral_conductance_estimate`, ~2 uS): not physical for ions in
+  a 90 um membrane;
+* ``sheet_resistance``: **fitted** (:func:`fit_sheet_resistance`) so that the far pixel
+  gets 79.6 % of the contact voltage in the Fig. S7 protocol (:func:`ir_drop_map`):
+  3.76 ohm/sq (a few 100 nm of Pt/Pd); with linear interfaces the same fit gives 0.45 ohm/sq.
 
-Finding: a linear RC crossbar cannot hold a non-additive pixel pattern. With every
-line floating, each loop of pixels (two rows x two columns) is an RC loop, and the
-pattern relaxes to its additive projection ``phi_col[j] - phi_row[i]`` within a
-few ``R_s C_1``; PS errors on such patterns are therefore large. The opt-in
-``ion_threshold`` (an ionic dead band per pixel, not measured in the paper) or a
-diode per pixel (SPICE path, :class:`Diode`) block these loops;
-:data:`EXPLORATORY_THRESHOLD` / :data:`EXPLORATORY_LATERAL` bring Demos I and II of
-Table 1 close to the paper, blocker effect included.
+Cost of the interfaces: one isolated pixel driven at a bare level stops far short (the
+activation overpotential); the planners add a calibrated level offset
+(:meth:`Crossbar.level_offset`, 0.70 V for a 3 s dwell) with which it matches the
+foundation's pixel at full scale and is up to 0.09 V high at 0.2 V. The foundation's single
+actuator (and its strip data) shows no such overdrive: see notebook 02. No memoryless pixel
+element does better: holding a loop mismatch ``d`` per interface while floating means a
+driven pixel stalls by about ``2 d``; antisymmetric patterns (Demo IV) put each pixel's whole
+voltage across its own interfaces and cannot be held at all.
+
+Table 1 with the defaults (:func:`table1_study`): PS below DPA for Demos I and II, DPA below
+PS for III, IV impossible by DPA, blockers lower the PS error of I, II and IV; blockers
+*raise* Demo III's PS error (not reproduced), and its PS error is ~3 x the paper's.
+The exploratory ``ion_threshold`` dead band (:data:`EXPLORATORY_THRESHOLD`) is kept as an
+alternative to the charge transfer (not exported to SPICE).
 """
 
 from __future__ import annotations
