@@ -72,7 +72,7 @@ FEM strip (0.5 mm mesh; a second solve at 1 mm estimates the discretisation erro
 the stated uncertainty). Notebook 03 shows the effective curvature along the sweep.
 """),
 ("code", """
-cal = calibrate_beta(sweep, h=0.5, mesh_check=not FAST)
+cal = calibrate_beta(sweep, h=0.5)
 beta = cal.beta
 print(f"FEM strip: beta = {beta:.5f} ± {cal.stderr:.1e} 1/V (fit {cal.stderr_fit:.1e}, mesh {cal.mesh_error:.1e}), "
       f"{(beta - beta_true) / cal.stderr:+.1f} sigma from the ground truth")
@@ -150,6 +150,10 @@ plot_current_decay(cd, dwell=dwell_meas, model=model_of(cd));
   the arc model and its β still recovers the elements seen by the current (C_1, C_2, R_s, R_2,
   within 1.5 %), but biases those seen only through the tip (R_p +35 %, rho -9 %, tau_set -11 %,
   tau_recover -39 %): a strip model that is wrong in shape leaks into the time constants.
+* The circuit defaults (`ActuatorParams`) were chosen with the arc model so that the paper's
+  2.4 mm residual after grounding and 4 % relaxation while floating come out. The bench's FEM
+  strip is softer at small curvature, so the same parameters give about 1.9 mm and 5 % here
+  (printed above); they are the bench's ground truth and are not re-tuned.
 * Strip size and moduli: see `parmslab.laminate` and `parmslab.actuator` docstrings.
 """),
 ]
