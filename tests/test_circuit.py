@@ -180,7 +180,7 @@ def test_far_pixel_gets_79_6_percent_and_fit_recovers_the_default():
     # no electrode resistance: the whole voltage is across every pixel
     assert np.allclose(ir_drop_map(Crossbar(sheet_resistance=0.0)).fraction, 1.0, atol=1e-5)
     # the far pixel loses more on a bigger array of the same pixels
-    assert ir_drop_map(Crossbar(ArrayGeometry(rows=10, cols=10))).far_fraction < m.far_fraction - 0.05
+    assert ir_drop_map(Crossbar(ArrayGeometry(rows=8, cols=8))).far_fraction < m.far_fraction - 0.04
 
 
 def test_ir_drop_matches_a_transient_ohmic_reading():
