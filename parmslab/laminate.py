@@ -25,8 +25,11 @@ all        --          nu=0.3  assumption (typical polymer films)
 =========  ==========  ======  ==========================================
 
 ``DEFAULT_BETA`` is the electrical expansion coefficient. It is *fitted* to the
-strip data shipped in ``data/strip`` (``parmslab.actuator.fit_strip_sweep``);
-with the values above it gives a free pixel about 0.15 /mm of curvature at 1 V,
+strip data shipped in ``data/strip`` by the nonlinear shell FEM of the clamped strip
+(``parmslab.fem.calibrate_beta``: 0.01176 +/- 0.00005 1/V, R2 0.99992 on the trajectory
+length; the simulated bench's truth is 0.0118); the analytic circular-arc model
+(``parmslab.actuator.fit_strip_sweep``) is biased low by about 11 % on the 5 mm strip
+(notebook 03 explains why). With the values above it gives a free pixel about 0.15 /mm of curvature at 1 V,
 which yields height differences of 20-30 mm over the 54 mm sheet (the paper's
 range).
 """
@@ -39,7 +42,7 @@ from dataclasses import dataclass
 import numpy as np
 
 #: Electrical expansion coefficient, 1/V (strain per volt in the PPy layers).
-#: Fitted to the shipped strip data (see module docstring and notebook 01).
+#: Fitted to the shipped strip data with the FEM strip (module docstring, notebook 03).
 DEFAULT_BETA: float = 0.0118
 
 
