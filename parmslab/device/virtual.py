@@ -2,12 +2,12 @@
 
 Inside, a frame goes through the physics in stages, each injectable:
 
-1. **electrical**: the crossbar circuit (:class:`parmslab.circuit.Crossbar`, with
-   sneak paths through floating lines, electrode resistance and lateral ionic
-   leakage) gives the actuation voltage of every pixel after each step; while
-   lines float the pixels hold their charge and relax through leakage. If the
-   circuit module cannot be imported, :class:`IdealPixels` (independent pixels,
-   the actuator's equivalent circuit) stands in.
+1. **electrical**: by default :class:`IdealPixels` (independent pixels, the
+   actuator's equivalent circuit with the unit's spread and leak: while lines float
+   the pixels hold their charge and relax through leakage); with
+   ``electrical="crossbar"`` the crossbar circuit (:class:`parmslab.circuit.Crossbar`,
+   with sneak paths through floating lines, electrode resistance and lateral ionic
+   leakage) gives the actuation voltage of every pixel after each step.
 2. **unit**: a seeded set of non-idealities (:class:`Unit`): per-pixel gain (a
    spread of the expansion coefficient beta, which in the thermal analogy is a
    per-pixel voltage gain), a slight pre-curvature (an equivalent voltage offset)
@@ -100,9 +100,11 @@ class VirtualDevice:
         1 emulates the rig in real time; ``inf`` runs without waiting). The physics
         always integrates the full virtual durations.
     electrical : {"auto", "crossbar", "ideal"} or object
-        Circuit stage: the real crossbar (``"auto"`` falls back to :class:`IdealPixels`
-        if the circuit module is missing) or an object with ``step(step, duration)``
-        and ``pixel``.
+        Circuit stage: ``"auto"`` / ``"ideal"``: independent pixels (:class:`IdealPixels`:
+        the pixel RC with the unit's spread and leak; the default, see ``_make_electrical``
+        for why); ``"crossbar"``: the passive-matrix network of :mod:`parmslab.circuit`
+        (crosstalk through floating lines, electrode IR drop); or an object with
+        ``step(step, duration)`` and ``pixel``.
     shape : {"auto", "fem", "plate", "mlp"} or callable
         Shape stage ``shape(V_eff, geometry, previous) -> ShapeResult``: the FEM
         (``"auto"`` when importable and ``PARMSLAB_FAST`` is not set; slow: about
@@ -181,12 +183,13 @@ class VirtualDevice:
             return spec
         if spec not in ("auto", "crossbar", "ideal"):
             raise ValueError(f"electrical must be 'auto', 'crossbar', 'ideal' or an object, got {spec!r}")
-        if spec in ("auto", "crossbar"):
-            try:
-                return CrossbarPixels(self.geometry, blockers=self.blockers, leak=self.unit.leak)
-            except ImportError:
-                if spec == "crossbar":
-                    raise
+        if spec == "crossbar":
+            return CrossbarPixels(self.geometry, blockers=self.blockers, leak=self.unit.leak)
+        # "auto": independent pixels with the unit's spread and leak. The crossbar models of
+        # parmslab.circuit (linear, or with Butler-Volmer charge transfer) do not yet hold
+        # mixed-sign patterns with floating lines the way the paper's device visibly does
+        # (Fig. 5, Table 1: 0.9-2.2 mm shape errors, letters made by PS), so as the default
+        # twin they would misrepresent the rig; use electrical="crossbar" for addressing studies.
         return IdealPixels(self.geometry, leak=self.unit.leak)
 
     @property
