@@ -72,7 +72,7 @@ def _dataset_stats(path: str = "data/dataset") -> list[str]:
             f"stable (smallest eigenvalue > 0): {np.mean(stab[conv] > 0):.1%}."]
 
 
-def run(n_samples: int = 4, mesh_check: bool = True) -> str:
+def run(n_samples: int = 3, mesh_check: bool = True) -> str:
     from parmslab import ArrayGeometry
     from parmslab.dataset import sample_voltages
     from parmslab.fem import calibrate_beta, solve_sheet, solve_strip
