@@ -296,7 +296,8 @@ class Crossbar:
     --------
     >>> from parmslab.scan import progressive
     >>> xb = Crossbar(ArrayGeometry(rows=2, cols=2))
-    >>> tr = xb.simulate(progressive([[0.5, 0.0], [0.0, -0.5]], dwell=3.0))
+    >>> off = xb.level_offset(3.0)        # overdrive a controller calibrates (charge transfer)
+    >>> tr = xb.simulate(progressive([[0.5, 0.0], [0.0, -0.5]], dwell=3.0, offset=off))
     >>> tr.final.shape, bool(0.3 < tr.final[0, 0] < 0.6)
     ((2, 2), True)
     """

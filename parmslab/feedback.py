@@ -781,7 +781,7 @@ class UnitEstimate:
     >>> est = UnitEstimate.prior((2, 2))
     >>> rng = np.random.default_rng(0)
     >>> u = np.zeros((2, 2))
-    >>> for _ in range(3):                                # a static unit: u_next = 0.8 V + 0.05
+    >>> for _ in range(8):                                # a static unit: u_next = 0.8 V + 0.05
     ...     V = rng.uniform(-0.5, 0.5, (2, 2)); un = 0.8 * V + 0.05
     ...     est = est.update(u, V, un); u = un
     >>> bool(np.allclose(est.predict(u, V), 0.8 * V + 0.05, atol=0.02))

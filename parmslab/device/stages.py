@@ -170,7 +170,8 @@ class CrossbarPixels:
     Examples
     --------
     >>> cp = CrossbarPixels(ArrayGeometry())
-    >>> cp.step(Step(rows=(0.0,) + (None,) * 5, cols=(0.8,) + (None,) * 5, dwell=3.0), 3.0)
+    >>> off = cp.crossbar.level_offset(3.0)          # the charge-transfer overdrive, V
+    >>> cp.step(Step(rows=(0.0,) + (None,) * 5, cols=(0.8 + off,) + (None,) * 5, dwell=3.0), 3.0)
     >>> bool(cp.pixel[0, 0] > 0.3)
     True
     """
