@@ -21,6 +21,7 @@ dependencies:
   - h5py>=3.9
   - tqdm>=4.66
   - threadpoolctl>=3.1
+  - numba>=0.60
   - pytest>=8
   - pytest-timeout>=2.2
   - nbval>=0.11

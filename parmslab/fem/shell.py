@@ -28,6 +28,7 @@ import scipy.sparse as sp
 import torch
 from numpy.typing import NDArray
 
+from . import kernel as _kernel
 from .mesh import ShellMesh
 
 Array = NDArray[np.float64]
@@ -303,8 +304,19 @@ class ShellModel:
                                       self.A, self.D, self.nu, order=0)
         return e
 
+    def _kernel_args(self, x: Array, b0: Array) -> tuple:
+        if not hasattr(self, "_stencil64"):
+            self._stencil64 = np.ascontiguousarray(self.mesh.stencil, dtype=np.int64)
+            self._Gc = np.ascontiguousarray(self._G, dtype=np.float64)
+            self._areac = np.ascontiguousarray(self.mesh.area, dtype=np.float64)
+            self._pos5c = np.ascontiguousarray(self._pos5, dtype=np.int64)
+        return (x, self._stencil64, self._Gc, self._areac, np.asarray(b0, float), self.A, self.D,
+                self.nu, self._pos5c, self.mesh.n_dof, self._nnz)
+
     def energy(self, x: Array, b0: Array) -> float:
         """Total elastic energy, N mm."""
+        if _kernel.use_kernel():
+            return _kernel.assemble(*self._kernel_args(x, b0), 0)[0]
         return float(self.element_energy(x, b0).sum())
 
     def energy_torch(self, x: Array, b0: Array) -> float:
@@ -315,12 +327,18 @@ class ShellModel:
 
     def gradient(self, x: Array, b0: Array) -> Array:
         """Gradient of the energy w.r.t. all nodal positions (n*3,), N."""
+        if _kernel.use_kernel():
+            return _kernel.assemble(*self._kernel_args(x, b0), 1)[1]
         _, gu, _ = element_derivatives(self._unum(x), np.asarray(b0, float), self.mesh.area,
                                        self.A, self.D, self.nu, order=1)
         return self._element_gradient(gu)
 
     def gradient_hessian(self, x: Array, b0: Array) -> tuple[float, Array, sp.csr_matrix]:
         """Energy (N mm), full gradient (n*3,) N, and the Hessian on the free DOFs (CSR), N/mm."""
+        if _kernel.use_kernel():
+            e, g, data = _kernel.assemble(*self._kernel_args(x, b0), 2)
+            K = sp.csr_matrix((data, self._indices, self._indptr), shape=(self._nfree, self._nfree))
+            return e, g, K
         e, gu, hu = element_derivatives(self._unum(x), np.asarray(b0, float), self.mesh.area,
                                         self.A, self.D, self.nu, order=2)
         g = self._element_gradient(gu)

@@ -1,0 +1,56 @@
+"""The compiled element loop (parmslab.fem.kernel) against the NumPy reference path."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from parmslab import ArrayGeometry, Laminate
+from parmslab.fem import kernel
+from parmslab.fem.mesh import strip_mesh
+from parmslab.fem.sheet import sheet_model
+from parmslab.fem.shell import ShellModel
+
+pytestmark = pytest.mark.skipif(not kernel.HAVE_NUMBA, reason="numba not installed")
+
+
+def _state(model, seed):
+    rng = np.random.default_rng(seed)
+    x = model.reference()
+    X, Y = x[:, 0], x[:, 1]
+    s = 0.05
+    x = np.column_stack([np.sin(s * X) / s, Y * (1 + 0.01 * X), (1 - np.cos(s * X)) / s + 0.02 * X * Y])
+    x += 0.01 * rng.standard_normal(x.shape)
+    b0 = 0.1 * rng.standard_normal((model.mesh.n_tris, 3))
+    return x, b0
+
+
+def _both(model, x, b0, monkeypatch):
+    monkeypatch.setenv("PARMSLAB_FEM_KERNEL", "numba")
+    assert kernel.use_kernel()
+    a = model.gradient_hessian(x, b0), model.gradient(x, b0), model.energy(x, b0)
+    monkeypatch.setenv("PARMSLAB_FEM_KERNEL", "numpy")
+    assert not kernel.use_kernel()
+    b = model.gradient_hessian(x, b0), model.gradient(x, b0), model.energy(x, b0)
+    return a, b
+
+
+@pytest.mark.parametrize("which", ["strip", "sheet"])
+def test_kernel_matches_numpy_path(which, monkeypatch):
+    lam = Laminate()
+    if which == "strip":      # clamped end: fixed DOFs go to the dropped bin
+        model = ShellModel(strip_mesh(8.0, 4.0, 1.0), lam.membrane_stiffness, lam.bending_stiffness, lam.nu_eff)
+    else:                     # the sheet with its pinned centre patch
+        model = sheet_model(ArrayGeometry(rows=2, cols=2, margin=3.0)).shell
+    x, b0 = _state(model, 3)
+    ((e1, g1, K1), gg1, E1), ((e0, g0, K0), gg0, E0) = _both(model, x, b0, monkeypatch)
+    assert e1 == pytest.approx(e0, rel=1e-12) and E1 == pytest.approx(E0, rel=1e-12)
+    scale = np.abs(g0).max()
+    assert np.abs(g1 - g0).max() < 1e-11 * scale
+    assert np.abs(gg1 - g1).max() < 1e-12 * scale
+    assert K1.shape == K0.shape and K1.nnz == K0.nnz
+    assert abs(K1 - K0).max() < 1e-12 * abs(K0).max()
+    # the values really depend on the state (not a cached constant)
+    x2, b2 = _state(model, 4)
+    monkeypatch.setenv("PARMSLAB_FEM_KERNEL", "numba")
+    assert abs(model.gradient_hessian(x2, b2)[2] - K1).max() > 1e-3 * abs(K1).max()
