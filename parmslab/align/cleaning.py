@@ -1,0 +1,404 @@
+"""Automatic cleaning of a raw scan (:func:`clean`): support plane, sheet cluster, sheet frame,
+crop, outliers, centre magnet; no hand work."""
+
+from __future__ import annotations
+
+import math
+import warnings
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from ..geometry import ArrayGeometry
+from .cloud import Array, CloudLike, Points, _as_cloud, _check_points
+from .plane import fit_plane
+
+
+@dataclass
+class CleanResult:
+    """The sheet isolated from a raw scan, in the sheet frame.
+
+    Attributes
+    ----------
+    points : ndarray
+        (M, 3) sheet points in the sheet frame (origin at the pin, z = 0 there,
+        z up along the table normal), mm; the magnet removed.
+    colors : ndarray or None
+        (M, 3) their colours.
+    indices : ndarray
+        Indices of ``points`` in the (finite part of the) input cloud.
+    transform : ndarray
+        (4, 4) homogeneous transform camera -> sheet frame (mm).
+    table_plane : ndarray or None
+        (4,) ``a, b, c, d`` of the support plane in camera coordinates (unit normal
+        towards the camera), or None when ``support=None``.
+    magnet_found : bool
+        Whether the centre magnet was located (else the footprint centre was used).
+    counts : dict
+        Points kept after each stage (input, support removed, cluster, crop, outliers).
+    """
+
+    points: Points
+    colors: Array | None
+    indices: NDArray[np.int64]
+    transform: Array
+    table_plane: Array | None
+    magnet_found: bool
+    counts: dict = field(default_factory=dict)
+
+    def __array__(self, dtype=None, copy=None):
+        return np.asarray(self.points, dtype=dtype)
+
+    def __len__(self) -> int:
+        return len(self.points)
+
+    def to_sheet(self, points: Points) -> Points:
+        """Map camera-frame points (N, 3) to the sheet frame, mm."""
+        p = _check_points(points)
+        return p @ self.transform[:3, :3].T + self.transform[:3, 3]
+
+
+def _o3d_cloud(points: Points):
+    import open3d as o3d
+    return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.ascontiguousarray(points)))
+
+
+def _median_spacing(points: Points, rng: np.random.Generator, k: int = 2000) -> float:
+    from scipy.spatial import cKDTree
+    sub = points if len(points) <= k else points[rng.choice(len(points), k, replace=False)]
+    d, _ = cKDTree(points).query(sub, k=2)
+    return float(np.median(d[:, 1]))
+
+
+def _find_magnet(q: Points, radius: float, magnet_height: float, half: float, centred: bool = False):
+    """Locate the magnet top near the origin of q (sheet-ish frame). Returns (cx, cy, z0, ok).
+
+    A robust quadratic fit of the sheet around the origin (started without the highest
+    10 % of the points, and without the central box when ``centred``), then the top
+    face: the compact group of points standing > 0.75 magnet_height above the fit.
+    """
+    r2 = q[:, 0] ** 2 + q[:, 1] ** 2
+    sel = r2 <= radius ** 2
+    if sel.sum() < 12:
+        return 0.0, 0.0, (float(np.median(q[sel, 2])) if sel.any() else 0.0), False
+    x, y, z = q[sel].T
+    A = np.column_stack([np.ones_like(x), x, y, x * x, x * y, y * y])
+    use = z <= np.percentile(z, 90)
+    if centred:
+        use &= (np.abs(x) > half + 0.75) | (np.abs(y) > half + 0.75)
+    if use.sum() < 12:
+        use = np.ones(len(x), bool)
+    coef = np.zeros(6)
+    for _ in range(6):
+        coef, *_ = np.linalg.lstsq(A[use], z[use], rcond=None)
+        res = z - A @ coef
+        sig = 1.4826 * np.median(np.abs(res[use] - np.median(res[use]))) + 1e-6
+        new = np.abs(res) < max(3 * sig, 0.25 * magnet_height)
+        if new.sum() < 6 or np.array_equal(new, use):
+            break
+        use = new
+    top = res > 0.75 * magnet_height
+    if top.sum() < 2:
+        return 0.0, 0.0, float(coef[0]), False
+    # the top face: the compact group of high points (stray outliers dropped)
+    mx, my = np.median(x[top]), np.median(y[top])
+    near = top & (np.abs(x - mx) <= half + 0.75) & (np.abs(y - my) <= half + 0.75)
+    if near.sum() < 2 or near.sum() < 0.5 * top.sum():
+        return 0.0, 0.0, float(coef[0]), False
+    cx, cy = float(np.mean(x[near])), float(np.mean(y[near]))
+    z0 = float(np.array([1, cx, cy, cx * cx, cx * cy, cy * cy]) @ coef)
+    return cx, cy, z0, True
+
+
+def _support_plane(P: Points, thr: float, g: ArrayGeometry, rng: np.random.Generator):
+    """The table: the largest RANSAC plane, if it is large and has the sheet above it.
+
+    Returns ``(plane (4,) or None, reason)``; the normal points to the viewer.
+    """
+    sub = P if len(P) <= 60000 else P[rng.choice(len(P), 60000, replace=False)]
+    model, _ = _o3d_cloud(sub).segment_plane(thr, 3, 1000)
+    n = np.asarray(model[:3], float)
+    d = float(model[3]) / np.linalg.norm(n)
+    n = n / np.linalg.norm(n)
+    inl = np.abs(P @ n + d) < thr
+    frac = float(inl.mean())
+    if inl.sum() < 100 or frac < 0.05:
+        return None, (f"no support plane found: the largest plane holds {100 * frac:.1f}% of "
+                      f"{len(P)} points (need >= 5%)")
+    fit = fit_plane(P[inl])
+    n, d = fit.normal, fit.offset
+    # everything a camera sees stands on the table: most off-plane points lie on the
+    # normal's side; a tie falls back to the camera at the origin (camera coordinates)
+    h = P @ n + d
+    up, down = int(np.sum(h > 2 * thr)), int(np.sum(h < -2 * thr))
+    if (down > 1.5 * up) or (up <= 1.5 * down and d < 0):
+        n, d = -n, -d
+    # a table reaches beyond the sheet; a plane inside the sheet's footprint is not one
+    e1 = np.cross(n, [1.0, 0, 0] if abs(n[0]) < 0.9 else [0, 1.0, 0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(n, e1)
+    q = P[inl]
+    ext = max(np.ptp(q @ e1), np.ptp(q @ e2))
+    if ext < 1.1 * max(g.sample_size):
+        return None, (f"no support plane in view: the largest plane spans {ext:.0f} mm, "
+                      f"not more than the {max(g.sample_size):g} mm sheet")
+    return np.r_[n, d], ""
+
+
+def _outline_yaw(xy: Array) -> float:
+    """Angle (degrees, in (-45, 45]) of the minimum-area rectangle around the points."""
+    from scipy.spatial import ConvexHull
+    h = xy[ConvexHull(xy).vertices]
+    e = np.diff(np.vstack([h, h[:1]]), axis=0)
+    best, best_a = np.inf, 0.0
+    for a in np.unique(np.round(np.arctan2(e[:, 1], e[:, 0]) % (np.pi / 2), 9)):
+        c, s = math.cos(a), math.sin(a)
+        area = np.ptp(h @ [c, s]) * np.ptp(h @ [-s, c])
+        if area < best:
+            best, best_a = area, a
+    d = math.degrees(best_a)
+    return d - 90.0 if d > 45.0 else d
+
+
+def _pick_sheet_cluster(Q: Points, labels: NDArray, normal: Array | None, g: ArrayGeometry) -> int:
+    """The DBSCAN label of the sheet: among the big clusters (>= 20 % of the largest),
+    the one whose footprint on the table is closest to the sheet's size (a large box
+    of clutter can hold more points than the sheet); the largest if none is sized
+    like it (0.5-1.6 x)."""
+    sizes = np.bincount(labels[labels >= 0])
+    order = np.argsort(sizes)[::-1]
+    if normal is None or len(order) == 1:
+        return int(order[0])
+    e1 = np.cross(normal, [1.0, 0, 0] if abs(normal[0]) < 0.9 else [0, 1.0, 0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(normal, e1)
+    want = float(np.hypot(*g.sample_size))
+    best, best_score = int(order[0]), np.inf
+    for lab in order[:5]:
+        if sizes[lab] < 0.2 * sizes[order[0]]:
+            break
+        pts = Q[labels == lab]
+        u, v = pts @ e1, pts @ e2
+        lo_u, hi_u = np.percentile(u, [0.5, 99.5])
+        lo_v, hi_v = np.percentile(v, [0.5, 99.5])
+        r = float(np.hypot(hi_u - lo_u, hi_v - lo_v)) / want
+        if 0.5 <= r <= 1.6 and abs(math.log(r)) < best_score:
+            best, best_score = int(lab), abs(math.log(r))
+    return best
+
+
+def _check_surface(q: Points, rng: np.random.Generator, k: int = 16) -> None:
+    """Refuse a 'sheet' that is not a surface (a cloud of scattered outliers)."""
+    from scipy.spatial import cKDTree
+    if len(q) < 3 * k:
+        raise ValueError(f"only {len(q)} points on the sheet footprint; need >= {3 * k}")
+    sub = q[rng.choice(len(q), min(len(q), 400), replace=False)]
+    _, nb = cKDTree(q).query(sub, k=k)
+    nbh = q[nb] - q[nb].mean(axis=1, keepdims=True)
+    ev = np.linalg.eigvalsh(np.einsum("nki,nkj->nij", nbh, nbh))       # ascending
+    ratio = float(np.median(ev[:, 0] / np.maximum(ev[:, 1], 1e-300)))
+    if ratio > 0.3:
+        raise ValueError(f"the largest cluster is not a surface (local thickness ratio {ratio:.2f}, "
+                         f"a sheet gives < 0.3): all outliers?")
+
+
+def clean(cloud: CloudLike, geometry: ArrayGeometry | None = None, *,
+          support: str | None = "auto", plane_threshold: float = 1.5,
+          eps: float | None = None, min_points: int = 8,
+          nb_neighbors: int = 20, std_ratio: float = 3.0,
+          magnet_height: float = 2.0, yaw: float | str = 0.0, centre: str = "magnet",
+          seed: int | np.random.Generator | None = 0) -> CleanResult:
+    """Isolate the sheet in a raw scan and express it in the sheet frame (no hand work).
+
+    Stages: RANSAC support plane (the table) removed; the largest DBSCAN cluster above
+    it kept (the sheet; clutter and stray points dropped); the sheet frame built (z
+    along the table normal, x along the camera x projected on the table, origin at the
+    footprint centre); crop to the sample footprint; statistical outlier removal; the
+    centre magnet located (a step of ``magnet_height`` on the smooth sheet) to put the
+    origin exactly at the pin, z = 0 at the sheet surface there; magnet points removed.
+    (The crop follows the RANSAC stage because the footprint is defined in the table
+    frame.)
+
+    Parameters
+    ----------
+    cloud : PointCloud, ndarray or path
+        Raw scan in camera coordinates, mm.
+    geometry : ArrayGeometry
+        The device (sample size and pin), default the paper's.
+    support : {"auto", "ransac", None}
+        ``"ransac"``: the support plane (table) must be in view and sets the level;
+        None: no table in view, the frame comes from the least-squares plane of the
+        largest cluster; ``"auto"`` (default): the table if one is found (a RANSAC plane
+        holding >= 5 % of the points and reaching beyond the sheet), else as None,
+        with a warning.
+    plane_threshold : float
+        RANSAC inlier distance, mm (> 0; about 3-5 x the depth noise).
+    eps : float or None
+        DBSCAN neighbourhood radius, mm (default 4 x the median point spacing).
+    min_points : int
+        DBSCAN core-point count.
+    nb_neighbors, std_ratio : int, float
+        Statistical outlier removal: neighbours and the allowed mean-distance spread.
+    magnet_height : float
+        Height of the centre magnet above the sheet, mm (assumed 2 mm: the paper's
+        2 x 2 mm magnets taken as 2 mm cubes); 0 disables the magnet search.
+    yaw : float or "auto"
+        Rotation of the sheet's x axis from the camera's projected x axis, degrees
+        (counter-clockwise about the table normal); ``"auto"``: from the sheet's
+        outline (the minimum-area rectangle around it, within +/- 45 degrees of the
+        camera's x axis; about 1 degree on a deformed sheet).
+    centre : {"magnet", "footprint"}
+        How the pin is located in x-y (the magnet falls back to the footprint, with a
+        warning, when not found).
+    seed : int or Generator
+        Seeds RANSAC and the subsampling.
+
+    Returns
+    -------
+    CleanResult
+    """
+    g = geometry or ArrayGeometry()
+    rng = np.random.default_rng(seed)
+    if not (isinstance(plane_threshold, (int, float)) and plane_threshold > 0):
+        raise ValueError(f"plane_threshold must be > 0 mm, got {plane_threshold!r}")
+    if support not in ("auto", "ransac", None):
+        raise ValueError(f"support must be 'auto', 'ransac' or None, got {support!r}")
+    if centre not in ("magnet", "footprint"):
+        raise ValueError(f"centre must be 'magnet' or 'footprint', got {centre!r}")
+    pc = _as_cloud(cloud)
+    P = pc.points
+    counts = {"input": len(P)}
+    if len(P) < 50:
+        raise ValueError(f"cloud has {len(P)} finite points; need >= 50 to find the sheet")
+    import open3d as o3d
+    o3d.utility.random.seed(int(rng.integers(2**31)))
+
+    # 1. support plane by RANSAC on a subsample, refined by least squares on all inliers
+    idx = np.arange(len(P))
+    plane = None
+    if support in ("ransac", "auto"):
+        plane, why = _support_plane(P, float(plane_threshold), g, rng)
+        if plane is None:
+            if support == "ransac":
+                raise ValueError(f"{why}; all outliers? pass support=None if no table is in view")
+            warnings.warn(f"{why}: levelling by the sheet's own plane instead", stacklevel=3)
+        else:
+            keep = P @ plane[:3] + plane[3] > 2.0 * plane_threshold
+            idx = idx[keep]
+            counts["above_support"] = len(idx)
+            if len(idx) < 50:
+                raise ValueError(f"only {len(idx)} points above the support plane: no sheet in view")
+    idx_above = idx
+    # 2. largest DBSCAN cluster
+    Q = P[idx]
+    e = float(eps) if eps is not None else 4.0 * _median_spacing(Q, rng)
+    if not e > 0:
+        raise ValueError(f"eps must be > 0 mm, got {e!r}")
+    labels = np.asarray(_o3d_cloud(Q).cluster_dbscan(eps=e, min_points=int(min_points)))
+    if labels.size == 0 or labels.max() < 0:
+        raise ValueError(f"no dense cluster in {len(Q)} points (DBSCAN eps={e:.3g} mm): all outliers?")
+    big = _pick_sheet_cluster(Q, labels, None if plane is None else plane[:3], g)
+    idx = idx[labels == big]
+    counts["cluster"] = len(idx)
+
+    # 3. sheet frame: z = table normal (or cluster plane), x = camera x projected
+    if plane is None:
+        n = fit_plane(P[idx]).normal
+        m = P[idx].mean(axis=0)
+        if abs(n @ m) < 50.0:      # not camera coordinates (no camera within 50 mm): z up
+            n = n if n[2] >= 0 else -n
+        elif n @ (-m) < 0:         # towards the camera at the origin
+            n = -n
+    else:
+        n = plane[:3]
+    xt = np.array([1.0, 0.0, 0.0]) - n[0] * n
+    if np.linalg.norm(xt) < 1e-6:
+        xt = np.array([0.0, 1.0, 0.0]) - n[1] * n
+    xt /= np.linalg.norm(xt)
+    yt = np.cross(n, xt)
+    auto_yaw = isinstance(yaw, str)
+    if auto_yaw and yaw != "auto":
+        raise ValueError(f"yaw must be a number (degrees) or 'auto', got {yaw!r}")
+    yaw0 = 0.0 if auto_yaw else float(yaw)
+    cy_, sy_ = math.cos(math.radians(yaw0)), math.sin(math.radians(yaw0))
+    xt, yt = cy_ * xt + sy_ * yt, -sy_ * xt + cy_ * yt
+    R = np.vstack([xt, yt, n])
+    q = P[idx] @ R.T
+    lo, hi = np.percentile(q[:, :2], [0.2, 99.8], axis=0)
+    ext = hi - lo
+    sw, sh = g.sample_size
+    if ext.max() < 0.3 * min(g.active_size):
+        raise ValueError(f"the largest cluster spans only {ext[0]:.1f} x {ext[1]:.1f} mm; "
+                         f"the {sw:g} x {sh:g} mm sheet is not in view")
+    o = np.r_[(lo + hi) / 2, 0.0]
+    q = q - o
+    # 4. crop to the sample footprint (generous: the centre is still approximate)
+    hx, hy = g.half_extent
+    tol = 3.0
+    if auto_yaw:     # orientation unknown yet: a round crop
+        crop = np.hypot(q[:, 0], q[:, 1]) <= math.hypot(hx, hy) + tol
+    else:
+        crop = (np.abs(q[:, 0]) <= hx + tol) & (np.abs(q[:, 1]) <= hy + tol)
+    idx, q = idx[crop], q[crop]
+    counts["crop"] = len(idx)
+    _check_surface(q, rng)
+    # 5. statistical outlier removal
+    if len(idx) > nb_neighbors + 1:
+        _, ok = _o3d_cloud(q).remove_statistical_outlier(int(nb_neighbors), float(std_ratio))
+        ok = np.asarray(ok, dtype=np.int64)
+        idx, q = idx[ok], q[ok]
+    counts["outliers_removed"] = len(idx)
+    if auto_yaw:     # the sheet's edges from its outline: turn the frame, re-centre, crop
+        th = _outline_yaw(q[:, :2])
+        c_, s_ = math.cos(math.radians(th)), math.sin(math.radians(th))
+        Rz = np.array([[c_, s_, 0.0], [-s_, c_, 0.0], [0.0, 0.0, 1.0]])
+        q = q @ Rz.T
+        R = Rz @ R
+        o = Rz @ o
+        lo, hi = np.percentile(q[:, :2], [0.2, 99.8], axis=0)
+        shift = np.r_[(lo + hi) / 2, 0.0]
+        q, o = q - shift, o + shift
+        crop = (np.abs(q[:, 0]) <= hx + tol) & (np.abs(q[:, 1]) <= hy + tol)
+        idx, q = idx[crop], q[crop]
+        counts["yaw"] = th
+    # 6. the pin: height of the sheet at the centre, x-y from the magnet
+    half = g.pin / 2
+    z_ref = np.median(q[:, 2])
+    q[:, 2] -= z_ref
+    found = False
+    if centre == "magnet" and magnet_height > 0:
+        # search all points above the support: without visible side walls the magnet
+        # top is its own DBSCAN cluster
+        qa = P[idx_above] @ R.T - o - np.array([0.0, 0.0, z_ref])
+        rad = max(10.0, 5 * g.pin)
+        qa = qa[qa[:, 0] ** 2 + qa[:, 1] ** 2 <= rad ** 2]
+        for r in (rad, 0.6 * rad, 0.4 * rad):        # smaller when the sheet is sharply curved
+            cx, cy, z0, found = _find_magnet(qa, r, magnet_height, half)
+            if found:
+                break
+        if found:   # refine centred on the magnet; the pin height from a close ring
+            q2 = qa - np.array([cx, cy, 0.0])
+            dx, dy, _, found2 = _find_magnet(q2, max(6.0, 3 * g.pin), magnet_height, half, centred=True)
+            if found2:
+                cx, cy = cx + dx, cy + dy
+            q2 = qa - np.array([cx, cy, 0.0])
+            _, _, z0, _ = _find_magnet(q2, half + 4.0, magnet_height, half, centred=True)
+    if not found:
+        if centre == "magnet" and magnet_height > 0:
+            warnings.warn("centre magnet not found: the pin is taken at the footprint centre", stacklevel=2)
+        cx, cy = 0.0, 0.0
+        _, _, z0, _ = _find_magnet(q, max(6.0, 3 * g.pin), 1e9, half)
+    q = q - np.array([cx, cy, z0])
+    if magnet_height > 0:
+        near = (np.abs(q[:, 0]) <= half + 0.75) & (np.abs(q[:, 1]) <= half + 0.75) & (q[:, 2] > 0.3 * magnet_height)
+        idx, q = idx[~near], q[~near]
+    # final crop to the sheet
+    fin = (np.abs(q[:, 0]) <= hx + 0.5) & (np.abs(q[:, 1]) <= hy + 0.5)
+    idx, q = idx[fin], q[fin]
+    counts["sheet"] = len(idx)
+    origin = o + np.array([cx, cy, z0 + z_ref])
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = -origin
+    return CleanResult(q, None if pc.colors is None else pc.colors[idx], idx, T, plane, found, counts)
