@@ -42,43 +42,49 @@ topology switches there); one sparse LU per time step size (the driver-free
 matrix, symmetric positive definite: symmetric ordering, no pivoting) and a
 Woodbury low-rank update per distinct driver topology, both cached and reused.
 
-Charge transfer (the default pixel): each PPy / electrolyte interface (two per pixel)
-is a Faradaic charge transfer in series with its double layer, Butler-Volmer with a
-symmetric barrier, ``i = i0 * 2 sinh(eta / (2 v_t))`` (:class:`ChargeTransfer`):
-nearly open for small overpotentials, so floating loops of pixels hold their pattern,
-conducting at working overpotentials. Its small-signal conductance sits in the linear
-matrix; the rest is solved per time step by Newton's method on the reduced system of the
-conducting interfaces (:meth:`Crossbar._nl_solve`). In SPICE it is a pair of
-antiparallel ideal diodes. ``charge_transfer=None`` gives the linear network.
+Redox gate (the default pixel interface, :class:`RedoxGate`): each PPy / electrolyte
+interface (two per pixel) is a charge transfer in series with its face's double layer and
+reservoir, with a smooth **dead band** ``i = g * w * [softplus((eta - h) / w) - softplus((-eta - h) / w)]``:
+the doping of a face moves only when the electrode is driven past its present state by more
+than ``h`` (the redox hysteresis of PPy), so the charge stored behind the gates is the pixel's
+**memory**: floating loops of pixels hold non-additive patterns. Beyond ``h`` the gate is
+ohmic (``share * R_s / 2`` per face, the rest of ``R_s`` is the separator), so an isolated pixel
+driven at ``level + 2 h`` is the foundation's pixel driven at ``level``. Its small-signal
+conductance sits in the linear matrix; the rest is solved per time step by Newton's method on
+the reduced system of the conducting interfaces (:meth:`Crossbar._nl_solve`). In SPICE it is a
+behavioural current source per interface with the same law. The former default, Butler-Volmer
+charge transfer (:class:`ChargeTransfer`, :data:`CHARGE_TRANSFER`), is an option;
+``charge_transfer=None`` gives the linear network.
 
 Parameter choices (the paper's Section S2 / Fig. S7 values are not available):
 
 * pixel elements: the foundation's :class:`~parmslab.actuator.ActuatorParams`;
-* interfaces: ``v_t = kT/e`` at 27 degC (a one-electron transfer, alpha = 0.5: not free);
-  ``j0 = 1e-7 A/mm^2`` and the lateral conductance ``10 mS`` **fitted jointly** to the 14
-  cells of Table 1 (coarse grid over j0 = 3e-9..3e-7 A/mm^2 and 1..10 mS, sheet resistance
-  re-fitted to Fig. S7 at every point; RMS 7.9 %); blockers divide the lateral conductances
-  by 10 (:data:`BLOCKER_FACTOR`, an assumption). The fitted lateral value is ~1000 x what the
-  separator can carry (:func:`lateral_conductance_estimate`, ~2 uS): not physical for ions in
-  a 90 um membrane;
+* redox gate (:data:`REDOX_GATE`): ``share = 0.5`` and ``w = 0.01 V`` are assumptions (the
+  results depend little on them); ``h = 0.15 V`` per face is **fitted** to the 14 cells of
+  Table 1 on the grid h = 0.10 / 0.15 / 0.20 V (sheet resistance re-fitted to Fig. S7 at each point,
+  lateral 0.063 mS; RMS 8.7 / 8.4 % for 0.10 / 0.15 V, weakly determined; at 0.20 V no sheet
+  resistance in 1e-4..1e3 ohm/sq gives the Fig. S7 79.6 %). The
+  calibrated overdrive is then ``2 h = 0.30 V`` (:meth:`Crossbar.level_offset`), with which an
+  isolated pixel follows the foundation's ``V_1`` within 0.013 V through 3 s steps of 0.2..1 V and
+  30 s floating (the former Butler-Volmer default needed 0.70 V and was 0.09 V off at 0.2 V).
+  It is within the 0.1-0.4 V by which the oxidation and reduction waves of PPy stay apart at
+  slow scan rates (an assumption for this film; the shipped strip data were made without it);
+* lateral ionic conductance: **not fitted**, the wet separator across the gap
+  (:func:`separator_lateral_conductance`: 5.5 mS/cm x 0.70^1.5 x 90 um x 7.5 mm / 1.5 mm =
+  0.145 mS, 1/120 of a pixel's ``1 / R_s``); blockers divide it by 10 (:data:`BLOCKER_FACTOR`,
+  an assumption);
 * ``sheet_resistance``: **fitted** (:func:`fit_sheet_resistance`) so that the far pixel
-  gets 79.6 % of the contact voltage in the Fig. S7 protocol (:func:`ir_drop_map`):
-  3.76 ohm/sq (a few 100 nm of Pt/Pd); with linear interfaces the same fit gives 0.45 ohm/sq.
+  gets 79.6 % of the contact voltage in the Fig. S7 protocol (:func:`ir_drop_map`): 1.447 ohm/sq
+  (a few 100 nm of Pt/Pd; with linear interfaces the same fit gives 0.45 ohm/sq).
 
-Cost of the interfaces: one isolated pixel driven at a bare level stops far short (the
-activation overpotential); the planners add a calibrated level offset
-(:meth:`Crossbar.level_offset`, 0.70 V for a 3 s dwell) with which it matches the
-foundation's pixel at full scale and is up to 0.09 V high at 0.2 V. The foundation's single
-actuator (and its strip data) shows no such overdrive: see notebook 02. No memoryless pixel
-element does better: holding a loop mismatch ``d`` per interface while floating means a
-driven pixel stalls by about ``2 d``; antisymmetric patterns (Demo IV) put each pixel's whole
-voltage across its own interfaces and cannot be held at all.
-
-Table 1 with the defaults (:func:`table1_study`): PS below DPA for Demos I and II, DPA below
-PS for III, IV impossible by DPA, blockers lower the PS error of I, II and IV; blockers
-*raise* Demo III's PS error (not reproduced), and its PS error is ~3 x the paper's.
+Table 1 with the defaults (:func:`table1_study`, notebook 02): PS below DPA for Demos I and II,
+DPA below PS for III, IV impossible by DPA. Not reproduced: the size of the blocker effect. With
+a physical separator conductance the lateral path is too weak for blockers to change any error
+by more than a few tenths of a percent (the paper: 30-65 %); and Demo III's PS error stays at
+~25 % (paper 15.6 / 9.2 %), set by the foundation's own pixel (3 s reach 85 % of the level,
+then the reservoir ``R_2 C_2`` takes a further ~13 % while the other rows are written).
 The exploratory ``ion_threshold`` dead band (:data:`EXPLORATORY_THRESHOLD`) is kept as an
-alternative to the charge transfer (not exported to SPICE).
+alternative (not exported to SPICE).
 """
 
 from __future__ import annotations
@@ -104,7 +110,7 @@ Array = NDArray[np.float64]
 
 #: Fitted sheet resistance of an electrode line (Pt/Pd + PPy), ohm per square
 #: (:func:`fit_sheet_resistance` on the default device; test_circuit re-fits it).
-SHEET_RESISTANCE: float = 3.762
+SHEET_RESISTANCE: float = 1.447
 #: PVDF separator thickness, mm (Fig. 1D).
 SEPARATOR_THICKNESS: float = 0.090
 #: Ratio of diagonal (through the separator outside the pixels) to 4-neighbour conductance.
@@ -134,6 +140,35 @@ def lateral_conductance_estimate(geometry: ArrayGeometry, params: ActuatorParams
     """
     t = _positive("separator (mm)", separator)
     return t * t * geometry.pixel / (params.r_s * geometry.pitch)
+
+
+#: Bulk ionic conductivity of the paper's electrolyte (0.5 M LiTFSI in propylene carbonate), S/mm:
+#: 5.5 mS/cm, a typical literature value for 0.5-1 M LiTFSI/PC at 25 degC (an assumption: not measured).
+ELECTROLYTE_CONDUCTIVITY: float = 5.5e-4
+#: Porosity of the Durapore HVLP PVDF membrane (manufacturer's 70 %).
+SEPARATOR_POROSITY: float = 0.70
+
+
+def separator_lateral_conductance(geometry: ArrayGeometry, sigma: float = ELECTROLYTE_CONDUCTIVITY,
+                                  porosity: float = SEPARATOR_POROSITY,
+                                  separator: float = SEPARATOR_THICKNESS) -> float:
+    """Ionic conductance across the gap between two 4-neighbour pixels through the wet separator, S.
+
+    ``G = sigma_eff * t * pixel / gap`` with ``sigma_eff = sigma * porosity**1.5`` (Bruggeman),
+    ``t`` the separator thickness, ``pixel`` the facing edge length and ``gap`` the distance between
+    the pixels. Default device: 5.5 mS/cm * 0.70**1.5 = 3.2 mS/cm, 90 um, 7.5 mm / 1.5 mm:
+    **0.145 mS** (about 1/120 of a pixel's ``1 / R_s``).
+
+    Examples
+    --------
+    >>> round(separator_lateral_conductance(ArrayGeometry()) * 1e3, 3)
+    0.145
+    """
+    s_ = _positive("sigma (S/mm)", sigma)
+    if not (0.0 < porosity <= 1.0):
+        raise ValueError(f"porosity must be in (0, 1], got {porosity!r}")
+    t = _positive("separator (mm)", separator)
+    return s_ * porosity ** 1.5 * t * geometry.pixel / geometry.gap
 
 
 #: Fraction of the applied voltage the far pixel gets in the paper's Fig. S7.
@@ -186,15 +221,86 @@ class ChargeTransfer:
         return 2.0 * self.j0 * area * np.sinh(np.clip(np.asarray(eta, float) / (2 * self.v_t), -60, 60))
 
 
+def _sigmoid(x: Array) -> Array:
+    return 0.5 * (1.0 + np.tanh(0.5 * np.asarray(x, float)))
+
+
+@dataclass(frozen=True)
+class RedoxGate:
+    """Redox charge transfer into a PPy face with hysteresis (a smooth play): the default pixel interface.
+
+    The charge of each PPy face (its double layer and redox capacitance, the
+    foundation's ``C_1 || R_p || (R_2 + C_2)`` halves) is reached through the face's
+    charge-transfer element, whose current at overpotential ``eta`` is
+
+        ``i = g * (eta - h * tanh(eta / h))``,   ``g = 2 / (share * R_s)``,
+
+    a smooth dead band of half-width ``h``: ``i ~ g eta^3 / (3 h^2)`` below ``h``
+    (charge stays where it is: the pixel has memory), ``i ~ g (eta - h)`` beyond it
+    (ohmic, the charge-transfer part ``share * R_s / 2`` of the series resistance).
+    This is the smallest description of the redox hysteresis of PPy (the separation of its
+    oxidation and reduction waves that does not close at slow scan rates; Heinze et al.,
+    Chem. Rev. 2010; Otero's conformational relaxation): the doping level of a
+    face moves only when the electrode is driven past it by more than about ``h``.
+    With ``h -> 0`` the pixel is exactly the foundation's linear pixel.
+
+    Parameters
+    ----------
+    threshold : float
+        Half-width ``h`` of the dead band per interface, V (two interfaces per pixel).
+    share : float
+        Fraction of the foundation's ``R_s`` that sits in the two interfaces when they
+        conduct, in (0, 1); the rest is the separator's ionic resistance.
+    """
+
+    threshold: float
+    share: float = 0.5
+    width: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.width, (int, float, np.floating)) or not (0.0 <= self.width <= 0.2):
+            raise ValueError(f"RedoxGate.width must be in [0, 0.2] V, got {self.width!r}")
+        for f, lo, hi in (("threshold", 0.0, 1.0), ("share", 0.0, 0.999)):
+            v = getattr(self, f)
+            if not isinstance(v, (int, float, np.floating)) or not math.isfinite(v) or not (lo < v <= hi):
+                raise ValueError(f"RedoxGate.{f} must be in ({lo}, {hi}], got {v!r}")
+
+    def current(self, eta: Array, r_s: float) -> Array:
+        """Current, A, through one interface of a pixel of series resistance ``r_s`` ohm at ``eta`` V."""
+        g = 2.0 / (self.share * r_s)
+        e = np.asarray(eta, float)
+        return g * (e - self.bounded(e))
+
+    def conductance(self, eta: Array, r_s: float) -> Array:
+        """Differential conductance ``di / d eta``, S, of one interface."""
+        g = 2.0 / (self.share * r_s)
+        h, w = self.threshold, self.width
+        e = np.asarray(eta, float)
+        if w == 0:
+            return g * np.tanh(e / h) ** 2
+        return g * (_sigmoid((e - h) / w) + _sigmoid((-e - h) / w))
+
+    def bounded(self, eta: Array) -> Array:
+        """``eta - i / g``: the bounded part of the law (within ``[-h, h]``), V."""
+        h, w = self.threshold, self.width
+        e = np.asarray(eta, float)
+        if w == 0:
+            return h * np.tanh(e / h)
+        # smooth dead band: i / g = w * [softplus((eta - h) / w) - softplus((-eta - h) / w)]
+        return e - w * (np.logaddexp(0.0, (e - h) / w) - np.logaddexp(0.0, (-e - h) / w))
+
+
 #: An interface whose small-signal conductance exceeds G_ON / R_s is solved implicitly (Newton);
 #: the others carry their current explicitly (lagged by one time step): see Crossbar._nl_solve.
 G_ON: float = 0.02
 
-#: Default charge transfer of the pixel interfaces (fitted, see :func:`fit_charge_transfer`).
+#: Default pixel interface: the redox gate (threshold fitted, see notebook 02).
+REDOX_GATE: RedoxGate = RedoxGate(threshold=0.15, share=0.5, width=0.01)
+#: The former default (Butler-Volmer charge transfer), kept as an option.
 CHARGE_TRANSFER: ChargeTransfer = ChargeTransfer(j0=1.0e-7, v_t=round(SPICE_VT, 5))
-#: Default lateral ionic conductance between 4-neighbour pixels without blockers, S (fitted with
-#: :data:`CHARGE_TRANSFER` to Table 1; ~5000 x the through-separator estimate, see notebook 02).
-LATERAL_CONDUCTANCE: float = 1.0e-2
+#: Default lateral ionic conductance between 4-neighbour pixels without blockers, S: the wet
+#: separator across the gap (:func:`separator_lateral_conductance` of the default device, not fitted).
+LATERAL_CONDUCTANCE: float = 1.45e-4
 
 
 @dataclass
@@ -268,7 +374,8 @@ class Crossbar:
         Electrode sheet resistance, ohm/sq (fitted to Fig. S7, :data:`SHEET_RESISTANCE`).
     lateral_conductance : float, optional
         Ionic conductance between 4-neighbour pixel electrolytes without blockers, S
-        (default :func:`lateral_conductance_estimate`, from the separator).
+        (default :data:`LATERAL_CONDUCTANCE`, the wet separator across the gap,
+        :func:`separator_lateral_conductance`).
     diagonal_ratio : float
         Diagonal-neighbour conductance as a fraction of ``lateral_conductance``.
     blocker_factor : float
@@ -291,12 +398,16 @@ class Crossbar:
         the paper does not measure it, so it is not part of the default pixel.
         Simulated by an active-set piecewise-linear solve per time step (one LU per
         on/off configuration, cached): practical up to ~12 x 12. Not exported to SPICE.
+    charge_transfer : RedoxGate, ChargeTransfer, None or "default"
+        The element at each PPy / electrolyte interface: the default :data:`REDOX_GATE`
+        (memory: a smooth redox dead band), the Butler-Volmer :class:`ChargeTransfer`
+        (the former default), or None for the linear network.
 
     Examples
     --------
     >>> from parmslab.scan import progressive
     >>> xb = Crossbar(ArrayGeometry(rows=2, cols=2))
-    >>> off = xb.level_offset(3.0)        # overdrive a controller calibrates (charge transfer)
+    >>> off = xb.level_offset(3.0)        # overdrive a controller calibrates (2 h of the redox gates)
     >>> tr = xb.simulate(progressive([[0.5, 0.0], [0.0, -0.5]], dwell=3.0, offset=off))
     >>> tr.final.shape, bool(0.3 < tr.final[0, 0] < 0.6)
     ((2, 2), True)
@@ -311,7 +422,7 @@ class Crossbar:
                  dac_resistance: float = 1.0, gpio_resistance: float = 1.0,
                  isolation: float = 1e-9, dt: float = 0.1, quantise: bool = True,
                  ion_threshold: float = 0.0,
-                 charge_transfer: Union[ChargeTransfer, None, str] = "default") -> None:
+                 charge_transfer: Union["RedoxGate", ChargeTransfer, None, str] = "default") -> None:
         if geometry is None:
             geometry = ArrayGeometry()
         if not isinstance(geometry, ArrayGeometry):
@@ -343,13 +454,15 @@ class Crossbar:
         if isinstance(charge_transfer, str):
             if charge_transfer != "default":
                 raise ValueError(f"charge_transfer must be a ChargeTransfer, 'default' or None, got {charge_transfer!r}")
-            charge_transfer = None if self.ion_threshold > 0 else CHARGE_TRANSFER
-        if charge_transfer is not None and not isinstance(charge_transfer, ChargeTransfer):
-            raise TypeError(f"charge_transfer must be a ChargeTransfer or None, got {type(charge_transfer).__name__}")
+            charge_transfer = None if self.ion_threshold > 0 else REDOX_GATE
+        if charge_transfer is not None and not isinstance(charge_transfer, (ChargeTransfer, RedoxGate)):
+            raise TypeError(f"charge_transfer must be a RedoxGate, a ChargeTransfer or None, "
+                            f"got {type(charge_transfer).__name__}")
         if charge_transfer is not None and self.ion_threshold > 0:
             raise ValueError("ion_threshold (the exploratory dead band) replaces the charge transfer: "
                              "pass charge_transfer=None with it")
-        self.charge_transfer: Optional[ChargeTransfer] = charge_transfer
+        self.charge_transfer: Union[RedoxGate, ChargeTransfer, None] = charge_transfer
+        self._redox = isinstance(charge_transfer, RedoxGate)
         self.pixel_circuit: PixelCircuit = params.circuit(geometry.pixel ** 2)
         self._build()
         self._lu: dict = {}
@@ -407,8 +520,9 @@ class Crossbar:
             G(n_out, n_in, 2.0 / pc.R_p)
             G(n_out, n_res, 2.0 / pc.R_2)
             C(n_res, n_in, 2 * pc.C_2)
-        G(node("a", I, J), node("e", I, J), 2.0 / pc.R_s)
-        G(node("e", I, J), node("b", I, J), 2.0 / pc.R_s)
+        r_ion = pc.R_s * (1.0 - self.charge_transfer.share) if self._redox else pc.R_s
+        G(node("a", I, J), node("e", I, J), 2.0 / r_ion)
+        G(node("e", I, J), node("b", I, J), 2.0 / r_ion)
         # electrode lines: rows along x (contacts at j = 0 end), columns along y (contacts at i = 0 end)
         w = g.pixel
         rs = self.sheet_resistance
@@ -435,7 +549,10 @@ class Crossbar:
         if ct:
             # small-signal part of each interface (its conductance at zero overpotential) in the linear
             # matrix, so that the double-layer islands between the interfaces stay tied to the lines
-            g0 = 2.0 * self.charge_transfer.j0 * g.pixel ** 2 / (2.0 * self.charge_transfer.v_t)
+            if self._redox:
+                g0 = float(self.charge_transfer.conductance(0.0, pc.R_s))
+            else:
+                g0 = 2.0 * self.charge_transfer.j0 * g.pixel ** 2 / (2.0 * self.charge_transfer.v_t)
             G(node("c", I, J), node("t", I, J), g0)
             G(node("s", I, J), node("r", I, J), g0)
             k0 = len(rows_g) - 8
@@ -467,6 +584,16 @@ class Crossbar:
         if ct:
             self._nl_p = np.concatenate([node("c", I, J).ravel(), node("s", I, J).ravel()])
             self._nl_q = np.concatenate([node("t", I, J).ravel(), node("r", I, J).ravel()])
+        if self._redox:
+            gate = self.charge_transfer
+            self._gg = 2.0 / (gate.share * pc.R_s)
+            self._g0 = float(gate.conductance(0.0, pc.R_s))
+            self._a = gate.width if gate.width > 0 else gate.threshold     # Newton step scale
+            # overpotential above which an interface conducts more than G_ON / R_s (solved implicitly)
+            uu = np.linspace(0.0, 1.0, 20001)
+            gc = gate.conductance(uu, pc.R_s)
+            self._u_on = float(uu[np.argmax(gc > G_ON / pc.R_s)]) if np.any(gc > G_ON / pc.R_s) else 1.0
+        elif ct:
             self._i0 = self.charge_transfer.j0 * g.pixel ** 2
             self._a = 2.0 * self.charge_transfer.v_t
             self._g0 = 2.0 * self._i0 / self._a
@@ -569,15 +696,20 @@ class Crossbar:
                 return float(xb.simulate(sch, record="steps").final[0, 0])
 
             target = reach(lin, level)
-            self._cal[key] = float(brentq(lambda o: reach(nl, level + o) - target, 0.0, 2.0, xtol=1e-4))
+            f = lambda o: reach(nl, level + o) - target     # noqa: E731
+            self._cal[key] = 0.0 if f(0.0) >= 0 else float(brentq(f, 0.0, 2.0, xtol=1e-4))
         return self._cal[key]
 
     # ------------------------------------------------------------ charge transfer
     def _F(self, u: Array) -> Array:
         """Nonlinear remainder of the interface current, A (the part beyond its small-signal conductance)."""
+        if self._redox:
+            return self.charge_transfer.current(u, self.pixel_circuit.R_s) - self._g0 * u
         return 2.0 * self._i0 * np.sinh(np.minimum(np.maximum(u / self._a, -60.0), 60.0)) - self._g0 * u
 
     def _dF(self, u: Array) -> Array:
+        if self._redox:
+            return self.charge_transfer.conductance(u, self.pixel_circuit.R_s) - self._g0
         return self._g0 * (np.cosh(np.minimum(np.maximum(u / self._a, -60.0), 60.0)) - 1.0)
 
     def _zcols(self, key, sol, ks: NDArray[np.int64]) -> Array:
@@ -611,8 +743,10 @@ class Crossbar:
         u0 = x_guess[p] - x_guess[q]
         u_on = self._u_on
         on = self._on | (np.abs(u0) > u_on)
-        lim = 4 * self._a
-        inva, i0, g0 = 1.0 / self._a, self._i0, self._g0
+        lim = 1.0 if self._redox else 4 * self._a
+        redox = self._redox
+        inva, g0 = 1.0 / self._a, self._g0
+        i0 = 0.0 if redox else self._i0
         for _ in range(p.size + 1):
             off = ~on
             b = rhs.copy()
@@ -633,13 +767,16 @@ class Crossbar:
                 wy = y[pS] - y[qS]
                 w = u0[on]
                 for _it in range(60):
-                    e = np.exp(np.minimum(np.maximum(w * inva, -60.0), 60.0))
-                    ei = 1.0 / e
-                    f = i0 * (e - ei) - g0 * w
+                    if redox:
+                        f = self._F(w)
+                    else:
+                        e = np.exp(np.minimum(np.maximum(w * inva, -60.0), 60.0))
+                        ei = 1.0 / e
+                        f = i0 * (e - ei) - g0 * w
                     r = w + K @ f - wy
                     if np.abs(r).max() < tol:
                         break
-                    J = K * (g0 * (0.5 * (e + ei) - 1.0))
+                    J = K * (self._dF(w) if redox else g0 * (0.5 * (e + ei) - 1.0))
                     J[dg] += 1.0
                     w = w + np.minimum(np.maximum(np.linalg.solve(J, -r), -lim), lim)
                 x = y - Z @ f
@@ -1177,7 +1314,21 @@ def to_spice(crossbar: Crossbar, schedule: Schedule, v0: Union[None, CrossbarSta
         lines.append(diode.model_card("dpix"))
         for k in sorted(c_nodes):
             lines.append(f"D{k} n{k} x{k} dpix")
-    if ct:
+    if ct and xb._redox:
+        # redox gate: a behavioural current source per interface with the whole law i(eta), p -> q
+        gate = xb.charge_transfer
+        gg, hh, ww = xb._gg, gate.threshold, gate.width
+        for k, (p_, q_) in enumerate(zip(xb._nl_p, xb._nl_q)):
+            an, ca = remap.get(int(p_), name(int(p_))), name(int(q_))
+            u = f"(v({an})-v({ca}))" if ca != "0" else f"v({an})"
+            if ww > 0:
+                sp_ = lambda x: f"((({x})+abs({x}))/2+ln(1+exp(-abs({x}))))"   # noqa: E731  stable softplus
+                law = (f"{_fmt(gg * ww)}*({sp_(f'({u}-{_fmt(hh)})/{_fmt(ww)}')}"
+                       f"-{sp_(f'(-{u}-{_fmt(hh)})/{_fmt(ww)}')})")
+            else:
+                law = f"{_fmt(gg)}*({u}-{_fmt(hh)}*tanh({u}/{_fmt(hh)}))"
+            lines.append(f"Bct{k} {an} {ca} I={law}")
+    elif ct:
         # Butler-Volmer 2 i0 sinh(eta / (2 v_t)) = a pair of antiparallel ideal diodes (IS = i0, N VT = 2 v_t)
         n_ideal = 2.0 * xb.charge_transfer.v_t / SPICE_VT
         lines.append(f".model dct D(IS={_fmt(xb._i0)} N={_fmt(n_ideal)} RS=0 CJO=0)")
@@ -1254,7 +1405,8 @@ def run_spice(crossbar: Crossbar, schedule: Schedule, v0: Union[None, CrossbarSt
     return SpiceResult(t=t, pixel=pix, final=pix[-1].copy(), netlist=net)
 
 
-__all__ = ["Crossbar", "ChargeTransfer", "CHARGE_TRANSFER", "CrossbarState", "Trace", "IRDrop", "ir_drop_map", "fit_sheet_resistance",
+__all__ = ["Crossbar", "RedoxGate", "REDOX_GATE", "ChargeTransfer", "CHARGE_TRANSFER", "LATERAL_CONDUCTANCE",
+           "separator_lateral_conductance", "CrossbarState", "Trace", "IRDrop", "ir_drop_map", "fit_sheet_resistance",
            "AddressingStudy", "table1_study", "error_vs_size", "Diode", "SpiceResult", "to_spice", "run_spice",
            "lateral_conductance_estimate", "SHEET_RESISTANCE", "BLOCKER_FACTOR", "FAR_PIXEL_FRACTION",
            "EXPLORATORY_THRESHOLD", "EXPLORATORY_LATERAL"]

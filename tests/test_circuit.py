@@ -7,8 +7,9 @@ import pytest
 
 from parmslab import ArrayGeometry
 from parmslab.actuator import ActuatorParams, drive, float_, simulate
-from parmslab.circuit import (FAR_PIXEL_FRACTION, SHEET_RESISTANCE, Crossbar, CrossbarState, Diode,
-                              fit_sheet_resistance, ir_drop_map, run_spice, table1_study, to_spice)
+from parmslab.circuit import (CHARGE_TRANSFER, FAR_PIXEL_FRACTION, LATERAL_CONDUCTANCE, REDOX_GATE, SHEET_RESISTANCE,
+                              Crossbar, CrossbarState, Diode, RedoxGate, fit_sheet_resistance, ir_drop_map,
+                              run_spice, separator_lateral_conductance, table1_study, to_spice)
 from parmslab.scan import (Schedule, Step, adaptive, compensate, demo_patterns, demo_sequence,
                            direct_passive, progressive, voltage_error)
 
@@ -52,34 +53,63 @@ def test_bdf2_converges_at_second_order():
     assert np.all(rates > 1.7) and np.all(rates < 2.5), rates
 
 
-# ------------------------------------------------------------ the charge-transfer interfaces
+# ------------------------------------------------------------ the redox-gate interfaces (default)
 def test_default_pixel_against_the_foundation_pixel():
-    """One isolated default pixel, 3 s steps of 0.2..1 V (the strip bench's): driven through the
-    calibrated level offset it reaches the foundation's V_1 within 0.1 V (0.01 V at full scale);
-    driven at the bare level its interfaces' activation overpotential holds it far below."""
+    """One isolated default pixel, 3 s steps of 0.2..1 V (the strip bench's) then 30 s floating: driven
+    through the calibrated level offset (= the two faces' redox threshold, 2 h) it follows the
+    foundation's V_1 within 0.02 V throughout; at the bare level it stops short by more than h."""
     params = ActuatorParams()
     xb = _default_single()
     off = xb.level_offset(3.0)
-    assert 0.6 < off < 0.8                                            # documented: 0.70 V
+    h = REDOX_GATE.threshold
+    assert off == pytest.approx(2 * h, abs=0.02)                      # documented: 0.30 V
     for v in (0.2, 0.4, 0.6, 0.8, 1.0):
-        ref = simulate(params, [drive(v, 3.0)], 56.25, dt=0.01).v1[-1]
-        cal = xb.simulate(_one_pixel_schedule(v + off, 3.0, 0.1), record="steps").step_end[0, 0, 0]
+        ref = simulate(params, [drive(v, 3.0), float_(30.0)], 56.25, dt=0.01)
+        tr = xb.simulate(_one_pixel_schedule(v + off, 3.0, 30.0))
+        assert np.max(np.abs(tr.pixel[:, 0, 0] - np.interp(tr.t, ref.t, ref.v1))) < 0.02, v
         raw = xb.simulate(_one_pixel_schedule(v, 3.0, 0.1), record="steps").step_end[0, 0, 0]
-        assert abs(cal - ref) < (0.01 if v == 1.0 else 0.1), (v, cal, ref)
-        assert raw < 0.45 * ref, (v, raw, ref)
+        assert ref.v1[300] - raw > 0.5 * 2 * h, (v, raw)              # the bare level stops short
     # floating, the isolated pixel keeps its charge exactly like the foundation's (leakage only)
     tr = xb.simulate(Schedule([Step(rows=(None,), cols=(None,), dwell=60.0)], shape=(1, 1)), v0=np.full((1, 1), 0.8))
     ref = simulate(params, [float_(60.0)], 56.25, dt=0.01, state=(0.8, 0.8, 0.0)).v1[-1]
     assert tr.final[0, 0] == pytest.approx(ref, abs=2e-3)
 
 
-def test_charge_transfer_operating_point_is_the_butler_volmer_series_circuit():
-    """A microsecond into a step the double layers hold no charge: the driver current solves
-    V = I (R_s + R_dac + R_gpio) + 2 * 2 v_t asinh(I / (2 i0)) (two interfaces in series)."""
+def test_redox_gate_law_and_operating_point():
+    """The law is odd, a dead band below h (current < 1e-3 of the ohmic one at h / 2) and ohmic with an
+    offset h beyond it; a microsecond into a step the double layers hold no charge and the driver current
+    solves V = I (R_ion + R_dac + R_gpio) + 2 eta(I) (two faces in series)."""
+    from scipy.optimize import brentq
+
+    gate = REDOX_GATE
+    r_s = ActuatorParams().circuit(56.25).R_s
+    g = 2.0 / (gate.share * r_s)
+    h = gate.threshold
+    e = np.linspace(-1, 1, 201)
+    assert np.allclose(gate.current(-e, r_s), -gate.current(e, r_s))
+    assert abs(gate.current(h / 2, r_s)) < 1e-3 * g * h / 2
+    assert gate.current(h + 0.2, r_s) == pytest.approx(g * 0.2, rel=1e-3)
+    assert np.allclose(np.gradient(gate.current(e, r_s), e), gate.conductance(e, r_s), atol=2e-3 * g)
+    xb = Crossbar(ArrayGeometry(rows=1, cols=1, pin=1.0), sheet_resistance=0.0, lateral_conductance=0.0,
+                  dt=1e-7, quantise=False)
+    r = r_s * (1 - gate.share) + xb.dac_resistance + xb.gpio_resistance
+    for v in (0.2, 0.6, 1.7):
+        tr = xb.simulate(_one_pixel_schedule(v, 2e-7, 1e-7), record="all")
+        eta = brentq(lambda u: 2 * u + gate.current(u, r_s) * r - v, 0.0, v / 2)
+        assert tr.line_currents[1, 1] == pytest.approx(float(gate.current(eta, r_s)), rel=2e-3, abs=1e-7), v
+    with pytest.raises(ValueError, match="threshold"):
+        RedoxGate(threshold=0.0)
+    with pytest.raises(ValueError, match="share"):
+        RedoxGate(threshold=0.1, share=1.5)
+
+
+def test_charge_transfer_option_operating_point_is_the_butler_volmer_series_circuit():
+    """The former default (Butler-Volmer, kept as an option): a microsecond into a step the driver
+    current solves V = I (R_s + R_dac + R_gpio) + 2 * 2 v_t asinh(I / (2 i0))."""
     from scipy.optimize import brentq
 
     xb = Crossbar(ArrayGeometry(rows=1, cols=1, pin=1.0), sheet_resistance=0.0, lateral_conductance=0.0,
-                  dt=1e-7, quantise=False)
+                  dt=1e-7, quantise=False, charge_transfer=CHARGE_TRANSFER)
     ct, pc = xb.charge_transfer, xb.pixel_circuit
     i0 = ct.j0 * 56.25
     for v in (0.3, 1.0, 1.7):
@@ -91,25 +121,35 @@ def test_charge_transfer_operating_point_is_the_butler_volmer_series_circuit():
     assert ct.current(0.1, 56.25) == pytest.approx(2 * i0 * np.sinh(0.1 / (2 * ct.v_t)))
 
 
-def test_charge_transfer_time_step_convergence():
+def test_redox_gate_time_step_convergence():
     g = ArrayGeometry(rows=3, cols=3)
     V = np.array([[1.0, 0, 0], [0, -0.5, 0], [0, 0, 0.3]])
-    sch = progressive(V, offset=0.7)
+    sch = progressive(V, offset=2 * REDOX_GATE.threshold)
     ends = [Crossbar(g, dt=dt).simulate(sch).step_end for dt in (0.2, 0.1, 0.05, 0.025)]
     d = [np.max(np.abs(e - ends[-1])) for e in ends[:-1]]
-    assert d[1] < 2e-3 and d[2] < d[1] < d[0], d
+    assert d[1] < 3e-3 and d[2] < d[1] < d[0], d
+
+
+def test_lateral_conductance_is_the_wet_separator_across_the_gap():
+    """5.5 mS/cm electrolyte x 0.70^1.5 (Bruggeman) x 90 um x 7.5 mm / 1.5 mm = 0.145 mS, the default."""
+    g = ArrayGeometry()
+    assert separator_lateral_conductance(g) == pytest.approx(5.5e-4 * 0.7 ** 1.5 * 0.09 * 7.5 / 1.5)
+    assert LATERAL_CONDUCTANCE == pytest.approx(separator_lateral_conductance(g), rel=0.01)
+    assert Crossbar().lateral_conductance == LATERAL_CONDUCTANCE
+    with pytest.raises(ValueError, match="porosity"):
+        separator_lateral_conductance(g, porosity=1.5)
 
 
 def test_default_crossbar_holds_a_non_additive_pattern_over_a_frame():
     """All lines floating for one PS frame time (12 x 3 s): a random non-additive +-0.5 V pattern
-    changes by less than 10 % of full scale on average with the default interfaces; the linear
-    network relaxes it three times as much (towards its additive projection)."""
+    changes by less than 8 % of full scale on average (at most 0.35 V) with the default redox gates;
+    the linear network relaxes it more than three times as much (towards its additive projection)."""
     V = np.round(np.random.default_rng(0).uniform(-0.5, 0.5, (6, 6)), 2)
     idle = Schedule([Step(rows=(None,) * 6, cols=(None,) * 6, dwell=36.0)], shape=(6, 6))
     held = np.abs(Crossbar().simulate(idle, v0=V, record="steps").final - V)
     lin = np.abs(Crossbar(charge_transfer=None).simulate(idle, v0=V, record="steps").final - V)
-    assert held.mean() < 0.10 and held.max() < 0.3, (held.mean(), held.max())
-    assert lin.mean() > 2.5 * held.mean()
+    assert held.mean() < 0.08 and held.max() < 0.35, (held.mean(), held.max())
+    assert lin.mean() > 3.0 * held.mean()
 
 
 # ------------------------------------------------------------ network physics
