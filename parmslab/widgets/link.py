@@ -1,0 +1,178 @@
+"""One device session shared by the panels (:class:`DeviceLink`) and the outcome of a frame."""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from dataclasses import dataclass
+from typing import Any, Callable, Optional
+
+import numpy as np
+
+from ..geometry import ArrayGeometry
+from .common import DEFAULT_URL, Surface, Voltages, _locked, _short
+from .components import default_device_factory, default_measure
+
+
+@dataclass
+class FrameResult:
+    """Outcome of sending one frame (Apply / Actuate).
+
+    Attributes
+    ----------
+    V : ndarray
+        ``(rows, cols)`` pixel voltages sent, V.
+    url : str
+        Device URL.
+    steps : int
+        Steps in the frame's schedule.
+    steps_done : int
+        Steps the device started (progress callbacks seen).
+    ok : bool
+        True when the frame ran to the end (and the measurement, if any, worked).
+    message : str
+        What happened, one line (the device's error when it dropped).
+    measured : ndarray or None
+        ``(n, n)`` measured z, mm (:func:`parmslab.align.to_grid` of the cloud).
+    cloud : ndarray or None
+        ``(M, 3)`` measured points in sheet coordinates, mm (subsampled for display).
+    seconds : float
+        Wall time, s.
+    """
+
+    V: Voltages
+    url: str
+    steps: int = 0
+    steps_done: int = 0
+    ok: bool = False
+    message: str = ""
+    measured: Optional[Surface] = None
+    cloud: Optional[np.ndarray] = None
+    seconds: float = 0.0
+
+
+class DeviceLink:
+    """One device session shared by the panels: opens lazily, drops on a fault.
+
+    Parameters
+    ----------
+    factory : callable
+        ``url -> device`` (default :func:`default_device_factory`).
+    url : str
+        Device URL (``"virtual"``, ``parmssim://...``, ``socket://...``, a port).
+    measure : callable
+        ``device -> cloud`` (default :func:`default_measure`).
+    geometry : ArrayGeometry
+        The array.
+    n : int
+        Grid points per side of the measured surface.
+    dwell : float
+        Row time of a progressive-scan frame, s (paper: 3 s; the virtual device
+        scales time).
+
+    The device stays open between frames (its mechanical state carries over);
+    after a :class:`parmslab.device.DeviceError` it is closed and reopened on the
+    next frame. ``frames`` counts the frames that reached the device.
+
+    Examples
+    --------
+    >>> link = DeviceLink(url="virtual")
+    >>> link.url, link.frames
+    ('virtual', 0)
+    """
+
+    def __init__(self, factory: Optional[Callable[[str], Any]] = None, url: str = DEFAULT_URL,
+                 measure: Optional[Callable[[Any], Any]] = None, geometry: Optional[ArrayGeometry] = None,
+                 n: int = 20, dwell: float = 3.0) -> None:
+        self.factory = factory or default_device_factory
+        self.measure = measure or default_measure
+        self.geometry = geometry or ArrayGeometry()
+        self.n = int(n)
+        if not (isinstance(dwell, (int, float)) and math.isfinite(dwell) and dwell > 0):
+            raise ValueError(f"dwell must be finite and > 0 s, got {dwell!r}")
+        self.dwell = float(dwell)
+        self._url = url
+        self.device = None
+        self.frames = 0
+        self.last: Optional[FrameResult] = None
+        self._lock = threading.RLock()
+
+    @property
+    def url(self) -> str:
+        return self._url
+
+    @url.setter
+    def url(self, value: str) -> None:
+        if not isinstance(value, str) or not value.strip():
+            raise ValueError(f"device url must be a non-empty string, got {value!r}")
+        if value.strip() != self._url:
+            self.close()
+            self._url = value.strip()
+
+    @_locked
+    def open(self):
+        """The open device (opened now if needed)."""
+        if self.device is None:
+            self.device = self.factory(self._url)
+        return self.device
+
+    @_locked
+    def close(self) -> None:
+        """Close the device (errors while closing are ignored)."""
+        dev, self.device = self.device, None
+        if dev is not None and hasattr(dev, "close"):
+            try:
+                dev.close()
+            except Exception:
+                pass
+
+    @_locked
+    def send(self, V: Voltages, progress: Optional[Callable[[int, int], None]] = None) -> FrameResult:
+        """Send ``V`` (V) as a progressive-scan frame, then measure; never raises for device faults."""
+        from ..scan import progressive
+
+        t0 = time.perf_counter()
+        V = self.geometry.check_voltages(V)
+        sched = progressive(V, dwell=self.dwell)
+        res = FrameResult(V=V.copy(), url=self._url, steps=len(sched))
+
+        def cb(k, n=None, step=None):
+            res.steps_done = max(res.steps_done, int(k))
+            if progress is not None:
+                progress(int(k), int(n if n is not None else len(sched)))
+
+        stage = "opening"
+        try:
+            dev = self.open()
+            stage = "running the frame"
+            (dev.apply if hasattr(dev, "apply") else dev.run)(sched, progress=cb)
+            self.frames += 1
+            stage = "measuring"
+            cloud = self.measure(dev)
+            if cloud is None:
+                res.ok, res.message = True, "frame done; this device has no camera, so nothing was measured"
+            else:
+                from ..align import to_grid
+                import warnings
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore")
+                    hg = to_grid(cloud, geometry=self.geometry, n=self.n)
+                res.measured = np.asarray(hg, dtype=float)
+                info = getattr(hg, "info", None)
+                pts = getattr(info, "points", None)
+                if pts is not None:
+                    pts = np.asarray(pts, dtype=float)
+                    if len(pts) > 3000:
+                        pts = pts[np.linspace(0, len(pts) - 1, 3000).astype(int)]
+                    res.cloud = pts
+                res.ok = True
+                res.message = f"frame done ({res.steps_done}/{res.steps} steps) and measured"
+        except Exception as e:   # a device that drops must leave the panel usable
+            self.close()
+            where = f"at step {res.steps_done}/{res.steps}" if stage == "running the frame" else f"while {stage}"
+            res.ok = False
+            res.message = f"device {self._url} failed {where}: {_short(e)}"
+        res.seconds = time.perf_counter() - t0
+        self.last = res
+        return res
