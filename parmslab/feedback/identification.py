@@ -1,0 +1,257 @@
+"""What the loop learns of the device: the per-pixel response (:class:`UnitEstimate`) from
+model-equivalent voltages (:func:`equivalent_voltages`), and what the device can achieve
+at all (:class:`DeviceResponse`, :func:`achievable`)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from .drive import device_offset, level_window
+from .steps import model_jacobian
+from .surrogates import Array, Voltages, _predict, forward_geometry, plate_influence
+
+
+@dataclass
+class UnitEstimate:
+    """Per-pixel response of the device identified from its measurements.
+
+    The state of a pixel is expressed as its **model-equivalent voltage** ``u``: the
+    voltages for which the forward model predicts the measured surface
+    (:func:`equivalent_voltages`). One application of the commanded voltages ``V``
+    moves it as a first-order system
+
+        u_next = memory * u + gain * V + bias          (per pixel; ``memory`` shared)
+
+    which covers a static unit with its own per-pixel gain and pre-curvature
+    (``memory = 0``: ``u = gain V + bias``) as well as pixels that charge only part of
+    the way in one frame and hold their charge (``memory = 1 - alpha``, the charged
+    fraction ``alpha``). The parameters are fitted by ridge-regularised least
+    squares to every transition ``(u, V, u_next)`` seen so far (older ones weighted
+    by ``forget`` per application), with priors: ``gain`` close to ``1 - memory``
+    (a unit's gain near 1; sd ``prior_gain_sd``), ``bias`` near 0 (sd ``prior_bias_sd`` V)
+    and ``memory`` weakly near ``prior_memory``. The common shortfall of the first
+    application is so attributed to the charging (memory), the per-pixel spread to
+    the gain; from the second application on the data separate them.
+
+    Attributes
+    ----------
+    memory : float
+        Fraction of the state kept through one application, in [0, 0.95].
+    gain : ndarray
+        (rows, cols) response to the commanded voltage, dimensionless, >= 0.05.
+    bias : ndarray
+        (rows, cols) constant term, V.
+    transitions : list of (u, V, u_next, mask)
+        The data, each (rows, cols) V (``mask``: the pixels used).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> est = UnitEstimate.prior((2, 2))
+    >>> rng = np.random.default_rng(0)
+    >>> u = np.zeros((2, 2))
+    >>> for _ in range(8):                                # a static unit: u_next = 0.8 V + 0.05
+    ...     V = rng.uniform(-0.5, 0.5, (2, 2)); un = 0.8 * V + 0.05
+    ...     est = est.update(u, V, un); u = un
+    >>> bool(np.allclose(est.predict(u, V), 0.8 * V + 0.05, atol=0.02))
+    True
+    """
+
+    memory: float
+    gain: Array
+    bias: Array
+    transitions: list = field(default_factory=list)
+    prior_memory: float = 0.3
+    prior_memory_sd: float = 0.5
+    prior_gain_sd: float = 0.1
+    prior_bias_sd: float = 0.05
+    noise_sd: float = 0.02
+    forget: float = 0.7
+
+    @classmethod
+    def prior(cls, shape: tuple[int, int], **kw: Any) -> "UnitEstimate":
+        """The estimate before any measurement: a static ideal unit."""
+        return cls(0.0, np.ones(shape), np.zeros(shape), [], **kw)
+
+    def predict(self, u: ArrayLike, V: ArrayLike) -> Array:
+        """State after applying ``V`` from state ``u``, V."""
+        return self.memory * np.asarray(u, float) + self.gain * np.asarray(V, float) + self.bias
+
+    def hold(self, u: ArrayLike) -> Array:
+        """The commanded voltages that keep state ``u``, V."""
+        return ((1.0 - self.memory) * np.asarray(u, float) - self.bias) / self.gain
+
+    def update(self, u: ArrayLike, V: ArrayLike, u_next: ArrayLike, mask: ArrayLike | None = None) -> "UnitEstimate":
+        """A new estimate with the transition ``(u, V, u_next)`` added and the fit redone.
+
+        ``mask`` (rows, cols) bool: the pixels whose transition is data (False: left
+        out, e.g. pixels that were not driven and held).
+        """
+        from dataclasses import replace
+        m = np.ones(np.shape(V), bool) if mask is None else np.asarray(mask, bool)
+        tr = list(self.transitions) + [(np.array(u, float), np.array(V, float), np.array(u_next, float), m)]
+        est = replace(self, transitions=tr)
+        est._fit()
+        return est
+
+    def _fit(self) -> None:
+        shape = self.gain.shape
+        k = int(np.prod(shape))
+        # unknowns theta = [memory, gain_1..k, bias_1..k]
+        rows, rhs, wts = [], [], []
+        n_tr = len(self.transitions)
+        for j, (u, V, un, m) in enumerate(self.transitions):
+            w = self.forget ** (n_tr - 1 - j) / self.noise_sd ** 2 * m.ravel()
+            A = np.zeros((k, 1 + 2 * k))
+            A[:, 0] = u.ravel()
+            A[np.arange(k), 1 + np.arange(k)] = V.ravel()
+            A[np.arange(k), 1 + k + np.arange(k)] = 1.0
+            rows.append(A)
+            rhs.append(un.ravel())
+            wts.append(np.broadcast_to(w, (k,)).astype(float))
+        # priors: gain_i + memory = 1, bias_i = 0, memory = prior
+        Pg = np.zeros((k, 1 + 2 * k))
+        Pg[:, 0] = 1.0
+        Pg[np.arange(k), 1 + np.arange(k)] = 1.0
+        Pb = np.zeros((k, 1 + 2 * k))
+        Pb[np.arange(k), 1 + k + np.arange(k)] = 1.0
+        Pm = np.zeros((1, 1 + 2 * k))
+        Pm[0, 0] = 1.0
+        rows += [Pg, Pb, Pm]
+        rhs += [np.ones(k), np.zeros(k), np.array([self.prior_memory])]
+        wts += [np.full(k, 1 / self.prior_gain_sd ** 2), np.full(k, 1 / self.prior_bias_sd ** 2),
+                np.array([1 / self.prior_memory_sd ** 2])]
+        A = np.vstack(rows)
+        b = np.concatenate(rhs)
+        sw = np.sqrt(np.concatenate(wts))
+        theta = np.linalg.lstsq(A * sw[:, None], b * sw, rcond=None)[0]
+        self.memory = float(np.clip(theta[0], 0.0, 0.95))
+        self.gain = np.clip(theta[1:1 + k], 0.05, None).reshape(shape)
+        self.bias = theta[1 + k:].reshape(shape)
+
+
+def equivalent_voltages(model: Any, z: ArrayLike, u0: ArrayLike | None = None, *, iterations: int = 5,
+                        damping: float = 1e-5) -> Array:
+    """The model-equivalent voltages of a measured surface: ``argmin_u ||f(u) - z||^2``.
+
+    Gauss-Newton through the forward model ``f`` (Levenberg damping ``damping`` x
+    sigma_max, no neighbour limit, ``u`` inside the model's window ``vmin..vmax``),
+    from ``u0`` (default 0). NaN heights (no data) are ignored. Returns (rows, cols) V.
+    """
+    z = np.asarray(z, dtype=float)
+    g = forward_geometry(model)
+    bounds = (float(getattr(model, "vmin", -1.0)), float(getattr(model, "vmax", 1.0)))
+    u = np.zeros(g.shape) if u0 is None else np.clip(np.asarray(u0, dtype=float), *bounds)
+    ok = np.isfinite(z).ravel()
+    if not ok.any():
+        raise ValueError("no grid point with data to estimate the pixel state from")
+    zf = np.where(ok, z.ravel(), 0.0)
+    for _ in range(int(iterations)):
+        f = _predict(model, u[None])[0].ravel()
+        J = model_jacobian(model, u)[ok]
+        r = (zf - f)[ok]
+        H = J.T @ J
+        lam = damping * float(np.linalg.eigvalsh(H)[-1]) + 1e-12
+        du = np.linalg.solve(H + lam * np.eye(H.shape[0]), J.T @ r)
+        u = np.clip(u + du.reshape(u.shape), *bounds)
+        if np.abs(du).max() < 1e-4:
+            break
+    return u
+
+
+class DeviceResponse:
+    """The virtual device's own steady response as a forward model: ``V -> shape(unit.effective(V))``.
+
+    What the device would show if every pixel reached its commanded voltage (no
+    charging lag, no crosstalk): the unit's gain and pre-curvature through its shape
+    stage, sampled on ``sampling_grid(n)``. Used for the **achievable floor** of a
+    target (:func:`achievable`). A linear shape stage (:class:`~parmslab.device.PlateShape`)
+    is tabulated exactly (one solve per pixel); any other stage is called per
+    prediction and differentiated by central differences (slow for the FEM).
+    """
+
+    kind = "forward"
+    field = "z"
+
+    def __init__(self, device: Any, n: int = 20) -> None:
+        from ..device.stages import PlateShape
+        self.device = device
+        self.geometry = device.geometry
+        self.n = int(n)
+        self.vmin, self.vmax = -1.0, 1.0
+        self.unit = device.unit
+        self._X, self._Y = self.geometry.sampling_grid(self.n)
+        shape = device.shape_model
+        self._linear = isinstance(shape, PlateShape)
+        if self._linear:
+            G = plate_influence(shape, self.geometry, self._X, self._Y)
+            self._G = G
+            self._z0 = G @ self.unit.offset.ravel()
+            self._Gu = G * self.unit.gain.ravel()[None, :]
+
+    def predict(self, V: ArrayLike) -> Array:
+        a = np.asarray(V, dtype=float)
+        single = a.ndim == 2
+        b = a.reshape(1, -1) if single else a.reshape(a.shape[0], -1)
+        if self._linear:
+            z = (b @ self._Gu.T + self._z0).reshape(-1, self.n, self.n)
+        else:
+            sm = self.device.shape_model
+            z = np.stack([sm(self.unit.effective(v.reshape(self.geometry.shape)), self.geometry, None)
+                          .z(self._X, self._Y) for v in b])
+        return z[0] if single else z
+
+    def jacobian(self, V: ArrayLike | None = None) -> Array:
+        if self._linear:
+            return self._Gu.copy()
+        V = np.asarray(V, dtype=float)
+
+        class _P:   # central differences through predict
+            pass
+        p = _P()
+        p.predict, p.vmin, p.vmax = self.predict, self.vmin, self.vmax
+        return model_jacobian(p, V, step=1e-2)
+
+
+@dataclass
+class Achievable:
+    """The best a device can do for a target: voltages, surface and its RMSE (the floor), mm."""
+
+    V: Voltages
+    surface: Array
+    rmse: float
+
+
+def achievable(target: ArrayLike, device: Any, *, n: int | None = None, vmin: float = -1.0, vmax: float = 1.0,
+               neighbour_limit: float | None = 1.0, margin: float = 1e-3, iterations: int = 10,
+               dwell: float = 3.0, window: str = "actuator") -> Achievable:
+    """The achievable floor of a target on a virtual device: the best RMSE any admissible voltages reach.
+
+    ``control.inverse(target, "optimise", forward=DeviceResponse(device))``
+    (constrained Gauss-Newton, :func:`open_loop`) on the device's own response
+    (:class:`DeviceResponse`: its unit and shape stage, every pixel at the given
+    voltage) under the neighbour limit, with the pixel voltages in
+    ``window="actuator"``: ``[vmin, vmax]`` (the actuator's +-1 V by default: what
+    any addressing could give the pixels, so the floor is a lower bound for every
+    device whose pixels stay in that window), or ``window="levels"``: the levels the
+    closed loop may command (shrunk by the device's level offset, see
+    :func:`level_window`). For a linear shape stage the problem is a convex QP,
+    solved exactly. Targets no voltage can make (letters, steps) have a floor > 0;
+    it is what a fair comparison subtracts (:attr:`ClosedLoopResult.excess`).
+    """
+    t = np.asarray(target, dtype=float)
+    nn = int(n if n is not None else t.shape[0])
+    resp = DeviceResponse(device, nn)
+    if window == "levels":
+        vmin, vmax = level_window(device, device_offset(device, dwell), vmin, vmax)
+    elif window != "actuator":
+        raise ValueError(f"window must be 'actuator' or 'levels', got {window!r}")
+    from ..control import inverse
+    V = np.asarray(inverse(t, "optimise", forward=resp, vmin=vmin, vmax=vmax, neighbour_limit=neighbour_limit,
+                           margin=margin), dtype=float)
+    z = resp.predict(V)
+    return Achievable(V, z, float(np.sqrt(np.mean((z - t) ** 2))))

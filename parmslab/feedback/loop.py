@@ -1,0 +1,340 @@
+"""Open loop (:func:`open_loop`, what the paper does) and the closed loop (:func:`closed_loop`);
+the scheme is described in :mod:`parmslab.feedback`."""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import Any, Callable, Optional, Union
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from ..control import ConstraintReport, check_constraints, project_voltages
+from .drive import device_offset, level_window, measure_camera
+from .identification import UnitEstimate, achievable, equivalent_voltages
+from .result import ClosedLoopResult
+from .steps import _clip_model, _moves, _ratchet_step, dls_step, model_jacobian
+from .surrogates import Array, Voltages, _predict
+from .threads import _one_blas_thread
+
+
+@_one_blas_thread
+def open_loop(target: ArrayLike, forward_model: Any, method: str = "optimise", *, vmin: float = -1.0,
+              vmax: float = 1.0, neighbour_limit: float | None = 1.0, margin: float = 1e-3,
+              weights: ArrayLike | None = None, iterations: int = 10) -> Voltages:
+    """Open-loop voltages for a target through the forward model (what the paper does).
+
+    A :class:`~parmslab.models.ForwardMLP` goes through :func:`parmslab.control.inverse`
+    (``method`` "optimise" or "mlp"); any other model (e.g. :class:`PlateSurrogate`) by
+    constrained Gauss-Newton (:func:`dls_step` on the model's own residual, damping
+    1e-3, ``iterations`` steps; one is exact for a linear model). Returns (rows, cols) V.
+    """
+    t = np.asarray(target, dtype=float)
+    if callable(getattr(forward_model, "torch_module", None)):
+        from ..control import default_models, inverse
+        inv = None
+        if method == "mlp":
+            inv = default_models()[1]
+        return np.asarray(inverse(t, method, forward=forward_model, inverse_model=inv, vmin=vmin, vmax=vmax,
+                                  neighbour_limit=neighbour_limit, margin=margin, weights=weights), dtype=float)
+    if method not in ("optimise", "optimize"):
+        raise ValueError(f"method {method!r} needs a ForwardMLP and the shipped inverse model; "
+                         f"{type(forward_model).__name__} supports only 'optimise'")
+    g = forward_model.geometry
+    V = np.zeros(g.shape)
+    for _ in range(int(iterations)):
+        z = _predict(forward_model, V[None])[0]
+        Vn = dls_step(model_jacobian(forward_model, V), t - z, V, damping=1e-3, weights=weights, vmin=vmin,
+                      vmax=vmax, neighbour_limit=neighbour_limit, margin=margin)
+        if np.abs(Vn - V).max() < 1e-6:
+            V = Vn
+            break
+        V = Vn
+    return V
+
+
+@_one_blas_thread
+def closed_loop(target: ArrayLike, device: Any, forward_model: Any, n_iter: int = 3, *,
+                V0: ArrayLike | str = "optimise", measure: Union[str, Callable[[Any], Array]] = "camera",
+                plan: Optional[Callable[[Voltages], Any]] = None, dwell: float = 3.0,
+                damping: float = 0.05, gain: float = 1.0, weights: ArrayLike | None = None,
+                vmin: float = -1.0, vmax: float = 1.0, neighbour_limit: float | None = 1.0,
+                margin: float = 1e-3, reset: bool | str = False, settle: float = 0.0,
+                frames: int = 1, safeguard: bool = True, identify: bool = True,
+                estimate: Optional[UnitEstimate] = None, ratchet: Optional[bool] = None,
+                floor: Union[None, float, str] = None) -> ClosedLoopResult:
+    """Measure, compare with the target, correct through the forward model's Jacobian, repeat.
+
+    With ``identify=True`` (default) every measurement is also turned into the
+    pixels' model-equivalent voltages (:func:`equivalent_voltages`) and the device's
+    per-pixel response is identified from them (:class:`UnitEstimate`: per-pixel
+    gain and offset, and how much of the previous state one application keeps,
+    which is what a charging lag and the mechanical memory look like). The
+    correction is then a damped least-squares step on the measured error through
+    the model's Jacobian scaled by the identified gains, taken from the voltages that
+    would hold the present state (not from the last command: the device carries its
+    state from frame to frame). ``identify=False`` is the plain scheme (model
+    Jacobian, step from the last command).
+
+    Parameters
+    ----------
+    target : array_like
+        (n, n) target heights on ``geometry.sampling_grid(n)``, mm, relative to the pin
+        (``n`` the forward model's grid).
+    device : VirtualDevice or SerialDevice-like
+        Has ``apply(schedule)`` (and ``geometry``; ``measure()`` for the camera chain).
+    forward_model : object
+        ``predict((B, rows, cols) V) -> (B, n, n)`` heights, mm (e.g. a ForwardMLP).
+    n_iter : int
+        Corrections after the open-loop application, 0..50.
+    V0 : array_like or {"optimise", "mlp"}
+        Open-loop voltages, V, or the inverse method (:func:`parmslab.control.inverse`
+        through ``forward_model``; ``"mlp"`` uses the shipped inverse model).
+    measure : {"camera", "grid"} or callable
+        ``"camera"``: :func:`measure_camera` (depth camera + align chain); ``"grid"``:
+        ``device.measure_grid(n)``; a callable ``measure(device) -> (n, n)`` heights, mm.
+    plan : callable, optional
+        ``plan(V) -> Schedule``; default ``scan.progressive(V, dwell, offset=device_offset(device))``.
+    dwell : float
+        Row time of the default progressive scan, s.
+    damping : float
+        Damping ``lambda / sigma_max(J)`` of the least-squares correction, >= 0.
+    gain : float
+        Fraction of each correction to apply, in (0, 2].
+    weights : array_like, optional
+        (n, n) non-negative weights of the grid points.
+    vmin, vmax : float
+        Voltage bounds, V (default the paper's [-1, 1]).
+    neighbour_limit : float or None
+        Strict limit on ``|V_a - V_b|`` between edge-adjacent pixels, V (default 1).
+    margin : float
+        Margin under the neighbour limit, V.
+    reset : bool or "each"
+        Call ``device.reset()`` before the open-loop application (``"each"``: before
+        every application, so each starts discharged and flat).
+    settle : float
+        Virtual seconds to let pass (``device.idle``) before each measurement, s.
+    frames : int
+        Scan frames per application, 1..20 (each frame moves the pixels a further
+        step toward their levels: the pixels carry charge from one frame to the next).
+    safeguard : bool
+        Line search on the measured error: a correction that made the measured RMSE
+        worse makes the next one half as long (and, with ``identify=False``, start
+        again from the best voltages so far); each improvement lets it grow back.
+    identify : bool
+        Identify the device's per-pixel response from the measurements (see above).
+    estimate : UnitEstimate, optional
+        Start from this identification (e.g. ``previous_result.estimate`` in a
+        dynamic sequence on the same device); default the prior of an ideal unit.
+    ratchet : bool, optional
+        The pixels hold their charge and move only toward a level driven beyond
+        their present state from the zero side (a positive level raises a pixel, a
+        negative one lowers it; a pixel at 0 V is not connected and holds), as with
+        a calibrated level offset (a redox dead band or a charge-transfer
+        overpotential). The correction then lowers a positive pixel by driving it
+        just below 0 V or holds it, whichever is nearer the least-squares step, and
+        the identification uses only the pixels that moved. Default: True when the
+        device has a level offset (:func:`device_offset` > 0).
+    floor : float, "device" or None
+        The target's achievable floor, mm (stored in the result for
+        :attr:`ClosedLoopResult.excess`); ``"device"`` computes it with
+        :func:`achievable` (virtual devices only): the best RMSE of this unit with its
+        pixel voltages anywhere in the actuator's +-1 V window (a lower bound).
+
+    Returns
+    -------
+    ClosedLoopResult
+
+    Raises
+    ------
+    DeviceError
+        From the device, with ``.iteration`` (0 = open loop) and ``.partial``
+        (a :class:`ClosedLoopResult` of the iterations completed, or None).
+    """
+    from ..device import DeviceError
+    from ..scan import progressive
+
+    t0 = time.perf_counter()
+    if isinstance(n_iter, bool) or not isinstance(n_iter, (int, np.integer)) or not 0 <= n_iter <= 50:
+        raise ValueError(f"n_iter must be an int in 0..50 corrections, got {n_iter!r}")
+    if not hasattr(forward_model, "predict"):
+        raise TypeError(f"forward_model must have predict(V_batch), got {type(forward_model).__name__}")
+    if not hasattr(device, "apply"):
+        raise TypeError(f"device must have apply(V_or_schedule), got {type(device).__name__}")
+    if not (isinstance(dwell, (int, float)) and 0.001 <= dwell <= 3600):
+        raise ValueError(f"dwell must be a row time in [0.001, 3600] s, got {dwell!r}")
+    if not (isinstance(settle, (int, float)) and 0 <= settle <= 1e6):
+        raise ValueError(f"settle must be in [0, 1e6] s, got {settle!r}")
+    if not (np.isfinite(vmin) and np.isfinite(vmax) and vmin < vmax):
+        raise ValueError(f"need finite vmin < vmax (V), got vmin={vmin!r}, vmax={vmax!r}")
+    if estimate is not None and not isinstance(estimate, UnitEstimate):
+        raise TypeError(f"estimate must be a UnitEstimate (e.g. result.estimate), got {type(estimate).__name__}")
+    g = getattr(device, "geometry", None) or getattr(forward_model, "geometry", None)
+    if g is None:
+        from ..geometry import ArrayGeometry
+        g = ArrayGeometry()
+    try:
+        t = np.asarray(target, dtype=float)
+    except (TypeError, ValueError):
+        raise TypeError("target must be an array of heights (mm)") from None
+    n = int(getattr(forward_model, "n", t.shape[0] if t.ndim == 2 else 0))
+    if t.shape == (n, n, 3):
+        t = t[..., 2]
+    if t.shape != (n, n):
+        raise ValueError(f"target must be an ({n}, {n}) height map in mm for the forward model's grid, got {t.shape}")
+    if not np.all(np.isfinite(t)):
+        raise ValueError("target contains NaN or inf (mm)")
+    offset = device_offset(device, dwell) if plan is None else 0.0
+    vmin, vmax = level_window(device, offset, vmin, vmax)
+    if ratchet is None:
+        ratchet = bool(device_offset(device, dwell) > 0)
+    if reset not in (True, False, "each"):
+        raise ValueError(f"reset must be True, False or 'each', got {reset!r}")
+    if isinstance(frames, bool) or not isinstance(frames, (int, np.integer)) or not 1 <= frames <= 20:
+        raise ValueError(f"frames must be an int in 1..20, got {frames!r}")
+    if isinstance(floor, str):
+        if floor != "device":
+            raise ValueError(f"floor must be a number (mm), 'device' or None, got {floor!r}")
+        if not (hasattr(device, "unit") and hasattr(device, "shape_model")):
+            raise TypeError(f"floor='device' needs a VirtualDevice (unit and shape stage), got {type(device).__name__}")
+        floor_mm = achievable(t, device, n=n, neighbour_limit=neighbour_limit, margin=margin).rmse
+    elif floor is None:
+        floor_mm = float("nan")
+    else:
+        floor_mm = float(floor)
+        if not (math.isfinite(floor_mm) and floor_mm >= 0):
+            raise ValueError(f"floor must be a finite RMSE >= 0 mm, got {floor!r}")
+    # open-loop voltages
+    if isinstance(V0, str):
+        if V0 not in ("optimise", "optimize", "mlp"):
+            raise ValueError(f"V0 must be voltages (V) or 'optimise' / 'mlp', got {V0!r}")
+        V = open_loop(t, forward_model, V0, vmin=vmin, vmax=vmax, neighbour_limit=neighbour_limit,
+                      margin=margin, weights=weights)
+    else:
+        V = g.check_voltages(V0, -1.0, 1.0, name="V0")
+    V = project_voltages(V, vmin=vmin, vmax=vmax, neighbour_limit=neighbour_limit, margin=margin)
+    if plan is None:
+        def plan(v):
+            return progressive(v, dwell, offset=offset)
+    if isinstance(measure, str) and measure in ("camera", "grid") and \
+            not hasattr(device, "measure" if measure == "camera" else "measure_grid"):
+        raise TypeError(f"device {type(device).__name__} has no {'measure' if measure == 'camera' else 'measure_grid'}(); "
+                        "pass measure=callable(device) -> (n, n) heights in mm (e.g. a RealSense capture)")
+    if measure == "camera":
+        def measure_fn(dev):
+            return measure_camera(dev, n)
+    elif measure == "grid":
+        def measure_fn(dev):
+            return np.asarray(dev.measure_grid(n), dtype=float)
+    elif callable(measure):
+        measure_fn = measure
+    else:
+        raise ValueError(f"measure must be 'camera', 'grid' or a callable(device) -> ({n}, {n}) mm, got {measure!r}")
+
+    Vs: list[Array] = []
+    zs: list[Array] = []
+    preds: list[Array] = []
+    rmses: list[float] = []
+    maes: list[float] = []
+    reports: list[ConstraintReport] = []
+    info = {"window_V": (vmin, vmax), "frames": frames, "reset": reset, "safeguard": safeguard,
+            "damping": damping, "gain": gain, "offset_V": offset, "dwell_s": dwell, "identify": identify, "ratchet": ratchet,
+            "measure": measure if isinstance(measure, str) else getattr(measure, "__name__", "callable")}
+    est = estimate if estimate is not None else UnitEstimate.prior(g.shape)
+
+    def partial():
+        k = len(zs)
+        if k == 0:
+            return None
+        return ClosedLoopResult(t, np.array(Vs[:k]), np.array(zs), np.array(preds[:k]), np.array(rmses),
+                                np.array(maes), reports[:k], time.perf_counter() - t0, info, floor_mm,
+                                est if identify else None)
+
+    def checked(z, k):
+        z = np.asarray(z, dtype=float)
+        if z.shape != (n, n):
+            raise ValueError(f"measure returned shape {z.shape}, expected ({n}, {n}) heights in mm")
+        if not np.isfinite(z).any():
+            raise ValueError(f"measurement at iteration {k} has no grid point with data")
+        return z
+
+    def device_call(k, fn):
+        try:
+            return fn()
+        except DeviceError as e:
+            err = DeviceError(f"closed loop stopped at iteration {k} of {n_iter} "
+                              f"({'open loop' if k == 0 else f'correction {k}'}): {e}", code=getattr(e, "code", None))
+            err.iteration = k
+            err.partial = partial()
+            raise err from e
+
+    if reset and hasattr(device, "reset"):
+        device.reset()
+    u_prev = None
+    u_start = None
+    if identify:      # the state before the open loop (flat after a reset; a previous shape in a sequence)
+        u_prev = u_start = equivalent_voltages(forward_model, checked(device_call(0, lambda: measure_fn(device)), 0))
+    best = (V.copy(), None, math.inf)
+    scale = 1.0
+    for k in range(n_iter + 1):
+        rep = check_constraints(V, vmin, vmax, neighbour_limit)
+        if not rep.satisfied:  # cannot happen after the projection; never send it
+            raise RuntimeError(f"internal error: voltages violate the constraints at iteration {k}: {rep}")
+        Vs.append(V.copy())
+        reports.append(rep)
+        preds.append(_predict(forward_model, V[None])[0])
+
+        def actuate_and_measure():
+            if reset == "each" and k > 0 and hasattr(device, "reset"):
+                device.reset()
+            sched = plan(V)
+            for _ in range(int(frames)):
+                device.apply(sched)
+            if settle > 0 and hasattr(device, "idle"):
+                device.idle(float(settle))
+            return measure_fn(device)
+        z = checked(device_call(k, actuate_and_measure), k)
+        ok = np.isfinite(z)
+        e_map = z - t
+        zs.append(z)
+        rmses.append(float(np.sqrt(np.mean(e_map[ok] ** 2))))
+        maes.append(float(np.mean(np.abs(e_map[ok]))))
+        if identify:
+            u_k = equivalent_voltages(forward_model, z, u0=u_prev)
+            u_from = u_start if reset == "each" else u_prev
+            moved = _moves(V, est.hold(u_from)) if ratchet and reset != "each" else None
+            est = est.update(u_from, V, u_k, moved)
+            u_prev = u_k
+        if k == n_iter:
+            break
+        # safeguard (a line search on the measured error): a correction that made the
+        # measured surface worse makes the next step half as long
+        improved = rmses[-1] <= best[2]
+        if improved:
+            best = (V.copy(), z, rmses[-1])
+        if safeguard:
+            scale = min(1.0, scale * 1.5) if improved else scale * 0.5
+        step_gain = min(2.0, gain * scale)
+        if identify:
+            if reset == "each":
+                base, J = est.hold(u_start), model_jacobian(forward_model, _clip_model(forward_model, u_start))
+            else:
+                base, J = est.hold(u_k), model_jacobian(forward_model, _clip_model(forward_model, u_k))
+            J = J * est.gain.ravel()[None, :]
+            if reset == "each":     # from flat: the model of the whole application, not of the step
+                resid = t - z + (J @ (V - base).ravel()).reshape(t.shape)
+            else:
+                resid = t - z
+            V = dls_step(J, resid, base, damping=damping, weights=weights, vmin=vmin, vmax=vmax,
+                         neighbour_limit=neighbour_limit, margin=margin, gain=step_gain)
+            if ratchet and reset != "each":
+                V = _ratchet_step(J, resid, base, V, damping=damping, weights=weights, vmin=vmin, vmax=vmax,
+                                  neighbour_limit=neighbour_limit, margin=margin, gain=step_gain)
+        else:
+            Vb, zb, _ = best if safeguard else (V, z, None)
+            J = model_jacobian(forward_model, Vb)
+            V = dls_step(J, t - zb, Vb, damping=damping, weights=weights, vmin=vmin, vmax=vmax,
+                         neighbour_limit=neighbour_limit, margin=margin, gain=step_gain)
+    return ClosedLoopResult(t, np.array(Vs), np.array(zs), np.array(preds), np.array(rmses), np.array(maes),
+                            reports, time.perf_counter() - t0, info, floor_mm, est if identify else None)
