@@ -1,10 +1,13 @@
 """Benchmarks of the crossbar circuit model (parmslab.circuit).
 
-One full progressive-scan frame (2 N steps of 3 s, Demo IV pattern) simulated
-by :meth:`Crossbar.simulate`; goals: 6 x 6 <= 50 ms, 24 x 24 <= 2 s. "cold" is the
-first call on a new Crossbar (LU and Woodbury updates built), "warm" a repeat
-(all cached). Also: ngspice on the same 6 x 6 frame and the largest pixel
-difference between the two.
+One full progressive-scan frame (2 N steps of 3 s, Demo IV pattern, calibrated level offset)
+simulated by :meth:`Crossbar.simulate`; goals: 6 x 6 <= 50 ms, 24 x 24 <= 2 s. "cold" is the
+first call on a new Crossbar (LU, Woodbury updates and gate columns built), "warm" a repeat
+(all cached). Timed for the default pixel (redox gates: Newton per time step) and for the
+linear network (``charge_transfer=None``). The default pixel is run up to 8 x 8 only: its
+reduced Newton is dense in the conducting gates (nearly all of them in a PS frame), so its cost
+grows like N^6 and a 12 x 12 frame takes minutes. Also: ngspice on the same 6 x 6 frame and the
+largest pixel difference between the two.
 """
 
 from __future__ import annotations
@@ -29,29 +32,35 @@ def _time(f, repeat: int) -> float:
 
 
 def run() -> str:
-    rows = ["| array | nodes | steps | cold (s) | warm, best of 3 (s) | goal (s) |", "|---|---|---|---|---|---|"]
-    for n, goal in ((6, 0.05), (12, None), (24, 2.0)):
-        g = ArrayGeometry(rows=n, cols=n)
-        sch = progressive(demo_patterns(g.shape)["IV"], dwell=3.0)
-        xb = Crossbar(g)
-        t0 = time.perf_counter()
-        xb.simulate(sch)
-        cold = time.perf_counter() - t0
-        warm = _time(lambda: xb.simulate(sch), 3)
-        rows.append(f"| {n} x {n} | {xb.n_nodes} | {len(sch)} | {cold:.3f} | {warm:.3f} | "
-                    f"{'-' if goal is None else goal} |")
+    rows = ["| pixel | array | nodes | steps | cold (s) | warm, best of 2 (s) | goal (s) |",
+            "|---|---|---|---|---|---|---|"]
+    goals = {6: 0.05, 24: 2.0}
+    for label, kw, sizes in (("default (redox gates)", {}, (6, 8)),
+                             ("linear (`charge_transfer=None`)", dict(charge_transfer=None), (6, 12, 24))):
+        for n in sizes:
+            g = ArrayGeometry(rows=n, cols=n)
+            xb = Crossbar(g, **kw)
+            sch = progressive(demo_patterns(g.shape)["IV"], dwell=3.0, offset=xb.level_offset(3.0))
+            t0 = time.perf_counter()
+            xb.simulate(sch)
+            cold = time.perf_counter() - t0
+            warm = _time(lambda: xb.simulate(sch), 2)
+            rows.append(f"| {label} | {n} x {n} | {xb.n_nodes} | {len(sch)} | {cold:.3f} | {warm:.3f} | "
+                        f"{goals.get(n, '-')} |")
     out = ["## Circuit", "",
-           "One progressive-scan frame (Demo IV, 3 s per step, BDF2 with dt = 0.1 s) by "
-           "`Crossbar(g).simulate(progressive(V))`.", ""] + rows
+           "One progressive-scan frame (Demo IV, 3 s per step, calibrated level offset, BDF2 with "
+           "dt = 0.1 s) by `Crossbar(g).simulate(progressive(V, offset=xb.level_offset()))`. "
+           "The goals (6 x 6 <= 50 ms, 24 x 24 <= 2 s) are met by the linear network only; the "
+           "default pixel's Newton is far from them (not met).", ""] + rows
     if shutil.which("ngspice"):
         xb = Crossbar()
-        sch = progressive(demo_patterns()["IV"])
+        sch = progressive(demo_patterns()["IV"], offset=xb.level_offset(3.0))
         tr = xb.simulate(sch)
         t0 = time.perf_counter()
         sp = run_spice(xb, sch)
         ts = time.perf_counter() - t0
-        out += ["", f"ngspice -b on the same 6 x 6 frame: {ts:.2f} s; largest pixel difference "
-                f"{np.max(np.abs(sp.final - tr.final)) * 1e3:.3f} mV (test limit 10 mV = 1 % of 1 V)."]
+        out += ["", f"ngspice -b on the same 6 x 6 frame (default pixel, B-source gates): {ts:.2f} s; largest pixel "
+                f"difference {np.max(np.abs(sp.final - tr.final)) * 1e3:.3f} mV (test limit 10 mV = 1 % of 1 V)."]
     return "\n".join(out) + "\n"
 
 

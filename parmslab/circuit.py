@@ -707,6 +707,22 @@ class Crossbar:
             return self.charge_transfer.current(u, self.pixel_circuit.R_s) - self._g0 * u
         return 2.0 * self._i0 * np.sinh(np.minimum(np.maximum(u / self._a, -60.0), 60.0)) - self._g0 * u
 
+    def _F_dF(self, u: Array) -> tuple[Array, Array]:
+        """Redox gate: ``_F`` and ``_dF`` from one evaluation of the softplus pieces."""
+        gate = self.charge_transfer
+        h, w = gate.threshold, gate.width
+        if w == 0:
+            return self._F(u), self._dF(u)
+        a = (u - h) / w
+        b = (-u - h) / w
+        ea, eb = np.exp(-np.abs(a)), np.exp(-np.abs(b))
+        spa = np.maximum(a, 0.0) + np.log1p(ea)
+        spb = np.maximum(b, 0.0) + np.log1p(eb)
+        siga = np.where(a >= 0, 1.0 / (1.0 + ea), ea / (1.0 + ea))
+        sigb = np.where(b >= 0, 1.0 / (1.0 + eb), eb / (1.0 + eb))
+        g0 = self._g0
+        return self._gg * w * (spa - spb) - g0 * u, self._gg * (siga + sigb) - g0
+
     def _dF(self, u: Array) -> Array:
         if self._redox:
             return self.charge_transfer.conductance(u, self.pixel_circuit.R_s) - self._g0
@@ -747,6 +763,7 @@ class Crossbar:
         redox = self._redox
         inva, g0 = 1.0 / self._a, self._g0
         i0 = 0.0 if redox else self._i0
+        tol_w = 1e-7 if redox else tol       # V: the gate law is piecewise smooth, Newton ends quadratically
         for _ in range(p.size + 1):
             off = ~on
             b = rhs.copy()
@@ -768,15 +785,15 @@ class Crossbar:
                 w = u0[on]
                 for _it in range(60):
                     if redox:
-                        f = self._F(w)
+                        f, df = self._F_dF(w)
                     else:
                         e = np.exp(np.minimum(np.maximum(w * inva, -60.0), 60.0))
                         ei = 1.0 / e
                         f = i0 * (e - ei) - g0 * w
                     r = w + K @ f - wy
-                    if np.abs(r).max() < tol:
+                    if np.abs(r).max() < tol_w:
                         break
-                    J = K * (self._dF(w) if redox else g0 * (0.5 * (e + ei) - 1.0))
+                    J = K * (df if redox else g0 * (0.5 * (e + ei) - 1.0))
                     J[dg] += 1.0
                     w = w + np.minimum(np.maximum(np.linalg.solve(J, -r), -lim), lim)
                 x = y - Z @ f
@@ -973,7 +990,7 @@ class Crossbar:
             for m in range(1, n + 1):
                 if m > 1:
                     rhs = C @ ((2.0 * x - 0.5 * x_prev) / h) + b
-                    x_new = lu2(rhs, x) if nl else lu2(rhs)
+                    x_new = (lu2(rhs, 2.0 * x - x_prev if self._redox else x) if nl else lu2(rhs))
                     x_prev, x = x, x_new
                 if record == "all" or m == n:
                     ts.append(t + m * h)
@@ -1135,6 +1152,8 @@ class AddressingStudy:
         sep = "|---" * (1 + 2 * len(names)) + "|"
         lines = [head, sep]
         for blk in (False, True):
+            if (names[0], "PS", blk) not in self.error:
+                continue
             cells = []
             for n in names:
                 for p in ("DPA", "PS"):
@@ -1146,7 +1165,7 @@ class AddressingStudy:
 
 def table1_study(geometry: Optional[ArrayGeometry] = None, dwell: float = 3.0,
                  dpa_hardware: str = "ideal", offset: Optional[float] = None,
-                 **crossbar_kwargs) -> AddressingStudy:
+                 blockers: tuple = (False, True), **crossbar_kwargs) -> AddressingStudy:
     """Simulate the four demos (:func:`parmslab.scan.demo_patterns`) by DPA and PS, with and without blockers.
 
     DPA: :func:`~parmslab.scan.direct_passive` (``dpa_hardware``, held one PS frame
@@ -1160,8 +1179,10 @@ def table1_study(geometry: Optional[ArrayGeometry] = None, dwell: float = 3.0,
         PS dwell, s.
     dpa_hardware : {"ideal", "rig"}
     offset : float, optional
-        Level offset of both planners, V (default: the crossbar's ``ion_threshold``,
-        which a controller would calibrate out).
+        Level offset of both planners, V (default: the crossbar's calibrated
+        :meth:`Crossbar.level_offset`, which a controller would calibrate out).
+    blockers : tuple of bool
+        Which rows of the table to simulate (default both: without and with blockers).
     **crossbar_kwargs
         Other :class:`Crossbar` arguments.
     """
@@ -1170,7 +1191,10 @@ def table1_study(geometry: Optional[ArrayGeometry] = None, dwell: float = 3.0,
     g = geometry or ArrayGeometry()
     targets = demo_patterns(g.shape)
     achieved, error, possible = {}, {}, {}
-    for blk in (False, True):
+    blks = tuple(bool(b) for b in blockers)
+    if not blks or len(set(blks)) != len(blks):
+        raise ValueError(f"blockers must be a non-empty tuple of distinct bools, got {blockers!r}")
+    for blk in blks:
         xb = Crossbar(g, blockers=blk, **crossbar_kwargs)
         off = xb.level_offset(dwell) if offset is None else float(offset)
         dpa_dwell = 2 * g.rows * dwell

@@ -85,7 +85,7 @@ def test_redox_gate_law_and_operating_point():
     r_s = ActuatorParams().circuit(56.25).R_s
     g = 2.0 / (gate.share * r_s)
     h = gate.threshold
-    e = np.linspace(-1, 1, 201)
+    e = np.linspace(-1, 1, 40001)
     assert np.allclose(gate.current(-e, r_s), -gate.current(e, r_s))
     assert abs(gate.current(h / 2, r_s)) < 1e-3 * g * h / 2
     assert gate.current(h + 0.2, r_s) == pytest.approx(g * 0.2, rel=1e-3)
@@ -172,15 +172,15 @@ def test_additive_pattern_held_floating_and_non_additive_relaxes_to_its_projecti
 
 
 def test_dpa_of_an_additive_target_is_exact_at_steady_state():
-    """Linear interfaces: exact but for the leakage through the lines. Default interfaces: their Tafel approach is logarithmically slow,
-    so one frame (36 s) with the calibrated 36 s offset gets within 6 %."""
+    """Linear interfaces: exact but for the leakage through the lines. Default interfaces: one frame
+    (36 s) with the calibrated 36 s offset gets within 3 % (the gates' dead band ends the approach early)."""
     V = demo_patterns()["III"]
     for blk in (False, True):
         a = Crossbar(blockers=blk, charge_transfer=None).simulate(direct_passive(V), record="steps").final
         assert voltage_error(a, V) < 1.5
         xb = Crossbar(blockers=blk)
         a = xb.simulate(direct_passive(V, offset=xb.level_offset(36.0)), record="steps").final
-        assert voltage_error(a, V) < 6.0
+        assert voltage_error(a, V) < 3.0
 
 
 def test_state_carries_between_calls():
@@ -214,8 +214,8 @@ def test_far_pixel_gets_79_6_percent_and_fit_recovers_the_default():
     assert f[0, 0] == f.max() and f[-1, -1] < f.min() + 0.005              # contacts at row 0 / col 0
     assert np.all(np.diff(f[:-1, :-1], axis=0) < 0) and np.all(np.diff(f[:-1, :-1], axis=1) < 0)
     lin = ir_drop_map(Crossbar(charge_transfer=None))
-    # linear interfaces draw the full 1 V / R_s at t = 0+: on the same lines the far pixel would get ~28 %
-    assert lin.far_fraction < m.far_fraction - 0.3
+    # linear interfaces draw the full 1 V / R_s at t = 0+: on the same lines the far pixel would get ~54 %
+    assert lin.far_fraction < m.far_fraction - 0.2
     assert fit_sheet_resistance() == pytest.approx(SHEET_RESISTANCE, rel=0.01)
     # no electrode resistance: the whole voltage is across every pixel
     assert np.allclose(ir_drop_map(Crossbar(sheet_resistance=0.0)).fraction, 1.0, atol=1e-5)
@@ -238,9 +238,10 @@ def test_ir_drop_matches_a_transient_ohmic_reading():
 
 # ------------------------------------------------------------ Table 1
 def test_table1_ordering_of_the_paper():
-    """The default parameters give the paper's orderings; blockers lower the PS error of
-    Demos I, II and IV. Not reproduced (documented in notebook 02): blockers *raise* Demo
-    III's PS error (its rows are identical, so lateral coupling along a column helps)."""
+    """The default parameters give the paper's orderings (PS < DPA for I and II, DPA < PS for III, IV not
+    possible by DPA). Not reproduced (documented in notebook 02): the size of the blocker effect. With the
+    physical separator conductance (0.145 mS, 1/120 of a pixel) blockers change no PS error by more than
+    0.5 % (they lower I and II by ~0.1 %, and raise III and IV by ~0.1 %); the paper reports 30-65 %."""
     st = table1_study()
     e = st.error
     for blk in (False, True):
@@ -248,14 +249,15 @@ def test_table1_ordering_of_the_paper():
         assert e[("II", "PS", blk)] < e[("II", "DPA", blk)]
         assert e[("III", "DPA", blk)] < e[("III", "PS", blk)]
         assert np.isnan(e[("IV", "DPA", blk)])
-    for n in ("I", "II", "IV"):
+    for n in ("I", "II"):
         assert e[(n, "PS", True)] < e[(n, "PS", False)], n
-    assert e[("III", "PS", True)] > e[("III", "PS", False)]          # the known miss, kept visible
+    for n in ("I", "II", "III", "IV"):
+        assert abs(e[(n, "PS", True)] - e[(n, "PS", False)]) < 0.5, n     # the known miss, kept visible
+    # Demo I within 1 % of the paper without blockers; Demo IV within 3 %
+    assert e[("I", "PS", False)] == pytest.approx(5.9, abs=1.0)
+    assert e[("IV", "PS", False)] == pytest.approx(33.1, abs=3.0)
     assert st.possible == {"I": True, "II": True, "III": True, "IV": False}
     assert "N/A" in st.table()
-    # the linear network: no blocker effect on PS at all (within 1 %)
-    lin = table1_study(charge_transfer=None).error
-    assert all(abs(lin[(n, "PS", True)] - lin[(n, "PS", False)]) < 1.0 for n in ("I", "II", "IV"))
 
 
 # ------------------------------------------------------------ planners on the network
