@@ -227,6 +227,34 @@ def test_apply_charges_the_pixels(forward):
     assert np.corrcoef(px.ravel(), V.ravel())[0, 1] > 0.95
 
 
+def test_link_drives_the_crossbar_with_the_closed_loops_level_offset():
+    """On the crossbar (charge transfer) the frame carries the device's level offset, as the
+    closed loop's and the demos' scans do (``feedback.device_offset``): the pixels end
+    where that scan puts them, not where a plain ``progressive(V, dwell)`` would."""
+    from parmslab.feedback import device_offset, level_window
+    f = _Factory(electrical="crossbar")
+    link = DeviceLink(f, measure=lambda dev: None, geometry=G)
+    probe = _plate_device(electrical="crossbar")               # levels the offset leaves in the 1 V window
+    lo, hi = level_window(probe, device_offset(probe, link.dwell))
+    a = min(0.5, -lo, hi)
+    V = np.round(np.random.default_rng(11).uniform(-a, a, G.shape), 2)
+    res = link.send(V)
+    assert res.ok, res.message
+    dev = f.opened[-1]
+    off = device_offset(dev, link.dwell)
+    assert off > 0.02 and res.offset == off and "level offset" in res.message
+    ref = _plate_device(electrical="crossbar")                 # the closed loop's drive of the same V
+    ref.apply(progressive(V, dwell=link.dwell, offset=device_offset(ref, link.dwell)))
+    np.testing.assert_allclose(dev.state.pixel, ref.state.pixel, atol=1e-9)
+    plain = _plate_device(electrical="crossbar")               # without the offset: visibly elsewhere
+    plain.apply(progressive(V, dwell=link.dwell))
+    assert np.abs(dev.state.pixel - plain.state.pixel).max() > 0.01
+    # independent pixels have no level offset: the plain frame, unchanged
+    f0 = _Factory(electrical="ideal")
+    res0 = DeviceLink(f0, measure=lambda dev: None, geometry=G).send(V)
+    assert res0.ok and res0.offset == 0.0 and received(f0.opened[-1], V)
+
+
 def test_apply_through_the_firmware_protocol(forward):
     f = _Factory("serial")
     p = VoltagePanel(G, predictor=forward, device_factory=f, view="none")

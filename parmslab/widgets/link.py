@@ -39,6 +39,10 @@ class FrameResult:
         ``(M, 3)`` measured points in sheet coordinates, mm (subsampled for display).
     seconds : float
         Wall time, s.
+    offset : float
+        Level offset the scan added to every connected pixel's level, V: the device's,
+        as the closed loop drives it (:func:`parmslab.feedback.device_offset`; 0 for
+        a device without a crossbar stage).
     """
 
     V: Voltages
@@ -50,6 +54,7 @@ class FrameResult:
     measured: Optional[Surface] = None
     cloud: Optional[np.ndarray] = None
     seconds: float = 0.0
+    offset: float = 0.0
 
 
 class DeviceLink:
@@ -129,7 +134,13 @@ class DeviceLink:
 
     @_locked
     def send(self, V: Voltages, progress: Optional[Callable[[int, int], None]] = None) -> FrameResult:
-        """Send ``V`` (V) as a progressive-scan frame, then measure; never raises for device faults."""
+        """Send ``V`` (V) as a progressive-scan frame, then measure; never raises for device faults.
+
+        The scan carries the device's level offset (:func:`parmslab.feedback.device_offset`:
+        the crossbar's ``level_offset`` calibration, 0 V for independent pixels), the
+        same drive as the closed loop's.
+        """
+        from ..feedback import device_offset
         from ..scan import progressive
 
         t0 = time.perf_counter()
@@ -145,6 +156,10 @@ class DeviceLink:
         stage = "opening"
         try:
             dev = self.open()
+            stage = "planning the scan"
+            res.offset = device_offset(dev, self.dwell)
+            if res.offset:
+                sched = progressive(V, dwell=self.dwell, offset=res.offset)
             stage = "running the frame"
             (dev.apply if hasattr(dev, "apply") else dev.run)(sched, progress=cb)
             self.frames += 1
@@ -168,6 +183,8 @@ class DeviceLink:
                     res.cloud = pts
                 res.ok = True
                 res.message = f"frame done ({res.steps_done}/{res.steps} steps) and measured"
+            if res.offset:
+                res.message += f" (level offset {res.offset:.3f} V, as the closed loop drives)"
         except Exception as e:   # a device that drops must leave the panel usable
             self.close()
             where = f"at step {res.steps_done}/{res.steps}" if stage == "running the frame" else f"while {stage}"
