@@ -19,13 +19,33 @@ def _backends(m, V) -> list[str]:
 
     sh = m.shell
     b0 = m.natural_curvature(V, 0.0118)
+    import os
+
+    from parmslab.fem import kernel
+
     x = sh.reference()
-    t = time.perf_counter()
-    for _ in range(3):
-        _, g_, K = sh.gradient_hessian(x, b0)
-    ta = (time.perf_counter() - t) / 3
-    rows = [f"Assembly of energy, gradient and Hessian: {ta * 1e3:.0f} ms.", "",
-            "| backend | numeric factorisation [ms] | solve [ms] |", "|---|---|---|"]
+    x[:, 2] += 0.5 * np.sin(x[:, 0] / 7.0) * np.cos(x[:, 1] / 5.0)   # a generic (bent) state
+
+    def _time(fn, n=5):
+        fn()                                            # warm-up (numba compiles or loads its cache)
+        t = time.perf_counter()
+        for _ in range(n):
+            r = fn()
+        return (time.perf_counter() - t) / n, r
+
+    times = {}
+    for name in (["numba"] if kernel.HAVE_NUMBA else []) + ["numpy"]:
+        os.environ["PARMSLAB_FEM_KERNEL"] = name
+        times[name] = (_time(lambda: sh.gradient_hessian(x, b0))[0], _time(lambda: sh.gradient(x, b0))[0])
+    os.environ.pop("PARMSLAB_FEM_KERNEL", None)
+    # factorisation: the flat sheet's Hessian (positive definite; the pattern, which sets the cost, is
+    # the same at every state)
+    _, g_, K = sh.gradient_hessian(sh.reference(), b0)
+    rows = ["| element loop | energy + gradient + Hessian [ms] | gradient only [ms] |", "|---|---|---|"]
+    rows += [f"| {k} ({'parmslab.fem.kernel' if k == 'numba' else 'element_derivatives'}) | "
+             f"{v[0] * 1e3:.1f} | {v[1] * 1e3:.1f} |" for k, v in times.items()]
+    rows += ["", f"Hessian: {K.shape[0]} free DOFs, {K.nnz} nonzeros.", "",
+             "| backend | numeric factorisation [ms] | solve [ms] |", "|---|---|---|"]
     names = ["superlu"] + (["cholmod"] if linalg.HAVE_CHOLMOD else []) + (["pardiso"] if linalg.HAVE_PARDISO else [])
     for name in names:
         f = linalg.Factoriser(backend=name)

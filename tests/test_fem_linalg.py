@@ -43,3 +43,18 @@ def test_pardiso_inertia_counts_negative_eigenvalues():
 def test_unknown_backend_is_a_clear_error():
     with pytest.raises(ValueError, match="backend must be"):
         Factoriser(backend="umfpack")
+
+
+@pytest.mark.parametrize("backend", ["pardiso", "cholmod"])
+def test_definite_only_skips_the_indefinite_factorisation(backend):
+    if backend == "pardiso" and not linalg.HAVE_PARDISO or backend == "cholmod" and not linalg.HAVE_CHOLMOD:
+        pytest.skip(f"{backend} not installed")
+    K = sp.diags([2.0, -1.0, 3.0]).tocsr() + sp.diags([0.1, 0.1], 1) + sp.diags([0.1, 0.1], -1)
+    f = linalg.Factoriser(backend=backend)
+    assert f.tests_definiteness
+    assert f.factor(K.tocsr(), definite_only=True) is None and f.last_positive_definite is False
+    solve = f.factor((K + 2 * sp.identity(3)).tocsr(), definite_only=True)
+    assert f.last_positive_definite is True
+    b = np.array([1.0, 2.0, 3.0])
+    assert np.allclose((K + 2 * sp.identity(3)) @ solve(b), b)
+    assert not linalg.Factoriser(backend="superlu").tests_definiteness

@@ -144,7 +144,9 @@ class _Pardiso:
             self._sorted = K.has_sorted_indices
         return np.ascontiguousarray(K.data[self._upper], dtype=np.float64)
 
-    def factor(self, K: sp.spmatrix):
+    def factor(self, K: sp.spmatrix, definite_only: bool = False):
+        """Solve function for K; with ``definite_only`` None (and ``inertia`` None) when K is
+        not positive definite, without the indefinite factorisation."""
         data = self._upper_data(K)
         for mt in (2, -2):
             if not self._analysed[mt]:
@@ -154,6 +156,9 @@ class _Pardiso:
                 self._call(mt, 22, data)
             except PardisoError:
                 if mt == 2:
+                    if definite_only:
+                        self.inertia = None
+                        return None
                     continue          # not positive definite: the indefinite factorisation
                 raise
             self.mtype = mt
@@ -240,13 +245,26 @@ class Factoriser:
         self.last_positive_definite: bool | None = None
         self.last_negative: int | None = None
 
-    def factor(self, K: sp.spmatrix):
-        """Return a solve function for K (CSR/CSC, symmetric)."""
+    @property
+    def tests_definiteness(self) -> bool:
+        """Whether ``last_positive_definite`` is known after a factorisation (PARDISO, CHOLMOD)."""
+        return self.backend in ("pardiso", "cholmod")
+
+    def factor(self, K: sp.spmatrix, definite_only: bool = False):
+        """Return a solve function for K (CSR/CSC, symmetric).
+
+        With ``definite_only`` (PARDISO, CHOLMOD) a matrix that is not positive definite
+        returns None after the failed Cholesky factorisation (``last_positive_definite``
+        False), skipping the indefinite factorisation: the test the shifted Newton needs.
+        """
         self.count += 1
         self.last_negative = None
         if self._pardiso is not None:
             try:
-                solve = self._pardiso.factor(K)
+                solve = self._pardiso.factor(K, definite_only)
+                if solve is None:
+                    self.last_positive_definite = False
+                    return None
                 pos, neg = self._pardiso.inertia
                 self.last_negative = neg
                 self.last_positive_definite = neg == 0
@@ -263,6 +281,8 @@ class Factoriser:
                 return f
             except CholmodNotPositiveDefiniteError:
                 self.last_positive_definite = False
+                if definite_only:
+                    return None
             except Exception:  # pragma: no cover
                 self.last_positive_definite = None
         with warnings.catch_warnings():

@@ -173,11 +173,8 @@ def _damped_newton(model: ShellModel, x: Array, b0: Array, opts: NewtonOptions, 
     search on the energy, capped at ``opts.trust`` mm. Otherwise (SuperLU only) it is a
     Levenberg-Marquardt iteration on the energy.
     """
-    probe = fac.factor(model.gradient_hessian(x, b0)[2])
-    stats.factorizations += 1
-    if fac.last_positive_definite is None:
+    if not fac.tests_definiteness:
         return _lm_newton(model, x, b0, opts, fac, stats, max_iter)
-    del probe
     free = model.free
     x = x.copy()
     e, g, K = model.gradient_hessian(x, b0)
@@ -188,7 +185,7 @@ def _damped_newton(model: ShellModel, x: Array, b0: Array, opts: NewtonOptions, 
         gf = g[free]
         # smallest shift (from mu) that makes the Hessian positive definite
         while True:
-            solve = fac.factor(K if mu == 0.0 else (K + mu * I).tocsr())
+            solve = fac.factor(K if mu == 0.0 else (K + mu * I).tocsr(), definite_only=True)
             stats.factorizations += 1
             if fac.last_positive_definite:
                 break
