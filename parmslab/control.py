@@ -24,6 +24,7 @@ import functools
 import os
 import time
 import warnings
+import weakref
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -381,6 +382,124 @@ class _Objective:
         return s.numpy().astype(np.float64), rmse, float(c)
 
 
+class _NumpyMLP:
+    """A StandardisedMLP's weights as NumPy arrays: value, gradient and Jacobian
+    without torch's per-call overhead (a single 36-voltage sample is dominated by it).
+    ``build`` returns None for networks with other layers (the torch path is used)."""
+
+    _ACTS = ("SiLU", "ReLU", "Tanh")
+
+    def __init__(self, layers, xm, xs, ym, ys) -> None:
+        self.layers, self.xm, self.xs, self.ym, self.ys = layers, xm, xs, ym, ys
+
+    @classmethod
+    def build(cls, module):
+        net = getattr(module, "net", None)
+        if net is None or not hasattr(module, "x_mean"):
+            return None
+        layers = []
+        for layer in net:
+            if isinstance(layer, torch.nn.Linear):
+                # float32 weights: the matrix-vector products are memory bound (the 3 x 512
+                # network's float64 weights do not fit in the cache); float32 is twice as fast
+                # and its round-off (1e-7) is far below the surrogate's own error
+                layers.append(("lin", layer.weight.detach().float().numpy().copy(),
+                               layer.bias.detach().float().numpy().copy()))
+            elif type(layer).__name__ in cls._ACTS:
+                layers.append((type(layer).__name__, None, None))
+            else:
+                return None
+        f = lambda t: t.detach().double().numpy().copy()  # noqa: E731
+        return cls(layers, f(module.x_mean), f(module.x_std), f(module.y_mean), f(module.y_std))
+
+    def forward(self, x: Array, keep: bool = False):
+        a = ((x - self.xm) / self.xs).astype(np.float32)
+        tape = []
+        for kind, W, b in self.layers:
+            if kind == "lin":
+                a = W @ a + b
+            else:
+                h = a
+                if kind == "SiLU":
+                    sg = 1.0 / (1.0 + np.exp(-h))
+                    a = h * sg
+                    d = sg * (1.0 + h * (1.0 - sg))
+                elif kind == "ReLU":
+                    a = np.maximum(h, 0.0)
+                    d = (h > 0).astype(float)
+                else:
+                    a = np.tanh(h)
+                    d = 1.0 - a * a
+                if keep:
+                    tape.append(d)
+        return a.astype(np.float64) * self.ys + self.ym, tape
+
+    def vjp(self, tape, gy: Array) -> Array:
+        """Gradient in x of gy . y(x) from a ``forward(..., keep=True)`` tape."""
+        ga = (gy * self.ys).astype(np.float32)
+        k = len(tape)
+        for kind, W, _ in reversed(self.layers):
+            if kind == "lin":
+                ga = ga @ W
+            else:
+                k -= 1
+                ga = ga * tape[k]
+        return ga.astype(np.float64) / self.xs
+
+    def jacobian(self, x: Array) -> Array:
+        """d y / d x, (n_out, n_in)."""
+        _, tape = self.forward(x, keep=True)
+        T = np.diag(1.0 / self.xs).astype(np.float32)
+        k = 0
+        for kind, W, _ in self.layers:
+            if kind == "lin":
+                T = W @ T
+            else:
+                T = tape[k][:, None] * T
+                k += 1
+        return self.ys[:, None] * T.astype(np.float64)
+
+
+class _NumpyObjective:
+    """:class:`_Objective` in NumPy (same interface), without torch's per-call overhead."""
+
+    def __init__(self, net: _NumpyMLP, target: Array, w: Array, free_offset: bool) -> None:
+        self.net = net
+        self.t = np.asarray(target, float).ravel()
+        self.w = np.asarray(w, float).ravel()
+        self.free = free_offset
+        self._x = None
+        self.calls = 0
+
+    def _residual(self, y: Array) -> tuple[Array, float]:
+        r = y - self.t
+        c = -float((self.w * r).sum() / self.w.sum()) if self.free else 0.0
+        return r + c, c
+
+    def _eval(self, x: Array) -> None:
+        if self._x is not None and np.array_equal(x, self._x):
+            return
+        self.calls += 1
+        y, tape = self.net.forward(np.asarray(x, float), keep=True)
+        r, _ = self._residual(y)
+        # with a free offset d(offset)/dy is orthogonal to w r, so df/dy = 2 w r / n either way
+        self._x, self._f = np.array(x, float), float(np.mean(self.w * r * r))
+        self._g = self.net.vjp(tape, 2.0 * self.w * r / r.size)
+
+    def fun(self, x: Array) -> float:
+        self._eval(x)
+        return self._f
+
+    def jac(self, x: Array) -> Array:
+        self._eval(x)
+        return self._g
+
+    def evaluate(self, x: Array) -> tuple[Array, float, float]:
+        y, _ = self.net.forward(np.asarray(x, float))
+        r, c = self._residual(y)
+        return y, float(np.sqrt(np.mean(self.w * r * r))), c
+
+
 def _jacobian(module, x: Array) -> Array:
     """d surface / d V of a StandardisedMLP at ``x`` (forward-mode, float64), (n_out, n_in)."""
     with torch.no_grad():
@@ -456,7 +575,7 @@ def _slsqp_whitened(obj: "_Objective", module, x0: Array, w: Array, lo: float, h
     from scipy.optimize import minimize
 
     k = x0.size
-    J = _jacobian(module, x0)
+    J = module.jacobian(x0) if isinstance(module, _NumpyMLP) else _jacobian(module, x0)
     H = (2.0 / J.shape[0]) * (J.T * w.ravel()) @ J
     H += (1e-8 * np.trace(H) / k + 1e-12) * np.eye(k)
     L = np.linalg.cholesky(H)
@@ -575,6 +694,24 @@ def inverse(
                         margin, weights, free_offset, warm_start, maxiter, ftol, return_result)
 
 
+_NETS: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
+
+
+def _numpy_net(forward) -> "_NumpyMLP | None":
+    """The NumPy copy of a forward model's network, rebuilt when its weights change."""
+    module = forward.torch_module(torch.float32)
+    key = tuple(int(p._version) for p in module.parameters()) + tuple(id(p) for p in module.parameters())
+    hit = _NETS.get(forward)
+    if hit is not None and hit[0] == key:
+        return hit[1]
+    net = _NumpyMLP.build(module)
+    try:
+        _NETS[forward] = (key, net)
+    except TypeError:  # pragma: no cover - not weak-referenceable
+        pass
+    return net
+
+
 def _inverse(target, method, forward, inverse_model, models_dir, vmin, vmax, neighbour_limit, margin,
              weights, free_offset, warm_start, maxiter, ftol, return_result):
     t0 = time.perf_counter()
@@ -620,13 +757,19 @@ def _inverse(target, method, forward, inverse_model, models_dir, vmin, vmax, nei
         if V0.shape != g.shape or not np.all(np.isfinite(V0)):
             raise ValueError(f"warm_start array must be finite with shape {g.shape} (V), got {V0.shape}")
     V0 = proj(V0)
-    # float32 objective: twice as fast as float64 and far more precise than the surrogate itself
-    obj = _Objective(forward.torch_module(torch.float32), t, w, free_offset)
+    # the objective in float64 NumPy (weights cached per model); a network with other layers
+    # goes through torch in float32 (twice as fast as float64, far below the surrogate's error)
+    net = _numpy_net(forward)
+    if net is not None:
+        obj, module = _NumpyObjective(net, t, w, free_offset), net
+    else:
+        module = forward.torch_module(torch.float32)
+        obj = _Objective(module, t, w, free_offset)
     _, rmse0, _ = obj.evaluate(V0.ravel())
 
     x, it, ok, msg = V0.ravel(), 0, True, "inverse MLP (projected onto the constraints)"
     if method == "optimise":
-        xs, it, ok, msg = _solve_slsqp(obj, forward.torch_module(torch.float32), V0.ravel(), w, lo, hi,
+        xs, it, ok, msg = _solve_slsqp(obj, module, V0.ravel(), w, lo, hi,
                                        neighbour_limit, margin, g.shape, maxiter, ftol)
         xs = proj(xs.reshape(g.shape)).ravel()  # remove round-off infeasibility
         if obj.fun(xs) <= obj.fun(x):

@@ -177,3 +177,45 @@ def test_optimise_through_any_model_with_predict():
     assert np.abs(V).max() <= 0.2 + 1e-9 and check_constraints(V, -0.2, 0.2).satisfied
     with pytest.raises(ValueError, match="target"):
         inverse(np.zeros((5, 5)), "optimise", forward=plate)
+
+
+@pytest.mark.parametrize("activation", ["silu", "relu", "tanh"])
+@pytest.mark.parametrize("free_offset", [False, True])
+def test_numpy_objective_matches_torch(activation, free_offset):
+    from parmslab.control import _NumpyMLP, _NumpyObjective, _Objective
+
+    f = ForwardMLP(hidden=(32, 16), activation=activation, seed=3, device="cpu")
+    with torch.no_grad():
+        f.module.y_std.fill_(3.0)
+    m = f.torch_module(torch.float64)
+    net = _NumpyMLP.build(m)
+    rng = np.random.default_rng(0)
+    x = rng.uniform(-1, 1, 36)
+    t, w = rng.normal(size=400), rng.uniform(0.5, 1.5, 400)
+    a, b = _Objective(m, t, w, free_offset), _NumpyObjective(net, t, w, free_offset)
+    assert b.fun(x) == pytest.approx(a.fun(x), rel=1e-5)
+    assert np.abs(b.jac(x) - a.jac(x)).max() < 1e-5 * np.abs(a.jac(x)).max()
+    assert np.abs(net.jacobian(x) - _jacobian(m, x)).max() < 1e-5 * np.abs(_jacobian(m, x)).max()
+    sa, ra, ca = a.evaluate(x)
+    sb, rb, cb = b.evaluate(x)
+    assert np.abs(sa - sb).max() < 1e-5 * np.abs(sa).max() and rb == pytest.approx(ra, rel=1e-5)
+    assert cb == pytest.approx(ca, rel=1e-5, abs=1e-6)
+    # a network with another layer type has no NumPy copy (torch path)
+    m2 = torch.nn.Module()
+    m2.net = torch.nn.Sequential(torch.nn.Linear(36, 4), torch.nn.Softplus(), torch.nn.Linear(4, 400))
+    m2.x_mean = torch.zeros(36)
+    assert _NumpyMLP.build(m2) is None
+
+
+def test_numpy_copy_follows_retraining():
+    from parmslab.control import _numpy_net
+
+    f = random_forward(5)
+    n1 = _numpy_net(f)
+    assert _numpy_net(f) is n1                       # cached
+    V = np.random.default_rng(1).uniform(-1, 1, (30, 6, 6))
+    f.max_epochs = 2
+    f.fit(V, np.random.default_rng(2).normal(size=(30, 20, 20)), progress=False)
+    n2 = _numpy_net(f)
+    x = np.zeros(36)
+    assert np.allclose(n2.forward(x)[0], f.predict(x.reshape(6, 6)).ravel(), atol=1e-4)
