@@ -11,5 +11,7 @@ from .strip import StripSolution, solve_strip
 from .calibrate import CalibrationResult, calibrate_beta
 from .branches import AmplitudeSweep, amplitude_sweep
 from .solver import FEMConvergenceError, NewtonOptions
+from .sensitivity import FEMForward, sheet_sensitivity
 
-__all__ = ["solve_sheet", "solve_strip", "calibrate_beta", "amplitude_sweep", "AmplitudeSweep", "CalibrationResult", "StripSolution", "SheetSolution", "FEMConvergenceError", "NewtonOptions", "sheet_model"]
+__all__ = ["solve_sheet", "solve_strip", "calibrate_beta", "amplitude_sweep", "AmplitudeSweep", "CalibrationResult", "StripSolution", "SheetSolution", "FEMConvergenceError", "NewtonOptions", "sheet_model",
+           "FEMForward", "sheet_sensitivity"]
