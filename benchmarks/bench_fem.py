@@ -118,6 +118,12 @@ def run(n_samples: int = 3, mesh_check: bool = True) -> str:
         sols.append(s)
         out.append(f"| {k} | {time.perf_counter() - t:.1f} | {s.iterations} | {s.factorizations} | "
                    f"{len(s.load_path) - 1} | {s.height_range():.2f} | {s.stability:.3g} | {s.branch} |")
+    from parmslab.fem import sheet_sensitivity
+    t = time.perf_counter()
+    J = sheet_sensitivity(sols[0], 20)
+    out += ["", f"Exact Jacobian dz/dV of sample 0's equilibrium on the 20 x 20 grid ({J.shape[0]} x {J.shape[1]}, "
+            f"`parmslab.fem.sheet_sensitivity`: one factorisation, {J.shape[1]} solves): "
+            f"{time.perf_counter() - t:.2f} s (a finite-difference Jacobian would need {2 * J.shape[1]} nonlinear solves)."]
     out += _dataset_stats()
     if mesh_check:
         a = sols[0]
