@@ -795,7 +795,10 @@ class Crossbar:
                         break
                     J = K * (df if redox else g0 * (0.5 * (e + ei) - 1.0))
                     J[dg] += 1.0
-                    w = w + np.minimum(np.maximum(np.linalg.solve(J, -r), -lim), lim)
+                    dw = np.minimum(np.maximum(np.linalg.solve(J, -r), -lim), lim)
+                    w = w + dw
+                    if redox:
+                        w = np.minimum(np.maximum(w, -6.0), 6.0)   # no gate sees more than the 5 V rails
                 x = y - Z @ f
             else:
                 x = y

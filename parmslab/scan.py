@@ -690,7 +690,7 @@ class Compensation:
     uncompensated_error : float
         Same without compensation, %.
     unreachable : (rows, cols) bool array
-        Pixels whose input hit the limit while still off by more than ``tol``.
+        Pixels still off by more than ``tol`` (at the input limit, or where the iteration did not get there).
     iterations : int
     report : str
         One line per unreachable pixel, or "all pixels within tolerance".
@@ -776,9 +776,12 @@ def compensate(target: Any, crossbar: Any, *, dwell: float = PS_DWELL, method: s
                 break
         _, u, ach = best
     err = np.abs(ach - V)
-    unreach = (np.abs(u) >= v_limit - 1e-9) & (err > tol)
-    lines = [f"pixel ({i}, {j}): target {V[i, j]:+.3f} V, reached {ach[i, j]:+.3f} V at the input limit "
-             f"{u[i, j]:+.3f} V" for i, j in zip(*np.nonzero(unreach))]
+    unreach = err > tol
+    at_lim = np.abs(u) >= v_limit - 1e-9
+    lines = [f"pixel ({i}, {j}): target {V[i, j]:+.3f} V, reached {ach[i, j]:+.3f} V "
+             + (f"at the input limit {u[i, j]:+.3f} V" if at_lim[i, j] else
+                f"with input {u[i, j]:+.3f} V (the iteration did not bring it within {tol} V)")
+             for i, j in zip(*np.nonzero(unreach))]
     return Compensation(inputs=u, schedule=progressive(u, dwell, limit=v_limit, offset=off), achieved=ach,
                         error=voltage_error(ach, V), uncompensated_error=voltage_error(base, V),
                         unreachable=unreach, iterations=it,

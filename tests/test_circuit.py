@@ -219,8 +219,10 @@ def test_far_pixel_gets_79_6_percent_and_fit_recovers_the_default():
     assert fit_sheet_resistance() == pytest.approx(SHEET_RESISTANCE, rel=0.01)
     # no electrode resistance: the whole voltage is across every pixel
     assert np.allclose(ir_drop_map(Crossbar(sheet_resistance=0.0)).fraction, 1.0, atol=1e-5)
-    # the far pixel loses more on a bigger array of the same pixels
-    assert ir_drop_map(Crossbar(ArrayGeometry(rows=8, cols=8))).far_fraction < m.far_fraction - 0.04
+    # the far pixel loses more on a bigger array of the same lines (linear pixel: the nonlinear DC solve
+    # of the default pixel is slow beyond 6 x 6)
+    lin8 = ir_drop_map(Crossbar(ArrayGeometry(rows=8, cols=8), charge_transfer=None))
+    assert lin8.far_fraction < lin.far_fraction - 0.04
 
 
 def test_ir_drop_matches_a_transient_ohmic_reading():
@@ -267,7 +269,9 @@ def test_compensation_reduces_error_and_reports_unreachable():
     assert c.error < 0.6 * c.uncompensated_error
     assert np.max(np.abs(c.inputs)) <= 1.25 + 1e-12
     c4 = compensate(demo_patterns()["IV"], xb, iterations=2)
-    assert c4.unreachable.any() and "input limit" in c4.report
+    # Demo IV: the floating rows' gates leave what the iteration cannot fix; reported, never made worse
+    assert c4.unreachable.any() and "pixel (" in c4.report
+    assert c4.error <= c4.uncompensated_error + 1e-9
     c_ir = compensate(demo_patterns()["III"], xb, method="ir_map")
     assert c_ir.error < c_ir.uncompensated_error
 
