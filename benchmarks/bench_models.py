@@ -131,6 +131,20 @@ def run() -> str:
         for k, r in enumerate(d["samples"]):
             out.append(f"| {k} | {r['height_range']:.1f} | {', '.join(f'{v:.3f}' for v in r['rmse'])} | "
                        f"{', '.join(f'{v:.2f}' for v in r['max_abs'])} |")
+        rms = np.array([v for r in d["samples"] for v in r["rmse"]])
+        mx = np.array([v for r in d["samples"] for v in r["max_abs"]])
+        out += ["", f"Branch switches (max change > 1 mm): {int((mx > 1).sum())} of {mx.size} perturbations; "
+                f"mean squared change {np.mean(rms**2):.3f} mm^2."]
+        try:
+            from parmslab.models.data import load_fem_data
+            z = load_fem_data(ROOT / "data" / "dataset").surface("z").reshape(-1, 400)
+            var = float(np.mean(np.var(z, axis=0)))
+            out += [f"Against the dataset's mean per-point variance of z ({var:.2f} mm^2), the FEM's own "
+                    f"answer under +-{d['samples'][0]['eps']} V per pixel has R2 = {1 - np.mean(rms**2) / var:.4f}: "
+                    "the ceiling no model of V -> z can pass on data at that voltage resolution (an estimate "
+                    f"from {mx.size} perturbations)."]
+        except Exception:  # noqa: BLE001 - no dataset
+            pass
         out.append("")
     return "\n".join(out)
 
