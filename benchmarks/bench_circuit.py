@@ -57,7 +57,7 @@ def run() -> str:
            "dt = 0.1 s) by `Crossbar(g).simulate(progressive(V, offset=xb.level_offset()))`. "
            "Goals: 6 x 6 <= 50 ms, 24 x 24 <= 2 s. The default pixel's Newton per time step is "
            f"{ratio:.0f} x slower than the linear network at 6 x 6: **not met** for the default pixel "
-           "(the linear network met them on an idle machine in an earlier run, commit 2fb951c: 25 ms and 1.0 s). "
+           "(the linear network met them on an idle machine in the last unloaded run, 2026-12-13 23:48: 17 ms and 0.49 s). "
            f"Load average during this run: {load:.1f} on {os.cpu_count()} cores (times scale with it).", ""] + rows
     if shutil.which("ngspice"):
         xb = Crossbar()
