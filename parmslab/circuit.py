@@ -1306,6 +1306,11 @@ def to_spice(crossbar: Crossbar, schedule: Schedule, v0: Union[None, CrossbarSta
     Cm = sp.triu(xb.C, k=1).tocoo()
     lines = [f"* parmslab crossbar {nr}x{nc}, blockers={xb.blockers}, {len(schedule)} steps",
              ".option reltol=1e-5 abstol=1e-12 vntol=1e-8"]
+    if ct:
+        # nodes behind blocked redox gates (and between a series diode and its gate) are nearly
+        # floating: trapezoidal integration stopped there ("timestep too small"); Gear (BDF2, as
+        # our solver) does not
+        lines.append(".option method=gear")
     name = lambda k: "0" if k < 0 else f"n{k}"    # noqa: E731
     c_nodes = set(int(k) for k in xb._node("c", *np.meshgrid(np.arange(nr), np.arange(nc), indexing="ij")).ravel())
     # with a diode, the top double layer hangs from a new node x_k instead of c_k
