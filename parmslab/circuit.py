@@ -1311,6 +1311,9 @@ def to_spice(crossbar: Crossbar, schedule: Schedule, v0: Union[None, CrossbarSta
         # floating: trapezoidal integration stopped there ("timestep too small"); Gear (BDF2, as
         # our solver) does not
         lines.append(".option method=gear")
+        # and more Newton iterations per time point at the switching instants (a 4 x 4 Demo I
+        # frame stopped at 9 s with "timestep too small" on ngspice 39 with the default 10)
+        lines.append(".option itl4=500")
     name = lambda k: "0" if k < 0 else f"n{k}"    # noqa: E731
     c_nodes = set(int(k) for k in xb._node("c", *np.meshgrid(np.arange(nr), np.arange(nc), indexing="ij")).ravel())
     # with a diode, the top double layer hangs from a new node x_k instead of c_k
