@@ -460,8 +460,8 @@ class _NumpyMLP:
         return self.ys[:, None] * T.astype(np.float64)
 
 
-class _NumpyObjective:
-    """:class:`_Objective` in NumPy (same interface), without torch's per-call overhead."""
+class _NumpyObjective(_Objective):
+    """:class:`_Objective` in NumPy (same ``fun``/``jac``/``evaluate``), without torch's per-call overhead."""
 
     def __init__(self, net: _NumpyMLP, target: Array, w: Array, free_offset: bool) -> None:
         self.net = net
@@ -485,14 +485,6 @@ class _NumpyObjective:
         # with a free offset d(offset)/dy is orthogonal to w r, so df/dy = 2 w r / n either way
         self._x, self._f = np.array(x, float), float(np.mean(self.w * r * r))
         self._g = self.net.vjp(tape, 2.0 * self.w * r / r.size)
-
-    def fun(self, x: Array) -> float:
-        self._eval(x)
-        return self._f
-
-    def jac(self, x: Array) -> Array:
-        self._eval(x)
-        return self._g
 
     def evaluate(self, x: Array) -> tuple[Array, float, float]:
         y, _ = self.net.forward(np.asarray(x, float))
