@@ -184,6 +184,11 @@ def test_notebook_08_in_chromium(lab_server):
             bad = [m for m in console if "Could not create a view" in m or "Error setting state" in m]
             assert bad == [], f"widget views failed in the browser: {bad[:5]}"
             for css in ("parms-lab", "parms-pred-map", "parms-surface3d", "parms-canvas", "parms-target-map"):
+                # views render asynchronously after the kernel reports the cells done: wait for them
+                try:
+                    page.wait_for_selector(f".{css}", state="attached", timeout=60_000)
+                except Exception:  # noqa: BLE001 - playwright's TimeoutError
+                    page.screenshot(path=str(OUT / f"missing_{css}.png"), full_page=True)
                 assert page.locator(f".{css}").count() >= 1, f"no rendered .{css} in the page"
 
             # ---------------------------------------------------- 1. drag a slider
