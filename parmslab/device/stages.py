@@ -369,11 +369,26 @@ class FEMShape:
         self.n = n
         self.kwargs = kwargs
 
+    @staticmethod
+    def equivalent(V: Array, beta: float) -> tuple[Array, float]:
+        """``(V / s, beta * s)`` with ``s = max(1, max |V|)``: the same natural curvature
+        ``beta * V`` (the thermal analogy and the conduction solve are linear in V) with the
+        field inside the FEM's [-1, 1] V window. The shape stage sees the unit's *effective*
+        field (gain x pixel voltage + pre-curvature), an equivalent quantity that exceeds
+        1 V for a pixel with gain > 1 at full drive; the pixel voltage itself never does."""
+        V = np.asarray(V, dtype=float)
+        if not np.all(np.isfinite(V)):
+            raise ValueError("effective voltage field contains NaN or inf (V)")
+        s = max(1.0, float(np.max(np.abs(V))) if V.size else 1.0)
+        return V / s, float(beta) * s
+
     def __call__(self, V: Array, geometry: ArrayGeometry, previous: Any = None) -> ShapeResult:
+        from ..laminate import DEFAULT_BETA
         kw = dict(self.kwargs)
         if previous is not None:
             kw["initial"] = previous
-        sol = self._solve(np.asarray(V, dtype=float), geometry=geometry, **kw)
+        Vs, kw["beta"] = self.equivalent(V, kw.get("beta", DEFAULT_BETA))
+        sol = self._solve(Vs, geometry=geometry, **kw)
         hx, hy = geometry.active_size[0] / 2, geometry.active_size[1] / 2
         u = np.asarray(sol.grid(self.n))
         return ShapeResult(np.linspace(-hx, hx, self.n), np.linspace(-hy, hy, self.n), u, sol)

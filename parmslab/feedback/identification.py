@@ -170,15 +170,17 @@ class DeviceResponse:
     charging lag, no crosstalk): the unit's gain and pre-curvature through its shape
     stage, sampled on ``sampling_grid(n)``. Used for the **achievable floor** of a
     target (:func:`achievable`). A linear shape stage (:class:`~parmslab.device.PlateShape`)
-    is tabulated exactly (one solve per pixel); any other stage is called per
-    prediction and differentiated by central differences (slow for the FEM).
+    is tabulated exactly (one solve per pixel); the FEM (:class:`~parmslab.device.FEMShape`)
+    is solved per prediction (ramped from flat) and differentiated exactly by
+    :func:`parmslab.fem.sheet_sensitivity`; any other stage is called per prediction and
+    differentiated by central differences.
     """
 
     kind = "forward"
     field = "z"
 
     def __init__(self, device: Any, n: int = 20) -> None:
-        from ..device.stages import PlateShape
+        from ..device.stages import FEMShape, PlateShape
         self.device = device
         self.geometry = device.geometry
         self.n = int(n)
@@ -187,6 +189,8 @@ class DeviceResponse:
         self._X, self._Y = self.geometry.sampling_grid(self.n)
         shape = device.shape_model
         self._linear = isinstance(shape, PlateShape)
+        self._fem = isinstance(shape, FEMShape)
+        self._sols: dict[bytes, Any] = {}
         if self._linear:
             G = plate_influence(shape, self.geometry, self._X, self._Y)
             self._G = G
@@ -199,16 +203,41 @@ class DeviceResponse:
         b = a.reshape(1, -1) if single else a.reshape(a.shape[0], -1)
         if self._linear:
             z = (b @ self._Gu.T + self._z0).reshape(-1, self.n, self.n)
+        elif self._fem:
+            z = np.stack([self._solution(v)[0].grid(self.n)[..., 2] for v in b])
         else:
             sm = self.device.shape_model
             z = np.stack([sm(self.unit.effective(v.reshape(self.geometry.shape)), self.geometry, None)
                           .z(self._X, self._Y) for v in b])
         return z[0] if single else z
 
+    def _solution(self, v: Array):
+        """The FEM equilibrium (ramped from flat) for flat pixel voltages ``v`` and its window scale."""
+        from ..laminate import DEFAULT_BETA
+        key = np.round(v, 12).tobytes()
+        if key not in self._sols:
+            sm = self.device.shape_model
+            Ve = self.unit.effective(v.reshape(self.geometry.shape))
+            kw = {k: x for k, x in sm.kwargs.items() if k != "beta"}
+            Vs, beta = sm.equivalent(Ve, sm.kwargs.get("beta", DEFAULT_BETA))
+            sol = sm._solve(Vs, geometry=self.geometry, beta=beta, **kw)
+            if len(self._sols) > 16:
+                self._sols.pop(next(iter(self._sols)))
+            self._sols[key] = (sol, beta / sm.kwargs.get("beta", DEFAULT_BETA))
+        return self._sols[key]
+
     def jacobian(self, V: ArrayLike | None = None) -> Array:
         if self._linear:
             return self._Gu.copy()
         V = np.asarray(V, dtype=float)
+        if self._fem:
+            # exact: the implicit-function sensitivity of the equilibrium (one factorisation),
+            # chained through the unit (d Veff / d V = gain) and the window scaling
+            from ..fem import sheet_sensitivity
+            sol, s = self._solution(V.reshape(-1))
+            kw = {k: v for k, v in self.device.shape_model.kwargs.items()
+                  if k in ("h", "laminate", "blockers", "gap_elements")}
+            return sheet_sensitivity(sol, self.n, **kw) / s * self.unit.gain.ravel()[None, :]
 
         class _P:   # central differences through predict
             pass
