@@ -422,3 +422,30 @@ def test_ratchet_step_holds_or_crosses_zero():
     assert V[0, 1] == pytest.approx(-_CROSS)              # crosses 0 V: moves toward 0
     assert V[1, 0] > 0 and V[1, 1] > 0                    # positive levels raise them
     assert _moves(V, s)[1].all()
+
+
+def test_fem_device_response_has_the_exact_jacobian_and_takes_effective_fields_beyond_1V():
+    """DeviceResponse of an FEM-shaped device: the implicit-function Jacobian (through the
+    unit's gains) against central differences of its own predictions; the FEM shape stage
+    accepts an effective field beyond 1 V (a pixel with gain > 1 at full drive)."""
+    from parmslab import ArrayGeometry
+    from parmslab.device import VirtualDevice
+    from parmslab.device.stages import FEMShape, Unit
+    from parmslab.feedback import DeviceResponse
+    g = ArrayGeometry(rows=2, cols=2, margin=0.0)
+    unit = Unit(np.array([[1.25, 0.9], [1.1, 1.0]]), np.full((2, 2), 0.03))
+    dev = VirtualDevice(g, unit=None, timescale=float("inf"), electrical="ideal", shape=FEMShape(n=9))
+    dev.unit = unit                                          # a unit with a gain > 1.2
+    resp = DeviceResponse(dev, 6)
+    V = np.array([[0.3, -0.2], [0.1, 0.25]])
+    J = resp.jacobian(V)
+    assert J.shape == (36, 4)
+    h = 2e-3
+    Jfd = np.stack([(resp.predict(V + h * e.reshape(2, 2)) - resp.predict(V - h * e.reshape(2, 2))).ravel() / (2 * h)
+                    for e in np.eye(4)], axis=1)
+    assert np.abs(J - Jfd).max() < 2e-3 * np.abs(Jfd).max()
+    assert np.abs(Jfd[:, 0]).max() > 0.1                      # a real response, mm/V
+    stage = FEMShape(n=9)
+    z1 = stage(np.full((2, 2), 1.0), g).grid(g, 6)[..., 2]
+    z13 = stage(np.full((2, 2), 1.3), g).grid(g, 6)[..., 2]  # 1.3 V effective: no window error
+    assert np.abs(z13).max() > np.abs(z1).max() * 1.05
