@@ -382,8 +382,8 @@ def test_closed_loop_on_a_dynamic_sequence_carries_state_and_estimate(demo_targe
         t = demo_targets[f"{seq}_step{k}"]
         r = closed_loop(t, dev, model, n_iter=3, measure="grid", floor="device", estimate=est)
         assert _fair(r) <= 0.5, (seq, k, r.summary())
-        if est is not None:                             # the open loop and 3 corrections added
-            assert len(r.estimate.transitions) == len(est.transitions) + 4
+        if est is not None:     # the open loop and 3 corrections added, less any measurement stepped back from
+            assert len(r.estimate.transitions) == len(est.transitions) + 4 - len(r.info["step_backs"])
         est = r.estimate
 
 
@@ -449,3 +449,49 @@ def test_fem_device_response_has_the_exact_jacobian_and_takes_effective_fields_b
     z1 = stage(np.full((2, 2), 1.0), g).grid(g, 6)[..., 2]
     z13 = stage(np.full((2, 2), 1.3), g).grid(g, 6)[..., 2]  # 1.3 V effective: no window error
     assert np.abs(z13).max() > np.abs(z1).max() * 1.05
+
+
+class _Bistable:
+    """A toy multistable sheet: the plate's response, but a pixel driven past 0.3 V flips the
+    sheet onto a second branch (+4 mm bulge in the middle) where it stays until reset."""
+
+    def __init__(self, model):
+        self.geometry, self.model, self.flipped, self.V, self.resets = G, model, False, np.zeros(G.shape), 0
+
+    def reset(self):
+        self.flipped, self.V = False, np.zeros(G.shape)
+        self.resets += 1
+
+    def apply(self, V):
+        self.V = np.asarray(V, float)
+        self.flipped |= bool(np.abs(self.V).max() > 0.3)
+
+    def measure_grid(self, n):
+        z = 1.3 * self.model.predict(self.V)          # the model under-predicts by 30 %
+        if self.flipped:
+            X, Y = G.sampling_grid(n)
+            z = z + 4.0 * np.exp(-(X ** 2 + Y ** 2) / 200.0)
+        return z
+
+
+def test_trust_region_bounds_the_predicted_change_and_step_back_leaves_a_jumped_branch(plate_model):
+    """The trust region caps each correction's predicted change; a correction that carries the
+    sheet onto another branch (the measured change far from the prediction, error up) is undone
+    by a reset and the best voltages, and the loop then ends better than without it."""
+    rng = np.random.default_rng(3)
+    Vt = np.clip(rng.normal(0, 0.2, G.shape), -0.25, 0.25)   # reachable without a flip
+    t = 1.3 * plate_model.predict(Vt)
+    runs = {}
+    for sb in (True, False):
+        dev = _Bistable(plate_model)
+        runs[sb] = closed_loop(t, dev, plate_model, n_iter=4, V0=np.zeros(G.shape), measure="grid",
+                               plan=lambda V: V, identify=False, safeguard=False, gain=1.6, trust=3.0,
+                               step_back=sb)
+    r = runs[True]
+    for size, radius in zip(r.info["predicted_change_mm"], r.info["trust_mm"]):
+        assert size <= radius * 1.05 + 1e-9
+    assert r.info["step_backs"], "the flip was not detected"
+    assert runs[False].final_rmse > 0.5               # without stepping back it stays on the bulge
+    assert r.final_rmse < 0.5 * runs[False].final_rmse
+    with pytest.raises(ValueError, match="trust"):
+        closed_loop(t, _Bistable(plate_model), plate_model, n_iter=1, measure="grid", plan=lambda V: V, trust=-1.0)

@@ -27,8 +27,9 @@ def open_loop(target: ArrayLike, forward_model: Any, method: str = "optimise", *
 
     A :class:`~parmslab.models.ForwardMLP` goes through :func:`parmslab.control.inverse`
     (``method`` "optimise" or "mlp"); any other model (e.g. :class:`PlateSurrogate`) by
-    constrained Gauss-Newton (:func:`dls_step` on the model's own residual, damping
-    1e-3, ``iterations`` steps; one is exact for a linear model). Returns (rows, cols) V.
+    constrained Levenberg-Marquardt (:func:`dls_step` on the model's own residual, damping
+    from 1e-3, a step kept only when it lowers the model's error, at most ``iterations``
+    model evaluations; one step is exact for a linear model). Returns (rows, cols) V.
     """
     t = np.asarray(target, dtype=float)
     if callable(getattr(forward_model, "torch_module", None)):
@@ -42,15 +43,34 @@ def open_loop(target: ArrayLike, forward_model: Any, method: str = "optimise", *
         raise ValueError(f"method {method!r} needs a ForwardMLP and the shipped inverse model; "
                          f"{type(forward_model).__name__} supports only 'optimise'")
     g = forward_model.geometry
-    V = np.zeros(g.shape)
+    w = np.ones(t.shape) if weights is None else np.broadcast_to(np.asarray(weights, dtype=float), t.shape)
+
+    def cost(z):
+        return float(np.sum(w * (z - t) ** 2) / max(np.sum(w), 1e-300))
+
+    # Levenberg-Marquardt: a step is kept only when it lowers the model's error (a nonlinear
+    # model such as the FEM overshoots on full Gauss-Newton steps); one step for a linear model
+    V = project_voltages(np.zeros(g.shape), vmin=vmin, vmax=vmax, neighbour_limit=neighbour_limit, margin=margin)
+    z = _predict(forward_model, V[None])[0]
+    f = cost(z)
+    damping = 1e-3
+    J = None
     for _ in range(int(iterations)):
-        z = _predict(forward_model, V[None])[0]
-        Vn = dls_step(model_jacobian(forward_model, V), t - z, V, damping=1e-3, weights=weights, vmin=vmin,
+        if J is None:
+            J = model_jacobian(forward_model, V)
+        Vn = dls_step(J, t - z, V, damping=damping, weights=weights, vmin=vmin,
                       vmax=vmax, neighbour_limit=neighbour_limit, margin=margin)
         if np.abs(Vn - V).max() < 1e-6:
-            V = Vn
             break
-        V = Vn
+        zn = _predict(forward_model, Vn[None])[0]
+        fn = cost(zn)
+        if fn < f:
+            V, z, f, J = Vn, zn, fn, None
+            damping = max(1e-3, damping / 3.0)
+        else:
+            damping *= 4.0
+            if damping > 10.0:
+                break
     return V
 
 
@@ -63,7 +83,8 @@ def closed_loop(target: ArrayLike, device: Any, forward_model: Any, n_iter: int 
                 margin: float = 1e-3, reset: bool | str = False, settle: float = 0.0,
                 frames: int = 1, safeguard: bool = True, identify: bool = True,
                 estimate: Optional[UnitEstimate] = None, ratchet: Optional[bool] = None,
-                floor: Union[None, float, str] = None) -> ClosedLoopResult:
+                floor: Union[None, float, str] = None, trust: Union[None, float, str] = "auto",
+                step_back: bool = True) -> ClosedLoopResult:
     """Measure, compare with the target, correct through the forward model's Jacobian, repeat.
 
     With ``identify=True`` (default) every measurement is also turned into the
@@ -142,6 +163,22 @@ def closed_loop(target: ArrayLike, device: Any, forward_model: Any, n_iter: int 
         :func:`achievable` (virtual devices only): the best RMSE of this unit with its
         pixel voltages anywhere in the actuator's +-1 V window (a lower bound).
 
+    trust : float, "auto" or None
+        Trust region on the *predicted* shape change of each correction, mm (the largest
+        ``|J dV|`` over the grid): a longer correction is shortened to it. The radius
+        grows (x2, up to 4x its start) when the measured change followed the prediction
+        (within half its size) and the error fell, and halves when it did not. This is
+        what keeps a correction on a multistable sheet from carrying it across a
+        bifurcation on a linear prediction. ``"auto"``: twice the open-loop RMSE, at
+        least 1 mm; None: no trust region (the step is only damped).
+    step_back : bool
+        When a correction predicted to lower the error made the measured RMSE worse by
+        more than a quarter (on a multistable sheet: it jumped to another shape, and
+        hysteresis keeps it there), go back: reset the device (if it has ``reset``) and apply the best voltages so
+        far again, then continue from there with half the trust radius. Applies only
+        with ``reset`` in (True, False) and a device with ``reset``; each step back is
+        one more application (counted in the result's iterations).
+
     Returns
     -------
     ClosedLoopResult
@@ -193,6 +230,11 @@ def closed_loop(target: ArrayLike, device: Any, forward_model: Any, n_iter: int 
         raise ValueError(f"reset must be True, False or 'each', got {reset!r}")
     if isinstance(frames, bool) or not isinstance(frames, (int, np.integer)) or not 1 <= frames <= 20:
         raise ValueError(f"frames must be an int in 1..20, got {frames!r}")
+    if isinstance(trust, str):
+        if trust != "auto":
+            raise ValueError(f"trust must be a radius in mm (> 0), 'auto' or None, got {trust!r}")
+    elif trust is not None and not (isinstance(trust, (int, float)) and math.isfinite(trust) and trust > 0):
+        raise ValueError(f"trust must be a radius in mm (> 0), 'auto' or None, got {trust!r}")
     if isinstance(floor, str):
         if floor != "device":
             raise ValueError(f"floor must be a number (mm), 'device' or None, got {floor!r}")
@@ -239,6 +281,7 @@ def closed_loop(target: ArrayLike, device: Any, forward_model: Any, n_iter: int 
     maes: list[float] = []
     reports: list[ConstraintReport] = []
     info = {"window_V": (vmin, vmax), "frames": frames, "reset": reset, "safeguard": safeguard,
+            "trust": trust, "trust_mm": [], "step_backs": [], "predicted_change_mm": [], "step_back": step_back,
             "damping": damping, "gain": gain, "offset_V": offset, "dwell_s": dwell, "identify": identify, "ratchet": ratchet,
             "measure": measure if isinstance(measure, str) else getattr(measure, "__name__", "callable")}
     est = estimate if estimate is not None else UnitEstimate.prior(g.shape)
@@ -277,6 +320,10 @@ def closed_loop(target: ArrayLike, device: Any, forward_model: Any, n_iter: int 
         u_prev = u_start = equivalent_voltages(forward_model, checked(device_call(0, lambda: measure_fn(device)), 0))
     best = (V.copy(), None, math.inf)
     scale = 1.0
+    radius = radius0 = None          # trust radius, mm (set after the open-loop measurement)
+    z_pred = None                    # predicted next measurement, (n, n) mm
+    step_size = pred_red = rm_ref = 0.0   # its largest predicted change, mm; predicted drop of RMSE^2, mm^2
+    can_step_back = bool(step_back) and reset in (True, False) and hasattr(device, "reset")
     for k in range(n_iter + 1):
         rep = check_constraints(V, vmin, vmax, neighbour_limit)
         if not rep.satisfied:  # cannot happen after the projection; never send it
@@ -300,7 +347,21 @@ def closed_loop(target: ArrayLike, device: Any, forward_model: Any, n_iter: int 
         zs.append(z)
         rmses.append(float(np.sqrt(np.mean(e_map[ok] ** 2))))
         maes.append(float(np.mean(np.abs(e_map[ok]))))
-        if identify:
+        # trust region: did the sheet follow the last correction's prediction?
+        jumped = False
+        rho = None
+        if z_pred is not None:
+            both = ok & np.isfinite(z_pred)
+            miss = float(np.max(np.abs(z - z_pred)[both])) if both.any() else math.inf
+            red_pred = pred_red
+            red_act = rm_ref ** 2 - rmses[-1] ** 2
+            rho = red_act / red_pred if red_pred > 1e-12 else (1.0 if red_act >= 0 else -1.0)
+            # a correction predicted to help that made the error much worse: on a multistable
+            # sheet, the sign of a jump to another shape (the device stays there: hysteresis)
+            jumped = rmses[-1] > 1.25 * best[2] and rho < 0
+            info.setdefault("prediction_miss_mm", []).append(miss)
+            info["predicted_change_mm"].append(step_size)
+        if identify and not jumped:      # a jump to another shape says nothing about the pixels' gains
             u_k = equivalent_voltages(forward_model, z, u0=u_prev)
             u_from = u_start if reset == "each" else u_prev
             moved = _moves(V, est.hold(u_from)) if ratchet and reset != "each" else None
@@ -308,14 +369,45 @@ def closed_loop(target: ArrayLike, device: Any, forward_model: Any, n_iter: int 
             u_prev = u_k
         if k == n_iter:
             break
+        if trust is not None:
+            if radius is None:
+                radius = radius0 = max(1.0, 2.0 * rmses[0]) if trust == "auto" else float(trust)
+            elif rho is not None:
+                if rho < 0.25:
+                    radius *= 0.5
+                elif rho > 0.75 and step_size >= 0.9 * radius:
+                    radius = min(4.0 * radius0, 2.0 * radius)
+            info["trust_mm"].append(radius)
+        z_now, rm_now = z, rmses[-1]
+        if jumped and can_step_back and best[1] is not None:
+            # the sheet jumped to another shape: back to the best voltages from a reset (the
+            # ramped branch of that application), measured again
+            V = best[0].copy()
+            device.reset()
+
+            def reapply():
+                sched = plan(V)
+                for _ in range(int(frames)):
+                    device.apply(sched)
+                if settle > 0 and hasattr(device, "idle"):
+                    device.idle(float(settle))
+                return measure_fn(device)
+            z_now = checked(device_call(k, reapply), k)
+            okb = np.isfinite(z_now)
+            rm_now = float(np.sqrt(np.mean((z_now - t)[okb] ** 2)))
+            info["step_backs"].append((k, rm_now))
+            best = (V.copy(), z_now, rm_now)
+            if identify:
+                u_prev = u_k = equivalent_voltages(forward_model, z_now)
         # safeguard (a line search on the measured error): a correction that made the
         # measured surface worse makes the next step half as long
-        improved = rmses[-1] <= best[2]
+        improved = rm_now <= best[2]
         if improved:
-            best = (V.copy(), z, rmses[-1])
+            best = (V.copy(), z_now, rm_now)
         if safeguard:
             scale = min(1.0, scale * 1.5) if improved else scale * 0.5
         step_gain = min(2.0, gain * scale)
+
         if identify:
             if reset == "each":
                 base, J = est.hold(u_start), model_jacobian(forward_model, _clip_model(forward_model, u_start))
@@ -323,18 +415,52 @@ def closed_loop(target: ArrayLike, device: Any, forward_model: Any, n_iter: int 
                 base, J = est.hold(u_k), model_jacobian(forward_model, _clip_model(forward_model, u_k))
             J = J * est.gain.ravel()[None, :]
             if reset == "each":     # from flat: the model of the whole application, not of the step
-                resid = t - z + (J @ (V - base).ravel()).reshape(t.shape)
+                resid = t - z_now + (J @ (V - base).ravel()).reshape(t.shape)
+                v_from, z_ref = V.copy(), z_now      # the prediction: z_now + J (V_new - V)
             else:
-                resid = t - z
-            V = dls_step(J, resid, base, damping=damping, weights=weights, vmin=vmin, vmax=vmax,
-                         neighbour_limit=neighbour_limit, margin=margin, gain=step_gain)
-            if ratchet and reset != "each":
-                V = _ratchet_step(J, resid, base, V, damping=damping, weights=weights, vmin=vmin, vmax=vmax,
-                                  neighbour_limit=neighbour_limit, margin=margin, gain=step_gain)
+                resid = t - z_now
+                v_from, z_ref = base, z_now
+
+            def correction(sg):
+                Vn = dls_step(J, resid, base, damping=damping, weights=weights, vmin=vmin, vmax=vmax,
+                              neighbour_limit=neighbour_limit, margin=margin, gain=sg)
+                if ratchet and reset != "each":
+                    Vn = _ratchet_step(J, resid, base, Vn, damping=damping, weights=weights, vmin=vmin, vmax=vmax,
+                                       neighbour_limit=neighbour_limit, margin=margin, gain=sg)
+                return Vn
         else:
-            Vb, zb, _ = best if safeguard else (V, z, None)
+            Vb, zb, _ = best if safeguard else (V, z_now, None)
             J = model_jacobian(forward_model, Vb)
-            V = dls_step(J, t - zb, Vb, damping=damping, weights=weights, vmin=vmin, vmax=vmax,
-                         neighbour_limit=neighbour_limit, margin=margin, gain=step_gain)
+            v_from, z_ref = Vb, zb
+
+            def correction(sg):
+                return dls_step(J, t - zb, Vb, damping=damping, weights=weights, vmin=vmin, vmax=vmax,
+                                neighbour_limit=neighbour_limit, margin=margin, gain=sg)
+        V = correction(step_gain)
+        dz = (J @ (V - v_from).ravel()).reshape(t.shape)
+        if radius is not None and float(np.max(np.abs(dz))) > radius:
+            if identify and reset != "each":
+                # the step is taken from the holding voltages (not a command the device had):
+                # shorten it through the gain (the ratchet keeps its structure); the QP is not
+                # linear in the gain, hence a few passes
+                for _shrink in range(4):
+                    size = float(np.max(np.abs(dz)))
+                    if size <= radius * 1.05:
+                        break
+                    step_gain *= radius / size
+                    V = correction(step_gain)
+                    dz = (J @ (V - v_from).ravel()).reshape(t.shape)
+            else:
+                # from an admissible command: the constraints are convex, so the shortened
+                # step stays admissible
+                alpha = radius / float(np.max(np.abs(dz)))
+                V = project_voltages(v_from + alpha * (V - v_from), vmin=vmin, vmax=vmax,
+                                     neighbour_limit=neighbour_limit, margin=margin)
+                dz = (J @ (V - v_from).ravel()).reshape(t.shape)
+        z_pred = z_ref + dz
+        step_size = float(np.max(np.abs(dz)))
+        okp = ok & np.isfinite(z_pred)
+        rm_ref = rm_now if identify else best[2]
+        pred_red = rm_ref ** 2 - float(np.mean((z_pred - t)[okp] ** 2)) if okp.any() else 0.0
     return ClosedLoopResult(t, np.array(Vs), np.array(zs), np.array(preds), np.array(rmses), np.array(maes),
                             reports, time.perf_counter() - t0, info, floor_mm, est if identify else None)
