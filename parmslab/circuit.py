@@ -41,6 +41,14 @@ time stepping started by one backward-Euler step after every step boundary (the
 topology switches there); one sparse LU per time step size (the driver-free
 matrix, symmetric positive definite: symmetric ordering, no pivoting) and a
 Woodbury low-rank update per distinct driver topology, both cached and reused.
+With charge transfer (the default) each time step is nonlinear; the default solver
+(``simulate(method="fast")``) runs Newton's method on the whole sparse network: every Newton
+matrix ``G + alpha C / h + drivers + diag(gate conductances)`` is symmetric positive definite
+with one sparsity pattern, ordered (minimum degree) and analysed once per Crossbar, so an
+iteration is a compiled numeric sparse LDL^T (numba; ~12 k flops at 6 x 6, ~0.3 M at 12 x 12)
+and a solve; the factors are reused while Newton contracts more than 10 x per iteration, and
+every gate is implicit. ``method="reference"`` keeps the former solver (below); the two agree
+within ~5e-5 V on PS and DPA frames (tests), the reference's lag of the non-conducting gates.
 
 Redox gate (the default pixel interface, :class:`RedoxGate`): each PPy / electrolyte
 interface (two per pixel) is a charge transfer in series with its face's double layer and
@@ -50,8 +58,9 @@ than ``h`` (the redox hysteresis of PPy), so the charge stored behind the gates 
 **memory**: floating loops of pixels hold non-additive patterns. Beyond ``h`` the gate is
 ohmic (``share * R_s / 2`` per face, the rest of ``R_s`` is the separator), so an isolated pixel
 driven at ``level + 2 h`` is the foundation's pixel driven at ``level``. Its small-signal
-conductance sits in the linear matrix; the rest is solved per time step by Newton's method on
-the reduced system of the conducting interfaces (:meth:`Crossbar._nl_solve`). In SPICE it is a
+conductance sits in the linear matrix; the rest is solved per time step by Newton's method (the
+fast solver above; the reference solver: on the reduced system of the conducting interfaces,
+:meth:`Crossbar._nl_solve`). In SPICE it is a
 behavioural current source per interface with the same law. The former default, Butler-Volmer
 charge transfer (:class:`ChargeTransfer`, :data:`CHARGE_TRANSFER`), is an option;
 ``charge_transfer=None`` gives the linear network.
@@ -101,6 +110,13 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from numpy.typing import NDArray
 from scipy.optimize import brentq
+
+try:  # pragma: no cover - numba is a dependency; without it simulate() falls back to the reference solver
+    import numba
+    _HAVE_NUMBA = True
+except Exception:  # pragma: no cover
+    numba = None
+    _HAVE_NUMBA = False
 
 from .actuator import ActuatorParams, PixelCircuit
 from .geometry import ArrayGeometry
@@ -303,6 +319,253 @@ CHARGE_TRANSFER: ChargeTransfer = ChargeTransfer(j0=1.0e-7, v_t=round(SPICE_VT, 
 LATERAL_CONDUCTANCE: float = 1.45e-4
 
 
+# ====================================================================== fast path: sparse LDL^T Newton
+# The redox-gate network is linear except the gates, and the matrix of every Newton iteration
+# (G + alpha C / h + drivers + the gates' differential conductances) is symmetric positive definite
+# with ONE sparsity pattern for all topologies (drivers and gates only change values on existing
+# entries). So the fast path orders and analyses that pattern once per Crossbar (minimum degree, an
+# elimination tree) and, per Newton iteration, refactorises only the numbers: an up-looking sparse
+# LDL^T (T. Davis' LDL algorithm) compiled with numba, ~12 k flops for 6 x 6 and ~0.3 M for 12 x 12,
+# against 0.25 M / 16 M for the dense Newton on the gates of the reference path.
+
+def _ldl_symbolic_py(n, Ap, Ai, Lp, Parent, Lnz, Flag):
+    """Elimination tree and column counts of L for the upper triangle (CSC ``Ap``, ``Ai``) of a permuted SPD matrix."""
+    for k in range(n):
+        Parent[k] = -1
+        Flag[k] = k
+        Lnz[k] = 0
+        for p in range(Ap[k], Ap[k + 1]):
+            i = Ai[p]
+            if i < k:
+                while Flag[i] != k:
+                    if Parent[i] == -1:
+                        Parent[i] = k
+                    Lnz[i] += 1
+                    Flag[i] = k
+                    i = Parent[i]
+    Lp[0] = 0
+    for k in range(n):
+        Lp[k + 1] = Lp[k] + Lnz[k]
+
+
+def _ldl_numeric_py(n, Ap, Ai, Ax, Lp, Parent, Lnz, Li, Lx, D, Y, Pattern, Flag):
+    """Numeric LDL^T of the matrix whose upper triangle is (Ap, Ai, Ax); False on a pivot lost to rounding."""
+    for k in range(n):
+        Y[k] = 0.0
+        top = n
+        Flag[k] = k
+        Lnz[k] = 0
+        for p in range(Ap[k], Ap[k + 1]):
+            i = Ai[p]
+            if i <= k:
+                Y[i] += Ax[p]
+                ln = 0
+                while Flag[i] != k:
+                    Pattern[ln] = i
+                    ln += 1
+                    Flag[i] = k
+                    i = Parent[i]
+                while ln > 0:
+                    top -= 1
+                    ln -= 1
+                    Pattern[top] = Pattern[ln]
+        D[k] = Y[k]
+        akk = Y[k]
+        Y[k] = 0.0
+        while top < n:
+            i = Pattern[top]
+            top += 1
+            yi = Y[i]
+            Y[i] = 0.0
+            p2 = Lp[i] + Lnz[i]
+            for p in range(Lp[i], p2):
+                Y[Li[p]] -= Lx[p] * yi
+            l_ki = yi / D[i]
+            D[k] -= l_ki * yi
+            Li[p2] = k
+            Lx[p2] = l_ki
+            Lnz[i] += 1
+        if D[k] <= 1e-13 * akk:      # no correct digit left (e.g. ideal lines, 1e9 S, beside a 1 nS float)
+            return False
+    return True
+
+
+def _ldl_solve_py(n, Lp, Li, Lx, D, X):
+    """Solve ``L D L^T y = X`` in place."""
+    for j in range(n):
+        xj = X[j]
+        for p in range(Lp[j], Lp[j + 1]):
+            X[Li[p]] -= Lx[p] * xj
+    for j in range(n):
+        X[j] /= D[j]
+    for j in range(n - 1, -1, -1):
+        s = X[j]
+        for p in range(Lp[j], Lp[j + 1]):
+            s -= Lx[p] * X[Li[p]]
+        X[j] = s
+
+
+def _symv_py(n, Ap, Ai, Ax, x, y):
+    """``y = A x`` for the symmetric matrix stored as its upper triangle (CSC)."""
+    for k in range(n):
+        y[k] = 0.0
+    for k in range(n):
+        xk = x[k]
+        acc = 0.0
+        for p in range(Ap[k], Ap[k + 1]):
+            i = Ai[p]
+            a = Ax[p]
+            if i == k:
+                acc += a * xk
+            else:
+                acc += a * x[i]
+                y[i] += a * xk
+        y[k] += acc
+
+
+def _gate_py(u, gg, g0, h, wd, kind, i0, a):
+    """Nonlinear remainder of one interface's current and its derivative (kind 0: redox gate, 1: Butler-Volmer)."""
+    if kind == 1:
+        z = min(max(u / a, -60.0), 60.0)
+        e = math.exp(z)
+        return i0 * (e - 1.0 / e) - g0 * u, g0 * (0.5 * (e + 1.0 / e) - 1.0)
+    if wd > 0.0:
+        za = (u - h) / wd
+        zb = (-u - h) / wd
+        ea = math.exp(-abs(za))
+        eb = math.exp(-abs(zb))
+        spa = max(za, 0.0) + math.log1p(ea)
+        spb = max(zb, 0.0) + math.log1p(eb)
+        siga = 1.0 / (1.0 + ea) if za >= 0.0 else ea / (1.0 + ea)
+        sigb = 1.0 / (1.0 + eb) if zb >= 0.0 else eb / (1.0 + eb)
+        return gg * wd * (spa - spb) - g0 * u, gg * (siga + sigb) - g0
+    th = math.tanh(u / h)
+    return gg * (u - h * th) - g0 * u, gg * th * th - g0
+
+
+def _newton_py(n, Ap, Ai, Aval, rhs, x, gp, gq, pos_pp, pos_qq, pos_pq, gg, g0, h, wd, kind, i0, a, lim,
+               tol, maxit, theta, fresh, Lp, Parent, Lnz, Li, Lx, D, Y, Pattern, Flag, J, r, count):
+    """Newton's method on ``A x + E F(E^T x) = rhs`` (the full sparse system), in place on ``x``.
+
+    The matrix ``A + E diag(F'(E^T x)) E^T`` is refactorised (numeric LDL^T only) at the first
+    iteration if ``fresh`` and whenever the update shrinks by less than ``theta`` per iteration;
+    otherwise the last factors are reused (a simplified Newton step). Stops when the update, or its
+    estimated remainder ``d rho / (1 - rho)``, is below ``tol`` (V). Returns the iterations (-1: zero
+    pivot); ``count`` += [iterations, factorisations].
+    """
+    m = gp.size
+    refac = fresh
+    dprev = 0.0
+    for it in range(maxit):
+        _symv(n, Ap, Ai, Aval, x, r)
+        for k in range(n):
+            r[k] -= rhs[k]
+        if refac:
+            for k in range(Aval.size):
+                J[k] = Aval[k]
+        for j in range(m):
+            f, df = _gate(x[gp[j]] - x[gq[j]], gg, g0, h, wd, kind, i0, a)
+            r[gp[j]] += f
+            r[gq[j]] -= f
+            if refac:
+                J[pos_pp[j]] += df
+                J[pos_qq[j]] += df
+                J[pos_pq[j]] -= df
+        if refac:
+            count[1] += 1
+            if not _ldl_numeric(n, Ap, Ai, J, Lp, Parent, Lnz, Li, Lx, D, Y, Pattern, Flag):
+                return -1
+        count[0] += 1
+        _ldl_solve(n, Lp, Li, Lx, D, r)              # r is now -dx
+        big = 0.0
+        for j in range(m):
+            du = abs(r[gp[j]] - r[gq[j]])
+            if du > big:
+                big = du
+        s = 1.0 if big <= lim else lim / big
+        dmax = 0.0
+        for k in range(n):
+            d = s * r[k]
+            x[k] -= d
+            if abs(d) > dmax:
+                dmax = abs(d)
+        if dmax < tol:
+            return it + 1
+        refac = False
+        if it > 0 and s == 1.0:
+            rho = dmax / dprev
+            if rho < 1.0 and dmax * rho / (1.0 - rho) < tol:
+                return it + 1
+            if rho > 0.5 and dmax < 1e3 * tol:     # stalled at the rounding floor (nearly floating islands)
+                return it + 1
+            refac = rho > theta
+        elif s < 1.0:
+            refac = True
+        dprev = dmax
+    # at the rounding floor (nearly floating islands, e.g. the DC solve of ir_drop_map) accept 1000 tol
+    return maxit if dprev < 1e3 * tol else -2
+
+
+def _run_step_py(n, Ap, Ai, A1, A2, Cval, b, x1, x0, nsub, h, gp, gq, pos_pp, pos_qq, pos_pq, gg, g0, hth, wd,
+                 kind, i0, a, lim, tol, maxit, theta, reuse, Lp, Parent, Lnz, Li, Lx, D, Y, Pattern, Flag,
+                 ia, ib, ic, id_, pads, pix_out, pad_out, iters):
+    """One schedule step: a backward-Euler sub-step (matrix values ``A1``) then ``nsub - 1`` BDF2 ones (``A2``).
+
+    ``x1`` (in/out) the state, ``x0`` (in/out) the one before; pixel voltages
+    ``x[ia] - x[ib] + x[ic] - x[id_]`` and pad potentials written per sub-step.
+    """
+    J = np.empty(A1.size)
+    r = np.empty(n)
+    rhs = np.empty(n)
+    hist = np.empty(n)
+    x = np.empty(n)
+    for k in range(nsub):
+        if k == 0:
+            for i in range(n):
+                hist[i] = x1[i] / h
+                x[i] = x1[i]
+        else:
+            for i in range(n):
+                hist[i] = (2.0 * x1[i] - 0.5 * x0[i]) / h
+                x[i] = 2.0 * x1[i] - x0[i]
+        _symv(n, Ap, Ai, Cval, hist, rhs)
+        for i in range(n):
+            rhs[i] += b[i]
+        Ak = A1 if k == 0 else A2
+        fresh = k <= 1 or not reuse          # the matrix changed (new step, or BE -> BDF2)
+        it = _newton(n, Ap, Ai, Ak, rhs, x, gp, gq, pos_pp, pos_qq, pos_pq, gg, g0, hth, wd,
+                     kind, i0, a, lim, tol, maxit, theta, fresh, Lp, Parent, Lnz, Li, Lx, D, Y, Pattern, Flag,
+                     J, r, iters)
+        if it < 0:
+            return it
+        for i in range(n):
+            x0[i] = x1[i]
+            x1[i] = x[i]
+        for j in range(ia.size):
+            pix_out[k, j] = x[ia[j]] - x[ib[j]] + x[ic[j]] - x[id_[j]]
+        for j in range(pads.size):
+            pad_out[k, j] = x[pads[j]]
+    return 0
+
+
+class _FastSolverError(RuntimeError):
+    """The compiled Newton lost a pivot to rounding or did not converge (``method="auto"`` then uses the reference)."""
+
+
+if _HAVE_NUMBA:  # pragma: no branch
+    _jit = numba.njit(cache=True, nogil=True)
+    _ldl_symbolic = _jit(_ldl_symbolic_py)
+    _ldl_numeric = _jit(_ldl_numeric_py)
+    _ldl_solve = _jit(_ldl_solve_py)
+    _symv = _jit(_symv_py)
+    _gate = _jit(_gate_py)
+    _newton = _jit(_newton_py)
+    _run_step = _jit(_run_step_py)
+else:  # pragma: no cover - pure Python: correct but slow; method="auto" then uses the reference solver
+    _ldl_symbolic, _ldl_numeric, _ldl_solve, _symv = _ldl_symbolic_py, _ldl_numeric_py, _ldl_solve_py, _symv_py
+    _gate, _newton, _run_step = _gate_py, _newton_py, _run_step_py
+
+
 @dataclass
 class CrossbarState:
     """Full internal state of a crossbar: every node potential, V.
@@ -468,6 +731,8 @@ class Crossbar:
         self._lu: dict = {}
         self._zc: dict = {}
         self._cal: dict = {}
+        self._fast: Optional[dict] = None
+        self._theta, self._reuse = 0.1, False    # fast-path Newton: refactorise unless the update shrinks 10x
 
     # ------------------------------------------------------------ assembly
     def _build(self) -> None:
@@ -666,6 +931,68 @@ class Crossbar:
             self._lu[key] = sol
         return sol
 
+    # ------------------------------------------------------------ fast path (sparse LDL^T Newton)
+    def _fast_setup(self) -> dict:
+        """Ordering, symbolic LDL^T and value maps of the one sparsity pattern of every Newton matrix (cached)."""
+        if self._fast is not None:
+            return self._fast
+        n = self.n_nodes
+        # the pattern: G (which holds the gates' small-signal part), C and the pad diagonals (in G already)
+        A = (self.G + self.C * (1.5 / self.dt)).tocsc()
+        A = A + sp.csc_matrix((np.ones(self._pads.size), (self._pads, self._pads)), shape=A.shape)
+        lu = spla.splu(A, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options=dict(SymmetricMode=True))
+        best = None
+        for order in (np.argsort(lu.perm_c), np.asarray(lu.perm_c)):    # whichever convention fills less
+            order = order.astype(np.int64)
+            inv = np.empty(n, dtype=np.int64)
+            inv[order] = np.arange(n)
+            U = sp.triu(A[order][:, order], format="csc")
+            U.sort_indices()
+            Ap, Ai = U.indptr.astype(np.int64), U.indices.astype(np.int64)
+            Lp = np.zeros(n + 1, dtype=np.int64)
+            Parent = np.empty(n, dtype=np.int64)
+            _ldl_symbolic(n, Ap, Ai, Lp, Parent, np.empty(n, dtype=np.int64), np.empty(n, dtype=np.int64))
+            if best is None or Lp[n] < best[0]:
+                best = (int(Lp[n]), order, inv, Ap, Ai, Lp, Parent)
+        nnz_l, order, inv, Ap, Ai, Lp, Parent = best
+        keys = np.repeat(np.arange(n, dtype=np.int64), np.diff(Ap)) * n + Ai    # column-major, increasing
+
+        def values(M) -> Array:
+            Mu = sp.triu(M.tocsc()[order][:, order]).tocoo()
+            pos = np.searchsorted(keys, Mu.col.astype(np.int64) * n + Mu.row)
+            out = np.zeros(keys.size)
+            np.add.at(out, pos, Mu.data)
+            return out
+
+        def pos_of(i, j) -> NDArray[np.int64]:
+            i, j = inv[np.asarray(i)], inv[np.asarray(j)]
+            lo, hi = np.minimum(i, j), np.maximum(i, j)
+            p = np.searchsorted(keys, hi * n + lo)
+            assert np.all(keys[p] == hi * n + lo)
+            return p.astype(np.int64)
+
+        nr, nc = self.geometry.shape
+        I, J = np.meshgrid(np.arange(nr), np.arange(nc), indexing="ij")
+        oT, oB = self._outer
+        gp, gq = self._nl_p, self._nl_q
+        self._fast = dict(
+            n=n, order=order, inv=inv, Ap=Ap, Ai=Ai, Lp=Lp, Parent=Parent, nnz_l=nnz_l,
+            Gval=values(self.G), Cval=values(self.C), pad_pos=pos_of(self._pads, self._pads),
+            pads=inv[self._pads], gp=inv[gp], gq=inv[gq],
+            pos_pp=pos_of(gp, gp), pos_qq=pos_of(gq, gq), pos_pq=pos_of(gp, gq),
+            ia=inv[self._node(oT, I, J).ravel()], ib=inv[self._node("a", I, J).ravel()],
+            ic=inv[self._node("b", I, J).ravel()], id=inv[self._node(oB, I, J).ravel()],
+            work=(np.empty(n, dtype=np.int64), np.empty(nnz_l, dtype=np.int64), np.empty(nnz_l),
+                  np.empty(n), np.empty(n), np.empty(n, dtype=np.int64), np.empty(n, dtype=np.int64)))
+        return self._fast
+
+    def _gate_args(self) -> tuple:
+        """Gate law parameters of the compiled Newton: (gg, g0, h, w, kind, i0, a, step limit)."""
+        if self._redox:
+            gate = self.charge_transfer
+            return (self._gg, self._g0, gate.threshold, gate.width, 0, 0.0, 1.0, 1.0)
+        return (0.0, self._g0, 1.0, 0.0, 1, self._i0, self._a, 4 * self._a)
+
     # ------------------------------------------------------------ calibration
     def level_offset(self, dwell: float = 3.0, level: float = 1.0) -> float:
         """Level offset, V, that a controller calibrates on one pixel of this crossbar.
@@ -745,7 +1072,7 @@ class Crossbar:
         return np.column_stack([cache[int(k)] for k in ks])
 
     def _nl_solve(self, sol, key, rhs: Array, x_guess: Array, tol: float = 1e-9) -> Array:
-        """Solve ``A x + E F(E^T x) = rhs`` for the interface currents ``F`` (the linear part's solver ``sol``).
+        """Reference solver (``simulate(method="reference")``): ``A x + E F(E^T x) = rhs`` for the currents ``F``.
 
         Interfaces whose small-signal conductance at ``x_guess`` is below 2 % of the
         pixel's ``1 / R_s`` carry their current at ``x_guess`` (explicit: they pass
@@ -924,7 +1251,7 @@ class Crossbar:
         schedule.validate()
 
     def simulate(self, schedule: Schedule, v0: Union[None, CrossbarState, Array] = None,
-                 record: str = "all") -> Trace:
+                 record: str = "all", method: str = "auto") -> Trace:
         """Transient simulation of a schedule (sparse MNA, BDF2, LU cached per topology).
 
         Parameters
@@ -936,6 +1263,15 @@ class Crossbar:
             itself), or pixel voltages (V).
         record : {"all", "steps"}
             Store every internal time step or only the step boundaries.
+        method : {"auto", "fast", "reference"}
+            How the interfaces' nonlinearity is solved per time step (same time grid, same
+            BDF2). ``"fast"``: Newton's method on the whole sparse network with a compiled
+            sparse LDL^T refactorised per iteration on one fixed ordering (needs numba);
+            ``"reference"``: the former solver (Woodbury updates of one LU per time step size,
+            Newton on the dense system of the conducting interfaces, the others lagged by one
+            step). They agree within 1e-4 V (tests). ``"auto"``: ``"fast"`` with charge transfer
+            (redox gate or Butler-Volmer) when numba is available, the reference solver
+            otherwise (and always for the linear network and the exploratory dead band).
 
         Returns
         -------
@@ -944,6 +1280,20 @@ class Crossbar:
         self.check_schedule(schedule)
         if record not in ("all", "steps"):
             raise ValueError(f"record must be 'all' or 'steps', got {record!r}")
+        if method not in ("auto", "fast", "reference"):
+            raise ValueError(f"method must be 'auto', 'fast' or 'reference', got {method!r}")
+        nl = self.charge_transfer is not None
+        if method == "fast" and not nl:
+            raise ValueError("method='fast' is for a network with charge transfer (charge_transfer=None is linear "
+                             "and already direct; ion_threshold uses its active-set solver)")
+        if method == "fast" or (method == "auto" and nl and _HAVE_NUMBA):
+            try:
+                return self._simulate_fast(schedule, v0, record)
+            except _FastSolverError:
+                if method == "fast":
+                    raise
+                # ill-conditioned networks (ideal lines or drivers beside floating ones: pivots lost to
+                # rounding in the LDL^T without pivoting) go to the reference solver
         st = self.initial_state(v0)
         nr, nc = self.geometry.shape
         x = st.v.copy()
@@ -1005,6 +1355,56 @@ class Crossbar:
         pixel = np.array(pix).reshape(-1, nr, nc)
         return Trace(t=np.array(ts), pixel=pixel, final=pixel[-1].copy(), line_currents=np.array(cur),
                      state=CrossbarState(x, (nr, nc), t, ion), step_index=np.array(sidx, dtype=np.int64),
+                     step_end=np.array(step_end))
+
+
+    def _simulate_fast(self, schedule: Schedule, v0, record: str) -> Trace:
+        """:meth:`simulate` by the compiled sparse Newton (see ``method``): the same time grid and BDF2."""
+        fs = self._fast_setup()
+        st = self.initial_state(v0)
+        nr, nc = self.geometry.shape
+        npx, npad = nr * nc, self._pads.size
+        n, order, inv = fs["n"], fs["order"], fs["inv"]
+        x1 = np.ascontiguousarray(st.v[order])
+        x0 = x1.copy()
+        t = st.t
+        gg, g0, hh, ww, kind, i0, aa, lim = self._gate_args()
+        Cval, Gval = fs["Cval"], fs["Gval"]
+        ts, pix, cur, sidx, step_end = [np.array([t])], [(self.P @ st.v)[None, :]], [np.zeros((1, nr + nc))], [[-1]], []
+        iters = np.zeros(2, dtype=np.int64)
+        Lnz, Li, Lx, D, Y, Pattern, Flag = fs["work"]
+        for k, step in enumerate(schedule.steps):
+            gdrv, vsrc = self._drivers(step, schedule.hardware, schedule.vref)
+            nsub = max(2, int(math.ceil(step.dwell / self.dt - 1e-9)))
+            h = step.dwell / nsub
+            base = Gval.copy()
+            base[fs["pad_pos"]] += gdrv
+            A1 = base + Cval * (1.0 / h)
+            A2 = base + Cval * (1.5 / h)
+            b = np.zeros(n)
+            b[fs["pads"]] = gdrv * vsrc
+            pix_k = np.empty((nsub, npx))
+            pad_k = np.empty((nsub, npad))
+            rc = _run_step(n, fs["Ap"], fs["Ai"], A1, A2, Cval, b, x1, x0, nsub, h, fs["gp"], fs["gq"],
+                           fs["pos_pp"], fs["pos_qq"], fs["pos_pq"], gg, g0, hh, ww, kind, i0, aa, lim,
+                           1e-9, 100, self._theta, self._reuse, fs["Lp"], fs["Parent"], Lnz, Li, Lx, D, Y, Pattern, Flag,
+                           fs["ia"], fs["ib"], fs["ic"], fs["id"], fs["pads"], pix_k, pad_k, iters)
+            if rc != 0:
+                raise _FastSolverError(f"fast solver: {'zero pivot' if rc == -1 else 'Newton did not converge'} "
+                                   f"in schedule step {k}; use method='reference'")
+            keep = slice(None) if record == "all" else slice(nsub - 1, nsub)
+            ts.append(t + h * np.arange(1, nsub + 1)[keep])
+            pix.append(pix_k[keep])
+            cur.append((gdrv * (vsrc - pad_k))[keep])
+            sidx.append([k] * len(ts[-1]))
+            t += step.dwell
+            step_end.append(pix_k[-1].reshape(nr, nc))
+        self._fast_iterations = (int(iters[0]), int(iters[1]))
+        pixel = np.concatenate(pix).reshape(-1, nr, nc)
+        x = x1[inv]
+        return Trace(t=np.concatenate(ts), pixel=pixel, final=pixel[-1].copy(), line_currents=np.concatenate(cur),
+                     state=CrossbarState(x, (nr, nc), t, None),
+                     step_index=np.concatenate([np.asarray(s, dtype=np.int64) for s in sidx]),
                      step_end=np.array(step_end))
 
 
@@ -1079,15 +1479,43 @@ def ir_drop_map(crossbar: Crossbar) -> IRDrop:
     return IRDrop(fraction=frac, far_pixel=far, far_fraction=float(frac[far]))
 
 
-def _ir_drop_nonlinear(xb: Crossbar, g_src: float = 1e6) -> IRDrop:
+def _ir_drop_nonlinear(xb: Crossbar, g_src: float = 1e6, method: str = "auto") -> IRDrop:
     """:func:`ir_drop_map` with the charge-transfer interfaces: one nonlinear DC solve per pixel.
 
     Double layers shorted (the ohmic state), 1 V and 0 V behind ``1 / g_src`` at the
     two pads, the interfaces at their operating point (Newton, as in the transient).
     """
     nr, nc = xb.geometry.shape
-    base = xb.G + xb.C * 1e9
     frac = np.empty((nr, nc))
+    if method == "fast" or (method == "auto" and _HAVE_NUMBA):
+        # the compiled sparse Newton of the transient (same pattern: only values change per pixel)
+        fs = xb._fast_setup()
+        n, inv = fs["n"], fs["inv"]
+        gg, g0, hh, ww, kind, i0, aa, lim = xb._gate_args()
+        Lnz, Li, Lx, D, Y, Pattern, Flag = fs["work"]
+        base = fs["Gval"] + fs["Cval"] * 1e6    # shorted double layers (1e9 as below loses the LDL pivots)
+        J, r, count = np.empty(base.size), np.empty(n), np.zeros(2, dtype=np.int64)
+        for i in range(nr):
+            for j in range(nc):
+                A = base.copy()
+                A[fs["pad_pos"][i]] += g_src
+                A[fs["pad_pos"][nr + j]] += g_src
+                pr, pc_ = int(inv[xb._row_pad[i]]), int(inv[xb._col_pad[j]])
+                rhs = np.zeros(n)
+                rhs[pc_] = g_src * 1.0
+                x = np.zeros(n)
+                rc = _newton(n, fs["Ap"], fs["Ai"], A, rhs, x, fs["gp"], fs["gq"], fs["pos_pp"], fs["pos_qq"],
+                             fs["pos_pq"], gg, g0, hh, ww, kind, i0, aa, lim, 1e-9, 60, xb._theta, True,
+                             fs["Lp"], fs["Parent"], Lnz, Li, Lx, D, Y, Pattern, Flag, J, r, count)
+                if rc < 0:
+                    if method == "fast":
+                        raise _FastSolverError(f"ir_drop_map: the fast Newton failed ({rc}) at pixel ({i}, {j})")
+                    return _ir_drop_nonlinear(xb, g_src, method="reference")
+                frac[i, j] = ((x[inv[xb._node("c", i, j)]] - x[inv[xb._node("r", i, j)]])
+                              / (x[pc_] - x[pr]))
+        far = (nr - 1, nc - 1)
+        return IRDrop(fraction=frac, far_pixel=far, far_fraction=float(frac[far]))
+    base = xb.G + xb.C * 1e9
     saved = getattr(xb, "_on", None)
     for i in range(nr):
         for j in range(nc):

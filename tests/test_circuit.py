@@ -152,6 +152,67 @@ def test_default_crossbar_holds_a_non_additive_pattern_over_a_frame():
     assert lin.mean() > 3.0 * held.mean()
 
 
+# ------------------------------------------------------------ fast solver against the reference solver
+def _random_target(seed: int = 7, shape=(6, 6)) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    V = np.round(rng.uniform(-1.0, 1.0, shape), 2)
+    V[rng.random(shape) < 0.3] = 0.0
+    return V
+
+
+@pytest.mark.parametrize("planner", ["PS", "DPA"])
+def test_fast_solver_matches_the_reference_solver_on_a_random_frame(planner):
+    """The compiled sparse Newton (default) and the former solver (dense Newton on the conducting gates,
+    the others lagged one step) integrate the same network on the same BDF2 grid: every pixel at every
+    time step within 1e-3 V (observed ~2e-5 V, the lag of the reference), line currents within 1e-5 A,
+    and the final states continue alike."""
+    V = _random_target()
+    xb = Crossbar()
+    if planner == "PS":
+        sch = progressive(V, dwell=3.0, offset=xb.level_offset(3.0))
+    else:
+        sch = direct_passive(V, dwell=36.0, offset=xb.level_offset(36.0))
+    fast = xb.simulate(sch, method="fast")
+    ref = xb.simulate(sch, method="reference")
+    assert fast.pixel.shape == ref.pixel.shape and np.array_equal(fast.t, ref.t)
+    assert np.array_equal(fast.step_index, ref.step_index)
+    assert np.max(np.abs(fast.pixel - ref.pixel)) < 1e-3
+    assert np.max(np.abs(fast.line_currents - ref.line_currents)) < 1e-5
+    assert np.max(np.abs(fast.state.v - ref.state.v)) < 1e-3
+    assert np.abs(fast.final).max() > 0.1                      # something was written
+    # continuing from either state with the other solver gives the same pixels
+    idle = Schedule([Step(rows=(None,) * 6, cols=(None,) * 6, dwell=3.0)], shape=(6, 6))
+    a = xb.simulate(idle, v0=fast.state, method="reference", record="steps").final
+    b = xb.simulate(idle, v0=ref.state, method="fast", record="steps").final
+    assert np.max(np.abs(a - b)) < 1e-3
+    # record="steps" keeps the step ends of the full record
+    st = xb.simulate(sch, record="steps")
+    assert np.allclose(st.step_end, fast.step_end, atol=1e-12) and st.t.size == len(sch) + 1
+
+
+def test_fast_solver_butler_volmer_option_and_method_checks():
+    g = ArrayGeometry(rows=3, cols=3)
+    V = np.array([[1.0, 0, 0], [0, -0.5, 0], [0, 0, 0.3]])
+    xb = Crossbar(g, charge_transfer=CHARGE_TRANSFER)
+    sch = progressive(V, offset=xb.level_offset(3.0))
+    d = np.abs(xb.simulate(sch, method="fast").pixel - xb.simulate(sch, method="reference").pixel).max()
+    assert d < 1e-3, d
+    with pytest.raises(ValueError, match="method"):
+        xb.simulate(sch, method="dense")
+    with pytest.raises(ValueError, match="linear"):
+        Crossbar(g, charge_transfer=None).simulate(sch, method="fast")
+
+
+def test_fast_ir_drop_matches_the_reference_dc_solve():
+    from parmslab.circuit import _ir_drop_nonlinear
+
+    xb = Crossbar(ArrayGeometry(rows=4, cols=4))
+    a = _ir_drop_nonlinear(xb, method="fast").fraction
+    b = _ir_drop_nonlinear(xb, method="reference").fraction
+    assert np.max(np.abs(a - b)) < 1e-5
+    assert np.all((a > 0.5) & (a < 1.0))
+
+
 # ------------------------------------------------------------ network physics
 def test_additive_pattern_held_floating_and_non_additive_relaxes_to_its_projection():
     """Linear interfaces: at rest with every line floating a pixel pattern is an equilibrium iff it is
