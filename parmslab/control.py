@@ -394,6 +394,10 @@ class _NumpyMLP:
 
     @classmethod
     def build(cls, module):
+        members = getattr(module, "members", None)
+        if members is not None:         # an EnsembleModule: the mean of its members
+            nets = [cls.build(m) for m in members]
+            return None if any(n is None for n in nets) else _NumpyEnsemble(nets)
         net = getattr(module, "net", None)
         if net is None or not hasattr(module, "x_mean"):
             return None
@@ -460,6 +464,23 @@ class _NumpyMLP:
         return self.ys[:, None] * T.astype(np.float64)
 
 
+class _NumpyEnsemble(_NumpyMLP):
+    """The mean of several :class:`_NumpyMLP` (an ensemble's members): same interface."""
+
+    def __init__(self, nets: list) -> None:
+        self.nets = nets
+
+    def forward(self, x: Array, keep: bool = False):
+        outs = [m.forward(x, keep) for m in self.nets]
+        return sum(o[0] for o in outs) / len(outs), [o[1] for o in outs]
+
+    def vjp(self, tape, gy: Array) -> Array:
+        return sum(m.vjp(t, gy) for m, t in zip(self.nets, tape)) / len(self.nets)
+
+    def jacobian(self, x: Array) -> Array:
+        return sum(m.jacobian(x) for m in self.nets) / len(self.nets)
+
+
 class _NumpyObjective(_Objective):
     """:class:`_Objective` in NumPy (same ``fun``/``jac``/``evaluate``), without torch's per-call overhead."""
 
@@ -493,7 +514,10 @@ class _NumpyObjective(_Objective):
 
 
 def _jacobian(module, x: Array) -> Array:
-    """d surface / d V of a StandardisedMLP at ``x`` (forward-mode, float64), (n_out, n_in)."""
+    """d surface / d V of a StandardisedMLP (or an ensemble's mean) at ``x`` (forward-mode, float64), (n_out, n_in)."""
+    members = getattr(module, "members", None)
+    if members is not None:
+        return sum(_jacobian(m, x) for m in members) / len(members)
     with torch.no_grad():
         v = torch.as_tensor(x, dtype=module.x_mean.dtype)
         a = ((v - module.x_mean) / module.x_std).reshape(1, -1)

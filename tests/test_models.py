@@ -320,3 +320,62 @@ def test_shipped_models_load_and_reproduce_their_metrics():
         assert ev.inverse_r2 == pytest.approx(m["evaluation"]["inverse_r2"], abs=1e-6)
     V = inverse(fwd.predict(np.zeros((6, 6))), "optimise")       # the shipped pair through control
     assert V.shape == (6, 6) and V.constraints.satisfied
+
+
+def test_ensemble_is_the_mean_of_its_members_saves_loads_and_resumes(tmp_path):
+    """ForwardMLP(members=k): k seeds trained in turn, the mean predicted, saved and loaded
+    as one file; a run killed after a member finished does not train that member again;
+    the NumPy objective of control.inverse and both Jacobians agree with torch."""
+    import torch
+    from parmslab.control import _jacobian, _numpy_net
+    from parmslab.feedback import model_jacobian
+    from parmslab.models import EnsembleModule
+    rng = np.random.default_rng(4)
+    V = rng.uniform(-1, 1, (120, 6, 6))
+    Y = np.tanh(V.reshape(120, -1) @ rng.normal(size=(36, 9)) / 4).reshape(120, 3, 3)
+    m = ForwardMLP(n=3, hidden=(16,), members=3, max_epochs=8, patience=50, seed=5)
+    ck = tmp_path / "f.ckpt"
+    m.fit(V, Y, progress=False, checkpoint=ck)
+    assert isinstance(m.module, EnsembleModule) and len(m.module.members) == 3
+    assert [d["seed"] for d in m.metadata["members"]] == [5, 6, 7]
+    x = torch.as_tensor(V[:4].reshape(4, -1), dtype=torch.float32)
+    with torch.no_grad():
+        mean = sum(mm(x) for mm in m.module.members).numpy() / 3
+        one = m.module.members[0](x).numpy()
+    P = m.predict(V[:4]).reshape(4, -1)
+    assert np.allclose(P, mean, atol=1e-6) and not np.allclose(P, one, atol=1e-4)
+    m.save(tmp_path / "e.pt")
+    m2 = load_model(tmp_path / "e.pt")
+    assert m2.members == 3 and np.array_equal(m2.predict(V[:4]), m.predict(V[:4]))
+    net = _numpy_net(m)
+    y, _ = net.forward(V[0].ravel())
+    assert np.abs(y - P[0]).max() < 1e-5
+    J = _jacobian(m.torch_module(torch.float64), V[0].ravel())
+    assert np.abs(net.jacobian(V[0].ravel()) - J).max() < 1e-5 * max(1.0, np.abs(J).max())
+    assert np.abs(model_jacobian(m, V[0]) - J).max() < 1e-9
+    # resume: member 0 finished (its .done file), then the run died; it is loaded, not retrained
+    m3 = ForwardMLP(n=3, hidden=(16,), members=2, max_epochs=5, patience=50, seed=1)
+    calls = []
+    m3.fit(V, Y, progress=False, checkpoint=tmp_path / "r.ckpt", callback=lambda e, h: calls.append(e))
+    first = m3.module.members[0].net[0].weight.detach().clone()
+    import shutil
+    done = tmp_path / "r.ckpt.m0.done"
+    assert not done.exists()                    # cleaned up after a complete fit
+    m4 = ForwardMLP(n=3, hidden=(16,), members=2, max_epochs=5, patience=50, seed=1)
+    n_before = len(calls)
+
+    def die(e, h, state={"member": 0}):
+        calls.append(e)
+        if (tmp_path / "r2.ckpt.m0.done").exists():
+            raise KeyboardInterrupt             # killed while training member 1
+    with pytest.raises(KeyboardInterrupt):
+        m4.fit(V, Y, progress=False, checkpoint=tmp_path / "r2.ckpt", callback=die)
+    assert (tmp_path / "r2.ckpt.m0.done").exists()
+    m5 = ForwardMLP(n=3, hidden=(16,), members=2, max_epochs=5, patience=50, seed=1)
+    k = len(calls)
+    m5.fit(V, Y, progress=False, checkpoint=tmp_path / "r2.ckpt", callback=lambda e, h: calls.append(e))
+    assert len(calls) - k < 5 + 1               # only member 1 trained (at most its 5 epochs)
+    assert torch.equal(m5.module.members[0].net[0].weight, first)
+    shutil.rmtree(tmp_path, ignore_errors=True)
+    with pytest.raises(ValueError, match="members"):
+        ForwardMLP(members=0)

@@ -49,7 +49,7 @@ def model_jacobian(model: Any, V: ArrayLike, *, step: float = 1e-3) -> Array:
         try:
             import torch
             mod = tm(torch.float64)
-            if all(hasattr(mod, a) for a in ("net", "x_mean", "x_std", "y_std")):
+            if hasattr(mod, "members") or all(hasattr(mod, a) for a in ("net", "x_mean", "x_std", "y_std")):
                 from ..control import _jacobian
                 return _jacobian(mod, V.ravel())       # forward mode, one pass
             x = torch.as_tensor(V.ravel(), dtype=torch.float64)

@@ -12,11 +12,11 @@ from __future__ import annotations
 
 from .metrics import mse, r2_score, rmse
 from .mlp import (FIELDS, FORMAT_VERSION, PAPER_FORWARD_HIDDEN, PAPER_INVERSE_HIDDEN, ForwardMLP,
-                  InverseMLP, StandardisedMLP, SurrogateMLP, load_model)
+                  InverseMLP, StandardisedMLP, SurrogateMLP, EnsembleModule, load_model)
 from .training import TrainConfig, TrainingHistory
 
 __all__ = [
-    "ForwardMLP", "InverseMLP", "SurrogateMLP", "StandardisedMLP", "load_model", "r2_score", "mse", "rmse",
+    "ForwardMLP", "InverseMLP", "SurrogateMLP", "StandardisedMLP", "EnsembleModule", "load_model", "r2_score", "mse", "rmse",
     "TrainConfig", "TrainingHistory", "FORMAT_VERSION", "FIELDS", "PAPER_FORWARD_HIDDEN",
     "PAPER_INVERSE_HIDDEN",
 ]

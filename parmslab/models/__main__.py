@@ -82,6 +82,7 @@ def cmd_train(args) -> int:
     S = data.surface(args.field)
     Vf, Sf, Vv, Sv = augmented_split(data.V[tr], S[tr], 0.1, args.seed, args.augment)
     prov["augment"] = args.augment
+    kw["members"] = args.members
     fwd = ForwardMLP(n=n, field=args.field, seed=args.seed, **kw)
     fwd.fit(Vf, Sf, X_val=Vv, Y_val=Sv, progress=not args.no_progress,
             checkpoint=ck / f"forward{suffix}.ckpt", resume=not args.fresh, dataset=prov)
@@ -106,10 +107,30 @@ def cmd_train(args) -> int:
         _write_readme(out, results, fwd, inv, suffix)
     for name in (f"forward{suffix}.ckpt", f"inverse{suffix}.ckpt"):   # done: the models are saved
         (ck / name).unlink(missing_ok=True)
+        for f in ck.glob(name + ".m*"):                                  # ensemble members' checkpoints
+            f.unlink(missing_ok=True)
     if ck.is_dir() and not any(ck.iterdir()):
         ck.rmdir()
     print(json.dumps({k: v for k, v in results.items() if k != "dataset"}, indent=2, default=str))
     return 0
+
+
+def _ens(m) -> str:
+    return f", ensemble of {m.members}" if getattr(m, "members", 1) > 1 else ""
+
+
+def _epochs(m) -> str:
+    mem = m.metadata.get("members")
+    if getattr(m, "members", 1) > 1 and mem:
+        return ", ".join(f"{d['epochs']} ({d['best_epoch'] + 1})" for d in mem)
+    return f"{m.history.epochs} ({m.history.best_epoch + 1})"
+
+
+def _seconds(m) -> float:
+    mem = m.metadata.get("members")
+    if getattr(m, "members", 1) > 1 and mem and all("seconds" in d for d in mem):
+        return float(sum(d["seconds"] for d in mem))
+    return float(m.history.seconds)
 
 
 def _write_readme(out: Path, res: dict, fwd, inv, suffix: str) -> None:
@@ -132,10 +153,10 @@ inv = load_model("data/models/inverse{suffix}.pt")   # (B, 20, 20) z, mm -> (B, 
 
 {status}
 
-| file | model | field | hidden layers | parameters | epochs (best) | training time |
+| file | model | field | hidden layers | parameters | epochs (best) per member | training time |
 | --- | --- | --- | --- | ---: | --- | ---: |
-| `forward{suffix}.pt` | `ForwardMLP` | {fwd.field} | {fwd.hidden} {fwd.activation} | {fwd.n_parameters:,} | {fwd.history.epochs} ({fwd.history.best_epoch + 1}) | {fwd.history.seconds:.0f} s |
-| `inverse{suffix}.pt` | `InverseMLP` | {inv.field} | {inv.hidden} {inv.activation} | {inv.n_parameters:,} | {inv.history.epochs} ({inv.history.best_epoch + 1}) | {inv.history.seconds:.0f} s |
+| `forward{suffix}.pt` | `ForwardMLP` | {fwd.field} | {fwd.hidden} {fwd.activation}{_ens(fwd)} | {fwd.n_parameters:,} | {_epochs(fwd)} | {_seconds(fwd):.0f} s |
+| `inverse{suffix}.pt` | `InverseMLP` | {inv.field} | {inv.hidden} {inv.activation}{_ens(inv)} | {inv.n_parameters:,} | {_epochs(inv)} | {_seconds(inv):.0f} s |
 
 Held-out {src} test set: {res['n_test']} samples never used for training or early stopping
 ({res['dataset'].get('split')}); training set {res['n_train']} samples
@@ -258,6 +279,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--fresh", action="store_true", help="ignore checkpoints of an interrupted run")
     p.add_argument("--augment", default="d4", choices=("none", "mirror", "d4"),
                    help="add the exact mirror images of the training samples (default d4: 8x)")
+    p.add_argument("--members", type=int, default=4,
+                   help="ensemble size of each model (default 4: the mean of 4 networks from seeds seed..seed+3)")
     p.add_argument("--source", default="FEM",
                    help="what the data are, for the metadata (anything but FEM marks the models provisional)")
     p.add_argument("--readme", action=argparse.BooleanOptionalAction, default=True,

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import copy
 import datetime as _dt
+import json
 import math
 import os
 from pathlib import Path
@@ -40,7 +41,7 @@ __all__ = [
 Array = NDArray[np.float64]
 
 #: Version of the file layout written by :meth:`SurrogateMLP.save`.
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 _FORMAT_TAG = "parmslab.models"
 
 #: Surface representations: z (n, n), total displacement |u| (n, n), displacement (n, n, 3).
@@ -91,6 +92,51 @@ class StandardisedMLP(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:  # noqa: D102
         return self.net((x - self.x_mean) / self.x_std) * self.y_std + self.y_mean
+
+
+class EnsembleModule(nn.Module):
+    """The mean of several :class:`StandardisedMLP` members (physical units in and out).
+
+    Members of the same architecture trained from different seeds (a deep ensemble):
+    their errors are partly independent, so the mean is more accurate than any one of
+    them when the data, not the architecture, limits the model.
+
+    Examples
+    --------
+    >>> import torch
+    >>> m = EnsembleModule([StandardisedMLP(36, 400, (16,), "silu") for _ in range(3)])
+    >>> m(torch.zeros(2, 36)).shape, len(m.members)
+    (torch.Size([2, 400]), 3)
+    """
+
+    def __init__(self, members: Sequence[StandardisedMLP]) -> None:
+        super().__init__()
+        if len(members) < 1:
+            raise ValueError("an ensemble needs at least one member")
+        self.members = nn.ModuleList(members)
+
+    # the members share the data's standardisation; these are the first member's
+    @property
+    def x_mean(self) -> torch.Tensor:
+        return self.members[0].x_mean
+
+    @property
+    def x_std(self) -> torch.Tensor:
+        return self.members[0].x_std
+
+    @property
+    def y_mean(self) -> torch.Tensor:
+        return self.members[0].y_mean
+
+    @property
+    def y_std(self) -> torch.Tensor:
+        return self.members[0].y_std
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:  # noqa: D102
+        out = self.members[0](x)
+        for m in self.members[1:]:
+            out = out + m(x)
+        return out / len(self.members)
 
 
 def _check_hidden(hidden) -> tuple[int, ...]:
@@ -148,6 +194,10 @@ class SurrogateMLP:
         ``"cpu"``, ``"cuda"``, or ``"auto"`` (a GPU when present, else the CPU).
     output : str, optional
         Alias of ``field``.
+    members : int
+        Ensemble size, 1..32: ``members`` networks of this architecture trained from seeds
+        ``seed, seed + 1, ...`` (each with its own early stopping) and averaged
+        (:class:`EnsembleModule`); 1 is a single network.
 
     Examples
     --------
@@ -186,6 +236,7 @@ class SurrogateMLP:
         seed: int = 0,
         device: str | None = "auto",
         output: str | None = None,
+        members: int = 1,
     ) -> None:
         if output is not None:          # alias: ForwardMLP(output="displacement")
             field = output
@@ -212,8 +263,18 @@ class SurrogateMLP:
         self.vmin, self.vmax = float(vmin), float(vmax)
         self.seed = int(seed)
         self.device = _pick_device(device)
+        if isinstance(members, bool) or not isinstance(members, (int, np.integer)) or not 1 <= members <= 32:
+            raise ValueError(f"members must be an integer in 1..32 (ensemble size), got {members!r}")
+        self.members = int(members)
         torch.manual_seed(self.seed)
-        self.module = StandardisedMLP(self._in_dim, self._out_dim, self.hidden, activation)
+        if self.members == 1:
+            self.module = StandardisedMLP(self._in_dim, self._out_dim, self.hidden, activation)
+        else:
+            ms = []
+            for i in range(self.members):
+                torch.manual_seed(self.seed + i)
+                ms.append(StandardisedMLP(self._in_dim, self._out_dim, self.hidden, activation))
+            self.module = EnsembleModule(ms)
         self.history: TrainingHistory | None = None
         self.metadata: dict[str, Any] = {}
         self._copies: dict[torch.dtype, StandardisedMLP] = {}
@@ -369,10 +430,13 @@ class SurrogateMLP:
         cfg = self.config.replace(**over) if over else self.config
         self.config = cfg               # the saved metadata describes the run that was made
         desc = f"{self.kind} {self.field}"
-        self.module, self.history = train_network(
-            self.module, Xf, Yf, val, cfg, device=self.device, progress=progress, desc=desc,
-            checkpoint=checkpoint, checkpoint_every=checkpoint_every, resume=resume,
-            callback=callback, signature=self._signature())
+        if self.members == 1:
+            self.module, self.history = train_network(
+                self.module, Xf, Yf, val, cfg, device=self.device, progress=progress, desc=desc,
+                checkpoint=checkpoint, checkpoint_every=checkpoint_every, resume=resume,
+                callback=callback, signature=self._signature())
+        else:
+            self._fit_members(Xf, Yf, val, cfg, progress, desc, checkpoint, checkpoint_every, resume, callback)
         self._copies = {}
         self.metadata.update({
             "dataset": dict(dataset or {}),
@@ -384,6 +448,44 @@ class SurrogateMLP:
             "trained": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
         })
         return self
+
+    def _fit_members(self, Xf, Yf, val, cfg, progress, desc, checkpoint, checkpoint_every, resume, callback):
+        """Train each ensemble member in turn (seed + i). With a checkpoint, a finished member
+        is saved to ``<checkpoint>.m<i>.done`` and not trained again on resume; the member in
+        training checkpoints to ``<checkpoint>.m<i>``."""
+        hists = []
+        members = list(self.module.members)
+        for i in range(self.members):
+            ck = None if checkpoint is None else Path(f"{checkpoint}.m{i}")
+            done = None if ck is None else Path(f"{ck}.done")
+            sig = {**self._signature(), "member": i, "seed": cfg.seed + i}
+            if done is not None and resume and done.is_file():
+                st = torch.load(done, map_location="cpu", weights_only=True)
+                if st.get("signature") == json.loads(json.dumps(sig)) and st.get("n") == int(Xf.shape[0]):
+                    members[i].load_state_dict(st["state_dict"])
+                    hists.append(TrainingHistory.from_dict(st["history"]))
+                    continue
+            m, h = train_network(members[i], Xf, Yf, val, cfg.replace(seed=cfg.seed + i), device=self.device,
+                                 progress=progress, desc=f"{desc} [{i + 1}/{self.members}]", checkpoint=ck,
+                                 checkpoint_every=checkpoint_every, resume=resume, callback=callback,
+                                 signature=sig)
+            members[i] = m
+            hists.append(h)
+            if done is not None:
+                tmp = Path(f"{done}.tmp")
+                torch.save({"signature": json.loads(json.dumps(sig)), "n": int(Xf.shape[0]),
+                            "state_dict": {k: v.detach().cpu().clone() for k, v in m.state_dict().items()},
+                            "history": h.as_dict()}, tmp)
+                os.replace(tmp, done)
+        self.module = EnsembleModule(members)
+        self.history = hists[0]
+        self.metadata["members"] = [{"seed": cfg.seed + i, "best_epoch": h.best_epoch,
+                                     "best_val_loss": h.best_val_loss, "epochs": len(h.val_loss),
+                                     "seconds": float(h.seconds)}
+                                    for i, h in enumerate(hists)]
+        if checkpoint is not None:          # all members are in the model now
+            for i in range(self.members):
+                Path(f"{checkpoint}.m{i}.done").unlink(missing_ok=True)
 
     def _signature(self) -> dict[str, Any]:
         return {"kind": self.kind, "field": self.field, "n": self.n, "hidden": list(self.hidden),
@@ -436,6 +538,7 @@ class SurrogateMLP:
         state = {k: v.detach().cpu().float().clone() for k, v in self.module.state_dict().items()}
         blob = {
             "format": _FORMAT_TAG,
+            # version 2: "members" (ensembles); version-1 files (single networks) still load
             "format_version": FORMAT_VERSION,
             "kind": self.kind,
             "arch": self._arch,
@@ -449,7 +552,9 @@ class SurrogateMLP:
             "seed": self.seed,
             "config": self.config.as_dict(),
             "state_dict": state,
-            "normalisation": {k: state[k].tolist() for k in ("x_mean", "x_std", "y_mean", "y_std")},
+            "members": self.members,
+            "normalisation": {k: (state[k] if self.members == 1 else state[f"members.0.{k}"]).tolist()
+                              for k in ("x_mean", "x_std", "y_mean", "y_std")},
             "history": self.history.as_dict() if self.history is not None else None,
             "metadata": meta,
             "saved": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
@@ -485,7 +590,8 @@ class SurrogateMLP:
         g = self.geometry
         state = f"trained on {self.metadata.get('n_train')} samples" if self.trained else "untrained"
         return (f"{type(self).__name__}({g.rows}x{g.cols} pixels -> {self.n}x{self.n} {self.field}, "
-                f"hidden={self.hidden}, {self.activation}, {state})")
+                f"hidden={self.hidden}, {self.activation}"
+                + (f", ensemble of {self.members}" if self.members > 1 else "") + f", {state})")
 
 
 class ForwardMLP(SurrogateMLP):
@@ -636,7 +742,7 @@ def _from_blob(blob, path, geometry, n, device) -> SurrogateMLP:
     cfg.pop("extra", None)
     model = cls(geometry=g, n=int(blob["n"]), field=blob["field"], hidden=tuple(blob["hidden"]),
                 activation=blob["activation"], vmin=blob["vmin"], vmax=blob["vmax"],
-                seed=int(blob.get("seed", 0)), device=device,
+                seed=int(blob.get("seed", 0)), device=device, members=int(blob.get("members", 1)),
                 **{k: cfg[k] for k in ("lr", "weight_decay", "batch_size", "max_epochs", "patience",
                                        "val_fraction") if k in cfg})
     model._arch = blob.get("arch", "ours")
