@@ -280,10 +280,12 @@ def test_far_pixel_gets_79_6_percent_and_fit_recovers_the_default():
     assert fit_sheet_resistance() == pytest.approx(SHEET_RESISTANCE, rel=0.01)
     # no electrode resistance: the whole voltage is across every pixel
     assert np.allclose(ir_drop_map(Crossbar(sheet_resistance=0.0)).fraction, 1.0, atol=1e-5)
-    # the far pixel loses more on a bigger array of the same lines (linear pixel: the nonlinear DC solve
-    # of the default pixel is slow beyond 6 x 6)
+    # the far pixel loses more on a bigger array of the same lines (both pixels; the default one's DC
+    # solves use the compiled Newton of the fast solver)
     lin8 = ir_drop_map(Crossbar(ArrayGeometry(rows=8, cols=8), charge_transfer=None))
     assert lin8.far_fraction < lin.far_fraction - 0.04
+    m8 = ir_drop_map(Crossbar(ArrayGeometry(rows=8, cols=8)))
+    assert m8.far_fraction < m.far_fraction - 0.03
 
 
 def test_ir_drop_matches_a_transient_ohmic_reading():
