@@ -1,73 +1,186 @@
 """Benchmarks of the crossbar circuit model (parmslab.circuit).
 
 One full progressive-scan frame (2 N steps of 3 s, Demo IV pattern, calibrated level offset)
-simulated by :meth:`Crossbar.simulate`; goals: 6 x 6 <= 50 ms, 24 x 24 <= 2 s. "cold" is the
-first call on a new Crossbar (LU, Woodbury updates and gate columns built), "warm" a repeat
-(all cached). Timed for the default pixel (redox gates: Newton per time step) and for the
-linear network (``charge_transfer=None``). The default pixel is run at 6 x 6 only: its
-reduced Newton is dense in the conducting gates (nearly all of them in a PS frame), so its cost
-grows like N^6 and a 12 x 12 frame takes minutes. Also: ngspice on the same 6 x 6 frame and the
-largest pixel difference between the two.
+simulated by :meth:`Crossbar.simulate`; goals: default pixel 6 x 6 <= 50 ms and 12 x 12 <= 1 s
+(issue #4 "speed"), linear network 24 x 24 <= 2 s. "cold" is the first call on a new Crossbar
+(ordering and symbolic LDL^T of the fast path, or LU and Woodbury updates of the reference path),
+"warm" a repeat. The default pixel (redox gates) is timed with the fast solver
+(``method="fast"``, the default: compiled sparse Newton) and with the former one
+(``method="reference"``) in the same run; the reference 12 x 12 frame runs in a subprocess with a
+time limit. Both wall-clock and CPU time of the process are given: the machine is shared (a
+dataset generator runs on both cores), so wall times are inflated by the load and CPU times are the
+better estimate of an idle machine. Also: the largest pixel difference between the two solvers,
+``ir_drop_map`` (Fig. S7 protocol) by both, and ngspice on the same 6 x 6 frame.
 """
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
+import subprocess
+import sys
+import textwrap
 import time
+from pathlib import Path
 
 import numpy as np
 
 from parmslab import ArrayGeometry
-from parmslab.circuit import Crossbar, run_spice
+from parmslab.circuit import Crossbar, _ir_drop_nonlinear, run_spice
 from parmslab.scan import demo_patterns, progressive
 
+ROOT = Path(__file__).resolve().parent.parent
+REF_TIMEOUT = 900.0       # s wall for the reference 12 x 12 frame (it took ~210 s wall / 8 s CPU under load)
 
-def _time(f, repeat: int) -> float:
-    best = float("inf")
+
+def _timed(f):
+    w, c = time.perf_counter(), time.process_time()
+    out = f()
+    return out, time.perf_counter() - w, time.process_time() - c
+
+
+def _best(f, repeat: int):
+    best = None
     for _ in range(repeat):
-        t = time.perf_counter()
-        f()
-        best = min(best, time.perf_counter() - t)
+        out, w, c = _timed(f)
+        if best is None or c < best[2]:
+            best = (out, w, c)
     return best
 
 
+def _frame(n: int, **kw):
+    g = ArrayGeometry(rows=n, cols=n)
+    xb = Crossbar(g, **kw)
+    sch = progressive(demo_patterns(g.shape)["IV"], dwell=3.0, offset=xb.level_offset(3.0))
+    return xb, sch
+
+
+_REF_SCRIPT = textwrap.dedent("""
+    import json, sys, time
+    import numpy as np
+    from parmslab import ArrayGeometry
+    from parmslab.circuit import Crossbar
+    from parmslab.scan import demo_patterns, progressive
+    n = int(sys.argv[1])
+    g = ArrayGeometry(rows=n, cols=n)
+    xb = Crossbar(g)
+    sch = progressive(demo_patterns(g.shape)["IV"], dwell=3.0, offset=xb.level_offset(3.0))
+    w, c = time.perf_counter(), time.process_time()
+    tr = xb.simulate(sch, method="reference")
+    w, c = time.perf_counter() - w, time.process_time() - c
+    np.save(sys.argv[2], tr.pixel)
+    print(json.dumps(dict(wall=w, cpu=c)))
+""")
+
+
+def _reference_in_subprocess(n: int, fast_pixel: np.ndarray):
+    out = Path(f"/tmp/parmslab_bench_ref{n}.npy")
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    try:
+        p = subprocess.run([sys.executable, "-c", _REF_SCRIPT, str(n), str(out)], capture_output=True, text=True,
+                           timeout=REF_TIMEOUT, env=env)
+    except subprocess.TimeoutExpired:
+        return None
+    if p.returncode != 0:
+        raise RuntimeError(p.stderr[-800:])
+    r = json.loads(p.stdout.strip().splitlines()[-1])
+    ref = np.load(out)
+    out.unlink()
+    return r["wall"], r["cpu"], float(np.max(np.abs(ref - fast_pixel)))
+
+
 def run() -> str:
-    rows = ["| pixel | array | nodes | steps | cold (s) | warm, best of 2 (s) | goal (s) |",
-            "|---|---|---|---|---|---|---|"]
-    goals = {6: 0.05, 24: 2.0}
-    warm6: dict = {}
-    for label, kw, sizes in (("default (redox gates)", {}, (6,)),
-                             ("linear (`charge_transfer=None`)", dict(charge_transfer=None), (6, 12, 24))):
-        for n in sizes:
-            g = ArrayGeometry(rows=n, cols=n)
-            xb = Crossbar(g, **kw)
-            sch = progressive(demo_patterns(g.shape)["IV"], dwell=3.0, offset=xb.level_offset(3.0))
-            t0 = time.perf_counter()
-            xb.simulate(sch)
-            cold = time.perf_counter() - t0
-            warm = _time(lambda: xb.simulate(sch), 2)
-            warm6[(label, n)] = warm
-            rows.append(f"| {label} | {n} x {n} | {xb.n_nodes} | {len(sch)} | {cold:.3f} | {warm:.3f} | "
-                        f"{goals.get(n, '-')} |")
-    ratio = warm6[("default (redox gates)", 6)] / warm6[("linear (`charge_transfer=None`)", 6)]
-    load = os.getloadavg()[0]
+    load0 = os.getloadavg()[0]
+    # kernel load (numba cache) or compile, once per process
+    _, w_jit, c_jit = _timed(lambda: Crossbar(ArrayGeometry(rows=1, cols=1)).level_offset(3.0))
+    rows = ["| pixel | solver | array | nodes | steps | cold wall (s) | warm wall (s) | warm CPU (s) | goal (s) | "
+            "max \\|fast - reference\\| (V) |",
+            "|---|---|---|---|---|---|---|---|---|---|"]
+    goals = {6: 0.05, 12: 1.0}
+    summary = {}
+    for n in (6, 12):
+        xb, sch = _frame(n)
+        tr, cold, _ = _timed(lambda: xb.simulate(sch))
+        tr, w, c = _best(lambda: xb.simulate(sch), 3)
+        summary[("fast", n)] = c
+        if n == 6:
+            ref, rcold, _ = _timed(lambda: xb.simulate(sch, method="reference"))
+            ref, rw, rc = _best(lambda: xb.simulate(sch, method="reference"), 2)
+            dmax = float(np.max(np.abs(ref.pixel - tr.pixel)))
+            rref = f"{rcold:.3f}", f"{rw:.3f}", f"{rc:.3f}"
+        else:
+            got = _reference_in_subprocess(n, tr.pixel)
+            if got is None:
+                rref, dmax = ("-", f"> {REF_TIMEOUT:.0f} (stopped)", "-"), float("nan")
+            else:
+                rw, rc, dmax = got
+                rref = "-", f"{rw:.1f}", f"{rc:.2f}"
+        summary[("reference", n)] = rc if rref[2] != "-" else float("nan")
+        rows.append(f"| default (redox gates) | fast (default) | {n} x {n} | {xb.n_nodes} | {len(sch)} | {cold:.3f} | "
+                    f"{w:.3f} | {c:.3f} | {goals[n]} | {dmax:.1e} |")
+        rows.append(f"| default (redox gates) | reference | {n} x {n} | {xb.n_nodes} | {len(sch)} | {rref[0]} | "
+                    f"{rref[1]} | {rref[2]} | {goals[n]} | |")
+    for n in (6, 12, 24):
+        xb, sch = _frame(n, charge_transfer=None)
+        _, cold, _ = _timed(lambda: xb.simulate(sch))
+        _, w, c = _best(lambda: xb.simulate(sch), 2)
+        rows.append(f"| linear (`charge_transfer=None`) | direct | {n} x {n} | {xb.n_nodes} | {len(sch)} | {cold:.3f} | "
+                    f"{w:.3f} | {c:.3f} | {dict({6: 0.05, 24: 2.0}).get(n, '-')} | |")
+    # ir_drop_map (Fig. S7 protocol): one nonlinear DC solve per pixel
+    ir_rows = ["| array | fast wall (s) | fast CPU (s) | reference wall (s) | reference CPU (s) | max \\|difference\\| |",
+               "|---|---|---|---|---|---|"]
+    for n in (6, 8, 12):
+        xb = Crossbar(ArrayGeometry(rows=n, cols=n))
+        a, w, c = _timed(lambda: _ir_drop_nonlinear(xb, method="fast"))
+        if n <= 8:
+            b, rw, rc = _timed(lambda: _ir_drop_nonlinear(xb, method="reference"))
+            ir_rows.append(f"| {n} x {n} | {w:.3f} | {c:.3f} | {rw:.3f} | {rc:.3f} | "
+                           f"{np.max(np.abs(a.fraction - b.fraction)):.1e} |")
+        else:
+            ir_rows.append(f"| {n} x {n} | {w:.3f} | {c:.3f} | not run | not run | |")
+    load1 = os.getloadavg()[0]
+    s6 = summary[("reference", 6)] / summary[("fast", 6)]
+    s12 = summary[("reference", 12)] / summary[("fast", 12)]
     out = ["## Circuit", "",
            "One progressive-scan frame (Demo IV, 3 s per step, calibrated level offset, BDF2 with "
            "dt = 0.1 s) by `Crossbar(g).simulate(progressive(V, offset=xb.level_offset()))`. "
-           "Goals: 6 x 6 <= 50 ms, 24 x 24 <= 2 s. The default pixel's Newton per time step is "
-           f"{ratio:.0f} x slower than the linear network at 6 x 6: **not met** for the default pixel "
-           "(the linear network met them on an idle machine in the last unloaded run, 2026-12-13 23:48: 17 ms and 0.49 s). "
-           f"Load average during this run: {load:.1f} on {os.cpu_count()} cores (times scale with it).", ""] + rows
+           "Goals: default pixel 6 x 6 <= 50 ms and 12 x 12 <= 1 s; linear network 24 x 24 <= 2 s. "
+           "The default pixel now uses the fast solver (Newton on the whole sparse network, a compiled "
+           "sparse LDL^T refactorised on one fixed ordering; same time grid as before); `method=\"reference\"` is "
+           f"the former dense-Newton solver. CPU time, fast vs reference: {s6:.0f} x less at 6 x 6, "
+           f"{s12:.0f} x less at 12 x 12. Load average {load0:.1f} at the start and {load1:.1f} at the end "
+           f"on {os.cpu_count()} cores (this process ran at nice 10 behind the dataset generator): wall times are "
+           "several times the CPU times, which are the estimate for an idle machine. The goals are judged on CPU "
+           "time here; an idle-machine wall-clock run is still to be done. "
+           f"Kernel load (numba cache) or compile at the first call in a process: {w_jit:.2f} s wall, "
+           f"{c_jit:.2f} s CPU (a fresh compile takes a few seconds more).", ""] + rows
+    out += ["", "`ir_drop_map` with the default pixel (one nonlinear DC solve per pixel, now by the same compiled "
+            "Newton; the reference is the former dense Newton, at 12 x 12 not run):", ""] + ir_rows
+    # does the time grid take more steps than the accuracy needs? (step ends against dt = 0.0125 s)
+    xb6, sch6 = _frame(6)
+    ends, cpu = {}, {}
+    for dt in (0.4, 0.2, 0.1, 0.05, 0.0125):
+        xb = Crossbar(dt=dt)
+        tr, _, cpu[dt] = _best(lambda: xb.simulate(sch6, record="steps"), 2)
+        ends[dt] = tr.step_end
+    dt_rows = ["| dt (s) | CPU (s) | max \\|step ends - dt = 0.0125 s\\| (V) | max \\|step ends - dt = 0.1 s\\| (V) |",
+               "|---|---|---|---|"]
+    for dt in (0.4, 0.2, 0.1, 0.05):
+        dt_rows.append(f"| {dt} | {cpu[dt]:.3f} | {np.max(np.abs(ends[dt] - ends[0.0125])):.1e} | "
+                       f"{np.max(np.abs(ends[dt] - ends[0.1])):.1e} |")
+    out += ["", "Time grid (6 x 6 frame above, fast solver): the default dt = 0.1 s is ~1e-4 V from the converged "
+            "step ends; dt = 0.2 s would stay within 1e-3 V of the present results but saves only ~25 % CPU (Newton "
+            "needs more iterations per step), so the grid is unchanged:", ""] + dt_rows
     if shutil.which("ngspice"):
-        xb = Crossbar()
-        sch = progressive(demo_patterns()["IV"], offset=xb.level_offset(3.0))
+        xb, sch = xb6, sch6
         tr = xb.simulate(sch)
-        t0 = time.perf_counter()
-        sp = run_spice(xb, sch)
-        ts = time.perf_counter() - t0
-        out += ["", f"ngspice -b on the same 6 x 6 frame (default pixel, B-source gates): {ts:.2f} s; largest pixel "
-                f"difference {np.max(np.abs(sp.final - tr.final)) * 1e3:.3f} mV (test limit 10 mV = 1 % of 1 V)."]
+        ref = xb.simulate(sch, method="reference")
+        sp, ts, _ = _timed(lambda: run_spice(xb, sch))
+        out += ["", f"ngspice -b on the same 6 x 6 frame (default pixel, B-source gates): {ts:.2f} s wall; largest pixel "
+                f"difference {np.max(np.abs(sp.final - tr.final)) * 1e3:.3f} mV with the fast solver, "
+                f"{np.max(np.abs(sp.final - ref.final)) * 1e3:.3f} mV with the reference one (test limit 10 mV = 1 % "
+                "of 1 V; the 0.14 mV of the 2026-12-14 run predate the Gear / itl4 options of the SPICE deck)."]
     return "\n".join(out) + "\n"
 
 
