@@ -265,3 +265,21 @@ def test_mesh_convergence_rate_small_deformation():
     rate = np.log2(d1 / d2)
     assert rate > 0.8          # observed ~1 (curvature jumps at the pixel edges)
     assert d2 < 0.02 * np.max(np.abs(z[2]))
+
+
+def test_continuing_from_a_solution_ramps_its_load_and_matches_the_ramp_on_a_unique_branch():
+    """solve_sheet(V, initial=previous SheetSolution) ramps the natural curvature from the
+    previous pattern's to the new one, starting at the previous shape; at small voltages
+    (one branch) it reaches the ramp-from-flat equilibrium, and from the flat solution of
+    V = 0 it *is* the ramp from flat."""
+    g = ArrayGeometry(rows=2, cols=2, margin=0.0)
+    V1 = np.array([[0.10, -0.05], [0.08, 0.02]])
+    V2 = np.array([[-0.04, 0.09], [0.03, -0.07]])
+    s1 = solve_sheet(V1, geometry=g, stability=False)
+    c = solve_sheet(V2, geometry=g, initial=s1, stability=False)
+    r = solve_sheet(V2, geometry=g, stability=False)
+    assert c.branch == "continued" and c.load_path[0] == 0.0 and c.load_path[-1] == 1.0
+    assert np.abs(c.deformed - r.deformed).max() < 1e-4
+    flat = solve_sheet(np.zeros((2, 2)), geometry=g, stability=False)
+    f = solve_sheet(V2, geometry=g, initial=flat, stability=False)
+    assert np.abs(f.deformed - r.deformed).max() < 1e-9

@@ -171,10 +171,12 @@ def solve_sheet(V, geometry: ArrayGeometry = ArrayGeometry(), *, beta: float = D
     blockers : bool
         Polymer blockers in the gaps (short voltage decay length, see :mod:`.field`).
     initial : SheetSolution or (n, 3) array, optional
-        Deformed node positions (mm) on the same mesh to start from: the full load
-        is applied at once and an energy-decreasing damped Newton finds the nearest
-        equilibrium (branch "continued": a history-dependent path, e.g. the previous
-        frame of a sequence). By default the load is ramped from flat (branch "ramp").
+        Where to start (branch "continued": a history-dependent path, e.g. the previous
+        frame of a sequence). A SheetSolution (same mesh): its load is ramped to the new
+        one from its shape, as the pixels' charge changes (the physical path; "+snap"
+        if it passes a limit point). Node positions (n, 3) mm alone: the full load is
+        applied at once and an energy-decreasing damped Newton finds the nearest
+        equilibrium. By default the load is ramped from flat (branch "ramp").
     stability : bool
         Compute the smallest eigenvalue of the constrained Hessian (costs one
         more factorisation and a few solves).
@@ -215,11 +217,19 @@ def solve_sheet(V, geometry: ArrayGeometry = ArrayGeometry(), *, beta: float = D
         if x0.shape != (shell.mesh.n_nodes, 3):
             raise ValueError(f"initial must have shape ({shell.mesh.n_nodes}, 3) mm, got {x0.shape}")
         branch = "continued"
-        ok, x, = _damped_newton(shell, x0, b0, options or NewtonOptions(), model.factoriser, stats)
-        if not ok:
-            raise FEMConvergenceError("damped Newton from the initial shape failed", 0.0)
-        energy = shell.energy(x, b0)
-        stats.load_path.append(1.0)
+        if isinstance(initial, SheetSolution):
+            # the physical path: the load ramped from the previous equilibrium's own natural
+            # curvature to the new one (as the pixels charge), starting at its shape
+            b_prev = model.natural_curvature(initial.V, float(initial.beta))
+            x, energy, stats = continuation(shell, b0, x0, options, model.factoriser, stats, b_start=b_prev)
+            if any(ev.startswith("snap") for ev in stats.events):
+                branch = "continued+snap"
+        else:
+            ok, x, = _damped_newton(shell, x0, b0, options or NewtonOptions(), model.factoriser, stats)
+            if not ok:
+                raise FEMConvergenceError("damped Newton from the initial shape failed", 0.0)
+            energy = shell.energy(x, b0)
+            stats.load_path.append(1.0)
     else:
         x, energy, stats = continuation(shell, b0, None, options, model.factoriser, stats)
         if any(ev.startswith("snap") for ev in stats.events):

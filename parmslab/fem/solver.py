@@ -282,26 +282,34 @@ def _lm_newton(model: ShellModel, x: Array, b0: Array, opts: NewtonOptions, fac:
 
 def continuation(model: ShellModel, b0: Array, x0: Array | None = None,
                  opts: NewtonOptions | None = None, fac: Factoriser | None = None,
-                 stats: SolverStats | None = None, callback=None) -> tuple[Array, float, SolverStats]:
-    """Ramp the natural curvature ``lambda * b0`` from 0 to 1 starting at ``x0`` (flat by default).
+                 stats: SolverStats | None = None, callback=None,
+                 b_start: Array | None = None) -> tuple[Array, float, SolverStats]:
+    """Ramp the natural curvature ``b_start + lambda * (b0 - b_start)`` from lambda = 0 to 1
+    starting at ``x0`` (flat and ``b_start = 0`` by default; ``x0`` must then be an
+    equilibrium of ``b_start``, e.g. the previous frame's shape under its own load).
 
     Returns (positions (n, 3) mm, energy N mm, stats). Raises FEMConvergenceError.
     """
     opts = opts or NewtonOptions()
     fac = fac or Factoriser()
     stats = stats or SolverStats()
+    bs = np.zeros_like(b0) if b_start is None else np.asarray(b_start, dtype=float)
+    db = b0 - bs
+
+    def load(lam: float) -> Array:          # the natural curvature at load fraction lam
+        return bs + lam * db
     x = model.reference() if x0 is None else np.array(x0, dtype=float)
     lam, dlam = 0.0, opts.first_step
     x_prev, lam_prev = None, None
     tangent = None            # dx/dlambda at (x, lam) on the free DOFs
     last_solve = None
-    energy = model.energy(x, 0 * b0)
+    energy = model.energy(x, bs)
     stats.load_path.append(0.0)
     free = model.free
     if opts.predictor == "tangent":
-        _, _, K0 = model.gradient_hessian(x, 0 * b0)
+        _, _, K0 = model.gradient_hessian(x, bs)
         stats.factorizations += 1
-        dg = (model.gradient(x, b0) - model.gradient(x, 0 * b0))[free]
+        dg = (model.gradient(x, b0) - model.gradient(x, bs))[free]
         tangent = -fac.factor(K0)(dg)
     while lam < 1.0 - 1e-12:
         lt = min(1.0, lam + dlam)
@@ -315,13 +323,13 @@ def continuation(model: ShellModel, b0: Array, x0: Array | None = None,
         tol = opts.xtol if lt >= 1.0 else opts.xtol_path
         if _DEBUG:
             print(f"  load {lt:.4f}")
-        ok, xn, its, e, last_solve = _newton(model, xp, lt * b0, opts, fac, stats, tol, return_solve=True)
+        ok, xn, its, e, last_solve = _newton(model, xp, load(lt), opts, fac, stats, tol, return_solve=True)
         if ok:
             x_prev, lam_prev = x, lam
             x, lam, energy = xn, lt, e
             if opts.predictor == "tangent" and lam < 1.0 and last_solve is not None:
-                # d(grad)/d(lambda) = grad(x, b0) - grad(x, 0): the energy is quadratic in lambda
-                dg = (model.gradient(x, b0) - model.gradient(x, 0 * b0))[free]
+                # d(grad)/d(lambda) = grad(x, b0) - grad(x, b_start): the gradient is affine in the load
+                dg = (model.gradient(x, b0) - model.gradient(x, bs))[free]
                 tangent = -last_solve(dg)
             stats.load_steps += 1
             stats.load_path.append(lam)
@@ -339,14 +347,14 @@ def continuation(model: ShellModel, b0: Array, x0: Array | None = None,
                 raise FEMConvergenceError("Newton continuation stalled (load step below min_step)", lam)
             # limit point: damped, energy-decreasing Newton at the target load
             lt = min(1.0, lam + 4 * opts.min_step)
-            ok, xn = _damped_newton(model, x, lt * b0, opts, fac, stats)
+            ok, xn = _damped_newton(model, x, load(lt), opts, fac, stats)
             if not ok:
                 raise FEMConvergenceError("Newton continuation stalled and damped Newton failed", lam)
             stats.events.append(f"snap at load {lam:.4f}")
             x_prev, lam_prev = None, None
             tangent = None
             x, lam = xn, lt
-            energy = model.energy(x, lt * b0)
+            energy = model.energy(x, load(lt))
             stats.load_steps += 1
             stats.load_path.append(lam)
             dlam = 4 * opts.min_step
