@@ -312,6 +312,14 @@ def closed_loop(target: ArrayLike, device: Any, forward_model: Any, n_iter: int 
             err.partial = partial()
             raise err from e
 
+    def apply_and_measure(v):
+        sched = plan(v)
+        for _ in range(int(frames)):
+            device.apply(sched)
+        if settle > 0 and hasattr(device, "idle"):
+            device.idle(float(settle))
+        return measure_fn(device)
+
     if reset and hasattr(device, "reset"):
         device.reset()
     u_prev = None
@@ -335,12 +343,7 @@ def closed_loop(target: ArrayLike, device: Any, forward_model: Any, n_iter: int 
         def actuate_and_measure():
             if reset == "each" and k > 0 and hasattr(device, "reset"):
                 device.reset()
-            sched = plan(V)
-            for _ in range(int(frames)):
-                device.apply(sched)
-            if settle > 0 and hasattr(device, "idle"):
-                device.idle(float(settle))
-            return measure_fn(device)
+            return apply_and_measure(V)
         z = checked(device_call(k, actuate_and_measure), k)
         ok = np.isfinite(z)
         e_map = z - t
@@ -385,14 +388,7 @@ def closed_loop(target: ArrayLike, device: Any, forward_model: Any, n_iter: int 
             V = best[0].copy()
             device.reset()
 
-            def reapply():
-                sched = plan(V)
-                for _ in range(int(frames)):
-                    device.apply(sched)
-                if settle > 0 and hasattr(device, "idle"):
-                    device.idle(float(settle))
-                return measure_fn(device)
-            z_now = checked(device_call(k, reapply), k)
+            z_now = checked(device_call(k, lambda: apply_and_measure(V)), k)
             okb = np.isfinite(z_now)
             rm_now = float(np.sqrt(np.mean((z_now - t)[okb] ** 2)))
             info["step_backs"].append((k, rm_now))
