@@ -58,8 +58,14 @@ def run() -> str:
         lat, lat90 = _time(lambda: m.predict(x1), 300)
         thr, _ = _time(lambda: m.predict(xb), 10)
         tt = ""
-        if m.history is not None:
+        mem = m.metadata.get("members") if getattr(m, "members", 1) > 1 else None
+        if mem and all("seconds" in d for d in mem):
+            tt = (f"{sum(d['seconds'] for d in mem):.0f} s ({len(mem)} members, "
+                  f"{sum(d['epochs'] for d in mem)} epochs, {m.metadata.get('n_train', '?')} samples)")
+        elif m.history is not None:
             tt = f"{m.history.seconds:.0f} s ({m.history.epochs} epochs, {m.metadata.get('n_train', '?')} samples)"
+        if getattr(m, "members", 1) > 1:
+            name = f"{name}, ensemble of {m.members}"
         rows.append(f"| {name} | {m.n_parameters / 1e6:.2f} M | {tt or 'n/a'} | {lat * 1e3:.3f} ms "
                     f"(p90 {lat90 * 1e3:.3f}) | {1000 / thr:,.0f} /s |")
 
