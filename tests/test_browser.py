@@ -155,7 +155,7 @@ def _kernel(page, code: str) -> dict:
     return json.loads(res["text"].strip().splitlines()[-1])
 
 
-@pytest.mark.timeout(300)
+@pytest.mark.timeout(600)
 def test_notebook_08_in_chromium(lab_server):
     assert CHROMIUM.exists(), f"Debian's chromium is needed at {CHROMIUM} (apt-get install chromium)"
     from playwright.sync_api import sync_playwright
@@ -170,8 +170,9 @@ def test_notebook_08_in_chromium(lab_server):
             page.set_default_timeout(60_000)
             console: list[str] = []
             page.on("console", lambda m: console.append(m.text) if m.type == "error" else None)
-            page.goto(f"{base}/lab/tree/{NOTEBOOK}?token={token}", timeout=60_000)
-            page.wait_for_selector(".jp-Notebook", timeout=60_000)
+            # JupyterLab loads ~10 MB of scripts: on a busy 2-core machine "load" can take > 60 s
+            page.goto(f"{base}/lab/tree/{NOTEBOOK}?token={token}", timeout=180_000, wait_until="domcontentloaded")
+            page.wait_for_selector(".jp-Notebook", timeout=180_000)
             page.wait_for_function(JS_KERNEL_READY, timeout=90_000, polling=500)
             page.evaluate(JS_RUN_ALL)
             try:

@@ -89,7 +89,18 @@ def test_shipped_files_are_remade_by_the_cli(tmp_path):
     shipped = sorted(p.name for p in DATA.iterdir())
     assert made == shipped
     for name in made:
-        assert (out / name).read_bytes() == (DATA / name).read_bytes(), name
+        a, b = (out / name).read_bytes(), (DATA / name).read_bytes()
+        if not name.endswith(".stl"):
+            assert a == b, name
+            continue
+        # binary STL: 80-byte header, triangle count, 50 bytes per triangle (12 float32 + 2);
+        # the floats may differ in the last bit across NumPy/BLAS builds, nothing else may
+        assert a[:84] == b[:84] and len(a) == len(b), name
+        n = int(np.frombuffer(a[80:84], "<u4")[0])
+        rec = np.dtype([("f", "<f4", (12,)), ("attr", "<u2")])
+        ta, tb = np.frombuffer(a[84:], rec, n), np.frombuffer(b[84:], rec, n)
+        assert np.array_equal(ta["attr"], tb["attr"]), name
+        assert np.allclose(ta["f"], tb["f"], rtol=1e-6, atol=1e-5), name
     assert "python -m parmslab.targets" in (DATA / "README.md").read_text()
 
 
