@@ -176,11 +176,19 @@ def complete_chunks(out: str | Path) -> list[int]:
     return done
 
 
+def _quantise(J: Array) -> tuple[NDArray[np.int8], NDArray[np.float32]]:
+    """(m, p, k) float -> int8 codes and a (m, k) scale: ``J ~ codes * scale[:, None, :]``."""
+    amax = np.max(np.abs(J), axis=1)
+    scale = np.where(np.isfinite(amax), np.maximum(amax, 1e-30) / 127.0, np.nan).astype(np.float32)
+    q = np.where(np.isfinite(J), np.rint(J / np.where(np.isfinite(scale), scale, 1.0)[:, None, :]), 0)
+    return np.clip(q, -127, 127).astype(np.int8), scale
+
+
 def solve_chunk(spec_json: dict, c: int, out: str, progress=None) -> int:
     """Solve chunk ``c`` of a dataset and write it atomically; returns the number of samples."""
     import h5py
 
-    from .fem import FEMConvergenceError, solve_sheet
+    from .fem import FEMConvergenceError, sheet_sensitivity, solve_sheet
 
     g = ArrayGeometry(**spec_json["geometry"])
     n, chunk = spec_json["n_samples"], spec_json["chunk"]
@@ -195,6 +203,7 @@ def solve_chunk(spec_json: dict, c: int, out: str, progress=None) -> int:
     iters = np.zeros(m, np.int32)
     secs = np.zeros(m)
     load = np.zeros(m)
+    dzdV = np.full((m, ng * ng, g.rows * g.cols), np.nan, dtype=np.float32)
     branch = []
     for k in range(m):
         t0 = time.perf_counter()
@@ -208,6 +217,11 @@ def solve_chunk(spec_json: dict, c: int, out: str, progress=None) -> int:
             iters[k] = s.iterations
             load[k] = 1.0
             branch.append(s.branch)
+            try:   # exact dz/dV on the sample's branch (implicit function theorem): one factorisation
+                dzdV[k] = sheet_sensitivity(s, n=ng, h=spec_json["h"], blockers=spec_json["blockers"],
+                                            gap_elements=spec_json.get("gap_elements", 2), component="z")
+            except Exception:   # pragma: no cover - singular at a limit point: left NaN
+                pass
         except FEMConvergenceError as e:
             load[k] = e.load_fraction
             branch.append("failed")
@@ -221,6 +235,11 @@ def solve_chunk(spec_json: dict, c: int, out: str, progress=None) -> int:
         f.create_dataset("index", data=idx)
         f.create_dataset("V", data=V)
         f.create_dataset("disp", data=disp, compression="gzip", shuffle=True)
+        # int8 with a scale per sample and pixel (error <= 0.4 % of the column's largest entry)
+        # keeps the shipped dataset small (~14 kB per sample); scale NaN where not available
+        q, scale = _quantise(dzdV)
+        f.create_dataset("dzdV", data=q, compression="gzip", shuffle=True)
+        f.create_dataset("dzdV_scale", data=scale)
         f.create_dataset("converged", data=conv)
         f.create_dataset("stability", data=stab)
         f.create_dataset("energy", data=energy)
@@ -351,6 +370,14 @@ class Dataset:
     index: NDArray[np.int64]
     test: NDArray[np.bool_]
     spec: dict
+    dzdV: Array | None = None
+
+    @property
+    def has_jacobian(self) -> NDArray[np.bool_]:
+        """Which samples carry their exact ``dzdV`` (chunks written since the Jacobians were stored)."""
+        if self.dzdV is None:
+            return np.zeros(len(self), bool)
+        return np.isfinite(self.dzdV).all(axis=(1, 2))
 
     def __len__(self) -> int:
         return int(len(self.index))
@@ -374,13 +401,21 @@ class Dataset:
         return Dataset(**{k: (v[mask] if isinstance(v, np.ndarray) else v) for k, v in f.items()})
 
 
-def load(path: str | Path = "data/dataset") -> Dataset:
-    """Load the complete chunks of a dataset directory (or a single chunk file)."""
+def load(path: str | Path = "data/dataset", jacobians: bool = False) -> Dataset:
+    """Load the complete chunks of a dataset directory (or a single chunk file).
+
+    ``jacobians=True`` also loads ``dzdV`` (n, grid**2, rows*cols) float32, mm/V: the exact
+    sensitivity of each sample's z on its branch (:func:`parmslab.fem.sheet_sensitivity`),
+    stored as int8 with a scale per sample and pixel (error <= 0.4 % of that column's largest
+    entry), NaN for the samples of chunks written before it was stored (see
+    :attr:`Dataset.has_jacobian`).
+    """
     import h5py
     p = Path(path)
     files = [p] if p.is_file() else sorted(p.glob("chunk_*.h5"))
     keys = ("index", "V", "disp", "converged", "stability", "energy", "iterations", "seconds", "branch", "test")
     parts: dict[str, list] = {k: [] for k in keys}
+    jac: list = []
     spec: dict = {}
     for fpath in files:
         with h5py.File(fpath, "r") as f:
@@ -389,13 +424,18 @@ def load(path: str | Path = "data/dataset") -> Dataset:
             for k in keys:
                 parts[k].append(f[k][...])
             spec = json.loads(f.attrs["spec"])
+            if jacobians:
+                m, ng = f["disp"].shape[0], f["disp"].shape[1]
+                jac.append(f["dzdV"][...].astype(np.float32) * f["dzdV_scale"][...][:, None, :] if "dzdV" in f
+                           else np.full((m, ng * ng, f["V"].shape[1] * f["V"].shape[2]), np.nan, np.float32))
     if not parts["index"]:
         raise ValueError(f"no complete dataset chunks in {path}")
     arr = {k: np.concatenate(v) for k, v in parts.items()}
     order = np.argsort(arr["index"])
     arr = {k: v[order] for k, v in arr.items()}
     arr["branch"] = arr["branch"].astype(str)
-    return Dataset(spec=spec, **arr)
+    dz = np.concatenate(jac)[order] if jacobians else None
+    return Dataset(spec=spec, dzdV=dz, **arr)
 
 
 # ------------------------------------------------------------------------ CLI

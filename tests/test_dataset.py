@@ -76,3 +76,26 @@ def test_bad_arguments():
         generate(0)
     with pytest.raises(ValueError, match="workers"):
         generate(2, workers=0)
+
+
+def test_stored_jacobian_matches_fem_differences_and_old_chunks_load_as_nan(tmp_path):
+    out = tmp_path / "ds"
+    generate(4, seed=2, out=out, chunk=2, geometry=G, progress=False)
+    # a chunk written before the Jacobians were stored: drop its dzdV
+    with h5py.File(out / "chunk_00001.h5", "a") as f:
+        del f["dzdV"], f["dzdV_scale"]
+    d = load(out, jacobians=True)
+    assert d.dzdV.shape == (4, 400, 4) and d.dzdV.dtype == np.float32
+    assert list(d.has_jacobian) == [True, True, False, False]
+    assert load(out).dzdV is None and not load(out).has_jacobian.any()
+    assert d.split("train").dzdV.shape[0] == 4 - int(d.test.sum())
+    from parmslab.fem import solve_sheet
+    V, eps = d.V[1], 1e-3
+    for p in (0, 3):
+        dV = np.zeros(4)
+        dV[p] = eps
+        zp = solve_sheet(V + dV.reshape(2, 2), geometry=G, stability=False).grid(20)[..., 2]
+        zm = solve_sheet(V - dV.reshape(2, 2), geometry=G, stability=False).grid(20)[..., 2]
+        fd = ((zp - zm) / (2 * eps)).ravel()
+        # int8 storage: 0.4 % of the column's largest entry
+        assert np.max(np.abs(d.dzdV[1][:, p] - fd)) < 8e-3 * np.max(np.abs(fd)) + 1e-6
