@@ -37,3 +37,30 @@ def test_augmentation_counts_and_errors():
         augment_symmetry(V, U, "c8")
     with pytest.raises(ValueError, match="same N"):
         augment_symmetry(V, U[:2])
+
+
+def test_taylor_pseudo_samples_are_second_order_accurate_against_the_fem(tmp_path):
+    from parmslab.dataset import generate
+    from parmslab.fem import solve_sheet
+    from parmslab.models.data import augmented_split, load_fem_data, taylor_augment
+
+    g = ArrayGeometry(rows=2, cols=2, margin=1.5)
+    generate(2, seed=4, out=tmp_path / "ds", chunk=2, geometry=g, progress=False)
+    d = load_fem_data(tmp_path / "ds", jacobians=True)
+    assert d.J.shape == (2, 400, 4) and d.provenance["with_jacobian"] == 2
+    assert load_fem_data(tmp_path / "ds").J is None
+    err = {}
+    for r in (0.02, 0.01):        # this 2 x 2 sample is soft (stability ~4e-6 N/mm): 0.1 V is 40 % off
+        Vt, Zt = taylor_augment(d.V[:1], d.surface("z")[:1], d.J[:1], k=2, radius=r, seed=1)
+        assert Vt.shape == (2, 2, 2) and np.all(np.abs(Vt - d.V[0]) <= r + 1e-12) and np.all(np.abs(Vt) <= 1)
+        fem = np.stack([solve_sheet(v, geometry=g, stability=False).grid(20)[..., 2] for v in Vt])
+        change = np.abs(fem - d.surface("z")[0]).max()
+        err[r] = np.abs(Zt - fem).max()
+        assert err[r] < 0.15 * change        # first order captures the change...
+    assert err[0.01] < 0.4 * err[0.02]       # ...and the rest is second order (ratio ~4)
+    Vf, Sf, Vv, Sv = augmented_split(d.V, d.surface("z"), 0.5, 0, "mirror", J=d.J, taylor=3)
+    assert Vf.shape[0] == 4 * (1 + 3) and Vv.shape[0] == 4          # validation: no pseudo-samples
+    with pytest.raises(ValueError, match="Jacobians"):
+        augmented_split(d.V, d.surface("z"), 0.5, 0, "mirror", taylor=3)
+    with pytest.raises(ValueError, match="radius"):
+        taylor_augment(d.V, d.surface("z"), d.J, radius=0.0)

@@ -40,7 +40,7 @@ def _load(args):
     from .data import load_fem_data, split_indices
 
     torch.set_num_threads(max(1, args.threads))
-    data = load_fem_data(args.data)
+    data = load_fem_data(args.data, jacobians=bool(getattr(args, "taylor", 0)))
     N = len(data)
     if args.n_test is None and data.test is not None and data.test.sum() >= 2 and (~data.test).sum() >= 4:
         tr, te = np.flatnonzero(~data.test), np.flatnonzero(data.test)
@@ -80,8 +80,17 @@ def cmd_train(args) -> int:
     from .data import augmented_split
 
     S = data.surface(args.field)
-    Vf, Sf, Vv, Sv = augmented_split(data.V[tr], S[tr], 0.1, args.seed, args.augment)
+    if args.taylor and args.field != "z":
+        raise SystemExit(f"--taylor needs --field z (the stored Jacobians are dz/dV), got --field {args.field}")
+    if args.taylor and data.J is None:
+        raise SystemExit("--taylor: no sample of the dataset carries its Jacobian (dzdV)")
+    Vf, Sf, Vv, Sv = augmented_split(data.V[tr], S[tr], 0.1, args.seed, args.augment,
+                                     J=None if data.J is None else data.J[tr], taylor=args.taylor,
+                                     radius=args.taylor_radius)
     prov["augment"] = args.augment
+    if args.taylor:
+        prov["taylor"] = {"k": args.taylor, "radius_V": args.taylor_radius,
+                          "samples_with_jacobian": int(np.isfinite(data.J[tr]).all(axis=(1, 2)).sum())}
     kw["members"] = args.members
     fwd = ForwardMLP(n=n, field=args.field, seed=args.seed, **kw)
     fwd.fit(Vf, Sf, X_val=Vv, Y_val=Sv, progress=not args.no_progress,
@@ -279,6 +288,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--fresh", action="store_true", help="ignore checkpoints of an interrupted run")
     p.add_argument("--augment", default="d4", choices=("none", "mirror", "d4"),
                    help="add the exact mirror images of the training samples (default d4: 8x)")
+    p.add_argument("--taylor", type=int, default=0,
+                   help="first-order pseudo-samples per training sample from its exact Jacobian (default 0)")
+    p.add_argument("--taylor-radius", type=float, default=0.1, help="their voltage step per pixel, V")
     p.add_argument("--members", type=int, default=4,
                    help="ensemble size of each model (default 4: the mean of 4 networks from seeds seed..seed+3)")
     p.add_argument("--source", default="FEM",

@@ -22,7 +22,8 @@ from numpy.typing import NDArray
 
 from ..geometry import ArrayGeometry
 
-__all__ = ["FEMData", "load_fem_data", "surface_field", "split_indices", "fem_files", "augment_symmetry", "augmented_split"]
+__all__ = ["FEMData", "load_fem_data", "surface_field", "split_indices", "fem_files", "augment_symmetry",
+           "augmented_split", "taylor_augment"]
 
 Array = NDArray[np.float64]
 ArrayLikeV = Array
@@ -52,6 +53,9 @@ class FEMData:
     geometry: ArrayGeometry | None = None
     seconds: Array | None = None
     test: NDArray[np.bool_] | None = None
+    #: ``(N, n * n, rows * cols)`` exact dz/dV of each sample, mm/V (NaN where the file has none);
+    #: only with ``load_fem_data(..., jacobians=True)``
+    J: Array | None = None
 
     def __len__(self) -> int:
         return int(self.V.shape[0])
@@ -66,7 +70,8 @@ class FEMData:
     def subset(self, idx) -> "FEMData":
         return FEMData(self.V[idx], self.U[idx], dict(self.provenance), self.geometry,
                        None if self.seconds is None else self.seconds[idx],
-                       None if self.test is None else self.test[idx])
+                       None if self.test is None else self.test[idx],
+                       None if self.J is None else self.J[idx])
 
 
 def surface_field(U: Array, field: str = "z") -> Array:
@@ -121,8 +126,8 @@ def fem_files(paths: str | os.PathLike | Sequence[str | os.PathLike]) -> list[Pa
     return uniq
 
 
-def _read_h5(path: Path):
-    """(V, U, attrs, seconds, test) of one file, or None for an incomplete chunk."""
+def _read_h5(path: Path, jacobians: bool = False):
+    """(V, U, attrs, seconds, test, J) of one file, or None for an incomplete chunk."""
     import h5py
 
     with h5py.File(path, "r") as f:
@@ -149,6 +154,11 @@ def _read_h5(path: Path):
         attrs = {k: (v.item() if hasattr(v, "item") and np.ndim(v) == 0 else
                      (v.tolist() if hasattr(v, "tolist") else v)) for k, v in f.attrs.items()}
         test = np.asarray(f["test"], dtype=bool) if "test" in f else None
+        J = None
+        if jacobians and "dzdV" in f:      # int8 codes x scale per sample and pixel (parmslab.dataset)
+            J = np.asarray(f["dzdV"], dtype=np.float32)
+            if "dzdV_scale" in f:
+                J = J * np.asarray(f["dzdV_scale"], dtype=np.float32)[:, None, :]
         mask = None
         for k in ("converged", "ok", "valid"):
             if k in f:
@@ -158,7 +168,8 @@ def _read_h5(path: Path):
         V, U = V[mask], U[mask]
         sec = sec[mask] if sec is not None and sec.shape[0] == mask.shape[0] else sec
         test = test[mask] if test is not None and test.shape[0] == mask.shape[0] else test
-    return V, U, {k: (str(v) if isinstance(v, bytes) else v) for k, v in attrs.items()}, sec, test
+        J = J[mask] if J is not None and J.shape[0] == mask.shape[0] else J
+    return V, U, {k: (str(v) if isinstance(v, bytes) else v) for k, v in attrs.items()}, sec, test, J
 
 
 def _digest(path: Path) -> str:
@@ -169,7 +180,7 @@ def _digest(path: Path) -> str:
     return h.hexdigest()[:16]
 
 
-def load_fem_data(paths, geometry: ArrayGeometry | None = None) -> FEMData:
+def load_fem_data(paths, geometry: ArrayGeometry | None = None, jacobians: bool = False) -> FEMData:
     """Read FEM samples from HDF5 files or directories of chunk files.
 
     Parameters
@@ -178,6 +189,9 @@ def load_fem_data(paths, geometry: ArrayGeometry | None = None) -> FEMData:
         Dataset files (``.h5``) or directories holding them (e.g. ``data/dataset``).
     geometry : ArrayGeometry, optional
         Expected device; voltages of another shape are refused.
+    jacobians : bool
+        Also read each sample's exact ``dz/dV`` (``FEMData.J``, NaN for samples of files
+        written before :mod:`parmslab.dataset` stored it); ``None`` when no file has any.
 
     Returns
     -------
@@ -185,12 +199,12 @@ def load_fem_data(paths, geometry: ArrayGeometry | None = None) -> FEMData:
         Samples that did not converge (if the file marks them) are left out.
     """
     files = fem_files(paths)
-    Vs, Us, secs, tests, info = [], [], [], [], []
+    Vs, Us, secs, tests, info, Js = [], [], [], [], [], []
     for p in files:
-        r = _read_h5(p)
+        r = _read_h5(p, jacobians)
         if r is None:            # an incomplete chunk of a running generation
             continue
-        V, U, attrs, sec, test = r
+        V, U, attrs, sec, test, J = r
         if V.ndim == 2:
             side = int(round(np.sqrt(V.shape[1])))
             V = V.reshape(V.shape[0], side, side)
@@ -200,6 +214,7 @@ def load_fem_data(paths, geometry: ArrayGeometry | None = None) -> FEMData:
         Us.append(U)
         secs.append(np.full(V.shape[0], np.nan) if sec is None else np.asarray(sec, dtype=float).reshape(-1)[:V.shape[0]])
         tests.append(np.zeros(V.shape[0], bool) if test is None else test)
+        Js.append(J)
         info.append({"file": str(p), "sha1": _digest(p), "samples": int(V.shape[0]),
                      "attrs": {k: v for k, v in attrs.items() if isinstance(v, (int, float, str, bool, list))}})
     if not Vs:
@@ -210,10 +225,17 @@ def load_fem_data(paths, geometry: ArrayGeometry | None = None) -> FEMData:
     seconds = np.concatenate(secs)
     test = np.concatenate(tests)
     keep = np.isfinite(V).all(axis=(1, 2)) & np.isfinite(U).all(axis=(1, 2, 3))
+    Jall = None
+    if any(J is not None for J in Js):
+        shape = (U.shape[1] * U.shape[2], V.shape[1] * V.shape[2])
+        Jall = np.concatenate([J if J is not None else np.full((len(v),) + shape, np.nan, np.float32)
+                               for J, v in zip(Js, Vs)])[keep]
     V, U, seconds, test = V[keep], U[keep], seconds[keep], test[keep]
     prov = {"files": info, "samples": int(V.shape[0]), "n_grid": int(U.shape[1])}
+    if Jall is not None:
+        prov["with_jacobian"] = int(np.isfinite(Jall).all(axis=(1, 2)).sum())
     return FEMData(V, U, prov, geometry, seconds if np.isfinite(seconds).any() else None,
-                   test if test.any() else None)
+                   test if test.any() else None, Jall)
 
 
 def augment_symmetry(V: ArrayLikeV, U: Array, group: str = "d4") -> tuple[Array, Array]:
@@ -274,12 +296,65 @@ def augment_symmetry(V: ArrayLikeV, U: Array, group: str = "d4") -> tuple[Array,
     return np.concatenate(outV), np.concatenate(outU)
 
 
+def taylor_augment(V: Array, Z: Array, J: Array, k: int = 4, radius: float = 0.1, seed: int = 0,
+                   vmin: float = -1.0, vmax: float = 1.0) -> tuple[Array, Array]:
+    """First-order neighbours of FEM samples from their exact Jacobians (Sobolev-style augmentation).
+
+    For each sample with a finite ``J`` (``dz/dV`` on its branch, from
+    :func:`parmslab.fem.sheet_sensitivity`), ``k`` pseudo-samples ``V + d``, ``z + J d`` with
+    ``d`` uniform in ``[-radius, radius]`` per pixel (a component that would leave
+    ``[vmin, vmax]`` is mirrored back inside). Their error is second order in ``d``: the
+    nonlinearity of the sheet over ``radius`` (a few % of the change at 0.1 V; more near a limit
+    point, where the Jacobian itself is large). They teach a surrogate the local slopes of the
+    FEM, which ``rows * cols`` times more than its values; the held-out test set stays pure FEM.
+
+    Parameters
+    ----------
+    V : (N, rows, cols) V;  Z : (N, n, n) mm (z only: ``J`` is the Jacobian of z);
+    J : (N, n * n, rows * cols) mm/V, NaN rows for samples without one.
+
+    Returns
+    -------
+    (V', Z') : the pseudo-samples only, ``(M, rows, cols)`` and ``(M, n, n)``, ``M = k * (samples with J)``.
+
+    Examples
+    --------
+    >>> V = np.zeros((2, 2, 2)); Z = np.zeros((2, 3, 3)); J = np.ones((2, 9, 4)); J[1] = np.nan
+    >>> Va, Za = taylor_augment(V, Z, J, k=3)
+    >>> Va.shape, Za.shape, bool(np.allclose(Za[0], Va[0].sum()))
+    ((3, 2, 2), (3, 3, 3), True)
+    """
+    V = np.asarray(V, float)
+    Z = np.asarray(Z, float)
+    J = np.asarray(J, float)
+    if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 0:
+        raise ValueError(f"k must be an integer >= 0 (pseudo-samples per sample), got {k!r}")
+    if not (0 < radius <= 0.5 * (vmax - vmin)):
+        raise ValueError(f"radius must be in (0, {0.5 * (vmax - vmin)}] V, got {radius!r}")
+    N = V.shape[0]
+    if Z.ndim != 3 or Z.shape[0] != N or J.shape != (N, Z.shape[1] * Z.shape[2], V.shape[1] * V.shape[2]):
+        raise ValueError(f"need V (N, rows, cols), Z (N, n, n) and J (N, n*n, rows*cols); got {V.shape}, {Z.shape}, {J.shape}")
+    ok = np.flatnonzero(np.isfinite(J).all(axis=(1, 2)))
+    rng = np.random.default_rng(seed)
+    d = rng.uniform(-radius, radius, size=(len(ok), k, V.shape[1] * V.shape[2]))
+    v0 = V[ok].reshape(len(ok), 1, -1)
+    out = (v0 + d > vmax) | (v0 + d < vmin)
+    d = np.where(out, -d, d)
+    Vn = (v0 + d).reshape(-1, *V.shape[1:])
+    Zn = (Z[ok].reshape(len(ok), 1, -1) + np.einsum("spk,sqk->sqp", J[ok], d)).reshape(-1, *Z.shape[1:])
+    return Vn, Zn
+
+
 def augmented_split(V: Array, S: Array, val_fraction: float = 0.1, seed: int = 0,
-                    group: str = "d4") -> tuple[Array, Array, Array, Array]:
+                    group: str = "d4", J: Array | None = None, taylor: int = 0,
+                    radius: float = 0.1) -> tuple[Array, Array, Array, Array]:
     """Early-stopping split of whole FEM samples, then :func:`augment_symmetry` of each part.
 
     The mirror images of a validation sample stay in the validation set, so early stopping
-    never sees a reflection of a training sample. Returns ``(V_fit, S_fit, V_val, S_val)``.
+    never sees a reflection of a training sample. With ``taylor > 0`` and Jacobians ``J``
+    (z only) the fit part also gets :func:`taylor_augment` pseudo-samples (before the
+    mirror images, so they are mirrored too); validation stays pure FEM.
+    Returns ``(V_fit, S_fit, V_val, S_val)``.
 
     Examples
     --------
@@ -297,6 +372,12 @@ def augmented_split(V: Array, S: Array, val_fraction: float = 0.1, seed: int = 0
     perm = np.random.default_rng(seed).permutation(N)
     n_val = max(1, int(round(val_fraction * N)))
     fit_i, val_i = np.sort(perm[n_val:]), np.sort(perm[:n_val])
-    Vf, Sf = augment_symmetry(V[fit_i], S[fit_i], group)
+    Vfit, Sfit = V[fit_i], S[fit_i]
+    if taylor:
+        if J is None or S.ndim != 3:
+            raise ValueError("taylor augmentation needs the Jacobians J and heights S (N, n, n) (field 'z')")
+        Vt, St = taylor_augment(Vfit, Sfit, np.asarray(J)[fit_i], taylor, radius, seed)
+        Vfit, Sfit = np.concatenate([Vfit, Vt]), np.concatenate([Sfit, St])
+    Vf, Sf = augment_symmetry(Vfit, Sfit, group)
     Vv, Sv = augment_symmetry(V[val_i], S[val_i], group)
     return Vf, Sf, Vv, Sv
