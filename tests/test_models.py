@@ -379,3 +379,36 @@ def test_ensemble_is_the_mean_of_its_members_saves_loads_and_resumes(tmp_path):
     shutil.rmtree(tmp_path, ignore_errors=True)
     with pytest.raises(ValueError, match="members"):
         ForwardMLP(members=0)
+
+
+def _smooth_map(V, W):
+    """z = sin(W v) with its exact Jacobian cos(W v) W (a stand-in with known slopes)."""
+    a = np.einsum("zv,nv->nz", W, V.reshape(len(V), -1))
+    return np.sin(a), np.cos(a)[:, :, None] * W[None]
+
+
+def test_sobolev_training_uses_the_jacobians():
+    g = ArrayGeometry(rows=2, cols=2, margin=0.0)
+    rng = np.random.default_rng(3)
+    W = rng.normal(0, 1.2, (16, 4))
+    V = rng.uniform(-1, 1, (40, 2, 2))
+    Vt = rng.uniform(-1, 1, (400, 2, 2))
+    Z, J = _smooth_map(V, W)
+    Zt, _ = _smooth_map(Vt, W)
+    kw = dict(geometry=g, n=4, hidden=(64, 64), max_epochs=400, patience=400, seed=0)
+    plain = ForwardMLP(**kw).fit(V, Z.reshape(-1, 4, 4), progress=False)
+    sob = ForwardMLP(**kw).fit(V, Z.reshape(-1, 4, 4), jacobians=J, progress=False)
+    wrong = ForwardMLP(**kw).fit(V, Z.reshape(-1, 4, 4), jacobians=-J, progress=False)
+    r_plain, r_sob, r_wrong = (m.score(Vt, Zt.reshape(-1, 4, 4)) for m in (plain, sob, wrong))
+    assert r_sob > r_plain + 0.2 and r_sob > 0.9, (r_plain, r_sob)   # measured 0.593 -> 0.939
+    assert r_wrong < r_plain, (r_plain, r_wrong)       # the slopes are really learned
+    # the inverse learns that a step J dV along the data maps back to dV
+    inv_kw = dict(geometry=g, n=4, hidden=(64, 64), max_epochs=150, patience=150, seed=0)
+    ip = InverseMLP(**inv_kw).fit(Z.reshape(-1, 4, 4), V, progress=False)
+    isob = InverseMLP(**inv_kw).fit(Z.reshape(-1, 4, 4), V, jacobians=J, progress=False)
+    assert isob.score(Zt.reshape(-1, 4, 4), Vt) > ip.score(Zt.reshape(-1, 4, 4), Vt)
+    with pytest.raises(ValueError, match="jacobians must have shape"):
+        ForwardMLP(**kw).fit(V, Z.reshape(-1, 4, 4), jacobians=J[:, :8], progress=False)
+    with pytest.raises(ValueError, match="field 'z'"):
+        ForwardMLP(geometry=g, n=4, field="total", hidden=(8,)).fit(
+            V, np.abs(Z.reshape(-1, 4, 4)), jacobians=J, progress=False)

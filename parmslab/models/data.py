@@ -238,7 +238,7 @@ def load_fem_data(paths, geometry: ArrayGeometry | None = None, jacobians: bool 
                    test if test.any() else None, Jall)
 
 
-def augment_symmetry(V: ArrayLikeV, U: Array, group: str = "d4") -> tuple[Array, Array]:
+def augment_symmetry(V: ArrayLikeV, U: Array, group: str = "d4", J: Array | None = None):
     """Add the mirror images of FEM samples: exact physics, 4x or 8x the data.
 
     The sheet, its centre pin, its mesh and the sampling grid are symmetric under
@@ -250,7 +250,10 @@ def augment_symmetry(V: ArrayLikeV, U: Array, group: str = "d4") -> tuple[Array,
     together; displacement components change sign / swap as the vectors do.
 
     ``group``: "none", "mirror" (x, y and both: 4x) or "d4" (also the transposes when
-    rows == cols and the grid is square: 8x). Returns ``(V', U')`` with the originals first.
+    rows == cols and the grid is square: 8x). Returns ``(V', U')`` with the originals first;
+    with the Jacobians ``J`` ``(N, n * n, rows * cols)`` of the heights (``U`` of shape
+    ``(N, n, n)``), ``(V', U', J')``: the mirror image of a Jacobian is the Jacobian of the
+    mirror image (grid points and pixels permuted together).
 
     Examples
     --------
@@ -265,8 +268,13 @@ def augment_symmetry(V: ArrayLikeV, U: Array, group: str = "d4") -> tuple[Array,
     U = np.asarray(U, dtype=float)
     if V.ndim != 3 or U.ndim not in (3, 4) or U.shape[0] != V.shape[0] or U.shape[1] != U.shape[2]:
         raise ValueError(f"V must be (N, rows, cols) and U (N, n, n[, 3]) with the same N, got {V.shape} and {U.shape}")
+    if J is not None:
+        J = np.asarray(J)
+        if U.ndim != 3 or J.shape != (V.shape[0], U.shape[1] * U.shape[2], V.shape[1] * V.shape[2]):
+            raise ValueError(f"J must be (N, n*n, rows*cols) with heights U (N, n, n), got {J.shape} and {U.shape}")
+        J = J.reshape(V.shape[0], U.shape[1], U.shape[2], V.shape[1], V.shape[2])
     if group == "none":
-        return V, U
+        return (V, U) if J is None else (V, U, J.reshape(V.shape[0], -1, V.shape[1] * V.shape[2]))
     vec = U.ndim == 4
 
     def flip(V, U, axis_v, axis_u, comp):
@@ -276,24 +284,32 @@ def augment_symmetry(V: ArrayLikeV, U: Array, group: str = "d4") -> tuple[Array,
             U2[..., comp] *= -1
         return V2, U2
 
-    outV, outU = [V], [U]
+    outV, outU, outJ = [V], [U], [J]
     for fx, fy in ((True, False), (False, True), (True, True)):
-        v, u = V, U
+        v, u, j = V, U, J
         if fx:
             v, u = flip(v, u, 2, 2, 0)
+            j = None if j is None else np.flip(j, axis=(2, 4))
         if fy:
             v, u = flip(v, u, 1, 1, 1)
+            j = None if j is None else np.flip(j, axis=(1, 3))
         outV.append(v)
         outU.append(u)
+        outJ.append(j)
     if group == "d4" and V.shape[1] == V.shape[2]:
-        for v, u in list(zip(outV, outU)):
+        for v, u, j in list(zip(outV, outU, outJ)):
             vt = np.swapaxes(v, 1, 2)
             ut = np.swapaxes(u, 1, 2)
             if vec:
                 ut = ut[..., [1, 0, 2]]
             outV.append(vt)
             outU.append(ut)
-    return np.concatenate(outV), np.concatenate(outU)
+            outJ.append(None if j is None else j.transpose(0, 2, 1, 4, 3))
+    if J is None:
+        return np.concatenate(outV), np.concatenate(outU)
+    k = V.shape[1] * V.shape[2]
+    return (np.concatenate(outV), np.concatenate(outU),
+            np.concatenate([j.reshape(j.shape[0], -1, k) for j in outJ]))
 
 
 def taylor_augment(V: Array, Z: Array, J: Array, k: int = 4, radius: float = 0.1, seed: int = 0,
@@ -347,14 +363,16 @@ def taylor_augment(V: Array, Z: Array, J: Array, k: int = 4, radius: float = 0.1
 
 def augmented_split(V: Array, S: Array, val_fraction: float = 0.1, seed: int = 0,
                     group: str = "d4", J: Array | None = None, taylor: int = 0,
-                    radius: float = 0.1) -> tuple[Array, Array, Array, Array]:
+                    radius: float = 0.1, return_jacobians: bool = False):
     """Early-stopping split of whole FEM samples, then :func:`augment_symmetry` of each part.
 
     The mirror images of a validation sample stay in the validation set, so early stopping
     never sees a reflection of a training sample. With ``taylor > 0`` and Jacobians ``J``
     (z only) the fit part also gets :func:`taylor_augment` pseudo-samples (before the
     mirror images, so they are mirrored too); validation stays pure FEM.
-    Returns ``(V_fit, S_fit, V_val, S_val)``.
+    Returns ``(V_fit, S_fit, V_val, S_val)``, and with ``return_jacobians=True`` (needs ``J``)
+    ``(V_fit, S_fit, J_fit, V_val, S_val)``: the fit part's Jacobians, mirrored with it
+    (NaN for its Taylor pseudo-samples and for samples without one), for Sobolev training.
 
     Examples
     --------
@@ -373,11 +391,17 @@ def augmented_split(V: Array, S: Array, val_fraction: float = 0.1, seed: int = 0
     n_val = max(1, int(round(val_fraction * N)))
     fit_i, val_i = np.sort(perm[n_val:]), np.sort(perm[:n_val])
     Vfit, Sfit = V[fit_i], S[fit_i]
+    if (taylor or return_jacobians) and (J is None or S.ndim != 3):
+        raise ValueError("taylor augmentation and Sobolev training need the Jacobians J and heights S (N, n, n) (field 'z')")
+    Jfit = None if J is None else np.asarray(J, dtype=np.float32)[fit_i]
     if taylor:
-        if J is None or S.ndim != 3:
-            raise ValueError("taylor augmentation needs the Jacobians J and heights S (N, n, n) (field 'z')")
-        Vt, St = taylor_augment(Vfit, Sfit, np.asarray(J)[fit_i], taylor, radius, seed)
+        Vt, St = taylor_augment(Vfit, Sfit, Jfit, taylor, radius, seed)
         Vfit, Sfit = np.concatenate([Vfit, Vt]), np.concatenate([Sfit, St])
+        Jfit = np.concatenate([Jfit, np.full((len(Vt),) + Jfit.shape[1:], np.nan, np.float32)])
+    if return_jacobians:
+        Vf, Sf, Jf = augment_symmetry(Vfit, Sfit, group, J=Jfit)
+        Vv, Sv = augment_symmetry(V[val_i], S[val_i], group)
+        return Vf, Sf, Jf, Vv, Sv
     Vf, Sf = augment_symmetry(Vfit, Sfit, group)
     Vv, Sv = augment_symmetry(V[val_i], S[val_i], group)
     return Vf, Sf, Vv, Sv

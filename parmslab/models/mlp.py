@@ -372,6 +372,7 @@ class SurrogateMLP:
         resume: bool = True,
         callback: Callable[[int, TrainingHistory], Any] | None = None,
         dataset: dict[str, Any] | None = None,
+        jacobians: ArrayLike | None = None,
     ) -> "SurrogateMLP":
         """Train on ``(X, Y)`` with Adam(W), early stopping and optional checkpoints.
 
@@ -398,6 +399,11 @@ class SurrogateMLP:
             ``callback(epoch, history)`` after each epoch (e.g. to stop a run: raise).
         dataset : dict, optional
             Provenance recorded in the metadata (file names, sample count, solver...).
+        jacobians : array_like, optional
+            ``(N, n * n, rows * cols)`` exact ``dz/dV`` of each training sample, mm/V (NaN
+            rows: none; field "z" only), for Sobolev training (``TrainConfig.sobolev``): the
+            forward model learns the FEM's slopes, the inverse that a step ``J dV`` along the
+            data's tangent maps back to ``dV``.
 
         Returns
         -------
@@ -407,6 +413,14 @@ class SurrogateMLP:
         Yf, _ = self._targets(Y)
         if Xf.shape[0] != Yf.shape[0]:
             raise ValueError(f"X and Y must have the same number of samples, got {Xf.shape[0]} and {Yf.shape[0]}")
+        Jf = None
+        if jacobians is not None:
+            if self.field != "z":
+                raise ValueError(f"jacobians are dz/dV: Sobolev training needs field 'z', this model has {self.field!r}")
+            Jf = np.asarray(jacobians, dtype=np.float32)
+            want = (Xf.shape[0], self.n * self.n, self.n_voltages)
+            if Jf.shape != want:
+                raise ValueError(f"jacobians must have shape {want} (samples, grid points, pixels), got {Jf.shape}")
         val = None
         if (X_val is None) != (Y_val is None):
             raise ValueError("give both X_val and Y_val, or neither")
@@ -434,9 +448,9 @@ class SurrogateMLP:
             self.module, self.history = train_network(
                 self.module, Xf, Yf, val, cfg, device=self.device, progress=progress, desc=desc,
                 checkpoint=checkpoint, checkpoint_every=checkpoint_every, resume=resume,
-                callback=callback, signature=self._signature())
+                callback=callback, signature=self._signature(), jacobians=Jf, jacobian_mode=self.kind)
         else:
-            self._fit_members(Xf, Yf, val, cfg, progress, desc, checkpoint, checkpoint_every, resume, callback)
+            self._fit_members(Xf, Yf, val, cfg, progress, desc, checkpoint, checkpoint_every, resume, callback, Jf)
         self._copies = {}
         self.metadata.update({
             "dataset": dict(dataset or {}),
@@ -449,7 +463,8 @@ class SurrogateMLP:
         })
         return self
 
-    def _fit_members(self, Xf, Yf, val, cfg, progress, desc, checkpoint, checkpoint_every, resume, callback):
+    def _fit_members(self, Xf, Yf, val, cfg, progress, desc, checkpoint, checkpoint_every, resume, callback,
+                     Jf=None):
         """Train each ensemble member in turn (seed + i). With a checkpoint, a finished member
         is saved to ``<checkpoint>.m<i>.done`` and not trained again on resume; the member in
         training checkpoints to ``<checkpoint>.m<i>``."""
@@ -458,7 +473,8 @@ class SurrogateMLP:
         for i in range(self.members):
             ck = None if checkpoint is None else Path(f"{checkpoint}.m{i}")
             done = None if ck is None else Path(f"{ck}.done")
-            sig = {**self._signature(), "member": i, "seed": cfg.seed + i}
+            sig = {**self._signature(), "member": i, "seed": cfg.seed + i,
+                   **({"sobolev": cfg.sobolev} if Jf is not None else {})}
             if done is not None and resume and done.is_file():
                 st = torch.load(done, map_location="cpu", weights_only=True)
                 if st.get("signature") == json.loads(json.dumps(sig)) and st.get("n") == int(Xf.shape[0]):
@@ -468,7 +484,7 @@ class SurrogateMLP:
             m, h = train_network(members[i], Xf, Yf, val, cfg.replace(seed=cfg.seed + i), device=self.device,
                                  progress=progress, desc=f"{desc} [{i + 1}/{self.members}]", checkpoint=ck,
                                  checkpoint_every=checkpoint_every, resume=resume, callback=callback,
-                                 signature=sig)
+                                 signature=sig, jacobians=Jf, jacobian_mode=self.kind)
             members[i] = m
             hists.append(h)
             if done is not None:

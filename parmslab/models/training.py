@@ -51,6 +51,11 @@ class TrainConfig:
         Split and shuffling seed.
     min_lr : float
         Floor of the plateau schedule, >= 0.
+    sobolev : float
+        Weight, >= 0, of the directional-derivative loss when the training samples carry
+        their exact Jacobians (:func:`train_network`'s ``jacobians``): per sample and step a
+        random direction, the network's derivative along it (forward mode) against the
+        FEM's, relative to the batch's mean square; 0 trains on values only.
 
     Examples
     --------
@@ -66,6 +71,7 @@ class TrainConfig:
     val_fraction: float = 0.1
     seed: int = 0
     min_lr: float = 1e-6
+    sobolev: float = 1.0
 
     def __post_init__(self) -> None:
         def num(name, lo, lo_open, hi=None):
@@ -80,6 +86,7 @@ class TrainConfig:
         num("weight_decay", 0, False)
         num("val_fraction", 0, True, 0.5)
         num("min_lr", 0, False)
+        num("sobolev", 0, False)
         for name in ("batch_size", "max_epochs", "patience"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
@@ -144,6 +151,30 @@ def _fingerprint(*arrays: NDArray[np.float64], extra: dict[str, Any]) -> str:
     return h.hexdigest()
 
 
+def _sobolev_loss(module, xb, yb, jt, jrow, in_scale, out_scale, mode: str, weight: float,
+                  gen: torch.Generator) -> torch.Tensor:
+    """Value MSE plus ``weight`` x the relative MSE of a random directional derivative (forward mode)."""
+    from torch.func import jvp
+
+    sel = jrow >= 0
+    b = xb.shape[0]
+    nv = jt.shape[2]
+    dV = torch.randn(b, nv, generator=gen).to(xb.device)
+    Jb = jt[jrow.clamp_min(0)]                                       # (b, n_z, n_V); rows without: masked
+    dz = torch.einsum("bzv,bv->bz", Jb, dV)
+    if mode == "forward":
+        tin, tout = dV * in_scale, dz * out_scale
+    else:
+        tin, tout = dz * in_scale, dV * out_scale
+    m = sel.to(xb.dtype)[:, None]
+    tin, tout = tin * m, tout * m
+    y, dy = jvp(module.normalised, (xb,), (tin,))
+    value = torch.mean((y - yb) ** 2)
+    ms = torch.sum(tout ** 2) / torch.clamp(m.sum() * tout.shape[1], min=1.0)
+    deriv = torch.sum(((dy - tout) * m) ** 2) / torch.clamp(m.sum() * tout.shape[1], min=1.0)
+    return value + weight * deriv / torch.clamp(ms.detach(), min=1e-12)
+
+
 def train_network(
     module: nn.Module,
     X: NDArray[np.float64],
@@ -159,6 +190,8 @@ def train_network(
     resume: bool = True,
     callback: Callable[[int, TrainingHistory], Any] | None = None,
     signature: dict[str, Any] | None = None,
+    jacobians: NDArray[np.float64] | None = None,
+    jacobian_mode: str = "forward",
 ) -> tuple[nn.Module, TrainingHistory]:
     """Fit a :class:`~parmslab.models.mlp.StandardisedMLP` on flat arrays.
 
@@ -173,6 +206,12 @@ def train_network(
     cfg : TrainConfig
     checkpoint : path, optional
         Training state file, written every ``checkpoint_every`` epochs and when done.
+    jacobians : ndarray, optional
+        ``(N, n_z, n_V)`` exact ``dz/dV`` of each sample of ``(X, Y)`` (NaN rows: none),
+        for Sobolev training with weight ``cfg.sobolev``. ``jacobian_mode="forward"``
+        (X = V, Y = z): the network's derivative along a random ``dV`` must be ``J dV``;
+        ``"inverse"`` (X = z, Y = V): along the tangent ``J dV`` of the data it must be
+        ``dV`` (exact on the set of reachable surfaces, where the inverse inverts).
 
     Returns
     -------
@@ -185,14 +224,25 @@ def train_network(
         raise ValueError(f"checkpoint_every must be an integer >= 1 (epochs), got {checkpoint_every!r}")
     device = torch.device(device)
     t0 = time.perf_counter()
+    if jacobian_mode not in ("forward", "inverse"):
+        raise ValueError(f"jacobian_mode must be 'forward' or 'inverse', got {jacobian_mode!r}")
+    Jt = None
+    if jacobians is not None:
+        jacobians = np.asarray(jacobians)
+        nz, nv = (Y.shape[1], X.shape[1]) if jacobian_mode == "forward" else (X.shape[1], Y.shape[1])
+        if jacobians.shape != (X.shape[0], nz, nv):
+            raise ValueError(f"jacobians must be (N, n_z, n_V) = {(X.shape[0], nz, nv)}, got {jacobians.shape}")
     if val is None:
         rng = np.random.default_rng(cfg.seed)
         perm = rng.permutation(X.shape[0])
         n_val = max(1, int(round(cfg.val_fraction * X.shape[0])))
         vi, ti = perm[:n_val], perm[n_val:]
         Xt, Yt, Xv, Yv = X[ti], Y[ti], X[vi], Y[vi]
+        if jacobians is not None:
+            Jt = jacobians[ti]
     else:
         Xt, Yt, (Xv, Yv) = X, Y, val
+        Jt = jacobians
     xm, xs = _stats(Xt)
     ym, ys = _stats(Yt)
     with torch.no_grad():
@@ -211,7 +261,22 @@ def train_network(
     hist = TrainingHistory(n_train=int(Xt.shape[0]), n_val=int(Xv.shape[0]))
     best_state = copy.deepcopy(module.state_dict())
     bad, start, finished = 0, 0, False
-    fp = _fingerprint(Xt, Yt, Xv, Yv, extra={"cfg": cfg.as_dict(), "sig": signature or {}})
+    use_jac = Jt is not None and cfg.sobolev > 0
+    jextra: dict[str, Any] = {}
+    if use_jac:
+        has = np.isfinite(Jt).all(axis=(1, 2))
+        use_jac = bool(has.any())
+    if use_jac:
+        jrow = np.full(Jt.shape[0], -1, np.int64)
+        jrow[has] = np.arange(int(has.sum()))
+        jt = torch.as_tensor(np.ascontiguousarray(Jt[has], dtype=np.float32), device=device)
+        jrow_t = torch.as_tensor(jrow, device=device)
+        # standardised tangents: forward dV / x_std -> J dV / y_std; inverse J dV / x_std -> dV / y_std
+        in_scale = torch.as_tensor(1.0 / xs, dtype=torch.float32, device=device)
+        out_scale = torch.as_tensor(1.0 / ys, dtype=torch.float32, device=device)
+        jextra = {"jacobians": hashlib.sha1(np.ascontiguousarray(Jt[has], dtype=np.float32).tobytes()).hexdigest(),
+                  "mode": jacobian_mode, "rows": int(has.sum())}
+    fp = _fingerprint(Xt, Yt, Xv, Yv, extra={"cfg": cfg.as_dict(), "sig": signature or {}, **jextra})
 
     ckpt = Path(checkpoint) if checkpoint is not None else None
     if ckpt is not None and resume and ckpt.is_file():
@@ -254,7 +319,11 @@ def train_network(
             for s in range(0, ntr, bs):
                 idx = perm[s:s + bs]
                 opt.zero_grad(set_to_none=True)
-                loss = torch.mean((module.normalised(xt[idx]) - yt[idx]) ** 2)
+                if use_jac:
+                    loss = _sobolev_loss(module, xt[idx], yt[idx], jt, jrow_t[idx], in_scale, out_scale,
+                                         jacobian_mode, cfg.sobolev, gen)
+                else:
+                    loss = torch.mean((module.normalised(xt[idx]) - yt[idx]) ** 2)
                 loss.backward()
                 opt.step()
                 total += float(loss.detach()) * idx.numel()
