@@ -64,3 +64,17 @@ def test_taylor_pseudo_samples_are_second_order_accurate_against_the_fem(tmp_pat
         augmented_split(d.V, d.surface("z"), 0.5, 0, "mirror", taylor=3)
     with pytest.raises(ValueError, match="radius"):
         taylor_augment(d.V, d.surface("z"), d.J, radius=0.0)
+
+
+def test_mirrored_jacobians_are_the_fem_jacobians_of_the_mirrored_patterns():
+    from parmslab.fem import sheet_sensitivity
+    s0 = solve_sheet(V0, geometry=G, stability=False)
+    J0 = sheet_sensitivity(s0, n=8)
+    Va, Za, Ja = augment_symmetry(V0[None], s0.grid(8)[None, ..., 2], "d4", J=J0[None])
+    assert Ja.shape == (8, 64, 4)
+    scale = np.abs(J0).max()
+    for k in (1, 2, 4, 7):
+        Jk = sheet_sensitivity(solve_sheet(Va[k], geometry=G, stability=False), n=8)
+        assert np.abs(Jk - Ja[k]).max() < 1e-4 * scale, k
+    with pytest.raises(ValueError, match="J must be"):
+        augment_symmetry(V0[None], s0.grid(8)[None], "d4", J=J0[None])
