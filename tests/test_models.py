@@ -252,6 +252,21 @@ def test_cli_trains_and_ships_from_hdf5(tmp_path, data):
     assert m["evaluation"]["forward_r2"] == pytest.approx(fwd.score(d.V[te], d.surface("z")[te]), rel=1e-6)
     with pytest.raises(FileNotFoundError):
         load_fem_data(tmp_path / "nothing_here")
+    # Sobolev training from the CLI: refused without stored Jacobians, used with them
+    args = ["train", "--data", str(tmp_path), "--out", str(out), "--n-test", "50", "--max-epochs", "2",
+            "--no-progress", "--augment", "none", "--members", "1", "--sobolev", "1", "--fresh"]
+    with pytest.raises(SystemExit, match="Jacobian"):
+        main(args)
+    from parmslab.dataset import _quantise
+    J = np.random.default_rng(0).normal(size=(250, 400, 36)).astype(np.float32)
+    q, sc = _quantise(J)
+    with h5py.File(f, "a") as h:
+        h["dzdV"], h["dzdV_scale"] = q, sc
+    dj = load_fem_data(tmp_path, jacobians=True)
+    assert np.abs(dj.J - J).max() <= 0.5 * sc.max() + 1e-6 and dj.provenance["with_jacobian"] == 250
+    assert main(args) == 0
+    fs = load_model(out / "forward.pt")
+    assert fs.config.sobolev == 1.0 and fs.metadata["dataset"]["sobolev"]["samples_with_jacobian"] == 200
 
 
 def test_learning_curve_and_evaluation(data):

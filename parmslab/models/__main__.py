@@ -40,7 +40,7 @@ def _load(args):
     from .data import load_fem_data, split_indices
 
     torch.set_num_threads(max(1, args.threads))
-    data = load_fem_data(args.data, jacobians=bool(getattr(args, "taylor", 0)))
+    data = load_fem_data(args.data, jacobians=bool(getattr(args, "taylor", 0) or getattr(args, "sobolev", 0)))
     N = len(data)
     if args.n_test is None and data.test is not None and data.test.sum() >= 2 and (~data.test).sum() >= 4:
         tr, te = np.flatnonzero(~data.test), np.flatnonzero(data.test)
@@ -80,24 +80,33 @@ def cmd_train(args) -> int:
     from .data import augmented_split
 
     S = data.surface(args.field)
-    if args.taylor and args.field != "z":
-        raise SystemExit(f"--taylor needs --field z (the stored Jacobians are dz/dV), got --field {args.field}")
-    if args.taylor and data.J is None:
-        raise SystemExit("--taylor: no sample of the dataset carries its Jacobian (dzdV)")
-    Vf, Sf, Vv, Sv = augmented_split(data.V[tr], S[tr], 0.1, args.seed, args.augment,
-                                     J=None if data.J is None else data.J[tr], taylor=args.taylor,
-                                     radius=args.taylor_radius)
+    if (args.taylor or args.sobolev) and args.field != "z":
+        raise SystemExit(f"--taylor / --sobolev need --field z (the stored Jacobians are dz/dV), got --field {args.field}")
+    if (args.taylor or args.sobolev) and data.J is None:
+        raise SystemExit("--taylor / --sobolev: no sample of the dataset carries its Jacobian (dzdV)")
+    Jf = None
+    if args.sobolev:
+        Vf, Sf, Jf, Vv, Sv = augmented_split(data.V[tr], S[tr], 0.1, args.seed, args.augment, J=data.J[tr],
+                                             taylor=args.taylor, radius=args.taylor_radius, return_jacobians=True)
+        prov["sobolev"] = {"weight": args.sobolev,
+                           "samples_with_jacobian": int(np.isfinite(data.J[tr]).all(axis=(1, 2)).sum())}
+    else:
+        Vf, Sf, Vv, Sv = augmented_split(data.V[tr], S[tr], 0.1, args.seed, args.augment,
+                                         J=None if data.J is None else data.J[tr], taylor=args.taylor,
+                                         radius=args.taylor_radius)
     prov["augment"] = args.augment
     if args.taylor:
         prov["taylor"] = {"k": args.taylor, "radius_V": args.taylor_radius,
                           "samples_with_jacobian": int(np.isfinite(data.J[tr]).all(axis=(1, 2)).sum())}
     kw["members"] = args.members
+    if args.sobolev:
+        kw["sobolev"] = args.sobolev
     fwd = ForwardMLP(n=n, field=args.field, seed=args.seed, **kw)
     fwd.fit(Vf, Sf, X_val=Vv, Y_val=Sv, progress=not args.no_progress,
-            checkpoint=ck / f"forward{suffix}.ckpt", resume=not args.fresh, dataset=prov)
+            checkpoint=ck / f"forward{suffix}.ckpt", resume=not args.fresh, dataset=prov, jacobians=Jf)
     inv = InverseMLP(n=n, field=args.field, seed=args.seed, **kw)
     inv.fit(Sf, Vf, X_val=Sv, Y_val=Vv, progress=not args.no_progress,
-            checkpoint=ck / f"inverse{suffix}.ckpt", resume=not args.fresh, dataset=prov)
+            checkpoint=ck / f"inverse{suffix}.ckpt", resume=not args.fresh, dataset=prov, jacobians=Jf)
     ev = evaluate(fwd, data.V[te], data.U[te], inv)
     results = {"evaluation": ev.as_dict(), "n_train": int(len(tr)), "n_test": int(len(te)),
                "augment": args.augment, "n_train_augmented": int(len(Vf) + len(Vv)),
@@ -291,6 +300,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--taylor", type=int, default=0,
                    help="first-order pseudo-samples per training sample from its exact Jacobian (default 0)")
     p.add_argument("--taylor-radius", type=float, default=0.1, help="their voltage step per pixel, V")
+    p.add_argument("--sobolev", type=float, default=0.0,
+                   help="weight of the directional-derivative loss on the samples that carry their exact "
+                        "Jacobian (default 0: values only)")
     p.add_argument("--members", type=int, default=4,
                    help="ensemble size of each model (default 4: the mean of 4 networks from seeds seed..seed+3)")
     p.add_argument("--source", default="FEM",

@@ -237,6 +237,7 @@ class SurrogateMLP:
         device: str | None = "auto",
         output: str | None = None,
         members: int = 1,
+        sobolev: float = 1.0,
     ) -> None:
         if output is not None:          # alias: ForwardMLP(output="displacement")
             field = output
@@ -259,7 +260,7 @@ class SurrogateMLP:
         self.activation = activation
         self.config = TrainConfig(lr=lr, weight_decay=weight_decay, batch_size=batch_size,
                                   max_epochs=max_epochs, patience=patience,
-                                  val_fraction=val_fraction, seed=seed)
+                                  val_fraction=val_fraction, seed=seed, sobolev=sobolev)
         self.vmin, self.vmax = float(vmin), float(vmax)
         self.seed = int(seed)
         self.device = _pick_device(device)
@@ -373,6 +374,7 @@ class SurrogateMLP:
         callback: Callable[[int, TrainingHistory], Any] | None = None,
         dataset: dict[str, Any] | None = None,
         jacobians: ArrayLike | None = None,
+        sobolev: float | None = None,
     ) -> "SurrogateMLP":
         """Train on ``(X, Y)`` with Adam(W), early stopping and optional checkpoints.
 
@@ -404,6 +406,8 @@ class SurrogateMLP:
             rows: none; field "z" only), for Sobolev training (``TrainConfig.sobolev``): the
             forward model learns the FEM's slopes, the inverse that a step ``J dV`` along the
             data's tangent maps back to ``dV``.
+        sobolev : float, optional
+            Override the weight of that loss for this call (see :class:`TrainConfig`).
 
         Returns
         -------
@@ -440,7 +444,7 @@ class SurrogateMLP:
             raise ValueError(f"give max_epochs or epochs, not both ({max_epochs} != {epochs})")
         over = {k: v for k, v in dict(max_epochs=max_epochs if max_epochs is not None else epochs, lr=lr,
                                       batch_size=batch_size, patience=patience, val_fraction=val_fraction,
-                                      seed=seed).items() if v is not None}
+                                      seed=seed, sobolev=sobolev).items() if v is not None}
         cfg = self.config.replace(**over) if over else self.config
         self.config = cfg               # the saved metadata describes the run that was made
         desc = f"{self.kind} {self.field}"
