@@ -329,6 +329,58 @@ def test_achievable_floor_is_zero_for_a_makeable_target_and_positive_for_a_lette
     assert np.abs(resp.predict(V) - ideal.predict(V)).max() > 0.05
 
 
+class _CubeShape:
+    """A non-convex shape stage: the plate driven by the cube of the field (zero slope at 0 V)."""
+
+    def __init__(self):
+        self.plate = PlateShape(m=31)
+
+    def __call__(self, V, geometry, previous=None):
+        return self.plate(np.asarray(V, float) ** 3, geometry, previous)
+
+
+def test_achievable_is_multi_start_and_keeps_the_best():
+    """From zeros the cube stage has a zero Jacobian (a stationary point): Levenberg-Marquardt cannot
+    move. The plate's inverse (and a given start) are starts too; the best is kept."""
+    from parmslab.feedback import DeviceResponse, achievable
+    dev = VirtualDevice(G, unit=None, timescale=float("inf"), electrical="ideal", shape=_CubeShape())
+    Vt = np.full(G.shape, 0.7)
+    Vt[:, :3] = 0.5
+    t = DeviceResponse(dev, 20).predict(Vt)
+    scale = float(np.sqrt(np.mean(t ** 2)))
+    a = achievable(t, dev, refine=3)
+    assert a.tried["zeros"] > 0.9 * scale                # stuck at the stationary point
+    assert a.start != "zeros" and a.rmse < 0.15 * scale     # 10 LM steps on a cubic: not converged
+    assert a.rmse == pytest.approx(min(a.tried.values()))
+    assert check_constraints(a.V).satisfied
+    # a start given by the caller (e.g. the open-loop voltages) is one of them
+    b = achievable(t, dev, starts={"open loop": Vt}, refine=1)
+    assert b.start == "open loop" and b.rmse < 1e-6 * scale
+    with pytest.raises(ValueError, match="refine"):
+        achievable(t, dev, refine=0)
+
+
+def test_unit_estimate_gains_stay_in_the_unit_prior_range():
+    """Data that would need a gain of 0.05 or 2.6 (a model error, not a unit) is held to the
+    unit's plausible 0.7-1.3 (times 1 - memory); inside the range the fit is unchanged."""
+    from parmslab.feedback import UnitEstimate
+    rng = np.random.default_rng(8)
+    b = np.full((6, 6), 1.0)
+    b[0, 0], b[1, 1] = 2.6, 0.05
+    for bounds, expect_lo, expect_hi in (((0.7, 1.3), 0.7, 1.3), ((0.0, 10.0), 0.0, 10.0)):
+        est = UnitEstimate.prior((6, 6), gain_bounds=bounds)
+        for _ in range(4):
+            V = rng.uniform(-0.8, 0.8, (6, 6))
+            est = est.update(np.zeros((6, 6)), V, b * V)
+        lo, hi = expect_lo * (1 - est.memory), expect_hi * (1 - est.memory)
+        assert est.gain.min() >= lo - 1e-12 and est.gain.max() <= hi + 1e-12
+        if bounds == (0.7, 1.3):
+            assert est.gain[0, 0] == pytest.approx(hi) and est.gain[1, 1] == pytest.approx(lo)
+        else:                                            # unbounded: the data's own gains
+            assert est.gain[0, 0] > 2.0 and est.gain[1, 1] < 0.3
+        assert np.abs(est.gain[2:, 2:] - 1.0).max() < 0.05
+
+
 def _mismatched_model(factor=0.85):
     """The plate as a model whose curvature per volt is off by ``factor`` (like a surrogate of another sheet)."""
     from parmslab.laminate import DEFAULT_BETA, Laminate

@@ -42,7 +42,15 @@ class UnitEstimate:
     memory : float
         Fraction of the state kept through one application, in [0, 0.95].
     gain : ndarray
-        (rows, cols) response to the commanded voltage, dimensionless, >= 0.05.
+        (rows, cols) response to the commanded voltage, dimensionless, inside
+        ``gain_bounds`` x ``(1 - memory)``.
+    gain_bounds : (float, float)
+        Plausible range of a pixel's static gain (``gain / (1 - memory)``), default
+        0.7-1.3: the range the virtual device's unit draws its per-pixel gain from
+        (:meth:`parmslab.device.Unit.from_seed`: 1 + 8 % sd, clipped to [0.7, 1.3]).
+        Without it the gains absorb the controller model's own error (on the FEM
+        device with the plate model and a dead band they went to 0.05-2.6). The fit
+        is then a bounded least squares for gain and bias at the fitted memory.
     bias : ndarray
         (rows, cols) constant term, V.
     transitions : list of (u, V, u_next, mask)
@@ -71,6 +79,7 @@ class UnitEstimate:
     prior_bias_sd: float = 0.05
     noise_sd: float = 0.02
     forget: float = 0.7
+    gain_bounds: tuple = (0.7, 1.3)
 
     @classmethod
     def prior(cls, shape: tuple[int, int], **kw: Any) -> "UnitEstimate":
@@ -128,9 +137,20 @@ class UnitEstimate:
         A = np.vstack(rows)
         b = np.concatenate(rhs)
         sw = np.sqrt(np.concatenate(wts))
-        theta = np.linalg.lstsq(A * sw[:, None], b * sw, rcond=None)[0]
-        self.memory = float(np.clip(theta[0], 0.0, 0.95))
-        self.gain = np.clip(theta[1:1 + k], 0.05, None).reshape(shape)
+        Aw, bw = A * sw[:, None], b * sw
+        theta = np.linalg.lstsq(Aw, bw, rcond=None)[0]
+        mem = float(np.clip(theta[0], 0.0, 0.95))
+        lo_g, hi_g = (float(x) * (1.0 - mem) for x in self.gain_bounds)
+        g = theta[1:1 + k]
+        if mem != theta[0] or np.any(g < lo_g) or np.any(g > hi_g):
+            # bounded least squares for gain and bias with the memory fixed at its (clipped) value
+            from scipy.optimize import lsq_linear
+            res = lsq_linear(Aw[:, 1:], bw - Aw[:, 0] * mem,
+                             bounds=(np.r_[np.full(k, lo_g), np.full(k, -np.inf)],
+                                     np.r_[np.full(k, hi_g), np.full(k, np.inf)]), method="bvls")
+            theta = np.r_[mem, res.x]
+        self.memory = mem
+        self.gain = np.clip(theta[1:1 + k], lo_g, hi_g).reshape(shape)
         self.bias = theta[1 + k:].reshape(shape)
 
 
@@ -248,39 +268,99 @@ class DeviceResponse:
 
 @dataclass
 class Achievable:
-    """The best a device can do for a target: voltages, surface and its RMSE (the floor), mm."""
+    """The best a device can do for a target: voltages, surface and its RMSE (the floor), mm.
+
+    ``start`` names the start the best voltages came from; ``tried`` maps every start to
+    the RMSE it reached (after refinement for the refined ones), mm.
+    """
 
     V: Voltages
     surface: Array
     rmse: float
+    start: str = "zeros"
+    tried: dict = field(default_factory=dict)
+
+
+def _achievable_starts(t: Array, device: Any, nn: int, starts: Any) -> dict:
+    """Named starting voltages for :func:`achievable`: zeros, the caller's, the plate's and the MLP's inverse."""
+    out: dict[str, Any] = {"zeros": np.zeros(device.geometry.shape)}
+    if starts is not None:
+        items = starts.items() if isinstance(starts, dict) else enumerate(
+            [starts] if np.ndim(starts) == 2 else starts)
+        for key, v in items:
+            out[str(key) if isinstance(starts, dict) else f"start {key}"] = device.geometry.check_voltages(
+                v, -1.0, 1.0, name="starts")
+    try:   # the linear plate's inverse (a convex QP: cheap)
+        from .loop import open_loop
+        from .surrogates import PlateSurrogate
+        out["plate"] = open_loop(t, PlateSurrogate(device.geometry, nn))
+    except Exception:   # pragma: no cover - a geometry the plate cannot take
+        pass
+    try:   # the shipped inverse MLP (the paper's geometry and grid only)
+        from ..control import default_models
+        inv = default_models()[1]
+        if inv is not None and getattr(inv, "n", None) == nn and \
+                tuple(getattr(inv.geometry, "shape", ())) == tuple(device.geometry.shape):
+            out["mlp"] = np.asarray(inv.predict(t), dtype=float).reshape(device.geometry.shape)
+    except Exception:   # no shipped model
+        pass
+    return out
 
 
 def achievable(target: ArrayLike, device: Any, *, n: int | None = None, vmin: float = -1.0, vmax: float = 1.0,
                neighbour_limit: float | None = 1.0, margin: float = 1e-3, iterations: int = 10,
-               dwell: float = 3.0, window: str = "actuator") -> Achievable:
+               dwell: float = 3.0, window: str = "actuator", starts: Any = None,
+               refine: int = 2) -> Achievable:
     """The achievable floor of a target on a virtual device: the best RMSE any admissible voltages reach.
 
-    ``control.inverse(target, "optimise", forward=DeviceResponse(device))``
-    (constrained Gauss-Newton, :func:`open_loop`) on the device's own response
-    (:class:`DeviceResponse`: its unit and shape stage, every pixel at the given
-    voltage) under the neighbour limit, with the pixel voltages in
-    ``window="actuator"``: ``[vmin, vmax]`` (the actuator's +-1 V by default: what
-    any addressing could give the pixels, so the floor is a lower bound for every
-    device whose pixels stay in that window), or ``window="levels"``: the levels the
-    closed loop may command (shrunk by the device's level offset, see
-    :func:`level_window`). For a linear shape stage the problem is a convex QP,
-    solved exactly. Targets no voltage can make (letters, steps) have a floor > 0;
-    it is what a fair comparison subtracts (:attr:`ClosedLoopResult.excess`).
+    Constrained Levenberg-Marquardt (:func:`open_loop`, ``iterations`` model evaluations
+    per start) on the device's own response (:class:`DeviceResponse`: its unit and
+    shape stage, every pixel at the given voltage) under the neighbour limit, with the
+    pixel voltages in ``window="actuator"``: ``[vmin, vmax]`` (the actuator's +-1 V by
+    default: what any addressing could give the pixels, so the floor is a lower bound
+    for every device whose pixels stay in that window), or ``window="levels"``: the
+    levels the closed loop may command (shrunk by the device's level offset, see
+    :func:`level_window`).
+
+    **Multi-start**: on the FEM the problem is not convex and one start finds a local
+    optimum (the wave's floor from zeros, 1.75 mm, was above what the loop's open loop
+    reached). The starts are zeros, ``starts`` (one (rows, cols) array, a list, or a
+    dict name -> voltages: e.g. the open-loop voltages or the loop's best ones), the
+    linear plate's inverse and the shipped inverse MLP's answer (when there is one for
+    this grid). Every start is evaluated once (projected onto the constraints); the
+    ``refine`` best are refined; the best of all is returned (:attr:`Achievable.start`
+    says which). For a linear shape stage the problem is a convex QP and every start
+    gives the same optimum. Targets no voltage can make (letters, steps) have a floor
+    > 0; it is what a fair comparison subtracts (:attr:`ClosedLoopResult.excess`).
     """
+    from ..control import project_voltages
+    from .loop import open_loop
     t = np.asarray(target, dtype=float)
     nn = int(n if n is not None else t.shape[0])
+    if isinstance(refine, bool) or not isinstance(refine, (int, np.integer)) or refine < 1:
+        raise ValueError(f"refine must be an int >= 1 (starts refined), got {refine!r}")
     resp = DeviceResponse(device, nn)
     if window == "levels":
         vmin, vmax = level_window(device, device_offset(device, dwell), vmin, vmax)
     elif window != "actuator":
         raise ValueError(f"window must be 'actuator' or 'levels', got {window!r}")
-    from ..control import inverse
-    V = np.asarray(inverse(t, "optimise", forward=resp, vmin=vmin, vmax=vmax, neighbour_limit=neighbour_limit,
-                           margin=margin), dtype=float)
-    z = resp.predict(V)
-    return Achievable(V, z, float(np.sqrt(np.mean((z - t) ** 2))))
+
+    def rmse(V):
+        z = resp.predict(V)
+        return float(np.sqrt(np.mean((z - t) ** 2))), z
+
+    cands = {}
+    for name, v in _achievable_starts(t, device, nn, starts).items():
+        V = project_voltages(v, vmin=vmin, vmax=vmax, neighbour_limit=neighbour_limit, margin=margin)
+        cands[name] = (V,) + rmse(V)
+    tried = {name: c[1] for name, c in cands.items()}
+    best_name = min(cands, key=lambda k: cands[k][1])
+    best = cands[best_name]
+    for name in sorted(cands, key=lambda k: cands[k][1])[:int(refine)]:
+        V = open_loop(t, resp, vmin=vmin, vmax=vmax, neighbour_limit=neighbour_limit, margin=margin,
+                      iterations=iterations, start=cands[name][0])
+        r, z = rmse(V)
+        tried[name] = r
+        if r < best[1]:
+            best, best_name = (V, r, z), name
+    return Achievable(best[0], best[2], best[1], best_name, tried)

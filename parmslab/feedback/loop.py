@@ -22,14 +22,16 @@ from .threads import _one_blas_thread
 @_one_blas_thread
 def open_loop(target: ArrayLike, forward_model: Any, method: str = "optimise", *, vmin: float = -1.0,
               vmax: float = 1.0, neighbour_limit: float | None = 1.0, margin: float = 1e-3,
-              weights: ArrayLike | None = None, iterations: int = 10) -> Voltages:
+              weights: ArrayLike | None = None, iterations: int = 10,
+              start: ArrayLike | None = None) -> Voltages:
     """Open-loop voltages for a target through the forward model (what the paper does).
 
     A :class:`~parmslab.models.ForwardMLP` goes through :func:`parmslab.control.inverse`
     (``method`` "optimise" or "mlp"); any other model (e.g. :class:`PlateSurrogate`) by
     constrained Levenberg-Marquardt (:func:`dls_step` on the model's own residual, damping
     from 1e-3, a step kept only when it lowers the model's error, at most ``iterations``
-    model evaluations; one step is exact for a linear model). Returns (rows, cols) V.
+    model evaluations; one step is exact for a linear model), from ``start`` (V, projected
+    onto the constraints; default zeros; not for a ForwardMLP). Returns (rows, cols) V.
     """
     t = np.asarray(target, dtype=float)
     if callable(getattr(forward_model, "torch_module", None)):
@@ -50,7 +52,8 @@ def open_loop(target: ArrayLike, forward_model: Any, method: str = "optimise", *
 
     # Levenberg-Marquardt: a step is kept only when it lowers the model's error (a nonlinear
     # model such as the FEM overshoots on full Gauss-Newton steps); one step for a linear model
-    V = project_voltages(np.zeros(g.shape), vmin=vmin, vmax=vmax, neighbour_limit=neighbour_limit, margin=margin)
+    V0 = np.zeros(g.shape) if start is None else g.check_voltages(start, -1.0, 1.0, name="start")
+    V = project_voltages(V0, vmin=vmin, vmax=vmax, neighbour_limit=neighbour_limit, margin=margin)
     z = _predict(forward_model, V[None])[0]
     f = cost(z)
     damping = 1e-3
@@ -160,8 +163,9 @@ def closed_loop(target: ArrayLike, device: Any, forward_model: Any, n_iter: int 
     floor : float, "device" or None
         The target's achievable floor, mm (stored in the result for
         :attr:`ClosedLoopResult.excess`); ``"device"`` computes it with
-        :func:`achievable` (virtual devices only): the best RMSE of this unit with its
-        pixel voltages anywhere in the actuator's +-1 V window (a lower bound).
+        :func:`achievable` (virtual devices only; multi-start, the open-loop voltages
+        among the starts): the best RMSE of this unit with its pixel voltages anywhere
+        in the actuator's +-1 V window (a lower bound).
 
     trust : float, "auto" or None
         Trust region on the *predicted* shape change of each correction, mm (the largest
@@ -240,7 +244,7 @@ def closed_loop(target: ArrayLike, device: Any, forward_model: Any, n_iter: int 
             raise ValueError(f"floor must be a number (mm), 'device' or None, got {floor!r}")
         if not (hasattr(device, "unit") and hasattr(device, "shape_model")):
             raise TypeError(f"floor='device' needs a VirtualDevice (unit and shape stage), got {type(device).__name__}")
-        floor_mm = achievable(t, device, n=n, neighbour_limit=neighbour_limit, margin=margin).rmse
+        floor_mm = None           # after the open-loop voltages (one of its starts)
     elif floor is None:
         floor_mm = float("nan")
     else:
@@ -256,6 +260,9 @@ def closed_loop(target: ArrayLike, device: Any, forward_model: Any, n_iter: int 
     else:
         V = g.check_voltages(V0, -1.0, 1.0, name="V0")
     V = project_voltages(V, vmin=vmin, vmax=vmax, neighbour_limit=neighbour_limit, margin=margin)
+    if floor_mm is None:
+        floor_mm = achievable(t, device, n=n, neighbour_limit=neighbour_limit, margin=margin,
+                              starts={"open loop": V}).rmse
     if plan is None:
         def plan(v):
             return progressive(v, dwell, offset=offset)
