@@ -157,22 +157,24 @@ def _sobolev_loss(module, xb, yb, jt, jrow, in_scale, out_scale, mode: str, weig
     from torch.func import jvp
 
     sel = jrow >= 0
-    b = xb.shape[0]
-    nv = jt.shape[2]
-    dV = torch.randn(b, nv, generator=gen).to(xb.device)
-    Jb = jt[jrow.clamp_min(0)]                                       # (b, n_z, n_V); rows without: masked
-    dz = torch.einsum("bzv,bv->bz", Jb, dV)
+    k = int(sel.sum())
+    if k == 0:
+        return torch.mean((module.normalised(xb) - yb) ** 2)
+    rows = jrow[sel]
+    dV = torch.randn(k, jt.shape[2], generator=gen).to(xb.device)
+    dz = torch.einsum("bzv,bv->bz", jt[rows], dV)
     if mode == "forward":
         tin, tout = dV * in_scale, dz * out_scale
     else:
         tin, tout = dz * in_scale, dV * out_scale
-    m = sel.to(xb.dtype)[:, None]
-    tin, tout = tin * m, tout * m
-    y, dy = jvp(module.normalised, (xb,), (tin,))
-    value = torch.mean((y - yb) ** 2)
-    ms = torch.sum(tout ** 2) / torch.clamp(m.sum() * tout.shape[1], min=1.0)
-    deriv = torch.sum(((dy - tout) * m) ** 2) / torch.clamp(m.sum() * tout.shape[1], min=1.0)
-    return value + weight * deriv / torch.clamp(ms.detach(), min=1e-12)
+    # forward mode only where there is a Jacobian; the rest of the batch by value alone
+    y_j, dy = jvp(module.normalised, (xb[sel],), (tin,))
+    sq = torch.sum((y_j - yb[sel]) ** 2)
+    if k < xb.shape[0]:
+        sq = sq + torch.sum((module.normalised(xb[~sel]) - yb[~sel]) ** 2)
+    value = sq / yb.numel()
+    deriv = torch.mean((dy - tout) ** 2) / torch.clamp(torch.mean(tout ** 2).detach(), min=1e-12)
+    return value + weight * deriv
 
 
 def train_network(
