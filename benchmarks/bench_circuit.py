@@ -1,8 +1,8 @@
 """Benchmarks of the crossbar circuit model (parmslab.circuit).
 
 One full progressive-scan frame (2 N steps of 3 s, Demo IV pattern, calibrated level offset)
-simulated by :meth:`Crossbar.simulate`; goals: default pixel 6 x 6 <= 50 ms and 12 x 12 <= 1 s
-(issue #4 "speed"), linear network 24 x 24 <= 2 s. "cold" is the first call on a new Crossbar
+simulated by :meth:`Crossbar.simulate`; goals: default pixel 6 x 6 <= 50 ms, 12 x 12 <= 1 s and
+24 x 24 <= 2 s (issue #4 "a 24 x 24 frame in <= 2 s"; also timed for the linear network). "cold" is the first call on a new Crossbar
 (ordering and symbolic LDL^T of the fast path, or LU and Woodbury updates of the reference path),
 "warm" a repeat. The default pixel (redox gates) is timed with the fast solver
 (``method="fast"``, the default: compiled sparse Newton) and with the former one
@@ -97,13 +97,22 @@ def run() -> str:
     rows = ["| pixel | solver | array | nodes | steps | cold wall (s) | warm wall (s) | warm CPU (s) | goal (s) | "
             "max \\|fast - reference\\| (V) |",
             "|---|---|---|---|---|---|---|---|---|---|"]
-    goals = {6: 0.05, 12: 1.0}
+    goals = {6: 0.05, 12: 1.0, 24: 2.0}
     summary = {}
-    for n in (6, 12):
+    for n in (6, 12, 24):
         xb, sch = _frame(n)
         tr, cold, _ = _timed(lambda: xb.simulate(sch))
-        tr, w, c = _best(lambda: xb.simulate(sch), 3)
+        tr, w, c = _best(lambda: xb.simulate(sch), 3 if n < 24 else 1)
         summary[("fast", n)] = c
+        if n == 24:
+            rows.append(f"| default (redox gates) | fast (default) | {n} x {n} | {xb.n_nodes} | {len(sch)} | {cold:.3f} | "
+                        f"{w:.3f} | {c:.3f} | {goals[n]} | reference not run |")
+            xb2 = Crossbar(ArrayGeometry(rows=n, cols=n), dt=0.2)
+            tr2, w2, c2 = _timed(lambda: xb2.simulate(sch))
+            d2 = float(np.max(np.abs(tr2.step_end - tr.step_end)))
+            rows.append(f"| default, `dt=0.2` | fast | {n} x {n} | {xb2.n_nodes} | {len(sch)} | | {w2:.3f} | {c2:.3f} | "
+                        f"{goals[n]} | step ends {d2:.1e} from dt = 0.1 |")
+            continue
         if n == 6:
             ref, rcold, _ = _timed(lambda: xb.simulate(sch, method="reference"))
             ref, rw, rc = _best(lambda: xb.simulate(sch, method="reference"), 2)
@@ -145,7 +154,11 @@ def run() -> str:
     out = ["## Circuit", "",
            "One progressive-scan frame (Demo IV, 3 s per step, calibrated level offset, BDF2 with "
            "dt = 0.1 s) by `Crossbar(g).simulate(progressive(V, offset=xb.level_offset()))`. "
-           "Goals: default pixel 6 x 6 <= 50 ms and 12 x 12 <= 1 s; linear network 24 x 24 <= 2 s. "
+           "Goals: default pixel 6 x 6 <= 50 ms, 12 x 12 <= 1 s, 24 x 24 <= 2 s (also timed for the linear "
+           "network). The default network has the gap faces (one node per gap; 2026-12-17); the fast solver "
+           "orders it by minimum degree or a geometric nested dissection, whichever needs fewer flops (at "
+           "24 x 24 nested dissection: 1.3 M flops per factorisation against 18 M; the 24 x 24 frame took "
+           "36 s CPU with minimum degree, same run conditions). "
            "The default pixel now uses the fast solver (Newton on the whole sparse network, a compiled "
            "sparse LDL^T refactorised on one fixed ordering; same time grid as before); `method=\"reference\"` is "
            f"the former dense-Newton solver. CPU time, fast vs reference: {s6:.0f} x less at 6 x 6, "

@@ -29,6 +29,14 @@ column = data line)::
   electrolyte nodes (4-neighbours through the gaps, diagonal ones through the
   separator outside the pixels), multiplied by ``blocker_factor`` where polymer
   blockers fill the gaps;
+* **gap faces** (``gap_faces=True``, the default with charge transfer): a 4-neighbour path between two pixels of one
+  strip runs through the gap electrolyte ``m`` (half the gap on either side), and there the
+  continuous strip's own PPy over the gap (area ``pixel * gap``, no counter electrode across,
+  not a pixel overlap, so not behind a pixel's redox gate) exchanges ions with it: a capacitor
+  ``2 (C_1 + C_2)`` of that area in parallel with its leakage ``2 / R_p``, from the strip's
+  electrode node to ``m``. So a pixel's charged face can share charge with the uncharged strip
+  beside it, and a data line reaches its neighbours' electrolytes without their top gates;
+  blockers (the Sylgard-filled gap) cut the path;
 * line drivers: data lines are DACs (ideal source behind ``dac_resistance``,
   12-bit quantised, 0..vref), scan lines GPIO pins (0 V or vref behind
   ``gpio_resistance``); a relay connects or floats each line (a floating line
@@ -44,9 +52,10 @@ Woodbury low-rank update per distinct driver topology, both cached and reused.
 With charge transfer (the default) each time step is nonlinear; the default solver
 (``simulate(method="fast")``) runs Newton's method on the whole sparse network: every Newton
 matrix ``G + alpha C / h + drivers + diag(gate conductances)`` is symmetric positive definite
-with one sparsity pattern, ordered (minimum degree) and analysed once per Crossbar, so an
-iteration is a compiled numeric sparse LDL^T (numba; ~12 k flops at 6 x 6, ~0.3 M at 12 x 12)
-and a solve; the factors are reused while Newton contracts more than 10 x per iteration, and
+with one sparsity pattern, ordered (minimum degree or a geometric nested dissection on the pixel
+grid, whichever needs fewer flops) and analysed once per Crossbar, so an iteration is a compiled
+numeric sparse LDL^T (numba; with the gap faces ~0.11 M flops at 12 x 12, 1.3 M at 24 x 24, where
+minimum degree needed 18 M) and a solve; the factors are reused while Newton contracts more than 10 x per iteration, and
 every gate is implicit. ``method="reference"`` keeps the former solver (below); the two agree
 within ~5e-5 V on PS and DPA frames (tests), the reference's lag of the non-conducting gates.
 
@@ -80,18 +89,31 @@ Parameter choices (the paper's Section S2 / Fig. S7 values are not available):
   slow scan rates (an assumption for this film; the shipped strip data were made without it);
 * lateral ionic conductance: **not fitted**, the wet separator across the gap
   (:func:`separator_lateral_conductance`: 5.5 mS/cm x 0.70^1.5 x 90 um x 7.5 mm / 1.5 mm =
-  0.145 mS, 1/120 of a pixel's ``1 / R_s``); blockers divide it by 10 (:data:`BLOCKER_FACTOR`,
-  an assumption);
+  0.145 mS, 1/120 of a pixel's ``1 / R_s``; 0.29 mS for each half gap to the gap node);
+* gap faces: **not fitted**, the foundation's areal circuit on ``pixel * gap`` (11.25 mm^2:
+  11.7 mF); its ``R_s / 2`` (146 ohm) and reservoir time (``R_2 C_2`` = 4 s) are short next to the
+  2 x 3.4 kohm lateral path that charges it (~30 s), so they are lumped away (one node per gap);
+* blocker factor (:data:`BLOCKER_FACTOR`): **fitted**, one global least-squares fit to the 7
+  blocker cells of Table 1 on 0 / 0.01 / 0.03 / 0.1 / 0.3 / 1 (RMS 9.94 / 9.95 / 9.98 / 10.04 / 10.15 /
+  10.18 %): minimum at the bound; 0.01 is kept (no lateral link at all stops ngspice);
 * ``sheet_resistance``: **fitted** (:func:`fit_sheet_resistance`) so that the far pixel
   gets 79.6 % of the contact voltage in the Fig. S7 protocol (:func:`ir_drop_map`): 1.447 ohm/sq
   (a few 100 nm of Pt/Pd; with linear interfaces the same fit gives 0.45 ohm/sq).
 
-Table 1 with the defaults (:func:`table1_study`, notebook 02): PS below DPA for Demos I and II,
-DPA below PS for III, IV impossible by DPA. Not reproduced: the size of the blocker effect. With
-a physical separator conductance the lateral path is too weak for blockers to change any error
-by more than a few tenths of a percent (the paper: 30-65 %); and Demo III's PS error stays at
-~25 % (paper 15.6 / 9.2 %), set by the foundation's own pixel (3 s reach 85 % of the level,
+Table 1 with the defaults (:func:`table1_study`, notebook 02; without / with blockers, % of full
+scale): I DPA 10.1 / 10.4, PS 5.55 / 5.55; II DPA 17.2 / 16.9, PS 8.2 / 7.8; III DPA 1.0 / 0.6,
+PS 26.8 / 25.8; IV PS 30.7 / 30.8. PS below DPA for Demos I and II, DPA below PS for III, IV
+impossible by DPA; blockers lower the PS errors of II and III (I: equal to 0.01 %). Not reproduced:
+the size of the blocker effect, and its sign on Demo IV. The gap faces make the lateral path drain
+charged faces and bypass gates, but at the physical separator conductance (0.29 mS per half gap
+against 34 mS of a conducting gate) they move no error by more than ~1 % (the paper: 30-65 %,
+growing with the active pixels). Demo IV's ~31 % is the electronic sneak path of PS through
+the floating lines (the negative round drives data lines near 5 V; loops of held pixels differ by
+more than the gates' 4 h), which no ionic path can cut; lateral coupling even smooths the
+saddle (a harmonic pattern) a little, so blockers raise it by ~0.1 %. Demo III's PS error stays at
+~26 % (paper 15.6 / 9.2 %), set by the foundation's own pixel (3 s reach 85 % of the level,
 then the reservoir ``R_2 C_2`` takes a further ~13 % while the other rows are written).
+``gap_faces=False`` gives the former network (direct electrolyte-to-electrolyte links).
 The exploratory ``ion_threshold`` dead band (:data:`EXPLORATORY_THRESHOLD`) is kept as an
 alternative (not exported to SPICE).
 """
@@ -132,8 +154,12 @@ SEPARATOR_THICKNESS: float = 0.090
 #: Ratio of diagonal (through the separator outside the pixels) to 4-neighbour conductance.
 DIAGONAL_RATIO: float = 0.25
 #: Factor on the lateral conductances where polymer blockers (Sylgard 184 filling
-#: the pores) fill the gaps: an assumption (blocked pores, 10x less ionic area).
-BLOCKER_FACTOR: float = 0.1
+#: the pores) fill the gaps: **fitted** by least squares to the 7 blocker cells of Table 1 on the
+#: grid 0 / 0.01 / 0.03 / 0.1 / 0.3 / 1 (RMS 9.94 / 9.95 / 9.98 / 10.04 / 10.15 / 10.18 %): the minimum is at the
+#: bound, filled pores pass no ions within what Table 1 resolves (weakly determined). 0.01 (RMS 9.95 %)
+#: is kept: with no lateral link at all the pixels' interior islands hang from the lines only
+#: through the gates and ngspice stops at the first time point.
+BLOCKER_FACTOR: float = 0.01
 
 
 def lateral_conductance_estimate(geometry: ArrayGeometry, params: ActuatorParams,
@@ -548,6 +574,52 @@ def _run_step_py(n, Ap, Ai, A1, A2, Cval, b, x1, x0, nsub, h, gp, gq, pos_pp, po
     return 0
 
 
+def _mmd_order(A) -> NDArray[np.int64]:
+    """Minimum-degree elimination order of a small symmetric pattern (SuperLU's MMD on A^T + A)."""
+    sub = sp.csc_matrix(A) + sp.identity(A.shape[0], format="csc")
+    lu = spla.splu(sub, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options=dict(SymmetricMode=True))
+    return np.argsort(lu.perm_c)
+
+
+def _nested_dissection(A, xy: Array, leaf: int = 128) -> NDArray[np.int64]:
+    """Geometric nested dissection of the symmetric pattern ``A`` with node positions ``xy`` (n, 2).
+
+    Splits the node set at the median of its longer extent, takes as separator the smaller of the two
+    sets of boundary nodes (nodes with a neighbour across), recurses on both sides and numbers the
+    separator last; sets of at most ``leaf`` nodes are ordered by minimum degree.
+    """
+    P = sp.csr_matrix(A, copy=True)
+    P.data[:] = 1.0
+    out: list = []
+
+    def rec(nodes):
+        if nodes.size == 0:
+            return
+        c = xy[nodes]
+        ext = c.max(0) - c.min(0)
+        if nodes.size <= leaf or ext.max() == 0:
+            out.append(nodes[_mmd_order(P[nodes][:, nodes])])
+            return
+        ax = int(np.argmax(ext))
+        med = np.median(c[:, ax])
+        left = c[:, ax] < med
+        if left.all() or not left.any():
+            left = c[:, ax] <= med
+        L, R = nodes[left], nodes[~left]
+        sL = L[np.asarray(P[L][:, R].sum(axis=1)).ravel() > 0]
+        sR = R[np.asarray(P[R][:, L].sum(axis=1)).ravel() > 0]
+        if sL.size <= sR.size:
+            sep, L = sL, np.setdiff1d(L, sL)
+        else:
+            sep, R = sR, np.setdiff1d(R, sR)
+        rec(L)
+        rec(R)
+        out.append(sep)
+
+    rec(np.arange(A.shape[0]))
+    return np.concatenate(out)
+
+
 class _FastSolverError(RuntimeError):
     """The compiled Newton lost a pivot to rounding or did not converge (``method="auto"`` then uses the reference)."""
 
@@ -665,6 +737,11 @@ class Crossbar:
         The element at each PPy / electrolyte interface: the default :data:`REDOX_GATE`
         (memory: a smooth redox dead band), the Butler-Volmer :class:`ChargeTransfer`
         (the former default), or None for the linear network.
+    gap_faces : bool, optional
+        The strips' PPy over the gaps as capacitive faces on the gap electrolyte, through which
+        the 4-neighbour lateral paths run (see the module docstring). False: direct
+        electrolyte-to-electrolyte links (the former network). Default: True with charge
+        transfer (the default pixel), False for the linear network and ``ion_threshold``.
 
     Examples
     --------
@@ -685,7 +762,8 @@ class Crossbar:
                  dac_resistance: float = 1.0, gpio_resistance: float = 1.0,
                  isolation: float = 1e-9, dt: float = 0.1, quantise: bool = True,
                  ion_threshold: float = 0.0,
-                 charge_transfer: Union["RedoxGate", ChargeTransfer, None, str] = "default") -> None:
+                 charge_transfer: Union["RedoxGate", ChargeTransfer, None, str] = "default",
+                 gap_faces: Optional[bool] = None) -> None:
         if geometry is None:
             geometry = ArrayGeometry()
         if not isinstance(geometry, ArrayGeometry):
@@ -726,6 +804,9 @@ class Crossbar:
                              "pass charge_transfer=None with it")
         self.charge_transfer: Union[RedoxGate, ChargeTransfer, None] = charge_transfer
         self._redox = isinstance(charge_transfer, RedoxGate)
+        # default: gap faces with charge transfer (the default pixel); the linear network and the
+        # exploratory dead band keep the former direct links (comparisons, their own fits)
+        self.gap_faces = (charge_transfer is not None) if gap_faces is None else bool(gap_faces)
         self.pixel_circuit: PixelCircuit = params.circuit(geometry.pixel ** 2)
         self._build()
         self._lu: dict = {}
@@ -733,6 +814,7 @@ class Crossbar:
         self._cal: dict = {}
         self._fast: Optional[dict] = None
         self._theta, self._reuse = 0.1, False    # fast-path Newton: refactorise unless the update shrinks 10x
+        self._tol = 1e-9                         # fast-path Newton: update tolerance, V
 
     # ------------------------------------------------------------ assembly
     def _build(self) -> None:
@@ -747,7 +829,16 @@ class Crossbar:
         # contact pads: one per row line, one per column line
         self._row_pad = self.n_pixel_nodes + np.arange(nr)
         self._col_pad = self.n_pixel_nodes + nr + np.arange(nc)
-        self.n_nodes = self.n_pixel_nodes + nr + nc
+        # gap faces (after the pads): one node per gap between two pixels of one strip, the gap
+        # electrolyte m under the strip's PPy over the gap; column-strip gaps (between (i, j) and
+        # (i + 1, j), top face) first, then row-strip gaps (between (i, j) and (i, j + 1), bottom face)
+        # (a gap face without lateral links is inert, so none are built when blockers cut them to 0)
+        gl_eff = self.lateral_conductance * (self.blocker_factor if self.blockers else 1.0)
+        gf = self.gap_faces and g.gap > 0 and (nr > 1 or nc > 1) and gl_eff > 0
+        self._n_gaps = ((nr - 1) * nc + nr * (nc - 1)) if gf else 0
+        g0n = self.n_pixel_nodes + nr + nc
+        self._gap_m = g0n + np.arange(self._n_gaps)
+        self.n_nodes = g0n + self._n_gaps
         pc = self.pixel_circuit
 
         def node(name: str, i, j):
@@ -803,10 +894,31 @@ class Crossbar:
         # lateral ionic conductances between electrolyte nodes
         gl = self.lateral_conductance * (self.blocker_factor if self.blockers else 1.0)
         gd = gl * self.diagonal_ratio
+        if self._n_gaps:
+            # gap faces: each 4-neighbour path runs through the gap electrolyte m (half the gap on
+            # either side: 2 gl each, gl in series), and m meets the strip's PPy over the gap (one face
+            # of the foundation's circuit of area pixel * gap, not gated), hung from the strip's
+            # electrode node at the pixel nearer the contact. That face is charged through the lateral
+            # path (2 x 3.4 kOhm, tau ~ 30 s), next to which its own R_s / 2 (146 Ohm) and reservoir time
+            # (R_2 C_2 = 4 s) are short: it is lumped into its whole capacitance 2 (C_1 + C_2) and
+            # leakage 2 / R_p (one node per gap)
+            pg = self.params.circuit(w * g.gap)
+            ci, cj = I[:-1, :].ravel(), J[:-1, :].ravel()            # column-strip gaps
+            ri, rj = I[:, :-1].ravel(), J[:, :-1].ravel()            # row-strip gaps
+            strip = np.concatenate([node("c", ci, cj), node("r", ri, rj)])
+            e1 = np.concatenate([node("e", ci, cj), node("e", ri, rj)])
+            e2 = np.concatenate([node("e", ci + 1, cj), node("e", ri, rj + 1)])
+            m = self._gap_m
+            C(strip, m, 2 * (pg.C_1 + pg.C_2))
+            G(strip, m, 2.0 / pg.R_p)
+            if gl > 0:
+                G(m, e1, 2.0 * gl)
+                G(m, e2, 2.0 * gl)
+            self._gap_strip, self._gap_e = strip, (e1, e2)
         if gl > 0:
-            if nc > 1:
+            if nc > 1 and not self._n_gaps:
                 G(node("e", I[:, :-1], J[:, :-1]), node("e", I[:, 1:], J[:, 1:]), gl)
-            if nr > 1:
+            if nr > 1 and not self._n_gaps:
                 G(node("e", I[:-1, :], J[:-1, :]), node("e", I[1:, :], J[1:, :]), gl)
             if gd > 0 and nr > 1 and nc > 1:
                 G(node("e", I[:-1, :-1], J[:-1, :-1]), node("e", I[1:, 1:], J[1:, 1:]), gd)
@@ -942,7 +1054,10 @@ class Crossbar:
         A = A + sp.csc_matrix((np.ones(self._pads.size), (self._pads, self._pads)), shape=A.shape)
         lu = spla.splu(A, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options=dict(SymmetricMode=True))
         best = None
-        for order in (np.argsort(lu.perm_c), np.asarray(lu.perm_c)):    # whichever convention fills less
+        # candidates: minimum degree (either convention of SuperLU's permutation) and a geometric nested
+        # dissection on the pixel grid (at 24 x 24 with the gap faces: 1.3 M flops per factorisation
+        # against 18 M for minimum degree); the one with the fewest factorisation flops is kept
+        for order in (np.argsort(lu.perm_c), np.asarray(lu.perm_c), _nested_dissection(A, self._node_xy())):
             order = order.astype(np.int64)
             inv = np.empty(n, dtype=np.int64)
             inv[order] = np.arange(n)
@@ -952,9 +1067,11 @@ class Crossbar:
             Lp = np.zeros(n + 1, dtype=np.int64)
             Parent = np.empty(n, dtype=np.int64)
             _ldl_symbolic(n, Ap, Ai, Lp, Parent, np.empty(n, dtype=np.int64), np.empty(n, dtype=np.int64))
-            if best is None or Lp[n] < best[0]:
-                best = (int(Lp[n]), order, inv, Ap, Ai, Lp, Parent)
-        nnz_l, order, inv, Ap, Ai, Lp, Parent = best
+            flops = float(np.sum(np.diff(Lp).astype(float) ** 2))
+            if best is None or flops < best[0]:
+                best = (flops, order, inv, Ap, Ai, Lp, Parent)
+        _, order, inv, Ap, Ai, Lp, Parent = best
+        nnz_l = int(Lp[n])
         keys = np.repeat(np.arange(n, dtype=np.int64), np.diff(Ap)) * n + Ai    # column-major, increasing
 
         def values(M) -> Array:
@@ -985,6 +1102,20 @@ class Crossbar:
             work=(np.empty(n, dtype=np.int64), np.empty(nnz_l, dtype=np.int64), np.empty(nnz_l),
                   np.empty(n), np.empty(n), np.empty(n, dtype=np.int64), np.empty(n, dtype=np.int64)))
         return self._fast
+
+    def _node_xy(self) -> Array:
+        """Grid position (row, column) of every node: pixel nodes at their pixel, pads beyond line ends, gaps between."""
+        nr, nc = self.geometry.shape
+        npx = nr * nc
+        xy = np.zeros((self.n_nodes, 2))
+        k = np.arange(self.n_pixel_nodes) % npx
+        xy[:self.n_pixel_nodes, 0], xy[:self.n_pixel_nodes, 1] = k // nc, k % nc
+        xy[self._row_pad] = np.column_stack([np.arange(nr), np.full(nr, -1.0)])
+        xy[self._col_pad] = np.column_stack([np.full(nc, -1.0), np.arange(nc)])
+        if self._n_gaps:
+            e1, e2 = self._gap_e
+            xy[self._gap_m] = 0.5 * (xy[e1] + xy[e2])
+        return xy
 
     def _gate_args(self) -> tuple:
         """Gate law parameters of the compiled Newton: (gg, g0, h, w, kind, i0, a, step limit)."""
@@ -1219,6 +1350,10 @@ class Crossbar:
         x[node("e", I, J).ravel()] = ((vc - V / 2 + vr + V / 2) / 2).ravel()
         x[self._row_pad] = r
         x[self._col_pad] = c
+        if self._n_gaps:
+            # gap electrolyte between its two pixels' electrolytes (its face's capacitor holds the rest)
+            e1, e2 = self._gap_e
+            x[self._gap_m] = 0.5 * (x[e1] + x[e2])
         return CrossbarState(x, (nr, nc))
 
     def pixel_voltages(self, state: CrossbarState) -> Array:
@@ -1387,7 +1522,7 @@ class Crossbar:
             pad_k = np.empty((nsub, npad))
             rc = _run_step(n, fs["Ap"], fs["Ai"], A1, A2, Cval, b, x1, x0, nsub, h, fs["gp"], fs["gq"],
                            fs["pos_pp"], fs["pos_qq"], fs["pos_pq"], gg, g0, hh, ww, kind, i0, aa, lim,
-                           1e-9, 100, self._theta, self._reuse, fs["Lp"], fs["Parent"], Lnz, Li, Lx, D, Y, Pattern, Flag,
+                           self._tol, 100, self._theta, self._reuse, fs["Lp"], fs["Parent"], Lnz, Li, Lx, D, Y, Pattern, Flag,
                            fs["ia"], fs["ib"], fs["ic"], fs["id"], fs["pads"], pix_k, pad_k, iters)
             if rc != 0:
                 raise _FastSolverError(f"fast solver: {'zero pivot' if rc == -1 else 'Newton did not converge'} "

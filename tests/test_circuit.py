@@ -304,9 +304,10 @@ def test_ir_drop_matches_a_transient_ohmic_reading():
 # ------------------------------------------------------------ Table 1
 def test_table1_ordering_of_the_paper():
     """The default parameters give the paper's orderings (PS < DPA for I and II, DPA < PS for III, IV not
-    possible by DPA). Not reproduced (documented in notebook 02): the size of the blocker effect. With the
-    physical separator conductance (0.145 mS, 1/120 of a pixel) blockers change no PS error by more than
-    0.5 % (they lower I and II by ~0.1 %, and raise III and IV by ~0.1 %); the paper reports 30-65 %."""
+    possible by DPA). With the gap faces and the fitted blocker factor, blockers lower the PS errors of II
+    (8.2 -> 7.8 %) and III (26.8 -> 25.8 %); I is unchanged (5.55 %). Not reproduced (documented in the
+    module and notebook 02): the size of the blocker effect (paper 30-65 %; here <= ~1 % at the physical
+    separator conductance) and its sign on Demo IV (+0.1 %: IV's error is the electronic sneak path)."""
     st = table1_study()
     e = st.error
     for blk in (False, True):
@@ -314,15 +315,39 @@ def test_table1_ordering_of_the_paper():
         assert e[("II", "PS", blk)] < e[("II", "DPA", blk)]
         assert e[("III", "DPA", blk)] < e[("III", "PS", blk)]
         assert np.isnan(e[("IV", "DPA", blk)])
-    for n in ("I", "II"):
-        assert e[(n, "PS", True)] < e[(n, "PS", False)], n
+    for n in ("II", "III"):
+        assert e[(n, "PS", True)] < e[(n, "PS", False)] - 0.2, n
+    assert abs(e[("I", "PS", True)] - e[("I", "PS", False)]) < 0.05
+    assert 0.0 < e[("IV", "PS", True)] - e[("IV", "PS", False)] < 0.5     # the known miss, kept visible
     for n in ("I", "II", "III", "IV"):
-        assert abs(e[(n, "PS", True)] - e[(n, "PS", False)]) < 0.5, n     # the known miss, kept visible
+        assert abs(e[(n, "PS", True)] - e[(n, "PS", False)]) < 1.5, n     # far from the paper's 30-65 %
     # Demo I within 1 % of the paper without blockers; Demo IV within 3 %
     assert e[("I", "PS", False)] == pytest.approx(5.9, abs=1.0)
     assert e[("IV", "PS", False)] == pytest.approx(33.1, abs=3.0)
     assert st.possible == {"I": True, "II": True, "III": True, "IV": False}
     assert "N/A" in st.table()
+
+
+def test_gap_faces_drain_a_held_pixel_into_its_strips_and_blockers_cut_that_path():
+    """A pixel written from rest (3 s at 1.1 V) then held with every line floating shares charge, through
+    the gap electrolyte, with the PPy of its own strips over the gaps (not behind its gates); the former
+    direct links between electrolytes do not drain it, and the blockers' (fitted) factor nearly removes the path."""
+    g = ArrayGeometry(rows=2, cols=2)
+    v0 = np.zeros((2, 2))
+    idle = Schedule([Step(rows=(0.0, None), cols=(1.1, None), dwell=3.0),
+                     Step(rows=(None,) * 2, cols=(None,) * 2, dwell=30.0)], shape=(2, 2), hardware="ideal")
+    out = {}
+    for gf in (True, False):
+        for blk in (False, True):
+            out[(gf, blk)] = Crossbar(g, blockers=blk, gap_faces=gf).simulate(idle, record="steps").final[0, 0]
+    assert out[(True, False)] < out[(False, False)] - 0.005
+    assert out[(True, True)] > out[(True, False)] + 0.02                  # blockers (x 0.01) cut the path
+    assert out[(True, True)] == pytest.approx(out[(False, True)], abs=2e-3)
+    xb = Crossbar(g, blockers=False)
+    assert xb.n_nodes == Crossbar(g, blockers=False, gap_faces=False).n_nodes + 4     # one node per gap
+    assert Crossbar(g, blocker_factor=0.0).n_nodes == Crossbar(g, gap_faces=False).n_nodes   # nothing to build
+    net = xb.to_spice(idle, v0=v0)
+    assert all(f" n{int(m)} " in net or net.count(f"n{int(m)}\n") for m in xb._gap_m)
 
 
 # ------------------------------------------------------------ planners on the network
