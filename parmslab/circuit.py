@@ -101,9 +101,9 @@ Parameter choices (the paper's Section S2 / Fig. S7 values are not available):
   (a few 100 nm of Pt/Pd; with linear interfaces the same fit gives 0.45 ohm/sq).
 
 Table 1 with the defaults (:func:`table1_study`, notebook 02; without / with blockers, % of full
-scale): I DPA 10.1 / 10.4, PS 5.55 / 5.55; II DPA 17.2 / 16.9, PS 8.2 / 7.8; III DPA 1.0 / 0.6,
+scale): I DPA 10.1 / 10.3, PS 5.547 / 5.549; II DPA 17.2 / 16.9, PS 8.2 / 7.8; III DPA 1.0 / 0.6,
 PS 26.8 / 25.8; IV PS 30.7 / 30.8. PS below DPA for Demos I and II, DPA below PS for III, IV
-impossible by DPA; blockers lower the PS errors of II and III (I: equal to 0.01 %). Not reproduced:
+impossible by DPA; blockers lower the PS errors of II and III (I: +0.002 %, equal). Not reproduced:
 the size of the blocker effect, and its sign on Demo IV. The gap faces make the lateral path drain
 charged faces and bypass gates, but at the physical separator conductance (0.29 mS per half gap
 against 34 mS of a conducting gate) they move no error by more than ~1 % (the paper: 30-65 %,
