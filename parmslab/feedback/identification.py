@@ -328,7 +328,7 @@ def achievable(target: ArrayLike, device: Any, *, n: int | None = None, vmin: fl
     dict name -> voltages: e.g. the open-loop voltages or the loop's best ones), the
     linear plate's inverse and the shipped inverse MLP's answer (when there is one for
     this grid). Every start is evaluated once (projected onto the constraints); the
-    ``refine`` best are refined; the best of all is returned (:attr:`Achievable.start`
+    ``refine`` best, and zeros, are refined; the best of all is returned (:attr:`Achievable.start`
     says which). For a linear shape stage the problem is a convex QP and every start
     gives the same optimum. Targets no voltage can make (letters, steps) have a floor
     > 0; it is what a fair comparison subtracts (:attr:`ClosedLoopResult.excess`).
@@ -356,7 +356,10 @@ def achievable(target: ArrayLike, device: Any, *, n: int | None = None, vmin: fl
     tried = {name: c[1] for name, c in cands.items()}
     best_name = min(cands, key=lambda k: cands[k][1])
     best = cands[best_name]
-    for name in sorted(cands, key=lambda k: cands[k][1])[:int(refine)]:
+    # zeros is always refined (the former single start: the multi-start floor is never above it;
+    # on the FEM dome it reached 1.478 mm from a 4.07 mm start, the best screened start 1.503)
+    order = sorted(cands, key=lambda k: cands[k][1])[:int(refine)]
+    for name in order + [k for k in ("zeros",) if k not in order]:
         V = open_loop(t, resp, vmin=vmin, vmax=vmax, neighbour_limit=neighbour_limit, margin=margin,
                       iterations=iterations, start=cands[name][0])
         r, z = rmse(V)
