@@ -254,7 +254,8 @@ def test_cli_trains_and_ships_from_hdf5(tmp_path, data):
         load_fem_data(tmp_path / "nothing_here")
     # Sobolev training from the CLI: refused without stored Jacobians, used with them
     args = ["train", "--data", str(tmp_path), "--out", str(out), "--n-test", "50", "--max-epochs", "2",
-            "--no-progress", "--augment", "none", "--members", "1", "--sobolev", "1", "--fresh"]
+            "--no-progress", "--augment", "none", "--members", "1", "--sobolev", "1", "--fresh",
+            "--sobolev-models", "inverse"]
     with pytest.raises(SystemExit, match="Jacobian"):
         main(args)
     from parmslab.dataset import _quantise
@@ -265,8 +266,9 @@ def test_cli_trains_and_ships_from_hdf5(tmp_path, data):
     dj = load_fem_data(tmp_path, jacobians=True)
     assert np.abs(dj.J - J).max() <= 0.5 * sc.max() + 1e-6 and dj.provenance["with_jacobian"] == 250
     assert main(args) == 0
-    fs = load_model(out / "forward.pt")
-    assert fs.config.sobolev == 1.0 and fs.metadata["dataset"]["sobolev"]["samples_with_jacobian"] == 200
+    fs, is_ = load_model(out / "forward.pt"), load_model(out / "inverse.pt")
+    assert is_.config.sobolev == 1.0 and is_.metadata["dataset"]["sobolev"]["samples_with_jacobian"] == 200
+    assert is_.metadata["dataset"]["sobolev"]["models"] == ["inverse"]
 
 
 def test_learning_curve_and_evaluation(data):

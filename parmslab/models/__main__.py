@@ -99,14 +99,19 @@ def cmd_train(args) -> int:
         prov["taylor"] = {"k": args.taylor, "radius_V": args.taylor_radius,
                           "samples_with_jacobian": int(np.isfinite(data.J[tr]).all(axis=(1, 2)).sum())}
     kw["members"] = args.members
+    use = {"forward": args.sobolev_models in ("forward", "both"), "inverse": args.sobolev_models in ("inverse", "both")}
     if args.sobolev:
-        kw["sobolev"] = args.sobolev
-    fwd = ForwardMLP(n=n, field=args.field, seed=args.seed, **kw)
+        prov["sobolev"]["models"] = [k for k, v in use.items() if v]
+    fkw = {**kw, "sobolev": args.sobolev} if args.sobolev and use["forward"] else kw
+    ikw = {**kw, "sobolev": args.sobolev} if args.sobolev and use["inverse"] else kw
+    fwd = ForwardMLP(n=n, field=args.field, seed=args.seed, **fkw)
     fwd.fit(Vf, Sf, X_val=Vv, Y_val=Sv, progress=not args.no_progress,
-            checkpoint=ck / f"forward{suffix}.ckpt", resume=not args.fresh, dataset=prov, jacobians=Jf)
-    inv = InverseMLP(n=n, field=args.field, seed=args.seed, **kw)
+            checkpoint=ck / f"forward{suffix}.ckpt", resume=not args.fresh, dataset=prov,
+            jacobians=Jf if use["forward"] else None)
+    inv = InverseMLP(n=n, field=args.field, seed=args.seed, **ikw)
     inv.fit(Sf, Vf, X_val=Sv, Y_val=Vv, progress=not args.no_progress,
-            checkpoint=ck / f"inverse{suffix}.ckpt", resume=not args.fresh, dataset=prov, jacobians=Jf)
+            checkpoint=ck / f"inverse{suffix}.ckpt", resume=not args.fresh, dataset=prov,
+            jacobians=Jf if use["inverse"] else None)
     ev = evaluate(fwd, data.V[te], data.U[te], inv)
     results = {"evaluation": ev.as_dict(), "n_train": int(len(tr)), "n_test": int(len(te)),
                "augment": args.augment, "n_train_augmented": int(len(Vf) + len(Vv)),
@@ -303,6 +308,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--sobolev", type=float, default=0.0,
                    help="weight of the directional-derivative loss on the samples that carry their exact "
                         "Jacobian (default 0: values only)")
+    p.add_argument("--sobolev-models", default="both", choices=("forward", "inverse", "both"),
+                   help="which models get the Sobolev loss (measured: it helps the inverse most)")
     p.add_argument("--members", type=int, default=4,
                    help="ensemble size of each model (default 4: the mean of 4 networks from seeds seed..seed+3)")
     p.add_argument("--source", default="FEM",
