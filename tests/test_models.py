@@ -261,13 +261,17 @@ def test_cli_trains_and_ships_from_hdf5(tmp_path, data):
     from parmslab.dataset import _quantise
     J = np.random.default_rng(0).normal(size=(250, 400, 36)).astype(np.float32)
     q, sc = _quantise(J)
+    sc[:50] = np.nan                           # samples 0-49: written before the Jacobians were stored
     with h5py.File(f, "a") as h:
         h["dzdV"], h["dzdV_scale"] = q, sc
     dj = load_fem_data(tmp_path, jacobians=True)
-    assert np.abs(dj.J - J).max() <= 0.5 * sc.max() + 1e-6 and dj.provenance["with_jacobian"] == 250
-    assert main(args) == 0
+    assert np.abs(dj.J[50:] - J[50:]).max() <= 0.5 * np.nanmax(sc) + 1e-6 and np.isnan(dj.J[:50]).all()
+    assert dj.provenance["with_jacobian"] == 200
+    with_j = int(np.sum(tr >= 50))
+    assert main(args + ["--inverse-data", "jacobian"]) == 0
     fs, is_ = load_model(out / "forward.pt"), load_model(out / "inverse.pt")
-    assert is_.config.sobolev == 1.0 and is_.metadata["dataset"]["sobolev"]["samples_with_jacobian"] == 200
+    assert is_.config.sobolev == 1.0 and is_.metadata["dataset"]["sobolev"]["samples_with_jacobian"] == with_j
+    assert fs.metadata["n_train"] == 200 and is_.metadata["n_train"] == with_j
     assert is_.metadata["dataset"]["sobolev"]["models"] == ["inverse"]
 
 

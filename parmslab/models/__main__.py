@@ -104,14 +104,27 @@ def cmd_train(args) -> int:
         prov["sobolev"]["models"] = [k for k, v in use.items() if v]
     fkw = {**kw, "sobolev": args.sobolev} if args.sobolev and use["forward"] else kw
     ikw = {**kw, "sobolev": args.sobolev} if args.sobolev and use["inverse"] else kw
+    Sfi, Vfi, Jfi, Svi, Vvi = Sf, Vf, Jf, Sv, Vv
+    if args.inverse_data == "jacobian":      # the inverse learns from the samples that carry their slopes
+        if data.J is None:
+            raise SystemExit("--inverse-data jacobian: no sample of the dataset carries its Jacobian (dzdV)")
+        trj = tr[np.isfinite(data.J[tr]).all(axis=(1, 2))]
+        if len(trj) < 10:
+            raise SystemExit(f"--inverse-data jacobian: only {len(trj)} training samples carry a Jacobian (need >= 10)")
+        if use["inverse"] and args.sobolev:
+            Vfi, Sfi, Jfi, Vvi, Svi = augmented_split(data.V[trj], S[trj], 0.1, args.seed, args.augment,
+                                                      J=data.J[trj], return_jacobians=True)
+        else:
+            Vfi, Sfi, Vvi, Svi = augmented_split(data.V[trj], S[trj], 0.1, args.seed, args.augment)
+        prov["inverse_training_samples"] = int(len(trj))
     fwd = ForwardMLP(n=n, field=args.field, seed=args.seed, **fkw)
     fwd.fit(Vf, Sf, X_val=Vv, Y_val=Sv, progress=not args.no_progress,
             checkpoint=ck / f"forward{suffix}.ckpt", resume=not args.fresh, dataset=prov,
             jacobians=Jf if use["forward"] else None)
     inv = InverseMLP(n=n, field=args.field, seed=args.seed, **ikw)
-    inv.fit(Sf, Vf, X_val=Sv, Y_val=Vv, progress=not args.no_progress,
+    inv.fit(Sfi, Vfi, X_val=Svi, Y_val=Vvi, progress=not args.no_progress,
             checkpoint=ck / f"inverse{suffix}.ckpt", resume=not args.fresh, dataset=prov,
-            jacobians=Jf if use["inverse"] else None)
+            jacobians=Jfi if use["inverse"] else None)
     ev = evaluate(fwd, data.V[te], data.U[te], inv)
     results = {"evaluation": ev.as_dict(), "n_train": int(len(tr)), "n_test": int(len(te)),
                "augment": args.augment, "n_train_augmented": int(len(Vf) + len(Vv)),
@@ -120,9 +133,9 @@ def cmd_train(args) -> int:
                "test_indices": [int(i) for i in te], "dataset": prov}
     meta = {"provisional": provisional, "note": note, "test_metrics": ev.as_dict(),
             "command": results["command"], "augment": args.augment}
-    for mdl in (fwd, inv):      # count FEM samples, not their mirror images
-        mdl.metadata["n_train_augmented"] = mdl.metadata.get("n_train")
-        mdl.metadata["n_train"] = int(len(tr))
+    for mdl, k in ((fwd, len(tr)), (inv, prov.get("inverse_training_samples", len(tr)))):
+        mdl.metadata["n_train_augmented"] = mdl.metadata.get("n_train")   # count FEM samples, not mirror images
+        mdl.metadata["n_train"] = int(k)
     fwd.save(out / f"forward{suffix}.pt", **meta)
     inv.save(out / f"inverse{suffix}.pt", **meta)
     (out / f"metrics{suffix}.json").write_text(json.dumps(results, indent=2, default=str) + "\n")
@@ -308,6 +321,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--sobolev", type=float, default=0.0,
                    help="weight of the directional-derivative loss on the samples that carry their exact "
                         "Jacobian (default 0: values only)")
+    p.add_argument("--inverse-data", default="all", choices=("all", "jacobian"),
+                   help="train the inverse on all training samples or only on those that carry their Jacobian")
     p.add_argument("--sobolev-models", default="both", choices=("forward", "inverse", "both"),
                    help="which models get the Sobolev loss (measured: it helps the inverse most)")
     p.add_argument("--members", type=int, default=4,
