@@ -176,6 +176,16 @@ def _write_readme(out: Path, res: dict, fwd, inv, suffix: str) -> None:
     status = (f"**{res['note']}**: a provisional model; the issue asks for at least {PROVISIONAL_BELOW} training "
               "samples and 1000 test samples." if res["provisional"] else res["note"] + ".")
     src = "stand-in (NOT FEM)" if "STAND-IN" in str(res.get("note", "")).upper() else "FEM"
+    ds = res["dataset"]
+    extra = ""
+    if "inverse_training_samples" in ds:
+        extra += (f" The inverse was trained on the {ds['inverse_training_samples']} training samples that carry their "
+                  "exact Jacobian dz/dV (`--inverse-data jacobian`).")
+    if "sobolev" in ds:
+        extra += (f" Sobolev training (weight {ds['sobolev']['weight']}, models: {', '.join(ds['sobolev'].get('models', []))}): "
+                  "the network's directional derivatives are fitted to the FEM's exact ones as well as its values "
+                  "(see notebook 05).")
+    remake = "nice .venv/bin/" + res["command"] if res["command"].startswith("python ") else res["command"]
     text = f"""# data/models/
 
 Trained surrogates of the sheet (issue 5; meant to be trained on the FEM), loaded by `parmslab.control.inverse`, the
@@ -196,7 +206,7 @@ inv = load_model("data/models/inverse{suffix}.pt")   # (B, 20, 20) z, mm -> (B, 
 
 Held-out {src} test set: {res['n_test']} samples never used for training or early stopping
 ({res['dataset'].get('split')}); training set {res['n_train']} samples
-(of which 10 % are the early-stopping validation split).
+(of which 10 % are the early-stopping validation split).{extra}
 
 | metric (held-out {src} test set) | value | issue-5 target |
 | --- | ---: | ---: |
@@ -211,7 +221,7 @@ Dataset: {files or 'see metrics.json'}.
 Remake (CPU, about the training time above; single-threaded torch, `nice` on a shared machine):
 
 ```sh
-nice .venv/bin/python -m parmslab.models train --data data/dataset --out data/models
+{remake}
 ```
 
 `metrics{suffix}.json` holds the same numbers, the dataset provenance and the exact command of this
