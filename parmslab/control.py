@@ -394,6 +394,10 @@ class _NumpyMLP:
 
     @classmethod
     def build(cls, module):
+        inner = getattr(module, "inner", None)
+        if inner is not None and hasattr(module, "in_idx"):   # a SymmetrisedModule: its group average
+            net = cls.build(inner)
+            return None if net is None else _NumpySymmetric(net, module)
         members = getattr(module, "members", None)
         if members is not None:         # an EnsembleModule: the mean of its members
             nets = [cls.build(m) for m in members]
@@ -417,11 +421,12 @@ class _NumpyMLP:
         return cls(layers, f(module.x_mean), f(module.x_std), f(module.y_mean), f(module.y_std))
 
     def forward(self, x: Array, keep: bool = False):
+        """Output for one input (n_in,) or a batch (B, n_in)."""
         a = ((x - self.xm) / self.xs).astype(np.float32)
         tape = []
         for kind, W, b in self.layers:
             if kind == "lin":
-                a = W @ a + b
+                a = (W @ a if a.ndim == 1 else a @ W.T) + b
             else:
                 h = a
                 if kind == "SiLU":
@@ -439,7 +444,7 @@ class _NumpyMLP:
         return a.astype(np.float64) * self.ys + self.ym, tape
 
     def vjp(self, tape, gy: Array) -> Array:
-        """Gradient in x of gy . y(x) from a ``forward(..., keep=True)`` tape."""
+        """Gradient in x of gy . y(x) from a ``forward(..., keep=True)`` tape (batched as it was)."""
         ga = (gy * self.ys).astype(np.float32)
         k = len(tape)
         for kind, W, _ in reversed(self.layers):
@@ -481,6 +486,33 @@ class _NumpyEnsemble(_NumpyMLP):
         return sum(m.jacobian(x) for m in self.nets) / len(self.nets)
 
 
+class _NumpySymmetric(_NumpyMLP):
+    """A :class:`~parmslab.models.SymmetrisedModule` in NumPy: the group average of an inner
+    :class:`_NumpyMLP` (or ensemble), the G transformed inputs evaluated as one batch."""
+
+    def __init__(self, net: _NumpyMLP, module) -> None:
+        self.net = net
+        self.sym = module
+        self.ii, self.isg = module.in_idx.numpy(), module.in_sign.double().numpy()
+        self.ji = module.in_inv.numpy()
+        self.oi, self.osg = module.out_inv.numpy(), module.out_sign.double().numpy()
+        self.oidx = module.out_idx.numpy()
+
+    def forward(self, x: Array, keep: bool = False):
+        X = self.isg * np.asarray(x, float)[self.ii]                 # (G, n_in): g x
+        Y, tape = self.net.forward(X, keep)
+        y = np.take_along_axis(Y * self.osg, self.oi, axis=1).mean(axis=0)
+        return y, tape
+
+    def vjp(self, tape, gy: Array) -> Array:
+        Gy = self.osg * np.asarray(gy, float)[self.oidx]             # A_g^T gy
+        Gx = self.net.vjp(tape, Gy) * self.isg                      # (G, n_in)
+        return np.take_along_axis(Gx, self.ji, axis=1).sum(axis=0) / len(self.ii)
+
+    def jacobian(self, x: Array) -> Array:
+        return self.sym.jacobian(self.net.jacobian, x)
+
+
 class _NumpyObjective(_Objective):
     """:class:`_Objective` in NumPy (same ``fun``/``jac``/``evaluate``), without torch's per-call overhead."""
 
@@ -514,7 +546,11 @@ class _NumpyObjective(_Objective):
 
 
 def _jacobian(module, x: Array) -> Array:
-    """d surface / d V of a StandardisedMLP (or an ensemble's mean) at ``x`` (forward-mode, float64), (n_out, n_in)."""
+    """d surface / d V of a StandardisedMLP (or an ensemble's mean, or a SymmetrisedModule's group
+    average) at ``x`` (forward-mode, float64), (n_out, n_in)."""
+    inner = getattr(module, "inner", None)
+    if inner is not None and callable(getattr(module, "jacobian", None)):
+        return module.jacobian(lambda v: _jacobian(inner, v), x)
     members = getattr(module, "members", None)
     if members is not None:
         return sum(_jacobian(m, x) for m in members) / len(members)

@@ -433,3 +433,73 @@ def test_sobolev_training_uses_the_jacobians():
     with pytest.raises(ValueError, match="field 'z'"):
         ForwardMLP(geometry=g, n=4, field="total", hidden=(8,)).fit(
             V, np.abs(Z.reshape(-1, 4, 4)), jacobians=J, progress=False)
+
+
+# ------------------------------------------------------------- symmetry
+def _d4(a: np.ndarray, k: int) -> np.ndarray:
+    """The k-th element of D4 on the last two axes (k in 0..7; 4-7 add the transpose)."""
+    a = np.flip(a, -1) if k & 1 else a
+    a = np.flip(a, -2) if k & 2 else a
+    return np.swapaxes(a, -1, -2) if k & 4 else a
+
+
+def test_symmetrised_prediction_is_equivariant_and_exact_for_equivariant_nets(data, tmp_path):
+    """The group average is exactly D4-equivariant (as the FEM is), the forward Jacobian and the
+    NumPy objective of control agree with it, it survives save/load, and on a map with that
+    symmetry it scores at least as well as the bare network it averages."""
+    from parmslab import control
+
+    V, Z = data
+    fwd = ForwardMLP(hidden=(64, 64), max_epochs=40, patience=20, seed=3).fit(V[:1200], Z[:1200], progress=False)
+    bare = fwd.predict(V[1500:1600])
+    with pytest.raises(ValueError, match="symmetry must be one of"):
+        fwd.symmetry = "c4"
+    fwd.symmetry = "d4"
+    P = fwd.predict(V[1500:1600])
+    for k in range(8):   # f(g V) = g f(V) for every symmetry of the square
+        assert np.allclose(fwd.predict(np.ascontiguousarray(_d4(V[1500:1600], k))), _d4(P, k), atol=1e-4)
+    # not a no-op: the bare network is not equivariant
+    assert np.abs(bare - P).max() > 1e-3
+    # the map is D4-symmetric (a symmetric blur of V), so averaging cannot hurt in expectation
+    assert r2_score(Z[1500:1600].reshape(100, -1), P.reshape(100, -1)) >= \
+        r2_score(Z[1500:1600].reshape(100, -1), bare.reshape(100, -1)) - 1e-3
+    # Jacobian: forward mode through the average against central differences (float64 module)
+    v = 0.8 * V[1700]
+    J = fwd.jacobian(v)
+    mod = fwd.torch_module(torch.float64)
+    x = torch.as_tensor(v.ravel(), dtype=torch.float64)
+    Jad = torch.autograd.functional.jacobian(lambda t: mod(t.reshape(1, -1))[0], x).numpy()
+    assert J.shape == (400, 36) and np.allclose(J, Jad, atol=1e-8)
+    # control's NumPy network: value, gradient and Jacobian of the same average
+    net = control._numpy_net(fwd)
+    y, tape = net.forward(v.ravel(), keep=True)
+    assert np.allclose(y, fwd.predict(v).ravel(), atol=1e-4)
+    gy = np.random.default_rng(0).normal(size=400)
+    assert np.allclose(net.vjp(tape, gy), J.T @ gy, atol=1e-3 * np.abs(J.T @ gy).max())
+    assert np.allclose(net.jacobian(v.ravel()), J, atol=1e-4 * np.abs(J).max())
+    path = fwd.save(tmp_path / "f.pt")
+    back = load_model(path)
+    assert back.symmetry == "d4" and np.allclose(back.predict(V[1500:1510]), P[:10], atol=1e-5)
+    assert "d4-symmetrised" in repr(back)
+
+
+def test_symmetrised_displacement_and_inverse_transform_as_vectors(data):
+    """Displacement outputs flip / swap components under the mirror images; an inverse model's
+    group average maps mirrored surfaces to mirrored voltages."""
+    V, Z = data
+    rng = np.random.default_rng(5)
+    U = np.stack([rng.normal(size=Z.shape[:3]), rng.normal(size=Z.shape[:3]), Z], axis=-1)[:300]
+    fwd = ForwardMLP(field="displacement", hidden=(16,), max_epochs=2, seed=0, symmetry="d4").fit(
+        V[:300], U, progress=False)
+    P = fwd.predict(V[:5])
+    Q = fwd.predict(np.ascontiguousarray(np.flip(V[:5], -1)))          # x -> -x
+    want = np.flip(P, -2).copy()
+    want[..., 0] *= -1
+    assert np.allclose(Q, want, atol=1e-4)
+    Q = fwd.predict(np.ascontiguousarray(np.swapaxes(V[:5], -1, -2)))  # x <-> y
+    want = np.swapaxes(P, 1, 2)[..., [1, 0, 2]]
+    assert np.allclose(Q, want, atol=1e-4)
+    inv = InverseMLP(hidden=(16,), max_epochs=2, seed=0, symmetry="mirror").fit(Z[:300], V[:300], progress=False)
+    A = inv.predict(Z[:5])
+    B = inv.predict(np.ascontiguousarray(np.flip(Z[:5], -2)))           # y -> -y
+    assert np.allclose(B, np.flip(A, -2), atol=1e-5)

@@ -12,7 +12,8 @@ from __future__ import annotations
 
 from .metrics import mse, r2_score, rmse
 from .mlp import (FIELDS, FORMAT_VERSION, PAPER_FORWARD_HIDDEN, PAPER_INVERSE_HIDDEN, ForwardMLP,
-                  InverseMLP, StandardisedMLP, SurrogateMLP, EnsembleModule, load_model)
+                  InverseMLP, StandardisedMLP, SurrogateMLP, EnsembleModule, SymmetrisedModule, SYMMETRIES,
+                  load_model)
 from .training import TrainConfig, TrainingHistory
 
 __all__ = [

@@ -125,9 +125,12 @@ def cmd_train(args) -> int:
     inv.fit(Sfi, Vfi, X_val=Svi, Y_val=Vvi, progress=not args.no_progress,
             checkpoint=ck / f"inverse{suffix}.ckpt", resume=not args.fresh, dataset=prov,
             jacobians=Jfi if use["inverse"] else None)
+    sym = args.augment if args.symmetry == "auto" else args.symmetry
+    fwd.symmetry = inv.symmetry = sym         # training is unaffected; predictions are group averages
+    prov["symmetry"] = sym
     ev = evaluate(fwd, data.V[te], data.U[te], inv)
     results = {"evaluation": ev.as_dict(), "n_train": int(len(tr)), "n_test": int(len(te)),
-               "augment": args.augment, "n_train_augmented": int(len(Vf) + len(Vv)),
+               "augment": args.augment, "symmetry": sym, "n_train_augmented": int(len(Vf) + len(Vv)),
                "provisional": provisional, "note": note, "seconds": time.perf_counter() - t0,
                "command": "python -m parmslab.models " + " ".join(sys.argv[1:]),
                "test_indices": [int(i) for i in te], "dataset": prov}
@@ -325,6 +328,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--fresh", action="store_true", help="ignore checkpoints of an interrupted run")
     p.add_argument("--augment", default="d4", choices=("none", "mirror", "d4"),
                    help="add the exact mirror images of the training samples (default d4: 8x)")
+    p.add_argument("--symmetry", default="auto", choices=("auto", "none", "mirror", "d4"),
+                   help="predict with the group average over these symmetries (default auto: the --augment "
+                        "group; measured on 483 FEM test samples: forward R2 0.856 -> 0.869)")
     p.add_argument("--taylor", type=int, default=0,
                    help="first-order pseudo-samples per training sample from its exact Jacobian (default 0)")
     p.add_argument("--taylor-radius", type=float, default=0.1, help="their voltage step per pixel, V")

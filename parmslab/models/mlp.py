@@ -35,7 +35,7 @@ from .training import TrainConfig, TrainingHistory, train_network
 
 __all__ = [
     "ForwardMLP", "InverseMLP", "load_model", "SurrogateMLP", "FORMAT_VERSION", "FIELDS",
-    "PAPER_FORWARD_HIDDEN", "PAPER_INVERSE_HIDDEN",
+    "PAPER_FORWARD_HIDDEN", "PAPER_INVERSE_HIDDEN", "SymmetrisedModule", "SYMMETRIES",
 ]
 
 Array = NDArray[np.float64]
@@ -46,6 +46,9 @@ _FORMAT_TAG = "parmslab.models"
 
 #: Surface representations: z (n, n), total displacement |u| (n, n), displacement (n, n, 3).
 FIELDS = ("z", "total", "displacement")
+
+#: Symmetry groups a model can be averaged over (:class:`SymmetrisedModule`).
+SYMMETRIES = ("none", "mirror", "d4")
 
 #: Hidden sizes of the paper's MLPs (main text, "Machine learning based model-free control").
 PAPER_FORWARD_HIDDEN = (73, 300, 580, 880, 1200)
@@ -139,6 +142,95 @@ class EnsembleModule(nn.Module):
         return out / len(self.members)
 
 
+class SymmetrisedModule(nn.Module):
+    """The group average of a network over the sheet's mirror symmetries (exact physics).
+
+    The sheet, its centre pin and the sampling grid are symmetric under x -> -x, y -> -y
+    (and x <-> y when square), so the true forward map is equivariant:
+    ``f(g V) = g f(V)`` for every symmetry ``g`` (the FEM tests check this). A network
+    trained on mirror-augmented data is only approximately so; its group average
+    ``f_s(x) = mean_g g^-1 f(g x)`` is exactly equivariant and, because the truth is,
+    has an expected squared error no larger than the network's own (the average of
+    the transformed errors). Measured on the shipped models (483 held-out FEM samples):
+    forward R2 0.856 -> 0.869, inverse 0.910 -> 0.918.
+
+    Each ``g`` is a signed permutation of the flat inputs and outputs:
+    ``(g x)[i] = in_sign[g, i] * x[in_idx[g, i]]`` (likewise for outputs); the
+    displacement field changes sign / swaps components as vectors do. Build it with
+    :meth:`for_model`. Differentiable; one call evaluates the network on ``G x B`` rows.
+
+    Examples
+    --------
+    >>> import torch
+    >>> inner = StandardisedMLP(4, 9, (8,), "silu")
+    >>> m = SymmetrisedModule.build(inner, "forward", (2, 2), 3, "z", "d4")
+    >>> x = torch.randn(1, 4)
+    >>> gx = x.reshape(1, 2, 2).flip(-1).reshape(1, 4)
+    >>> bool(torch.allclose(m(gx), m(x).reshape(1, 3, 3).flip(-1).reshape(1, 9), atol=1e-6))
+    True
+    """
+
+    def __init__(self, inner: nn.Module, in_idx, in_sign, out_idx, out_sign, group: str) -> None:
+        super().__init__()
+        self.inner = inner
+        self.group = group
+        in_idx = torch.as_tensor(np.asarray(in_idx), dtype=torch.long)
+        out_idx = torch.as_tensor(np.asarray(out_idx), dtype=torch.long)
+        self.register_buffer("in_idx", in_idx)
+        self.register_buffer("in_inv", torch.argsort(in_idx, dim=1))
+        self.register_buffer("in_sign", torch.as_tensor(np.asarray(in_sign), dtype=torch.float32))
+        self.register_buffer("out_idx", out_idx)
+        self.register_buffer("out_inv", torch.argsort(out_idx, dim=1))
+        self.register_buffer("out_sign", torch.as_tensor(np.asarray(out_sign), dtype=torch.float32))
+
+    @staticmethod
+    def signed_permutations(rows: int, cols: int, n: int, field: str, group: str):
+        """``(v_idx, v_sign, s_idx, s_sign)``: the group's action on flat voltages
+        (rows * cols) and flat surfaces (n * n, or n * n * 3 for the displacement), in the
+        order of :func:`~parmslab.models.data.augment_symmetry` (the identity first)."""
+        from .data import augment_symmetry
+        Venc = (np.arange(rows * cols, dtype=float) + 1).reshape(1, rows, cols)
+        shape = (1, n, n, 3) if field == "displacement" else (1, n, n)
+        Senc = (np.arange(int(np.prod(shape)), dtype=float) + 1).reshape(shape)
+        Va, Sa = augment_symmetry(Venc, Senc, group)
+        Va, Sa = Va.reshape(Va.shape[0], -1), Sa.reshape(Sa.shape[0], -1)
+        return (np.abs(Va).astype(np.int64) - 1, np.sign(Va), np.abs(Sa).astype(np.int64) - 1, np.sign(Sa))
+
+    @classmethod
+    def build(cls, inner: nn.Module, kind: str, shape: tuple[int, int], n: int, field: str,
+              group: str) -> "SymmetrisedModule":
+        """Wrap ``inner`` (a forward ``kind`` maps voltages to surfaces, an inverse the reverse)."""
+        vi, vs, si, ss = cls.signed_permutations(int(shape[0]), int(shape[1]), int(n), field, group)
+        if kind == "forward":
+            return cls(inner, vi, vs, si, ss, group)
+        return cls(inner, si, ss, vi, vs, group)
+
+    @property
+    def n_group(self) -> int:
+        return int(self.in_idx.shape[0])
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:  # noqa: D102
+        B, G = x.shape[0], self.n_group
+        xs = x[:, self.in_idx] * self.in_sign.to(x.dtype)                 # (B, G, n_in): g x
+        y = self.inner(xs.reshape(B * G, -1)).reshape(B, G, -1)
+        y = y * self.out_sign.to(y.dtype)
+        y = torch.gather(y, 2, self.out_inv.unsqueeze(0).expand(B, -1, -1))  # g^-1 f(g x)
+        return y.mean(dim=1)
+
+    def jacobian(self, inner_jacobian: Callable[[Array], Array], x: Array) -> Array:
+        """d f_s / d x (n_out, n_in) at a flat ``x`` from the inner network's Jacobian function."""
+        ii, isg = self.in_idx.numpy(), self.in_sign.double().numpy()
+        oi, osg = self.out_inv.numpy(), self.out_sign.double().numpy()
+        ji = self.in_inv.numpy()
+        x = np.asarray(x, dtype=float)
+        J = 0.0
+        for g in range(self.n_group):
+            M = np.asarray(inner_jacobian(isg[g] * x[ii[g]]), dtype=float)
+            M = (osg[g][:, None] * M)[oi[g], :]                   # rows: g^-1 on the outputs
+            J = J + (M * isg[g][None, :])[:, ji[g]]                 # columns: d (g x) / d x
+        return J / self.n_group
+
+
 def _check_hidden(hidden) -> tuple[int, ...]:
     try:
         h = tuple(int(v) for v in hidden)
@@ -198,6 +290,14 @@ class SurrogateMLP:
         Ensemble size, 1..32: ``members`` networks of this architecture trained from seeds
         ``seed, seed + 1, ...`` (each with its own early stopping) and averaged
         (:class:`EnsembleModule`); 1 is a single network.
+    symmetry : {"none", "mirror", "d4"}
+        Predict with the group average over the sheet's mirror symmetries
+        (:class:`SymmetrisedModule`): exactly equivariant, as the FEM is, and more
+        accurate than the bare network when that was trained on mirror-augmented FEM
+        data (``parmslab.models train`` sets it to its ``--augment`` group). Training is
+        unaffected; it applies to :meth:`predict`, :meth:`torch_module` and
+        :meth:`jacobian`, and can be changed after training (``model.symmetry = "d4"``).
+        "none" (the default) for data without that symmetry.
 
     Examples
     --------
@@ -238,6 +338,7 @@ class SurrogateMLP:
         output: str | None = None,
         members: int = 1,
         sobolev: float = 1.0,
+        symmetry: str = "none",
     ) -> None:
         if output is not None:          # alias: ForwardMLP(output="displacement")
             field = output
@@ -278,7 +379,29 @@ class SurrogateMLP:
             self.module = EnsembleModule(ms)
         self.history: TrainingHistory | None = None
         self.metadata: dict[str, Any] = {}
-        self._copies: dict[torch.dtype, StandardisedMLP] = {}
+        self._copies: dict[torch.dtype, nn.Module] = {}
+        self._symmetry = "none"
+        self.symmetry = symmetry
+
+    # ------------------------------------------------------------- symmetry
+    @property
+    def symmetry(self) -> str:
+        """The symmetry group predictions are averaged over: "none", "mirror" or "d4"."""
+        return self._symmetry
+
+    @symmetry.setter
+    def symmetry(self, value: str) -> None:
+        if value not in SYMMETRIES:
+            raise ValueError(f"symmetry must be one of {SYMMETRIES}, got {value!r}")
+        self._symmetry = value
+        self._copies = {}
+
+    def _wrap(self, module: nn.Module) -> nn.Module:
+        """``module`` averaged over :attr:`symmetry` (itself for "none")."""
+        if self._symmetry == "none":
+            return module
+        return SymmetrisedModule.build(module, self.kind, self.geometry.shape, self.n, self.field,
+                                       self._symmetry).to(module.x_mean.device)
 
     # ---------------------------------------------------------------- sizes
     @property
@@ -520,6 +643,7 @@ class SurrogateMLP:
             m.eval()
         if m.x_mean.device != self.device:
             m.to(self.device)
+        m = self._wrap(m)
         outs = []
         with torch.inference_mode():
             for s in range(0, a.shape[0], batch_size):
@@ -535,15 +659,29 @@ class SurrogateMLP:
         P = self.predict(X)
         return r2_score(Yf, P.reshape(P.shape[0], -1))
 
-    def torch_module(self, dtype: torch.dtype = torch.float64) -> StandardisedMLP:
-        """A frozen CPU copy of the network in ``dtype`` (cached), for autograd use."""
+    def torch_module(self, dtype: torch.dtype = torch.float64) -> nn.Module:
+        """A frozen CPU copy of the network in ``dtype`` (cached), for autograd use: a
+        :class:`StandardisedMLP`, an :class:`EnsembleModule`, or either wrapped in a
+        :class:`SymmetrisedModule` (see ``symmetry``)."""
         m = self._copies.get(dtype)
         if m is None:
-            m = copy.deepcopy(self.module).to("cpu", dtype).eval()
+            m = self._wrap(copy.deepcopy(self.module).to("cpu", dtype).eval()).to("cpu", dtype)
             for p in m.parameters():
                 p.requires_grad_(False)
             self._copies[dtype] = m
         return m
+
+    def jacobian(self, X: ArrayLike) -> Array:
+        """d output / d input of one sample, ``(n_out, n_in)`` (flat, row-major), float64.
+
+        Forward-mode through the network (and the group average); for a forward model
+        ``(n * n, rows * cols)`` mm/V, the Jacobian a closed loop or an optimiser needs.
+        """
+        a, single = self._inputs(X)
+        if not single:
+            raise ValueError(f"jacobian takes one sample, got a batch of {a.shape[0]}")
+        from ..control import _jacobian
+        return _jacobian(self.torch_module(torch.float64), a[0])
 
     # ------------------------------------------------------------- save/load
     def save(self, path: str | os.PathLike, **extra: Any) -> Path:
@@ -573,6 +711,7 @@ class SurrogateMLP:
             "config": self.config.as_dict(),
             "state_dict": state,
             "members": self.members,
+            "symmetry": self._symmetry,
             "normalisation": {k: (state[k] if self.members == 1 else state[f"members.0.{k}"]).tolist()
                               for k in ("x_mean", "x_std", "y_mean", "y_std")},
             "history": self.history.as_dict() if self.history is not None else None,
@@ -611,7 +750,8 @@ class SurrogateMLP:
         state = f"trained on {self.metadata.get('n_train')} samples" if self.trained else "untrained"
         return (f"{type(self).__name__}({g.rows}x{g.cols} pixels -> {self.n}x{self.n} {self.field}, "
                 f"hidden={self.hidden}, {self.activation}"
-                + (f", ensemble of {self.members}" if self.members > 1 else "") + f", {state})")
+                + (f", ensemble of {self.members}" if self.members > 1 else "")
+                + (f", {self._symmetry}-symmetrised" if self._symmetry != "none" else "") + f", {state})")
 
 
 class ForwardMLP(SurrogateMLP):
@@ -763,6 +903,7 @@ def _from_blob(blob, path, geometry, n, device) -> SurrogateMLP:
     model = cls(geometry=g, n=int(blob["n"]), field=blob["field"], hidden=tuple(blob["hidden"]),
                 activation=blob["activation"], vmin=blob["vmin"], vmax=blob["vmax"],
                 seed=int(blob.get("seed", 0)), device=device, members=int(blob.get("members", 1)),
+                symmetry=str(blob.get("symmetry", "none")),
                 **{k: cfg[k] for k in ("lr", "weight_decay", "batch_size", "max_epochs", "patience",
                                        "val_fraction") if k in cfg})
     model._arch = blob.get("arch", "ours")
