@@ -250,6 +250,17 @@ def test_cli_trains_and_ships_from_hdf5(tmp_path, data):
     m = json.loads((out / "metrics.json").read_text())
     assert m["n_test"] == 50 and m["evaluation"]["n_test"] == 50
     assert m["evaluation"]["forward_r2"] == pytest.approx(fwd.score(d.V[te], d.surface("z")[te]), rel=1e-6)
+    assert fwd.symmetry == "none" and inv.symmetry == "none"     # --augment none: no symmetry either
+    assert m["symmetry"] == {"forward": "none", "inverse": "none"}
+    # rescore: the shipped pair with another prediction symmetry, re-scored on its own split
+    assert main(["rescore", "--models", str(out), "--forward", "d4", "--inverse", "mirror"]) == 0
+    m2 = json.loads((out / "metrics.json").read_text())
+    f2, i2 = load_model(out / "forward.pt"), load_model(out / "inverse.pt")
+    assert (f2.symmetry, i2.symmetry) == ("d4", "mirror") and m2["symmetry"] == {"forward": "d4", "inverse": "mirror"}
+    assert m2["rescored"][0]["before"] == m["evaluation"]
+    assert m2["evaluation"]["forward_r2"] == pytest.approx(f2.score(d.V[te], d.surface("z")[te]), rel=1e-6)
+    assert m2["evaluation"]["forward_r2"] != m["evaluation"]["forward_r2"]
+    assert "rescore" in (out / "README.md").read_text() and "--max-files 1" in (out / "README.md").read_text()
     with pytest.raises(FileNotFoundError):
         load_fem_data(tmp_path / "nothing_here")
     # Sobolev training from the CLI: refused without stored Jacobians, used with them
@@ -273,6 +284,16 @@ def test_cli_trains_and_ships_from_hdf5(tmp_path, data):
     assert is_.config.sobolev == 1.0 and is_.metadata["dataset"]["sobolev"]["samples_with_jacobian"] == with_j
     assert fs.metadata["n_train"] == 200 and is_.metadata["n_train"] == with_j
     assert is_.metadata["dataset"]["sobolev"]["models"] == ["inverse"]
+    # --max-files: a fixed training set while a generation adds chunks
+    import argparse
+
+    from parmslab.models.__main__ import _load
+    with h5py.File(tmp_path / "chunk_001.h5", "w") as h:
+        h["V"], h["displacement"] = V[:20], U[:20]
+    ns = argparse.Namespace(data=[str(tmp_path)], n_test=10, seed=0, threads=1, max_files=1)
+    assert len(_load(ns)[0]) == 250
+    ns.max_files = None
+    assert len(_load(ns)[0]) == 270
 
 
 def test_learning_curve_and_evaluation(data):

@@ -32,6 +32,9 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-epochs", type=int, default=None, help="epoch limit per model")
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1: the CPU is shared)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.add_argument("--max-files", type=int, default=None,
+                   help="use only the first K dataset files (chunks in name order): a fixed training set "
+                        "while a generation is still adding chunks")
 
 
 def _load(args):
@@ -40,7 +43,13 @@ def _load(args):
     from .data import load_fem_data, split_indices
 
     torch.set_num_threads(max(1, args.threads))
-    data = load_fem_data(args.data, jacobians=bool(getattr(args, "taylor", 0) or getattr(args, "sobolev", 0)))
+    src = args.data
+    if getattr(args, "max_files", None) is not None:
+        from .data import fem_files
+        if args.max_files < 1:
+            raise SystemExit(f"--max-files must be >= 1, got {args.max_files}")
+        src = fem_files(args.data)[:args.max_files]
+    data = load_fem_data(src, jacobians=bool(getattr(args, "taylor", 0) or getattr(args, "sobolev", 0)))
     N = len(data)
     if args.n_test is None and data.test is not None and data.test.sum() >= 2 and (~data.test).sum() >= 4:
         tr, te = np.flatnonzero(~data.test), np.flatnonzero(data.test)
@@ -125,12 +134,14 @@ def cmd_train(args) -> int:
     inv.fit(Sfi, Vfi, X_val=Svi, Y_val=Vvi, progress=not args.no_progress,
             checkpoint=ck / f"inverse{suffix}.ckpt", resume=not args.fresh, dataset=prov,
             jacobians=Jfi if use["inverse"] else None)
+    # training is unaffected; predictions are group averages over the mirror images
     sym = args.augment if args.symmetry == "auto" else args.symmetry
-    fwd.symmetry = inv.symmetry = sym         # training is unaffected; predictions are group averages
-    prov["symmetry"] = sym
+    fsym = args.augment if args.forward_symmetry == "auto" else args.forward_symmetry
+    fwd.symmetry, inv.symmetry = fsym, sym
+    prov["symmetry"] = {"forward": fsym, "inverse": sym}
     ev = evaluate(fwd, data.V[te], data.U[te], inv)
     results = {"evaluation": ev.as_dict(), "n_train": int(len(tr)), "n_test": int(len(te)),
-               "augment": args.augment, "symmetry": sym, "n_train_augmented": int(len(Vf) + len(Vv)),
+               "augment": args.augment, "symmetry": prov["symmetry"], "n_train_augmented": int(len(Vf) + len(Vv)),
                "provisional": provisional, "note": note, "seconds": time.perf_counter() - t0,
                "command": "python -m parmslab.models " + " ".join(sys.argv[1:]),
                "test_indices": [int(i) for i in te], "dataset": prov}
@@ -188,7 +199,16 @@ def _write_readme(out: Path, res: dict, fwd, inv, suffix: str) -> None:
         extra += (f" Sobolev training (weight {ds['sobolev']['weight']}, models: {', '.join(ds['sobolev'].get('models', []))}): "
                   "the network's directional derivatives are fitted to the FEM's exact ones as well as its values "
                   "(see notebook 05).")
+    sy = res.get("symmetry")
+    if isinstance(sy, dict):
+        extra += (f" Predictions are averaged over the sheet's mirror group (`SymmetrisedModule`): forward "
+                  f"`{sy.get('forward')}`, inverse `{sy.get('inverse')}`.")
     remake = "nice .venv/bin/" + res["command"] if res["command"].startswith("python ") else res["command"]
+    nfiles = len(res["dataset"].get("files", []))
+    if nfiles and "--max-files" not in remake:
+        remake += f" --max-files {nfiles}"
+    for r in res.get("rescored", []):
+        remake += "\n" + ("nice .venv/bin/" + r["command"] if r["command"].startswith("python ") else r["command"])
     text = f"""# data/models/
 
 Trained surrogates of the sheet (issue 5; meant to be trained on the FEM), loaded by `parmslab.control.inverse`, the
@@ -221,7 +241,9 @@ Held-out {src} test set: {res['n_test']} samples never used for training or earl
 
 Dataset: {files or 'see metrics.json'}.
 
-Remake (CPU, about the training time above; single-threaded torch, `nice` on a shared machine):
+Remake (CPU, about the training time above; single-threaded torch, `nice` on a shared machine;
+`--max-files` keeps the training set to the files above while the dataset grows; a `rescore` line
+sets the prediction symmetry after training, which `train` itself now does by default):
 
 ```sh
 {remake}
@@ -306,6 +328,44 @@ def cmd_standin(args) -> int:
     return 0
 
 
+def cmd_rescore(args) -> int:
+    """Set the shipped pair's prediction symmetry and re-score it on its own stated split."""
+    import torch
+
+    from .data import _digest, load_fem_data
+    from .mlp import load_model
+    from .study import evaluate
+
+    torch.set_num_threads(max(1, args.threads))
+    d = Path(args.models)
+    mpath = d / "metrics.json"
+    res = json.loads(mpath.read_text())
+    root = Path(args.root)
+    files = [root / f["file"] for f in res["dataset"]["files"]]
+    for p, f in zip(files, res["dataset"]["files"]):
+        if not p.is_file() or _digest(p) != f["sha1"]:
+            raise SystemExit(f"{p}: missing or changed since the models were trained (sha1 {f['sha1']}): cannot re-score")
+    data = load_fem_data(files)
+    te = np.asarray(res["test_indices"], dtype=int)
+    fwd, inv = load_model(d / "forward.pt"), load_model(d / "inverse.pt")
+    before = res["evaluation"]
+    fwd.symmetry, inv.symmetry = args.forward, args.inverse
+    ev = evaluate(fwd, data.V[te], data.U[te], inv).as_dict()
+    cmd = "python -m parmslab.models " + " ".join(sys.argv[1:])
+    res["evaluation"] = ev
+    res["symmetry"] = {"forward": args.forward, "inverse": args.inverse}
+    res.setdefault("rescored", []).append({"command": cmd, "before": before, "after": ev,
+                                           "symmetry": res["symmetry"]})
+    for mdl, name in ((fwd, "forward.pt"), (inv, "inverse.pt")):
+        mdl.metadata["test_metrics"] = ev
+        mdl.save(d / name)
+    mpath.write_text(json.dumps(res, indent=2, default=str) + "\n")
+    if args.readme:
+        _write_readme(d, res, fwd, inv, "")
+    print(json.dumps({"before": before, "after": ev}, indent=2))
+    return 0
+
+
 def cmd_evaluate(args) -> int:
     from .mlp import load_model
     from .study import evaluate
@@ -329,8 +389,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--augment", default="d4", choices=("none", "mirror", "d4"),
                    help="add the exact mirror images of the training samples (default d4: 8x)")
     p.add_argument("--symmetry", default="auto", choices=("auto", "none", "mirror", "d4"),
-                   help="predict with the group average over these symmetries (default auto: the --augment "
-                        "group; measured on 483 FEM test samples: forward R2 0.856 -> 0.869)")
+                   help="the inverse predicts with the group average over these symmetries (default auto: the "
+                        "--augment group; measured on 483 FEM test samples: inverse R2 0.910 -> 0.918)")
+    p.add_argument("--forward-symmetry", default="none", choices=("auto", "none", "mirror", "d4"),
+                   help="the same for the forward model (default none: d4 gains forward R2 0.856 -> 0.869 but "
+                        "costs 8x the evaluations, over the 0.5 ms single-sample budget)")
     p.add_argument("--taylor", type=int, default=0,
                    help="first-order pseudo-samples per training sample from its exact Jacobian (default 0)")
     p.add_argument("--taylor-radius", type=float, default=0.1, help="their voltage step per pixel, V")
@@ -348,6 +411,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--readme", action=argparse.BooleanOptionalAction, default=True,
                    help="write <out>/README.md with the metrics and the command")
     p.set_defaults(func=cmd_train)
+    p = sub.add_parser("rescore", help="set the shipped models' prediction symmetry and re-score them on "
+                                       "their own test split (metrics.json, README and metadata updated)")
+    p.add_argument("--models", default="data/models")
+    p.add_argument("--root", default=".", help="where the dataset paths of metrics.json are relative to")
+    p.add_argument("--forward", default="none", choices=("none", "mirror", "d4"))
+    p.add_argument("--inverse", default="d4", choices=("none", "mirror", "d4"))
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--readme", action=argparse.BooleanOptionalAction, default=True)
+    p.set_defaults(func=cmd_rescore)
     p = sub.add_parser("study", help="R2/MSE against training-set size")
     _common(p)
     p.add_argument("--out", default="docs/models_study.json")

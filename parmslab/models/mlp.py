@@ -397,11 +397,19 @@ class SurrogateMLP:
         self._copies = {}
 
     def _wrap(self, module: nn.Module) -> nn.Module:
-        """``module`` averaged over :attr:`symmetry` (itself for "none")."""
+        """``module`` averaged over :attr:`symmetry` (itself for "none"); the wrapper of
+        ``self.module`` is cached (predict is called per sample by interactive code)."""
         if self._symmetry == "none":
             return module
-        return SymmetrisedModule.build(module, self.kind, self.geometry.shape, self.n, self.field,
-                                       self._symmetry).to(module.x_mean.device)
+        key = (id(module), self._symmetry, module.x_mean.device)
+        hit = getattr(self, "_wrapped", None)
+        if hit is not None and hit[0] == key and hit[1].inner is module:
+            return hit[1]
+        w = SymmetrisedModule.build(module, self.kind, self.geometry.shape, self.n, self.field,
+                                    self._symmetry).to(module.x_mean.device)
+        if module is self.module:
+            self._wrapped = (key, w)
+        return w
 
     # ---------------------------------------------------------------- sizes
     @property
