@@ -416,6 +416,83 @@ def _ldl_numeric_py(n, Ap, Ai, Ax, Lp, Parent, Lnz, Li, Lx, D, Y, Pattern, Flag)
     return True
 
 
+def _ldl_rows_py(n, Ap, Ai, Lp, Parent, Rp, Ri, Rpos, Li, Lnz, Flag, Pattern):
+    """Row patterns of L (in the up-looking order) and the position of every ``L[k, i]`` in ``Lx``.
+
+    Fills ``Rp`` (n + 1), ``Ri`` / ``Rpos`` (nnz(L)): row ``k`` of L has its entries in the columns
+    ``Ri[Rp[k]:Rp[k + 1]]`` (a topological order of the elimination tree, as the numeric
+    factorisation visits them), stored at ``Lx[Rpos[...]]``; and ``Li`` (the row of every entry).
+    """
+    q = 0
+    for k in range(n):
+        Lnz[k] = 0
+    for k in range(n):
+        Rp[k] = q
+        top = n
+        Flag[k] = k
+        for p in range(Ap[k], Ap[k + 1]):
+            i = Ai[p]
+            if i < k:
+                ln = 0
+                while Flag[i] != k:
+                    Pattern[ln] = i
+                    ln += 1
+                    Flag[i] = k
+                    i = Parent[i]
+                while ln > 0:
+                    top -= 1
+                    ln -= 1
+                    Pattern[top] = Pattern[ln]
+        while top < n:
+            i = Pattern[top]
+            top += 1
+            p2 = Lp[i] + Lnz[i]
+            Li[p2] = k
+            Ri[q] = i
+            Rpos[q] = p2
+            q += 1
+            Lnz[i] += 1
+    Rp[n] = q
+
+
+def _ldl_rows_numeric_py(n, Ap, Ai, Ax, Lp, Li, Lx, D, Y, Rp, Ri, Rpos, mark, partial):
+    """Numeric LDL^T on the precomputed row patterns (:func:`_ldl_rows`); False on a pivot lost to rounding.
+
+    ``partial``: recompute only the rows ``k`` with ``mark[k]`` (a set closed under elimination-tree
+    ancestors: the rows whose entries changed and everything that depends on them; the other rows of
+    L and D are still those of the matrix), clearing the marks. ``Y`` is zero on entry and on exit.
+    """
+    ok = True
+    for k in range(n):
+        if partial:
+            if mark[k] == 0:
+                continue
+            mark[k] = 0
+        if not ok:
+            continue
+        for p in range(Ap[k], Ap[k + 1]):
+            Y[Ai[p]] += Ax[p]
+        dk = Y[k]
+        akk = dk
+        Y[k] = 0.0
+        for q in range(Rp[k], Rp[k + 1]):
+            i = Ri[q]
+            p2 = Rpos[q]
+            yi = Y[i]
+            Y[i] = 0.0
+            for p in range(Lp[i], p2):
+                Y[Li[p]] -= Lx[p] * yi
+            l_ki = yi / D[i]
+            dk -= l_ki * yi
+            Lx[p2] = l_ki
+        D[k] = dk
+        if dk <= 1e-13 * akk:      # no correct digit left (e.g. ideal lines, 1e9 S, beside a 1 nS float)
+            ok = False
+            for i in range(n):
+                Y[i] = 0.0
+    return ok
+
+
 def _ldl_solve_py(n, Lp, Li, Lx, D, X):
     """Solve ``L D L^T y = X`` in place."""
     for j in range(n):
@@ -470,37 +547,79 @@ def _gate_py(u, gg, g0, h, wd, kind, i0, a):
 
 
 def _newton_py(n, Ap, Ai, Aval, rhs, x, gp, gq, pos_pp, pos_qq, pos_pq, gg, g0, h, wd, kind, i0, a, lim,
-               tol, maxit, theta, fresh, Lp, Parent, Lnz, Li, Lx, D, Y, Pattern, Flag, J, r, count):
+               tol, maxit, theta, fresh, Lp, Parent, Li, Lx, D, Y, Rp, Ri, Rpos, mark, dfF, tolg, J, r, count):
     """Newton's method on ``A x + E F(E^T x) = rhs`` (the full sparse system), in place on ``x``.
 
-    The matrix ``A + E diag(F'(E^T x)) E^T`` is refactorised (numeric LDL^T only) at the first
-    iteration if ``fresh`` and whenever the update shrinks by less than ``theta`` per iteration;
-    otherwise the last factors are reused (a simplified Newton step). Stops when the update, or its
+    The matrix ``A + E diag(F'(E^T x)) E^T`` is factorised (numeric LDL^T only) in full at the first
+    iteration if ``fresh`` (``A`` changed); otherwise at the first iteration and whenever the update
+    shrinks by less than ``theta`` per iteration it is refactorised **partially**: only the gates whose
+    conductance moved by more than ``tolg`` (S) since the factors were made enter (``J`` and ``dfF``
+    hold the factorised matrix and those conductances), and only the rows of L that depend on them
+    (their elimination-tree ancestors) are recomputed; the smaller changes stay out of the Jacobian
+    (a simplified Newton step, which the ``theta`` test watches). Stops when the update, or its
     estimated remainder ``d rho / (1 - rho)``, is below ``tol`` (V). Returns the iterations (-1: zero
-    pivot); ``count`` += [iterations, factorisations].
+    pivot); ``count`` += [iterations, full factorisations, partial ones, rows recomputed].
     """
     m = gp.size
-    refac = fresh
+    refac = True
+    full = fresh
     dprev = 0.0
     for it in range(maxit):
         _symv(n, Ap, Ai, Aval, x, r)
         for k in range(n):
             r[k] -= rhs[k]
-        if refac:
+        if refac and full:
             for k in range(Aval.size):
                 J[k] = Aval[k]
+        nch = 0
         for j in range(m):
             f, df = _gate(x[gp[j]] - x[gq[j]], gg, g0, h, wd, kind, i0, a)
             r[gp[j]] += f
             r[gq[j]] -= f
             if refac:
-                J[pos_pp[j]] += df
-                J[pos_qq[j]] += df
-                J[pos_pq[j]] -= df
-        if refac:
-            count[1] += 1
-            if not _ldl_numeric(n, Ap, Ai, J, Lp, Parent, Lnz, Li, Lx, D, Y, Pattern, Flag):
+                if full:
+                    J[pos_pp[j]] += df
+                    J[pos_qq[j]] += df
+                    J[pos_pq[j]] -= df
+                    dfF[j] = df
+                else:
+                    dd = df - dfF[j]
+                    if abs(dd) > tolg:
+                        J[pos_pp[j]] += dd
+                        J[pos_qq[j]] += dd
+                        J[pos_pq[j]] -= dd
+                        dfF[j] = df
+                        nch += 1
+                        for e in range(2):
+                            i = gp[j] if e == 0 else gq[j]
+                            while i != -1 and mark[i] == 0:
+                                mark[i] = 1
+                                count[3] += 1
+                                i = Parent[i]
+        if refac and not full and nch == 0 and it > 0:
+            # Newton slowed down with every gate change below tolg: take them all in
+            for j in range(m):
+                f, df = _gate(x[gp[j]] - x[gq[j]], gg, g0, h, wd, kind, i0, a)
+                dd = df - dfF[j]
+                if dd != 0.0:
+                    J[pos_pp[j]] += dd
+                    J[pos_qq[j]] += dd
+                    J[pos_pq[j]] -= dd
+                    dfF[j] = df
+                    nch += 1
+                    for e in range(2):
+                        i = gp[j] if e == 0 else gq[j]
+                        while i != -1 and mark[i] == 0:
+                            mark[i] = 1
+                            count[3] += 1
+                            i = Parent[i]
+        if refac and (full or nch > 0):
+            count[1 if full else 2] += 1
+            if full:
+                count[3] += n
+            if not _ldl_rows_numeric(n, Ap, Ai, J, Lp, Li, Lx, D, Y, Rp, Ri, Rpos, mark, not full):
                 return -1
+        full = False
         count[0] += 1
         _ldl_solve(n, Lp, Li, Lx, D, r)              # r is now -dx
         big = 0.0
@@ -533,7 +652,7 @@ def _newton_py(n, Ap, Ai, Aval, rhs, x, gp, gq, pos_pp, pos_qq, pos_pq, gg, g0, 
 
 
 def _run_step_py(n, Ap, Ai, A1, A2, Cval, b, x1, x0, nsub, h, gp, gq, pos_pp, pos_qq, pos_pq, gg, g0, hth, wd,
-                 kind, i0, a, lim, tol, maxit, theta, reuse, Lp, Parent, Lnz, Li, Lx, D, Y, Pattern, Flag,
+                 kind, i0, a, lim, tol, maxit, theta, reuse, Lp, Parent, Li, Lx, D, Y, Rp, Ri, Rpos, mark, tolg,
                  ia, ib, ic, id_, pads, pix_out, pad_out, iters):
     """One schedule step: a backward-Euler sub-step (matrix values ``A1``) then ``nsub - 1`` BDF2 ones (``A2``).
 
@@ -541,6 +660,7 @@ def _run_step_py(n, Ap, Ai, A1, A2, Cval, b, x1, x0, nsub, h, gp, gq, pos_pp, po
     ``x[ia] - x[ib] + x[ic] - x[id_]`` and pad potentials written per sub-step.
     """
     J = np.empty(A1.size)
+    dfF = np.empty(gp.size)
     r = np.empty(n)
     rhs = np.empty(n)
     hist = np.empty(n)
@@ -560,8 +680,8 @@ def _run_step_py(n, Ap, Ai, A1, A2, Cval, b, x1, x0, nsub, h, gp, gq, pos_pp, po
         Ak = A1 if k == 0 else A2
         fresh = k <= 1 or not reuse          # the matrix changed (new step, or BE -> BDF2)
         it = _newton(n, Ap, Ai, Ak, rhs, x, gp, gq, pos_pp, pos_qq, pos_pq, gg, g0, hth, wd,
-                     kind, i0, a, lim, tol, maxit, theta, fresh, Lp, Parent, Lnz, Li, Lx, D, Y, Pattern, Flag,
-                     J, r, iters)
+                     kind, i0, a, lim, tol, maxit, theta, fresh, Lp, Parent, Li, Lx, D, Y, Rp, Ri, Rpos, mark,
+                     dfF, tolg, J, r, iters)
         if it < 0:
             return it
         for i in range(n):
@@ -628,6 +748,8 @@ if _HAVE_NUMBA:  # pragma: no branch
     _jit = numba.njit(cache=True, nogil=True)
     _ldl_symbolic = _jit(_ldl_symbolic_py)
     _ldl_numeric = _jit(_ldl_numeric_py)
+    _ldl_rows = _jit(_ldl_rows_py)
+    _ldl_rows_numeric = _jit(_ldl_rows_numeric_py)
     _ldl_solve = _jit(_ldl_solve_py)
     _symv = _jit(_symv_py)
     _gate = _jit(_gate_py)
@@ -636,6 +758,7 @@ if _HAVE_NUMBA:  # pragma: no branch
 else:  # pragma: no cover - pure Python: correct but slow; method="auto" then uses the reference solver
     _ldl_symbolic, _ldl_numeric, _ldl_solve, _symv = _ldl_symbolic_py, _ldl_numeric_py, _ldl_solve_py, _symv_py
     _gate, _newton, _run_step = _gate_py, _newton_py, _run_step_py
+    _ldl_rows, _ldl_rows_numeric = _ldl_rows_py, _ldl_rows_numeric_py
 
 
 @dataclass
@@ -815,6 +938,7 @@ class Crossbar:
         self._fast: Optional[dict] = None
         self._theta, self._reuse = 0.1, False    # fast-path Newton: refactorise unless the update shrinks 10x
         self._tol = 1e-9                         # fast-path Newton: update tolerance, V
+        self._tolg_rel = 0.0                     # fast-path Newton: every changed gate enters a partial refactorisation
 
     # ------------------------------------------------------------ assembly
     def _build(self) -> None:
@@ -1092,15 +1216,23 @@ class Crossbar:
         I, J = np.meshgrid(np.arange(nr), np.arange(nc), indexing="ij")
         oT, oB = self._outer
         gp, gq = self._nl_p, self._nl_q
+        # row patterns of L and the position of each entry (the numeric factorisation follows them, and a
+        # partial refactorisation recomputes only the rows above the gates that changed)
+        Rp = np.zeros(n + 1, dtype=np.int64)
+        Ri = np.empty(nnz_l, dtype=np.int64)
+        Rpos = np.empty(nnz_l, dtype=np.int64)
+        Li = np.empty(nnz_l, dtype=np.int64)
+        _ldl_rows(n, Ap, Ai, Lp, Parent, Rp, Ri, Rpos, Li, np.empty(n, dtype=np.int64),
+                  np.empty(n, dtype=np.int64), np.empty(n, dtype=np.int64))
         self._fast = dict(
             n=n, order=order, inv=inv, Ap=Ap, Ai=Ai, Lp=Lp, Parent=Parent, nnz_l=nnz_l,
+            rows=(Rp, Ri, Rpos, np.zeros(n, dtype=np.int64)), Li=Li,
             Gval=values(self.G), Cval=values(self.C), pad_pos=pos_of(self._pads, self._pads),
             pads=inv[self._pads], gp=inv[gp], gq=inv[gq],
             pos_pp=pos_of(gp, gp), pos_qq=pos_of(gq, gq), pos_pq=pos_of(gp, gq),
             ia=inv[self._node(oT, I, J).ravel()], ib=inv[self._node("a", I, J).ravel()],
             ic=inv[self._node("b", I, J).ravel()], id=inv[self._node(oB, I, J).ravel()],
-            work=(np.empty(n, dtype=np.int64), np.empty(nnz_l, dtype=np.int64), np.empty(nnz_l),
-                  np.empty(n), np.empty(n), np.empty(n, dtype=np.int64), np.empty(n, dtype=np.int64)))
+            work=(np.empty(nnz_l), np.empty(n), np.zeros(n)))
         return self._fast
 
     def _node_xy(self) -> Array:
@@ -1123,6 +1255,11 @@ class Crossbar:
             gate = self.charge_transfer
             return (self._gg, self._g0, gate.threshold, gate.width, 0, 0.0, 1.0, 1.0)
         return (0.0, self._g0, 1.0, 0.0, 1, self._i0, self._a, 4 * self._a)
+
+    def _tolg(self) -> float:
+        """Gate-conductance change, S, below which a partial refactorisation leaves a gate out (default 0: none; the
+        floating lines hang from the dead-band gates' tiny conductances, so leaving even 1e-3 / R_s out slows Newton)."""
+        return self._tolg_rel / self.pixel_circuit.R_s
 
     # ------------------------------------------------------------ calibration
     def level_offset(self, dwell: float = 3.0, level: float = 1.0) -> float:
@@ -1506,8 +1643,10 @@ class Crossbar:
         gg, g0, hh, ww, kind, i0, aa, lim = self._gate_args()
         Cval, Gval = fs["Cval"], fs["Gval"]
         ts, pix, cur, sidx, step_end = [np.array([t])], [(self.P @ st.v)[None, :]], [np.zeros((1, nr + nc))], [[-1]], []
-        iters = np.zeros(2, dtype=np.int64)
-        Lnz, Li, Lx, D, Y, Pattern, Flag = fs["work"]
+        iters = np.zeros(4, dtype=np.int64)
+        Lx, D, Y = fs["work"]
+        Rp, Ri, Rpos, mark = fs["rows"]
+        tolg = self._tolg()
         for k, step in enumerate(schedule.steps):
             gdrv, vsrc = self._drivers(step, schedule.hardware, schedule.vref)
             nsub = max(2, int(math.ceil(step.dwell / self.dt - 1e-9)))
@@ -1522,7 +1661,8 @@ class Crossbar:
             pad_k = np.empty((nsub, npad))
             rc = _run_step(n, fs["Ap"], fs["Ai"], A1, A2, Cval, b, x1, x0, nsub, h, fs["gp"], fs["gq"],
                            fs["pos_pp"], fs["pos_qq"], fs["pos_pq"], gg, g0, hh, ww, kind, i0, aa, lim,
-                           self._tol, 100, self._theta, self._reuse, fs["Lp"], fs["Parent"], Lnz, Li, Lx, D, Y, Pattern, Flag,
+                           self._tol, 100, self._theta, self._reuse, fs["Lp"], fs["Parent"], fs["Li"], Lx, D, Y,
+                           Rp, Ri, Rpos, mark, tolg,
                            fs["ia"], fs["ib"], fs["ic"], fs["id"], fs["pads"], pix_k, pad_k, iters)
             if rc != 0:
                 raise _FastSolverError(f"fast solver: {'zero pivot' if rc == -1 else 'Newton did not converge'} "
@@ -1535,6 +1675,8 @@ class Crossbar:
             t += step.dwell
             step_end.append(pix_k[-1].reshape(nr, nc))
         self._fast_iterations = (int(iters[0]), int(iters[1]))
+        self._fast_stats = dict(iterations=int(iters[0]), factorisations=int(iters[1]), partial=int(iters[2]),
+                                rows=int(iters[3]), rows_per_full=n)
         pixel = np.concatenate(pix).reshape(-1, nr, nc)
         x = x1[inv]
         return Trace(t=np.concatenate(ts), pixel=pixel, final=pixel[-1].copy(), line_currents=np.concatenate(cur),
@@ -1627,9 +1769,11 @@ def _ir_drop_nonlinear(xb: Crossbar, g_src: float = 1e6, method: str = "auto") -
         fs = xb._fast_setup()
         n, inv = fs["n"], fs["inv"]
         gg, g0, hh, ww, kind, i0, aa, lim = xb._gate_args()
-        Lnz, Li, Lx, D, Y, Pattern, Flag = fs["work"]
+        Lx, D, Y = fs["work"]
+        Rp, Ri, Rpos, mark = fs["rows"]
         base = fs["Gval"] + fs["Cval"] * 1e6    # shorted double layers (1e9 as below loses the LDL pivots)
-        J, r, count = np.empty(base.size), np.empty(n), np.zeros(2, dtype=np.int64)
+        J, r, count = np.empty(base.size), np.empty(n), np.zeros(4, dtype=np.int64)
+        dfF = np.empty(fs["gp"].size)
         for i in range(nr):
             for j in range(nc):
                 A = base.copy()
@@ -1641,7 +1785,8 @@ def _ir_drop_nonlinear(xb: Crossbar, g_src: float = 1e6, method: str = "auto") -
                 x = np.zeros(n)
                 rc = _newton(n, fs["Ap"], fs["Ai"], A, rhs, x, fs["gp"], fs["gq"], fs["pos_pp"], fs["pos_qq"],
                              fs["pos_pq"], gg, g0, hh, ww, kind, i0, aa, lim, 1e-9, 60, xb._theta, True,
-                             fs["Lp"], fs["Parent"], Lnz, Li, Lx, D, Y, Pattern, Flag, J, r, count)
+                             fs["Lp"], fs["Parent"], fs["Li"], Lx, D, Y, Rp, Ri, Rpos, mark, dfF, xb._tolg(),
+                             J, r, count)
                 if rc < 0:
                     if method == "fast":
                         raise _FastSolverError(f"ir_drop_map: the fast Newton failed ({rc}) at pixel ({i}, {j})")
