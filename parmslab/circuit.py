@@ -56,7 +56,11 @@ with one sparsity pattern, ordered (minimum degree or a geometric nested dissect
 grid, whichever needs fewer flops) and analysed once per Crossbar, so an iteration is a compiled
 numeric sparse LDL^T (numba; with the gap faces ~0.11 M flops at 12 x 12, 1.3 M at 24 x 24, where
 minimum degree needed 18 M) and a solve; the factors are reused while Newton contracts more than 10 x per iteration, and
-every gate is implicit. ``method="reference"`` keeps the former solver (below); the two agree
+every gate is implicit. The numeric LDL^T follows precomputed row patterns of L (the position of every
+entry, no elimination-tree walk), and after the first iteration of a time step a refactorisation is
+**partial**: only the rows of L above the gates whose conductance changed (their elimination-tree
+ancestors) are recomputed (the same factors; ~15 % less CPU at 24 x 24, where ~64 % of the work sits
+in the last 100 rows, the top separators, which every gate reaches). ``method="reference"`` keeps the former solver (below); the two agree
 within ~5e-5 V on PS and DPA frames (tests), the reference's lag of the non-conducting gates.
 
 Redox gate (the default pixel interface, :class:`RedoxGate`): each PPy / electrolyte
@@ -113,6 +117,32 @@ more than the gates' 4 h), which no ionic path can cut; lateral coupling even sm
 saddle (a harmonic pattern) a little, so blockers raise it by ~0.1 %. Demo III's PS error stays at
 ~26 % (paper 15.6 / 9.2 %), set by the foundation's own pixel (3 s reach 85 % of the level,
 then the reservoir ``R_2 C_2`` takes a further ~13 % while the other rows are written).
+Where the PS errors come from (:func:`ps_error_budget`: the frame against each pixel alone, booked per
+pixel to its own step or to the other steps of either round; per pixel the terms add up, their means
+of |.| in % of full scale do not; without / with blockers; total | isolated pixel | own write |
+crosstalk of the positive | negative round): I 5.5 / 5.5 | 0.8 | 0.3 | 4.4 / 4.6 | 0.2 / 0.1 (the
+other pixels of the written pixel's row and column gain 0.10-0.13 V through the floating lines, the
+classic cross, the rest -0.02 V); II 8.2 / 7.8 | 1.6 | 0.4 / 0.3 |
+4.5 / 4.7 | 4.4; III 26.8 / 25.8 | 17.0 (3 s reach 85 %, then the reservoir) | 11.6 / 11.2 (six data
+lines driven at once: the floating rows settle near their mean and take current, plus IR drop) |
+4.3 / 4.0 | 0.3 / 0.4; IV 30.7 / 30.8 | 9.0 | 5.8 / 5.9 | 8.2 / 8.6 | **15.8 / 16.6**. Demo IV's largest
+term is the negative round, the steady state of a transient of a few
+seconds: with the scan line at 5 V its floating data lines sit at 4.4-4.7 V, pulled by the floating rows
+(4.0-4.2 V), which the driven data lines (3.7-4.5 V) hold, so the held pixels of that scan line are rewritten
+(pixel (0, 0), +0.47 V before, loses 0.35 V in the step "row 0 -"): a chain of three pixels, six gates,
+holds 6 h = 0.9 V and the saddle's loops differ by up to ~2 V. The lateral paths change no term by more
+than 1 %. Why the paper's blocker effect is not reached, in numbers (Table 1 study, without -> with
+blockers, PS): scaling the lateral conductance by 10 / 100 / 1000 (1000: 145 mS, 8.5 x a pixel's
+``1 / R_s``, no physical separator) gives IV 30.2 / 29.7 / 36.1 -> 30.8 / 30.7 / 30.2 and III 26.1 /
+19.6 / 13.9 -> 26.1 / 26.8 / 26.1: strong lateral coupling *lowers* III's error (it spreads each
+column strip's level along the strip, which is what column stripes need), so no lateral conductance
+makes blockers lower both III and IV as the paper's devices do (III 15.6 -> 9.2, IV 33.1 -> 11.1); a
+larger dead band holds better (h = 0.3 V: IV 22.1 -> 21.7, I 1.6 -> 1.0, II 3.0 -> 1.8) but still leaves
+IV at twice the paper's, doubles the calibrated overdrive, and already at h = 0.20 V no sheet resistance
+gives the Fig. S7 79.6 % (above). The paper's two rows
+are two devices (with and without blockers), and the model attributes the difference to something a
+network of these elements does not hold (device-to-device variation is the simplest reading); the
+model is left as it is.
 ``gap_faces=False`` gives the former network (direct electrolyte-to-electrolyte links).
 The exploratory ``ion_threshold`` dead band (:data:`EXPLORATORY_THRESHOLD`) is kept as an
 alternative (not exported to SPICE).
@@ -547,11 +577,13 @@ def _gate_py(u, gg, g0, h, wd, kind, i0, a):
 
 
 def _newton_py(n, Ap, Ai, Aval, rhs, x, gp, gq, pos_pp, pos_qq, pos_pq, gg, g0, h, wd, kind, i0, a, lim,
-               tol, maxit, theta, fresh, Lp, Parent, Li, Lx, D, Y, Rp, Ri, Rpos, mark, dfF, tolg, J, r, count):
+               tol, maxit, theta, fresh, lazy, Lp, Parent, Li, Lx, D, Y, Rp, Ri, Rpos, mark, dfF, tolg, J, r,
+               count):
     """Newton's method on ``A x + E F(E^T x) = rhs`` (the full sparse system), in place on ``x``.
 
     The matrix ``A + E diag(F'(E^T x)) E^T`` is factorised (numeric LDL^T only) in full at the first
-    iteration if ``fresh`` (``A`` changed); otherwise at the first iteration and whenever the update
+    iteration if ``fresh`` (``A`` changed); otherwise at the first iteration (unless ``lazy``: then the
+    last factors are tried first) and whenever the update
     shrinks by less than ``theta`` per iteration it is refactorised **partially**: only the gates whose
     conductance moved by more than ``tolg`` (S) since the factors were made enter (``J`` and ``dfF``
     hold the factorised matrix and those conductances), and only the rows of L that depend on them
@@ -561,7 +593,7 @@ def _newton_py(n, Ap, Ai, Aval, rhs, x, gp, gq, pos_pp, pos_qq, pos_pq, gg, g0, 
     pivot); ``count`` += [iterations, full factorisations, partial ones, rows recomputed].
     """
     m = gp.size
-    refac = True
+    refac = fresh or not lazy
     full = fresh
     dprev = 0.0
     for it in range(maxit):
@@ -680,7 +712,7 @@ def _run_step_py(n, Ap, Ai, A1, A2, Cval, b, x1, x0, nsub, h, gp, gq, pos_pp, po
         Ak = A1 if k == 0 else A2
         fresh = k <= 1 or not reuse          # the matrix changed (new step, or BE -> BDF2)
         it = _newton(n, Ap, Ai, Ak, rhs, x, gp, gq, pos_pp, pos_qq, pos_pq, gg, g0, hth, wd,
-                     kind, i0, a, lim, tol, maxit, theta, fresh, Lp, Parent, Li, Lx, D, Y, Rp, Ri, Rpos, mark,
+                     kind, i0, a, lim, tol, maxit, theta, fresh, reuse, Lp, Parent, Li, Lx, D, Y, Rp, Ri, Rpos, mark,
                      dfF, tolg, J, r, iters)
         if it < 0:
             return it
@@ -1784,7 +1816,7 @@ def _ir_drop_nonlinear(xb: Crossbar, g_src: float = 1e6, method: str = "auto") -
                 rhs[pc_] = g_src * 1.0
                 x = np.zeros(n)
                 rc = _newton(n, fs["Ap"], fs["Ai"], A, rhs, x, fs["gp"], fs["gq"], fs["pos_pp"], fs["pos_qq"],
-                             fs["pos_pq"], gg, g0, hh, ww, kind, i0, aa, lim, 1e-9, 60, xb._theta, True,
+                             fs["pos_pq"], gg, g0, hh, ww, kind, i0, aa, lim, 1e-9, 60, xb._theta, True, False,
                              fs["Lp"], fs["Parent"], fs["Li"], Lx, D, Y, Rp, Ri, Rpos, mark, dfF, xb._tolg(),
                              J, r, count)
                 if rc < 0:
@@ -1946,6 +1978,109 @@ def error_vs_size(sizes=(6, 12, 18, 24), pattern: str = "IV", dwell: float = 3.0
         sch = progressive(V, dwell, offset=xb.level_offset(dwell))
         out[int(n)] = voltage_error(xb.simulate(sch, record="steps").final, V)
     return out
+
+
+@dataclass
+class ErrorBudget:
+    """Where the error of a progressive-scan frame comes from, per pixel (V; see :func:`ps_error_budget`).
+
+    ``achieved - target == isolated + write + crosstalk_positive + crosstalk_negative`` exactly.
+
+    Attributes
+    ----------
+    target, achieved : (rows, cols) arrays, V
+    isolated : the error the same pixel would have alone (its own 1 x 1 crossbar, no electrode
+        resistance, no neighbours, the same drivers and steps): the pixel's incomplete charge in one
+        dwell and its relaxation (reservoir, leakage, redox gates) while the other steps run
+    write : during the pixel's own step, what the network adds to that (IR drop along the lines,
+        the current its lines lose to the other pixels and the lateral paths)
+    crosstalk_positive, crosstalk_negative : what the pixel gains or loses in the other steps of the
+        positive / negative round (sneak paths through the floating lines, lateral paths), beyond the
+        isolated pixel's own relaxation over the same time
+    """
+
+    target: Array
+    achieved: Array
+    isolated: Array
+    write: Array
+    crosstalk_positive: Array
+    crosstalk_negative: Array
+
+    def summary(self, full_scale: float = 1.0) -> dict:
+        """Mean absolute value of each term, % of ``full_scale`` (``total`` is the frame's voltage error)."""
+        m = lambda a: float(np.mean(np.abs(a)) / full_scale * 100.0)      # noqa: E731
+        return dict(total=m(self.achieved - self.target), isolated=m(self.isolated), write=m(self.write),
+                    crosstalk_positive=m(self.crosstalk_positive), crosstalk_negative=m(self.crosstalk_negative))
+
+
+def ps_error_budget(target, crossbar: Optional["Crossbar"] = None, dwell: float = 3.0,
+                    offset: Optional[float] = None) -> ErrorBudget:
+    """Split the error of one progressive-scan frame (from rest) into its sources, per pixel.
+
+    The frame (:func:`parmslab.scan.progressive`, ``2 rows`` steps) is simulated on ``crossbar``
+    and, for every non-zero pixel, the same steps on that pixel alone (a 1 x 1 crossbar of the same
+    pixel, drivers, ``dt`` and interface, with no electrode resistance and no lateral path; connected
+    only in its own step). The difference of the step-by-step changes, network minus alone, is booked
+    to the pixel's own step (``write``) or to the other steps of the positive / negative round
+    (``crosstalk_*``); see :class:`ErrorBudget`.
+
+    Parameters
+    ----------
+    target : (rows, cols) array_like
+        Pixel voltages, V.
+    crossbar : Crossbar, optional
+        Default ``Crossbar(ArrayGeometry(rows, cols))``.
+    dwell : float
+        PS dwell, s.
+    offset : float, optional
+        Level offset of the planner, V (default the crossbar's :meth:`Crossbar.level_offset`).
+    """
+    from dataclasses import replace as _replace
+
+    from .scan import check_target, progressive
+
+    V = check_target(target)
+    if crossbar is None:
+        crossbar = Crossbar(ArrayGeometry(rows=V.shape[0], cols=V.shape[1]))
+    if not isinstance(crossbar, Crossbar):
+        raise TypeError(f"crossbar must be a Crossbar, got {type(crossbar).__name__}")
+    nr, nc = crossbar.geometry.shape
+    if V.shape != (nr, nc):
+        raise ValueError(f"target shape {V.shape} does not match the crossbar's {(nr, nc)}")
+    off = crossbar.level_offset(dwell) if offset is None else float(offset)
+    sch = progressive(V, dwell, offset=off)
+    tr = crossbar.simulate(sch, record="steps")
+    d = np.diff(np.concatenate([np.zeros((1, nr, nc)), tr.step_end]), axis=0)
+    g1 = _replace(crossbar.geometry, rows=1, cols=1, pin=min(crossbar.geometry.pin, 1.0))
+    alone = Crossbar(g1, params=crossbar.params, sheet_resistance=0.0, lateral_conductance=0.0,
+                     dac_resistance=crossbar.dac_resistance, gpio_resistance=crossbar.gpio_resistance,
+                     isolation=crossbar.isolation, dt=crossbar.dt, quantise=crossbar.quantise,
+                     ion_threshold=crossbar.ion_threshold,
+                     charge_transfer=crossbar.charge_transfer if crossbar.ion_threshold == 0 else None)
+    di = np.zeros_like(d)
+    own = np.full((nr, nc), -1, dtype=np.int64)
+    for i in range(nr):
+        for j in range(nc):
+            steps = []
+            for k, s in enumerate(sch.steps):
+                on = s.rows[i] is not None and s.cols[j] is not None
+                if on:
+                    own[i, j] = k
+                steps.append(Step(rows=(s.rows[i] if on else None,), cols=(s.cols[j] if on else None,),
+                                  dwell=s.dwell))
+            if own[i, j] < 0:
+                continue
+            t1 = alone.simulate(Schedule(steps, shape=(1, 1), hardware=sch.hardware, vref=sch.vref),
+                                record="steps")
+            di[:, i, j] = np.diff(np.concatenate([[0.0], t1.step_end[:, 0, 0]]))
+    x = d - di
+    ks = np.arange(len(sch.steps))[:, None, None]
+    mine = ks == own[None]
+    pos = (ks < nr) & ~mine
+    neg = (ks >= nr) & ~mine
+    return ErrorBudget(target=V, achieved=tr.final.copy(), isolated=di.sum(0) - V,
+                       write=np.where(mine, x, 0.0).sum(0), crosstalk_positive=np.where(pos, x, 0.0).sum(0),
+                       crosstalk_negative=np.where(neg, x, 0.0).sum(0))
 
 
 # ====================================================================== SPICE
@@ -2150,6 +2285,6 @@ def run_spice(crossbar: Crossbar, schedule: Schedule, v0: Union[None, CrossbarSt
 
 __all__ = ["Crossbar", "RedoxGate", "REDOX_GATE", "ChargeTransfer", "CHARGE_TRANSFER", "LATERAL_CONDUCTANCE",
            "separator_lateral_conductance", "CrossbarState", "Trace", "IRDrop", "ir_drop_map", "fit_sheet_resistance",
-           "AddressingStudy", "table1_study", "error_vs_size", "Diode", "SpiceResult", "to_spice", "run_spice",
+           "AddressingStudy", "table1_study", "error_vs_size", "ErrorBudget", "ps_error_budget", "Diode", "SpiceResult", "to_spice", "run_spice",
            "lateral_conductance_estimate", "SHEET_RESISTANCE", "BLOCKER_FACTOR", "FAR_PIXEL_FRACTION",
            "EXPLORATORY_THRESHOLD", "EXPLORATORY_LATERAL"]

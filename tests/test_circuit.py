@@ -203,6 +203,44 @@ def test_fast_solver_butler_volmer_option_and_method_checks():
         Crossbar(g, charge_transfer=None).simulate(sch, method="fast")
 
 
+def test_partial_refactorisation_equals_the_full_one():
+    """The fast path's numeric LDL^T on the precomputed row patterns: after a change of a few gate
+    conductances, recomputing only the rows above them (elimination-tree ancestors) gives the same
+    factors as a full factorisation, and the full one solves the system."""
+    from parmslab import circuit as C
+
+    xb = Crossbar()
+    fs = xb._fast_setup()
+    n = fs["n"]
+    Lx, D, Y = fs["work"]
+    Rp, Ri, Rpos, mark = fs["rows"]
+    A = fs["Gval"] + fs["Cval"] * 15.0
+    A[fs["pad_pos"]] += 1.0
+    args = (n, fs["Ap"], fs["Ai"])
+    assert C._ldl_rows_numeric(*args, A, fs["Lp"], fs["Li"], Lx, D, Y, Rp, Ri, Rpos, mark, False)
+    rng = np.random.default_rng(3)
+    A2 = A.copy()
+    for j in rng.choice(fs["gp"].size, 4, replace=False):
+        for pos, sgn in ((fs["pos_pp"], 1), (fs["pos_qq"], 1), (fs["pos_pq"], -1)):
+            A2[pos[j]] += sgn * 0.05
+        for i in (fs["gp"][j], fs["gq"][j]):
+            while i != -1 and mark[i] == 0:
+                mark[i] = 1
+                i = fs["Parent"][i]
+    assert 0 < mark.sum() < n
+    assert C._ldl_rows_numeric(*args, A2, fs["Lp"], fs["Li"], Lx, D, Y, Rp, Ri, Rpos, mark, True)
+    assert mark.sum() == 0 and not Y.any()
+    Lp_, Dp_ = Lx.copy(), D.copy()
+    assert C._ldl_rows_numeric(*args, A2, fs["Lp"], fs["Li"], Lx, D, Y, Rp, Ri, Rpos, mark, False)
+    assert np.array_equal(Lp_, Lx) and np.array_equal(Dp_, D)
+    b = rng.standard_normal(n)
+    x = b.copy()
+    C._ldl_solve(n, fs["Lp"], fs["Li"], Lx, D, x)
+    y = np.empty(n)
+    C._symv(n, fs["Ap"], fs["Ai"], A2, x, y)
+    assert np.max(np.abs(y - b)) < 1e-9 * np.max(np.abs(b)) * 1e3
+
+
 def test_fast_ir_drop_matches_the_reference_dc_solve():
     from parmslab.circuit import _ir_drop_nonlinear
 
@@ -326,6 +364,32 @@ def test_table1_ordering_of_the_paper():
     assert e[("IV", "PS", False)] == pytest.approx(33.1, abs=3.0)
     assert st.possible == {"I": True, "II": True, "III": True, "IV": False}
     assert "N/A" in st.table()
+
+
+def test_ps_error_budget_adds_up_and_finds_the_negative_round_sneak_of_demo_iv():
+    """The budget's terms add up to the frame's error pixel by pixel; a lone pixel has no network
+    terms; Demo IV's largest term is the crosstalk of the negative round (the floating lines' sneak
+    paths while the scan line sits at 5 V), Demo I's the positive round's."""
+    from parmslab.circuit import ps_error_budget
+
+    one = ps_error_budget([[0.6]], Crossbar(ArrayGeometry(rows=1, cols=1), sheet_resistance=0.0))
+    # (the negative round drives the scan line at 5 V with the data line floating: only the 1 nS
+    # isolation shunts see it, ~5e-5 V)
+    assert abs(one.write[0, 0]) < 1e-6 and one.crosstalk_positive[0, 0] == 0
+    assert abs(one.crosstalk_negative[0, 0]) < 1e-3
+    assert np.allclose(one.achieved - one.target, one.isolated, atol=1e-3)
+    pats = demo_patterns((4, 4))
+    xb = Crossbar(ArrayGeometry(rows=4, cols=4))
+    for name in ("I", "IV"):
+        b = ps_error_budget(pats[name], xb)
+        total = b.isolated + b.write + b.crosstalk_positive + b.crosstalk_negative
+        assert np.allclose(b.achieved - b.target, total, atol=1e-12)
+        s = b.summary()
+        assert abs(s["total"] - voltage_error(b.achieved, b.target)) < 1e-9
+        big = max(("isolated", "write", "crosstalk_positive", "crosstalk_negative"), key=s.get)
+        assert big == ("crosstalk_negative" if name == "IV" else "crosstalk_positive"), (name, s)
+    with pytest.raises(ValueError, match="shape"):
+        ps_error_budget(np.zeros((3, 3)), xb)
 
 
 def test_gap_faces_drain_a_held_pixel_into_its_strips_and_blockers_cut_that_path():
