@@ -93,7 +93,8 @@ def _reference_in_subprocess(n: int, fast_pixel: np.ndarray):
 def run() -> str:
     load0 = os.getloadavg()[0]
     # kernel load (numba cache) or compile, once per process
-    _, w_jit, c_jit = _timed(lambda: Crossbar(ArrayGeometry(rows=1, cols=1)).level_offset(3.0))
+    _, w_jit, c_jit = _timed(lambda: (Crossbar(ArrayGeometry(rows=1, cols=1)).level_offset(3.0),
+                                      _ir_drop_nonlinear(Crossbar(ArrayGeometry(rows=2, cols=2)), method="fast")))
     rows = ["| pixel | solver | array | nodes | steps | cold wall (s) | warm wall (s) | warm CPU (s) | goal (s) | "
             "max \\|fast - reference\\| (V) |",
             "|---|---|---|---|---|---|---|---|---|---|"]
@@ -105,13 +106,18 @@ def run() -> str:
         tr, w, c = _best(lambda: xb.simulate(sch), 3 if n < 24 else 1)
         summary[("fast", n)] = c
         if n == 24:
+            fst = xb._fast_stats
+            summary["stats24"] = fst
             rows.append(f"| default (redox gates) | fast (default) | {n} x {n} | {xb.n_nodes} | {len(sch)} | {cold:.3f} | "
                         f"{w:.3f} | {c:.3f} | {goals[n]} | reference not run |")
-            xb2 = Crossbar(ArrayGeometry(rows=n, cols=n), dt=0.2)
-            tr2, w2, c2 = _timed(lambda: xb2.simulate(sch))
-            d2 = float(np.max(np.abs(tr2.step_end - tr.step_end)))
-            rows.append(f"| default, `dt=0.2` | fast | {n} x {n} | {xb2.n_nodes} | {len(sch)} | | {w2:.3f} | {c2:.3f} | "
-                        f"{goals[n]} | step ends {d2:.1e} from dt = 0.1 |")
+            for dt in (0.2, 0.3):
+                xb2 = Crossbar(ArrayGeometry(rows=n, cols=n), dt=dt)
+                sch2 = progressive(demo_patterns(xb2.geometry.shape)["IV"], dwell=3.0, offset=xb2.level_offset(3.0))
+                xb2.simulate(sch2)
+                tr2, w2, c2 = _timed(lambda: xb2.simulate(sch2))
+                d2 = float(np.max(np.abs(tr2.step_end - tr.step_end)))
+                rows.append(f"| default, `dt={dt}` | fast | {n} x {n} | {xb2.n_nodes} | {len(sch2)} | | {w2:.3f} | "
+                            f"{c2:.3f} | {goals[n]} | step ends {d2:.1e} from dt = 0.1 |")
             continue
         if n == 6:
             ref, rcold, _ = _timed(lambda: xb.simulate(sch, method="reference"))
@@ -161,9 +167,18 @@ def run() -> str:
            "36 s CPU with minimum degree, same run conditions). "
            "The default pixel now uses the fast solver (Newton on the whole sparse network, a compiled "
            "sparse LDL^T refactorised on one fixed ordering; same time grid as before); `method=\"reference\"` is "
-           f"the former dense-Newton solver. CPU time, fast vs reference: {s6:.0f} x less at 6 x 6, "
+           "the former dense-Newton solver. Since 2026-12-17 (session 3 of the circuit) the numeric LDL^T follows "
+           "precomputed row patterns of L and, after the first Newton iteration of a time step, refactorises only "
+           "the rows above the gates that changed (identical results, 3e-13 V; about 15 % less CPU at 24 x 24 in "
+           "the same run as the former code: 4.4-4.5 s against 5.1-5.3 s). 24 x 24 counts: "
+           f"{summary['stats24']['iterations']} Newton iterations, {summary['stats24']['factorisations']} full and "
+           f"{summary['stats24']['partial']} partial factorisations (one full per time step; the ~30 iterations "
+           "after each topology switch are an active-set search over the gates' sharp dead band, w = 0.01 V, and "
+           "take ~25 factorisations per step; ~64 % of a factorisation's work sits in the last 100 rows of L, the "
+           "top separators, which every gate reaches, so a partial refactorisation costs nearly a full one). "
+           f"CPU time, fast vs reference: {s6:.0f} x less at 6 x 6, "
            f"{s12:.0f} x less at 12 x 12. Load average {load0:.1f} at the start and {load1:.1f} at the end "
-           f"on {os.cpu_count()} cores (this process ran at nice 10 behind the dataset generator): wall times are "
+           f"on {os.cpu_count()} cores (this process ran at nice {os.nice(0)} beside the dataset generator): wall times are "
            "several times the CPU times, which are the estimate for an idle machine. The goals are judged on CPU "
            "time here; an idle-machine wall-clock run is still to be done. "
            f"Kernel load (numba cache) or compile at the first call in a process: {w_jit:.2f} s wall, "
