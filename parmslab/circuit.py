@@ -81,8 +81,9 @@ charge transfer (:class:`ChargeTransfer`, :data:`CHARGE_TRANSFER`), is an option
 Parameter choices (the paper's Section S2 / Fig. S7 values are not available):
 
 * pixel elements: the foundation's :class:`~parmslab.actuator.ActuatorParams`;
-* redox gate (:data:`REDOX_GATE`): ``share = 0.5`` and ``w = 0.01 V`` are assumptions (the
-  results depend little on them); ``h = 0.15 V`` per face is **fitted** to the 14 cells of
+* redox gate (:data:`REDOX_GATE`): ``share = 0.5`` and ``w = 0.01 V`` are assumptions (Table 1 does
+  depend on ``w``: 0.02 / 0.04 V give with blockers I DPA 13.3 / 17.9, PS 6.8 / 9.8, IV PS 31.6 / 34.1 %,
+  against 10.3, 5.5, 30.8 at 0.01; ``h`` was fitted at 0.01); ``h = 0.15 V`` per face is **fitted** to the 14 cells of
   Table 1 on the grid h = 0.10 / 0.15 / 0.20 V (sheet resistance re-fitted to Fig. S7 at each point,
   lateral 0.063 mS; RMS 8.7 / 8.4 % for 0.10 / 0.15 V, weakly determined; at 0.20 V no sheet
   resistance in 1e-4..1e3 ohm/sq gives the Fig. S7 79.6 %). The
