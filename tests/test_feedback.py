@@ -172,10 +172,11 @@ class _FailingShape:
 
 
 def test_device_error_mid_loop_reports_iteration(plate_model):
-    # shape solves: the state before the open loop, the open loop, correction 1; correction 2 fails
+    # shape solves (state carried, identified): the state before the open loop, the open loop,
+    # correction 1; correction 2 fails
     dev = _device(unit=3, shape=_FailingShape(ok_calls=3))
     with pytest.raises(DeviceError, match="iteration 2") as ei:
-        closed_loop(dome(8.0).grid(G, 20), dev, plate_model, n_iter=3, measure="grid")
+        closed_loop(dome(8.0).grid(G, 20), dev, plate_model, n_iter=3, measure="grid", reset=False, identify=True)
     err = ei.value
     assert err.iteration == 2
     assert err.partial is not None and len(err.partial.rmse) == 2
@@ -381,6 +382,34 @@ def test_unit_estimate_gains_stay_in_the_unit_prior_range():
         assert np.abs(est.gain[2:, 2:] - 1.0).max() < 0.05
 
 
+def test_unit_estimate_memory_stays_in_its_physical_range():
+    """Transitions that would need a memory of 0.95 (what the FEM device with the plate model and
+    a dead band gave: the model error absorbed as a lag) are held to the frame's plausible
+    0-0.6 (a PS frame charges ~85 %); a memory inside the range is still recovered; bad bounds raise."""
+    from parmslab.feedback import UnitEstimate
+    rng = np.random.default_rng(9)
+
+    def fit(m, b, **kw):
+        est = UnitEstimate.prior((6, 6), **kw)
+        u = np.zeros((6, 6))
+        for _ in range(5):
+            V = rng.uniform(-0.8, 0.8, (6, 6))
+            un = m * u + b * V
+            est = est.update(u, V, un)
+            u = un
+        return est
+
+    wide = fit(0.95, 0.05, memory_bounds=(0.0, 0.95), gain_bounds=(0.0, 10.0))
+    assert wide.memory > 0.85                       # the data do say "all memory"
+    est = fit(0.95, 0.05)
+    assert est.memory <= 0.6 + 1e-12
+    assert est.gain.min() >= 0.7 * (1 - est.memory) - 1e-12
+    inside = fit(0.3, 0.7)
+    assert inside.memory == pytest.approx(0.3, abs=0.03) and np.abs(inside.gain - 0.7).max() < 0.03
+    with pytest.raises(ValueError, match="memory_bounds"):
+        fit(0.3, 0.7, memory_bounds=(0.0, 1.0))
+
+
 def _mismatched_model(factor=0.85):
     """The plate as a model whose curvature per volt is off by ``factor`` (like a surrogate of another sheet)."""
     from parmslab.laminate import DEFAULT_BETA, Laminate
@@ -412,16 +441,29 @@ def _fair(r):
 
 @pytest.mark.parametrize("unit,factor", [(11, 0.85), (12, 1.15), (13, 1.0)])
 def test_closed_loop_halves_the_excess_on_every_static_demo_target(demo_targets, unit, factor):
-    """Each unit (gain spread, pre-curvature, leakage, charging lag), a model 15 % off or exact."""
+    """Each unit (gain spread, pre-curvature, leakage, charging lag), a model 15 % off or exact.
+
+    The identified loop that carries the device state (``reset=False, identify=True``) meets the
+    fair criterion on every target of the linear plate device. The default (every application
+    from a reset, plain Jacobian steps; chosen on the FEM device) never ends worse than the open
+    loop and meets it on the shapes; on the letters it converges to the *model's* optimum, not
+    the unit's (letter U: excess 0.57-0.82 of the open loop's on these units), which the
+    identified per-pixel gains correct."""
     model = _mismatched_model(factor)
     for name in DEMO:
         t = demo_targets[name]
-        r = closed_loop(t, _device(unit=unit), model, n_iter=3, measure="grid", floor="device")
+        r = closed_loop(t, _device(unit=unit), model, n_iter=3, measure="grid", floor="device",
+                        reset=False, identify=True)
         assert r.n_iter == 3 and all(c.satisfied for c in r.constraints)
         assert r.final_rmse < r.open_loop_rmse, (name, r.summary())
         assert _fair(r) <= 0.5, (name, unit, r.summary())
         if r.floor < 0.1:                               # reachable: the plain criterion of the issue
             assert r.improvement <= 0.5, (name, r.summary())
+        d = closed_loop(t, _device(unit=unit), model, n_iter=3, measure="grid", floor=r.floor)
+        assert d.info["reset"] == "each" and all(c.satisfied for c in d.constraints)
+        assert d.final_rmse < d.open_loop_rmse, (name, d.summary())
+        if not name.startswith("letter"):
+            assert _fair(d) <= 0.5, (name, unit, d.summary())
 
 
 @pytest.mark.parametrize("seq,unit", [("sequence1", 14), ("sequence2", 15)])
@@ -432,7 +474,8 @@ def test_closed_loop_on_a_dynamic_sequence_carries_state_and_estimate(demo_targe
     est = None
     for k in range(1, 7):
         t = demo_targets[f"{seq}_step{k}"]
-        r = closed_loop(t, dev, model, n_iter=3, measure="grid", floor="device", estimate=est)
+        r = closed_loop(t, dev, model, n_iter=3, measure="grid", floor="device", estimate=est,
+                        reset=False, identify=True)
         assert _fair(r) <= 0.5, (seq, k, r.summary())
         if est is not None:     # the open loop and 3 corrections added, less any measurement stepped back from
             assert len(r.estimate.transitions) == len(est.transitions) + 4 - len(r.info["step_backs"])
@@ -444,7 +487,8 @@ def test_closed_loop_camera_chain_halves_the_excess(demo_targets):
     model = _mismatched_model(0.9)
     for unit, name in ((16, "ridge"), (17, "letter_U")):
         dev = _device(unit=unit, camera=DepthCameraStage(width=256, height=160, clutter=1))
-        r = closed_loop(demo_targets[name], dev, model, n_iter=3, measure="camera", floor="device")
+        r = closed_loop(demo_targets[name], dev, model, n_iter=3, measure="camera", floor="device",
+                        reset=False, identify=True)
         assert np.isfinite(r.rmse).all()
         assert _fair(r) <= 0.5, (name, r.summary())
 
@@ -453,11 +497,48 @@ def test_identification_beats_the_plain_scheme_on_a_lagging_device(demo_targets)
     """Pixels charged part of the way per frame: stepping from the last command overshoots."""
     model = _mismatched_model(1.0)
     t = demo_targets["dome"]
-    new = closed_loop(t, _device(unit=18), model, n_iter=3, measure="grid")
-    old = closed_loop(t, _device(unit=18), model, n_iter=3, measure="grid", identify=False, safeguard=False)
+    new = closed_loop(t, _device(unit=18), model, n_iter=3, measure="grid", reset=False, identify=True)
+    old = closed_loop(t, _device(unit=18), model, n_iter=3, measure="grid", reset=False, identify=False,
+                      safeguard=False)
     assert new.final_rmse < old.final_rmse
-    assert new.estimate is not None and 0.0 <= new.estimate.memory <= 0.95
+    assert new.estimate is not None and 0.0 <= new.estimate.memory <= 0.6
     assert old.estimate is None
+
+
+class _NoReset:
+    """A device without reset (like a serial link): apply and measure only."""
+
+    def __init__(self, dev):
+        self.dev, self.geometry = dev, dev.geometry
+
+    def apply(self, sched, **kw):
+        return self.dev.apply(sched, **kw)
+
+    def measure_grid(self, n):
+        return self.dev.measure_grid(n)
+
+
+def test_default_resets_each_application_when_the_device_can_and_identifies_when_not(plate_model):
+    """The default (chosen on the FEM device, docs/benchmarks/closed_loop_fem.md): every application
+    from a reset, plain Jacobian steps; a device that cannot reset keeps its state and is identified."""
+    t = dome(8.0).grid(G, 20)
+    dev = _device(unit=5)
+    resets = []
+    reset0 = dev.reset
+    dev.reset = lambda: (resets.append(1), reset0())[1]
+    r = closed_loop(t, dev, plate_model, n_iter=2, measure="grid")
+    assert r.info["reset"] == "each" and r.info["identify"] is False and r.estimate is None
+    assert len(resets) == 3                         # before the open loop and each of the 2 corrections
+    assert r.improvement <= 0.5, r.summary()
+    nr = closed_loop(t, _NoReset(_device(unit=5)), plate_model, n_iter=2, measure="grid")
+    assert nr.info["reset"] is False and nr.info["identify"] is True and nr.estimate is not None
+    # an estimate passed in (a sequence) turns the identification on
+    est = closed_loop(t, _device(unit=5), plate_model, n_iter=1, measure="grid", estimate=nr.estimate)
+    assert est.info["identify"] is True
+    with pytest.raises(ValueError, match="reset"):
+        closed_loop(t, _device(unit=5), plate_model, n_iter=1, measure="grid", reset="sometimes")
+    with pytest.raises(TypeError, match="identify"):
+        closed_loop(t, _device(unit=5), plate_model, n_iter=1, measure="grid", identify="yes")
 
 
 def test_ratchet_step_holds_or_crosses_zero():
@@ -537,8 +618,8 @@ def test_trust_region_bounds_the_predicted_change_and_step_back_leaves_a_jumped_
     for sb in (True, False):
         dev = _Bistable(plate_model)
         runs[sb] = closed_loop(t, dev, plate_model, n_iter=4, V0=np.zeros(G.shape), measure="grid",
-                               plan=lambda V: V, identify=False, safeguard=False, gain=1.6, trust=3.0,
-                               step_back=sb)
+                               plan=lambda V: V, reset=False, identify=False, safeguard=False, gain=1.6,
+                               trust=3.0, step_back=sb)
     r = runs[True]
     for size, radius in zip(r.info["predicted_change_mm"], r.info["trust_mm"]):
         assert size <= radius * 1.05 + 1e-9
@@ -547,3 +628,4 @@ def test_trust_region_bounds_the_predicted_change_and_step_back_leaves_a_jumped_
     assert r.final_rmse < 0.5 * runs[False].final_rmse
     with pytest.raises(ValueError, match="trust"):
         closed_loop(t, _Bistable(plate_model), plate_model, n_iter=1, measure="grid", plan=lambda V: V, trust=-1.0)
+

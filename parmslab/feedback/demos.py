@@ -301,7 +301,10 @@ def closed_loop_demo(targets: dict[str, ArrayLike], device: Any, forward_model: 
         The controller's model.
     sequence : bool
         One device through all targets in order, each step starting from the previous
-        shape and from the previous step's identification (:class:`UnitEstimate`).
+        shape and from the previous step's identification (:class:`UnitEstimate`): a
+        dynamic morph, so the loop carries the device state (``reset=False,
+        identify=True`` unless given in ``kwargs``; :func:`closed_loop`'s own default
+        resets before every application).
     n_iter, measure, floor, **kwargs
         Passed to :func:`closed_loop`.
 
@@ -314,6 +317,9 @@ def closed_loop_demo(targets: dict[str, ArrayLike], device: Any, forward_model: 
     dev = device() if (factory and sequence) else device
     out: dict[str, ClosedLoopResult] = {}
     est = None
+    if sequence:
+        kwargs.setdefault("reset", False)
+        kwargs.setdefault("identify", True)
     for name, t in targets.items():
         d = device() if (factory and not sequence) else dev
         r = closed_loop(t, d, forward_model, n_iter, measure=measure, floor=floor,

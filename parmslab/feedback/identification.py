@@ -40,7 +40,20 @@ class UnitEstimate:
     Attributes
     ----------
     memory : float
-        Fraction of the state kept through one application, in [0, 0.95].
+        Fraction of the state kept through one application, inside ``memory_bounds``.
+    memory_bounds : (float, float)
+        Plausible range of the memory, default 0-0.6. The source: the paper's progressive
+        scan dwells 3 s per row, in which a pixel's charging current falls by 85.3 %
+        (:func:`parmslab.actuator.current_decay_time`, default ``fraction=0.853``; the
+        device's electrical stages, :class:`parmslab.device.stages.IdealPixels` and
+        :class:`~parmslab.device.stages.CrossbarPixels`, use the same
+        :class:`~parmslab.actuator.ActuatorParams`; :mod:`parmslab.circuit`: "3 s reach
+        85 % of the level"), so one frame keeps about 15 % of the previous state; 0.6 is
+        generous (a frame that charged only 40 %). Without it the fit put all the change
+        into the memory on the FEM device with the plate model and a dead band (0.95, the
+        former clip, and the gains then at their bounds x 0.05): the model error, not a
+        lag. The fit is a profile over the memory in this range (a bounded least squares
+        for gain and bias at each memory) whenever the free fit leaves a bound.
     gain : ndarray
         (rows, cols) response to the commanded voltage, dimensionless, inside
         ``gain_bounds`` x ``(1 - memory)``.
@@ -80,6 +93,7 @@ class UnitEstimate:
     noise_sd: float = 0.02
     forget: float = 0.7
     gain_bounds: tuple = (0.7, 1.3)
+    memory_bounds: tuple = (0.0, 0.6)
 
     @classmethod
     def prior(cls, shape: tuple[int, int], **kw: Any) -> "UnitEstimate":
@@ -139,16 +153,29 @@ class UnitEstimate:
         sw = np.sqrt(np.concatenate(wts))
         Aw, bw = A * sw[:, None], b * sw
         theta = np.linalg.lstsq(Aw, bw, rcond=None)[0]
-        mem = float(np.clip(theta[0], 0.0, 0.95))
+        m_lo, m_hi = (float(x) for x in self.memory_bounds)
+        if not 0.0 <= m_lo <= m_hi < 1.0:
+            raise ValueError(f"memory_bounds must satisfy 0 <= lo <= hi < 1, got {self.memory_bounds!r}")
+        mem = float(theta[0])
         lo_g, hi_g = (float(x) * (1.0 - mem) for x in self.gain_bounds)
         g = theta[1:1 + k]
-        if mem != theta[0] or np.any(g < lo_g) or np.any(g > hi_g):
-            # bounded least squares for gain and bias with the memory fixed at its (clipped) value
+        if not m_lo <= mem <= m_hi or np.any(g < lo_g) or np.any(g > hi_g):
+            # a bound is active: profile the memory over its range, each a bounded least
+            # squares for gain and bias (their bounds scale with 1 - memory); keep the best
             from scipy.optimize import lsq_linear
-            res = lsq_linear(Aw[:, 1:], bw - Aw[:, 0] * mem,
-                             bounds=(np.r_[np.full(k, lo_g), np.full(k, -np.inf)],
-                                     np.r_[np.full(k, hi_g), np.full(k, np.inf)]), method="bvls")
-            theta = np.r_[mem, res.x]
+            grid = np.unique(np.r_[np.linspace(m_lo, m_hi, 13), np.clip(mem, m_lo, m_hi)])
+            best = None
+            for m_try in grid:
+                lo_m, hi_m = (float(x) * (1.0 - m_try) for x in self.gain_bounds)
+                res = lsq_linear(Aw[:, 1:], bw - Aw[:, 0] * m_try,
+                                 bounds=(np.r_[np.full(k, lo_m), np.full(k, -np.inf)],
+                                         np.r_[np.full(k, hi_m), np.full(k, np.inf)]), method="bvls")
+                cost = float(np.sum((Aw[:, 1:] @ res.x + Aw[:, 0] * m_try - bw) ** 2))
+                if best is None or cost < best[0]:
+                    best = (cost, float(m_try), res.x)
+            _, mem, xb = best
+            theta = np.r_[mem, xb]
+            lo_g, hi_g = (float(x) * (1.0 - mem) for x in self.gain_bounds)
         self.memory = mem
         self.gain = np.clip(theta[1:1 + k], lo_g, hi_g).reshape(shape)
         self.bias = theta[1 + k:].reshape(shape)

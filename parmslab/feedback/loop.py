@@ -83,14 +83,28 @@ def closed_loop(target: ArrayLike, device: Any, forward_model: Any, n_iter: int 
                 plan: Optional[Callable[[Voltages], Any]] = None, dwell: float = 3.0,
                 damping: float = 0.05, gain: float = 1.0, weights: ArrayLike | None = None,
                 vmin: float = -1.0, vmax: float = 1.0, neighbour_limit: float | None = 1.0,
-                margin: float = 1e-3, reset: bool | str = False, settle: float = 0.0,
-                frames: int = 1, safeguard: bool = True, identify: bool = True,
+                margin: float = 1e-3, reset: bool | str = "auto", settle: float = 0.0,
+                frames: int = 1, safeguard: bool = True, identify: Optional[bool] = None,
                 estimate: Optional[UnitEstimate] = None, ratchet: Optional[bool] = None,
                 floor: Union[None, float, str] = None, trust: Union[None, float, str] = "auto",
                 step_back: bool = True) -> ClosedLoopResult:
     """Measure, compare with the target, correct through the forward model's Jacobian, repeat.
 
-    With ``identify=True`` (default) every measurement is also turned into the
+    **Default** (``reset="auto"``, ``identify=None``): on a device that can reset
+    (``device.reset()``: discharge the pixels, flatten the sheet) every application
+    starts from a reset and the correction is the plain damped least-squares step
+    through the model's Jacobian from the best voltages so far (``reset="each",
+    identify=False``); on a device that cannot, the device state is carried and the
+    unit is identified (``reset=False, identify=True``). Chosen from the FEM-device study
+    (docs/benchmarks/closed_loop_fem.md: unit 1, plate-model controller, six demo targets,
+    ideal and dead-band electronics): reset-each ended worse than its open loop in 1 of 12
+    runs, the identified loop that carries the state in 4 of 12 (a multistable sheet's
+    shape depends on its history; the fit put the model's error into the memory, at its
+    0.6 bound in 6 of 12 runs). On the linear plate device the identified loop is the
+    better one on the letters (the plain step converges to the model's optimum, not the
+    unit's): pass ``reset=False, identify=True`` there, and for dynamic sequences.
+
+    With ``identify=True`` every measurement is also turned into the
     pixels' model-equivalent voltages (:func:`equivalent_voltages`) and the device's
     per-pixel response is identified from them (:class:`UnitEstimate`: per-pixel
     gain and offset, and how much of the previous state one application keeps,
@@ -134,9 +148,10 @@ def closed_loop(target: ArrayLike, device: Any, forward_model: Any, n_iter: int 
         Strict limit on ``|V_a - V_b|`` between edge-adjacent pixels, V (default 1).
     margin : float
         Margin under the neighbour limit, V.
-    reset : bool or "each"
+    reset : bool, "each" or "auto"
         Call ``device.reset()`` before the open-loop application (``"each"``: before
-        every application, so each starts discharged and flat).
+        every application, so each starts discharged and flat). ``"auto"`` (default):
+        ``"each"`` when the device has ``reset``, else False.
     settle : float
         Virtual seconds to let pass (``device.idle``) before each measurement, s.
     frames : int
@@ -146,8 +161,10 @@ def closed_loop(target: ArrayLike, device: Any, forward_model: Any, n_iter: int 
         Line search on the measured error: a correction that made the measured RMSE
         worse makes the next one half as long (and, with ``identify=False``, start
         again from the best voltages so far); each improvement lets it grow back.
-    identify : bool
+    identify : bool or None
         Identify the device's per-pixel response from the measurements (see above).
+        None (default): True unless every application starts from a reset
+        (``reset="each"`` on a device with ``reset``) and no ``estimate`` is given.
     estimate : UnitEstimate, optional
         Start from this identification (e.g. ``previous_result.estimate`` in a
         dynamic sequence on the same device); default the prior of an ideal unit.
@@ -230,8 +247,15 @@ def closed_loop(target: ArrayLike, device: Any, forward_model: Any, n_iter: int 
     vmin, vmax = level_window(device, offset, vmin, vmax)
     if ratchet is None:
         ratchet = bool(device_offset(device, dwell) > 0)
-    if reset not in (True, False, "each"):
-        raise ValueError(f"reset must be True, False or 'each', got {reset!r}")
+    if isinstance(reset, str) and reset == "auto":
+        reset = "each" if hasattr(device, "reset") else False
+    elif reset not in (True, False, "each"):
+        raise ValueError(f"reset must be True, False, 'each' or 'auto', got {reset!r}")
+    if identify is None:
+        identify = estimate is not None or not (reset == "each" and hasattr(device, "reset"))
+    elif not isinstance(identify, (bool, np.bool_)):
+        raise TypeError(f"identify must be True, False or None (auto), got {identify!r}")
+    identify = bool(identify)
     if isinstance(frames, bool) or not isinstance(frames, (int, np.integer)) or not 1 <= frames <= 20:
         raise ValueError(f"frames must be an int in 1..20, got {frames!r}")
     if isinstance(trust, str):
@@ -291,7 +315,10 @@ def closed_loop(target: ArrayLike, device: Any, forward_model: Any, n_iter: int 
             "trust": trust, "trust_mm": [], "step_backs": [], "predicted_change_mm": [], "step_back": step_back,
             "damping": damping, "gain": gain, "offset_V": offset, "dwell_s": dwell, "identify": identify, "ratchet": ratchet,
             "measure": measure if isinstance(measure, str) else getattr(measure, "__name__", "callable")}
-    est = estimate if estimate is not None else UnitEstimate.prior(g.shape)
+    # every application from a reset: u_next = gain V + bias from the same start, the memory has no
+    # data (it multiplies the flat start) and would only shrink the gains' range; it is held at 0
+    est = estimate if estimate is not None else UnitEstimate.prior(
+        g.shape, **({"memory_bounds": (0.0, 0.0)} if reset == "each" and hasattr(device, "reset") else {}))
 
     def partial():
         k = len(zs)
