@@ -692,6 +692,7 @@ def inverse(
     maxiter: int = 100,
     ftol: float = 1e-8,
     return_result: bool = False,
+    symmetry: str | None = None,
 ):
     """Pixel voltages that make a target surface.
 
@@ -734,6 +735,15 @@ def inverse(
         (the float32 round-off of the surrogate).
     return_result : bool
         Return the :class:`InverseResult` dataclass instead of the voltage array.
+    symmetry : {None, "none", "mirror", "d4"}
+        The mirror group the objective averages the forward model over
+        (:class:`~parmslab.models.SymmetrisedModule`). None (default): the forward model's own
+        ``symmetry``, or, when that is "none", the group its training data were augmented
+        with (metadata ``augment``; the shipped model: d4), because such a model is meant to
+        be equivariant and the optimiser otherwise exploits its asymmetric errors. Measured
+        by FEM re-simulation of the optimised voltages (``benchmarks/bench_resimulation.py``):
+        the 6 library targets 2.53 -> 1.73 mm mean RMSE, 6 held-out test samples 1.07 -> 1.35
+        (noisy: the FEM's branches). "none" uses the bare network (about 2.5x faster).
 
     Returns
     -------
@@ -743,29 +753,59 @@ def inverse(
     """
     with _blas_single_thread():
         return _inverse(target, method, forward, inverse_model, models_dir, vmin, vmax, neighbour_limit,
-                        margin, weights, free_offset, warm_start, maxiter, ftol, return_result)
+                        margin, weights, free_offset, warm_start, maxiter, ftol, return_result, symmetry)
 
 
 _NETS: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
 
 
-def _numpy_net(forward) -> "_NumpyMLP | None":
-    """The NumPy copy of a forward model's network, rebuilt when its weights change."""
+_SYMMETRIES = ("none", "mirror", "d4")
+
+
+def _objective_group(forward, symmetry: str | None) -> str:
+    """The symmetry group the optimisation averages ``forward`` over (see :func:`inverse`)."""
+    if symmetry is not None:
+        if symmetry not in _SYMMETRIES:
+            raise ValueError(f"symmetry must be None or one of {_SYMMETRIES}, got {symmetry!r}")
+        return symmetry
+    own = getattr(forward, "symmetry", "none")
+    if own != "none":
+        return own
+    meta = getattr(forward, "metadata", None) or {}
+    aug = meta.get("augment") or (meta.get("dataset") or {}).get("augment")
+    return aug if aug in ("mirror", "d4") else "none"
+
+
+def _objective_module(forward, group: str = None):
+    """``forward``'s frozen float32 network averaged over ``group`` (None: as the model predicts)."""
     module = forward.torch_module(torch.float32)
-    key = tuple(int(p._version) for p in module.parameters()) + tuple(id(p) for p in module.parameters())
-    hit = _NETS.get(forward)
-    if hit is not None and hit[0] == key:
-        return hit[1]
+    if group is None or group == getattr(forward, "symmetry", "none"):
+        return module
+    from .models.mlp import SymmetrisedModule
+    base = module.inner if isinstance(module, SymmetrisedModule) else module
+    if group == "none":
+        return base
+    return SymmetrisedModule.build(base, "forward", forward.geometry.shape, forward.n, forward.field, group)
+
+
+def _numpy_net(forward, group: str | None = None) -> "_NumpyMLP | None":
+    """The NumPy copy of a forward model's network (averaged over ``group``; None: as the model
+    predicts), rebuilt when its weights change."""
+    module = _objective_module(forward, group)
+    key = (group,) + tuple(int(p._version) for p in module.parameters()) + tuple(id(p) for p in module.parameters())
+    hits = _NETS.get(forward)
+    if hits is not None and key in hits:
+        return hits[key]
     net = _NumpyMLP.build(module)
     try:
-        _NETS[forward] = (key, net)
+        _NETS[forward] = {key: net}          # one entry: the model's current weights and this group
     except TypeError:  # pragma: no cover - not weak-referenceable
         pass
     return net
 
 
 def _inverse(target, method, forward, inverse_model, models_dir, vmin, vmax, neighbour_limit, margin,
-             weights, free_offset, warm_start, maxiter, ftol, return_result):
+             weights, free_offset, warm_start, maxiter, ftol, return_result, symmetry=None):
     t0 = time.perf_counter()
     if not isinstance(method, str) or method.lower() not in _METHODS:
         raise ValueError(f"method must be 'mlp' or 'optimise', got {method!r}")
@@ -811,11 +851,12 @@ def _inverse(target, method, forward, inverse_model, models_dir, vmin, vmax, nei
     V0 = proj(V0)
     # the objective in float64 NumPy (weights cached per model); a network with other layers
     # goes through torch in float32 (twice as fast as float64, far below the surrogate's error)
-    net = _numpy_net(forward)
+    group = _objective_group(forward, symmetry)
+    net = _numpy_net(forward, group)
     if net is not None:
         obj, module = _NumpyObjective(net, t, w, free_offset), net
     else:
-        module = forward.torch_module(torch.float32)
+        module = _objective_module(forward, group)
         obj = _Objective(module, t, w, free_offset)
     _, rmse0, _ = obj.evaluate(V0.ravel())
 

@@ -219,3 +219,28 @@ def test_numpy_copy_follows_retraining():
     n2 = _numpy_net(f)
     x = np.zeros(36)
     assert np.allclose(n2.forward(x)[0], f.predict(x.reshape(6, 6)).ravel(), atol=1e-4)
+
+
+def test_optimisation_averages_a_mirror_augmented_forward_model_over_its_group():
+    """inverse(..., symmetry=None) optimises through the group average when the forward model was
+    trained on mirror-augmented data (metadata "augment"), as the bare network otherwise; an
+    explicit group overrides; the model's own predictions are untouched."""
+    from parmslab.control import _objective_group, _numpy_net
+
+    f = random_forward(7)
+    t = f.predict(np.random.default_rng(3).uniform(-0.5, 0.5, (6, 6)))
+    assert _objective_group(f, None) == "none"
+    plain = inverse(t, "optimise", forward=f, warm_start="zeros", return_result=True)
+    f.metadata["augment"] = "d4"
+    assert _objective_group(f, None) == "d4" and _objective_group(f, "none") == "none"
+    sym = inverse(t, "optimise", forward=f, warm_start="zeros", return_result=True)
+    same = inverse(t, "optimise", forward=f, warm_start="zeros", symmetry="d4", return_result=True)
+    assert np.allclose(sym.V, same.V) and not np.allclose(sym.V, plain.V, atol=1e-3)
+    # the reported surface is the group average's, and the model still predicts as the bare network
+    net = _numpy_net(f, "d4")
+    assert np.allclose(sym.surface.ravel(), net.forward(sym.V.ravel())[0], atol=1e-5)
+    assert f.symmetry == "none"
+    f.symmetry = "mirror"                                   # the model's own group wins
+    assert _objective_group(f, None) == "mirror"
+    with pytest.raises(ValueError, match="symmetry must be None or one of"):
+        inverse(t, "optimise", forward=f, symmetry="c4")

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import copy
 import datetime as _dt
+import functools
 import json
 import math
 import os
@@ -184,6 +185,7 @@ class SymmetrisedModule(nn.Module):
         self.register_buffer("out_sign", torch.as_tensor(np.asarray(out_sign), dtype=torch.float32))
 
     @staticmethod
+    @functools.lru_cache(maxsize=16)
     def signed_permutations(rows: int, cols: int, n: int, field: str, group: str):
         """``(v_idx, v_sign, s_idx, s_sign)``: the group's action on flat voltages
         (rows * cols) and flat surfaces (n * n, or n * n * 3 for the displacement), in the
