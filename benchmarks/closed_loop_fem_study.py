@@ -1,19 +1,25 @@
-"""Closed loop on the FEM-shaped virtual device: old loop, the default (trust region + step back, bounded
-unit gains), and reset-each, against each target's achievable floor (multi-start, exact FEM Jacobian).
+"""Closed loop on the FEM-shaped virtual device: the identified loop (bounded memory and gains) against
+reset-each without identification, against each target's achievable floor (multi-start, exact FEM Jacobian).
 
 CPU-heavy (minutes per run): not part of benchmarks/run.py. Usage::
 
-    python benchmarks/closed_loop_fem_study.py dome,saddle,wave [variants] [electronics]
+    python benchmarks/closed_loop_fem_study.py dome,saddle,wave [variants] [electronics] [--reuse] [--floor=dome:1.478]
+        [--nofloor] [--refine=2]
+    python benchmarks/closed_loop_fem_study.py --table        # the markdown table of the JSON
 
-``variants`` is a comma list of names in VARIANTS (default old,new,each), ``electronics`` of
-ideal,deadband (default both). The loops run first; each target's floor is then computed by
-``feedback.achievable`` on the ideal-electronics unit-1 FEM device with the runs' applied voltages
-among its starts (so the floor is at most what any run's voltages give on the device's own
-response, ramped from flat). Results go to docs/benchmarks/closed_loop_fem_<targets>.json,
-rewritten after every run (a partial study keeps what it measured).
+``variants`` is a comma list of names in VARIANTS (default ident,each), ``electronics`` of
+ideal,deadband (default deadband,ideal). The variants are spelled out in full (not "the defaults"),
+so a row keeps its meaning when the defaults change. The loops run first; each target's floor is
+then computed by ``feedback.achievable`` on the ideal-electronics unit-1 FEM device with the runs'
+applied voltages among its starts (so the floor is at most what any run's voltages give on the
+device's own response, ramped from flat). ``--floor=name:mm`` gives a floor measured before
+(the study then takes the smaller of it and a new one only when ``--refloor``), ``--reuse`` keeps
+runs already in the JSON (same code path: the variant's settings are stored with the run).
+Results go to docs/benchmarks/closed_loop_fem.json, rewritten after every run.
 """
 import json
 import math
+import os
 import sys
 import time
 
@@ -23,26 +29,84 @@ from parmslab.feedback import achievable, closed_loop, demo_device, demo_forward
 from parmslab.targets import load_all
 
 VARIANTS = {
-    "old": dict(trust=None, step_back=False),                 # session-3 loop: no trust region, no step back
-    "new": dict(),                                            # the closed_loop defaults
-    "each": dict(reset="each", identify=False),               # every application from a reset (flat)
-    "each_id": dict(reset="each"),                            # reset each, with the identification
+    # the session-5 default: identification (memory now bounded to 0-0.6, gains 0.7-1.3 x (1 - memory)),
+    # trust region "auto", step back, device state carried between applications
+    "ident": dict(reset=False, identify=True, trust="auto", step_back=True),
+    # every application from a reset (flat), plain Jacobian steps from the best voltages
+    "each": dict(reset="each", identify=False, trust="auto", step_back=True),
+    # every application from a reset, the unit's per-pixel gain and offset identified (memory held at 0)
+    "each_id": dict(reset="each", identify=True, trust="auto", step_back=True),
+    "old": dict(reset=False, identify=True, trust=None, step_back=False),
 }
+PATH = "docs/benchmarks/closed_loop_fem.json"
+
+
+def _load():
+    if os.path.exists(PATH):
+        with open(PATH) as f:
+            return json.load(f)
+    return {"conditions": {}, "runs": {}, "floors": {}}
+
+
+def fair_fields(run, fl):
+    e = [math.sqrt(max(x * x - fl * fl, 0.0)) for x in run["rmse"]]
+    run["floor"] = round(fl, 4)
+    run["fair"] = round(e[-1] / e[0], 3) if e[0] > 0 else None
+    run["raw"] = round(run["rmse"][-1] / run["rmse"][0], 3)
+
+
+def table(out=None):
+    """The markdown table of the JSON: per target and electronics, each variant's RMSEs, raw and fair ratios."""
+    out = out or _load()
+    rows = ["| target | electronics | floor (mm) | variant | RMSE open -> 3 corrections (mm) | raw final/open | "
+            "fair | step backs | memory | s |", "| --- | --- | ---: | --- | --- | ---: | ---: | --- | ---: | ---: |"]
+    for key, run in out["runs"].items():
+        name, el, vn = key.split(" ")
+        if "rmse" not in run:
+            rows.append(f"| {name} | {el} | | {vn} | error: {run.get('error')} | | | | | |")
+            continue
+        fair, raw = run.get("fair"), run.get("raw")
+        mem = "" if run.get("memory") is None else f"{run['memory']:.2f}"
+        sb = ", ".join(f"at {int(k)}: {v:.2f}" for k, v in run.get("step_backs", [])) or "-"
+        rows.append(f"| {name} | {el} | {run.get('floor', float('nan')):.3f} | {vn} | "
+                    f"{' -> '.join(f'{x:.2f}' for x in run['rmse'])} | {raw if raw is not None else ''} | "
+                    f"{'**%.2f**' % fair if fair is not None and fair < 0.5 else fair} | {sb} | {mem} | "
+                    f"{run.get('seconds', '')} |")
+    return "\n".join(rows)
 
 
 def main(argv):
-    names = argv[1].split(",")
-    variants = argv[2].split(",") if len(argv) > 2 else ["old", "new", "each"]
-    electronics = argv[3].split(",") if len(argv) > 3 else ["ideal", "deadband"]
+    if "--table" in argv:
+        print(table())
+        return
+    flags = [a for a in argv[1:] if a.startswith("--")]
+    args = [a for a in argv[1:] if not a.startswith("--")]
+    names = args[0].split(",")
+    variants = args[1].split(",") if len(args) > 1 else ["ident", "each"]
+    electronics = args[2].split(",") if len(args) > 2 else ["deadband", "ideal"]
+    reuse = "--reuse" in flags
+    refloor = "--refloor" in flags
+    nofloor = "--nofloor" in flags             # runs only (the floor in a later call, with --reuse)
+    refine = 2
+    for fl in flags:
+        if fl.startswith("--refine="):
+            refine = int(fl.split("=")[1])
+    given = {}
+    for fl in flags:
+        if fl.startswith("--floor="):
+            for item in fl[len("--floor="):].split(","):
+                k, v = item.split(":")
+                given[k] = float(v)
     targets = load_all("data/targets")
     fwd, desc = demo_forward_model()
-    path = "docs/benchmarks/closed_loop_fem_%s.json" % "_".join(names)
-    out = {"conditions": dict(model=desc, unit=1, shape="fem", measure="grid", corrections=3,
-                              variants={v: VARIANTS[v] for v in variants}, electronics=electronics),
-           "runs": {}, "floors": {}}
+    out = _load()
+    out["conditions"] = dict(model=desc, unit=1, shape="fem", measure="grid", corrections=3,
+                             variants=VARIANTS, load=os.getloadavg(),
+                             note="2 cores shared with the dataset generator (2 workers); this study "
+                                  "single-threaded at nice 0; wall seconds under that load")
 
     def save():
-        with open(path, "w") as f:
+        with open(PATH, "w") as f:
             json.dump(out, f, indent=1)
 
     for name in names:
@@ -50,39 +114,56 @@ def main(argv):
         applied = {}
         for el in electronics:
             for vn in variants:
+                key = f"{name} {el} {vn}"
+                old = out["runs"].get(key)
+                if reuse and old and "rmse" in old and old.get("settings") == VARIANTS[vn]:
+                    print(key, "reused", old["rmse"], flush=True)
+                    if "V_open" in old:           # the floor's starts
+                        applied.setdefault(f"{el} open", np.array(old["V_open"]))
+                        applied[f"{el} {vn} best"] = np.array(old["V_best"])
+                    continue
                 t0 = time.time()
                 dev = demo_device(el, unit=1, shape="fem", camera=None)
                 try:
                     r = closed_loop(t, dev, fwd, 3, measure="grid", **VARIANTS[vn])
                 except Exception as e:     # noqa: BLE001 - record and go on
-                    print(name, el, vn, "ERROR", repr(e), flush=True)
-                    out["runs"][f"{name} {el} {vn}"] = dict(error=repr(e))
+                    print(key, "ERROR", repr(e), flush=True)
+                    out["runs"][key] = dict(error=repr(e), settings=VARIANTS[vn])
                     save()
                     continue
                 rm = [round(float(x), 3) for x in r.rmse]
                 applied.setdefault(f"{el} open", r.V[0])      # the same open loop for every variant
                 applied[f"{el} {vn} best"] = r.V[int(np.argmin(r.rmse))]
-                out["runs"][f"{name} {el} {vn}"] = dict(
-                    rmse=rm, step_backs=[list(map(float, s)) for s in r.info["step_backs"]],
+                out["runs"][key] = dict(
+                    settings=VARIANTS[vn], rmse=rm, step_backs=[list(map(float, s)) for s in r.info["step_backs"]],
                     gain_range=None if r.estimate is None else [float(r.estimate.gain.min()),
                                                                 float(r.estimate.gain.max())],
                     memory=None if r.estimate is None else float(r.estimate.memory),
-                    seconds=round(time.time() - t0, 1))
-                print(name, el, vn, rm, "sb", r.info["step_backs"], "%.0fs" % (time.time() - t0), flush=True)
+                    seconds=round(time.time() - t0, 1), load=os.getloadavg()[0],
+                    V_open=np.round(r.V[0], 6).tolist(), V_best=np.round(r.V[int(np.argmin(r.rmse))], 6).tolist())
+                if name in given:
+                    fair_fields(out["runs"][key], given[name])
+                print(key, rm, "sb", r.info["step_backs"],
+                      "mem", out["runs"][key]["memory"], "%.0fs" % (time.time() - t0), flush=True)
                 save()
-        t0 = time.time()
-        a = achievable(t, demo_device("ideal", unit=1, shape="fem", camera=None), starts=applied, refine=2)
-        out["floors"][name] = dict(rmse=round(a.rmse, 4), start=a.start,
-                                   tried={k: round(v, 4) for k, v in a.tried.items()},
-                                   seconds=round(time.time() - t0, 1))
-        print(name, "floor", round(a.rmse, 3), a.start, "%.0fs" % (time.time() - t0), flush=True)
-        fl = a.rmse
+        if nofloor:
+            continue
+        if not applied:         # runs reused: their best voltages are not stored, start from the defaults
+            applied = None
+        if name in given and not refloor:
+            out["floors"][name] = dict(rmse=given[name], start="given (measured before)", seconds=None)
+            fl = given[name]
+        else:
+            t0 = time.time()
+            a = achievable(t, demo_device("ideal", unit=1, shape="fem", camera=None), starts=applied, refine=refine)
+            fl = min(a.rmse, given.get(name, math.inf))
+            out["floors"][name] = dict(rmse=round(fl, 4), start=a.start, measured=round(a.rmse, 4), refine=refine,
+                                       tried={k: round(v, 4) for k, v in a.tried.items()},
+                                       seconds=round(time.time() - t0, 1), load=os.getloadavg()[0])
+            print(name, "floor", round(a.rmse, 3), a.start, "%.0fs" % (time.time() - t0), flush=True)
         for key, run in out["runs"].items():
             if key.startswith(name + " ") and "rmse" in run:
-                e = [math.sqrt(max(x * x - fl * fl, 0.0)) for x in run["rmse"]]
-                run["floor"] = round(fl, 4)
-                run["fair"] = round(e[-1] / e[0], 3) if e[0] > 0 else None
-                run["raw"] = round(run["rmse"][-1] / run["rmse"][0], 3)
+                fair_fields(run, fl)
         save()
 
 
