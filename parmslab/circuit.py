@@ -577,6 +577,21 @@ def _gate_py(u, gg, g0, h, wd, kind, i0, a):
     return gg * (u - h * th) - g0 * u, gg * th * th - g0
 
 
+def _gate_change_py(j, dd, J, pos_pp, pos_qq, pos_pq, gp, gq, mark, Parent, count):
+    """Add gate ``j``'s conductance change ``dd`` (S) to the factorised matrix ``J`` and mark the rows of
+    L that depend on it (the elimination-tree ancestors of its two nodes) for a partial refactorisation;
+    ``count[3]`` += rows marked."""
+    J[pos_pp[j]] += dd
+    J[pos_qq[j]] += dd
+    J[pos_pq[j]] -= dd
+    for e in range(2):
+        i = gp[j] if e == 0 else gq[j]
+        while i != -1 and mark[i] == 0:
+            mark[i] = 1
+            count[3] += 1
+            i = Parent[i]
+
+
 def _newton_py(n, Ap, Ai, Aval, rhs, x, gp, gq, pos_pp, pos_qq, pos_pq, gg, g0, h, wd, kind, i0, a, lim,
                tol, maxit, theta, fresh, lazy, Lp, Parent, Li, Lx, D, Y, Rp, Ri, Rpos, mark, dfF, tolg, J, r,
                count):
@@ -618,34 +633,18 @@ def _newton_py(n, Ap, Ai, Aval, rhs, x, gp, gq, pos_pp, pos_qq, pos_pq, gg, g0, 
                 else:
                     dd = df - dfF[j]
                     if abs(dd) > tolg:
-                        J[pos_pp[j]] += dd
-                        J[pos_qq[j]] += dd
-                        J[pos_pq[j]] -= dd
+                        _gate_change(j, dd, J, pos_pp, pos_qq, pos_pq, gp, gq, mark, Parent, count)
                         dfF[j] = df
                         nch += 1
-                        for e in range(2):
-                            i = gp[j] if e == 0 else gq[j]
-                            while i != -1 and mark[i] == 0:
-                                mark[i] = 1
-                                count[3] += 1
-                                i = Parent[i]
         if refac and not full and nch == 0 and it > 0:
             # Newton slowed down with every gate change below tolg: take them all in
             for j in range(m):
                 f, df = _gate(x[gp[j]] - x[gq[j]], gg, g0, h, wd, kind, i0, a)
                 dd = df - dfF[j]
                 if dd != 0.0:
-                    J[pos_pp[j]] += dd
-                    J[pos_qq[j]] += dd
-                    J[pos_pq[j]] -= dd
+                    _gate_change(j, dd, J, pos_pp, pos_qq, pos_pq, gp, gq, mark, Parent, count)
                     dfF[j] = df
                     nch += 1
-                    for e in range(2):
-                        i = gp[j] if e == 0 else gq[j]
-                        while i != -1 and mark[i] == 0:
-                            mark[i] = 1
-                            count[3] += 1
-                            i = Parent[i]
         if refac and (full or nch > 0):
             count[1 if full else 2] += 1
             if full:
@@ -786,11 +785,12 @@ if _HAVE_NUMBA:  # pragma: no branch
     _ldl_solve = _jit(_ldl_solve_py)
     _symv = _jit(_symv_py)
     _gate = _jit(_gate_py)
+    _gate_change = _jit(_gate_change_py)
     _newton = _jit(_newton_py)
     _run_step = _jit(_run_step_py)
 else:  # pragma: no cover - pure Python: correct but slow; method="auto" then uses the reference solver
     _ldl_symbolic, _ldl_numeric, _ldl_solve, _symv = _ldl_symbolic_py, _ldl_numeric_py, _ldl_solve_py, _symv_py
-    _gate, _newton, _run_step = _gate_py, _newton_py, _run_step_py
+    _gate, _newton, _run_step, _gate_change = _gate_py, _newton_py, _run_step_py, _gate_change_py
     _ldl_rows, _ldl_rows_numeric = _ldl_rows_py, _ldl_rows_numeric_py
 
 
