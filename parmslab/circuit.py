@@ -405,27 +405,36 @@ def _ldl_symbolic_py(n, Ap, Ai, Lp, Parent, Lnz, Flag):
         Lp[k + 1] = Lp[k] + Lnz[k]
 
 
+def _ereach_py(k, Ap, Ai, Parent, Flag, Pattern, n):
+    """Non-zero pattern of row ``k`` of L: the elimination-tree reach of the upper entries of column
+    ``k`` (CSparse's ``cs_ereach``), left in ``Pattern[top:n]`` in topological order; returns ``top``."""
+    top = n
+    Flag[k] = k
+    for p in range(Ap[k], Ap[k + 1]):
+        i = Ai[p]
+        if i < k:
+            ln = 0
+            while Flag[i] != k:
+                Pattern[ln] = i
+                ln += 1
+                Flag[i] = k
+                i = Parent[i]
+            while ln > 0:
+                top -= 1
+                ln -= 1
+                Pattern[top] = Pattern[ln]
+    return top
+
+
 def _ldl_numeric_py(n, Ap, Ai, Ax, Lp, Parent, Lnz, Li, Lx, D, Y, Pattern, Flag):
     """Numeric LDL^T of the matrix whose upper triangle is (Ap, Ai, Ax); False on a pivot lost to rounding."""
     for k in range(n):
         Y[k] = 0.0
-        top = n
-        Flag[k] = k
         Lnz[k] = 0
+        top = _ereach(k, Ap, Ai, Parent, Flag, Pattern, n)
         for p in range(Ap[k], Ap[k + 1]):
-            i = Ai[p]
-            if i <= k:
-                Y[i] += Ax[p]
-                ln = 0
-                while Flag[i] != k:
-                    Pattern[ln] = i
-                    ln += 1
-                    Flag[i] = k
-                    i = Parent[i]
-                while ln > 0:
-                    top -= 1
-                    ln -= 1
-                    Pattern[top] = Pattern[ln]
+            if Ai[p] <= k:
+                Y[Ai[p]] += Ax[p]
         D[k] = Y[k]
         akk = Y[k]
         Y[k] = 0.0
@@ -459,21 +468,7 @@ def _ldl_rows_py(n, Ap, Ai, Lp, Parent, Rp, Ri, Rpos, Li, Lnz, Flag, Pattern):
         Lnz[k] = 0
     for k in range(n):
         Rp[k] = q
-        top = n
-        Flag[k] = k
-        for p in range(Ap[k], Ap[k + 1]):
-            i = Ai[p]
-            if i < k:
-                ln = 0
-                while Flag[i] != k:
-                    Pattern[ln] = i
-                    ln += 1
-                    Flag[i] = k
-                    i = Parent[i]
-                while ln > 0:
-                    top -= 1
-                    ln -= 1
-                    Pattern[top] = Pattern[ln]
+        top = _ereach(k, Ap, Ai, Parent, Flag, Pattern, n)
         while top < n:
             i = Pattern[top]
             top += 1
@@ -778,6 +773,7 @@ class _FastSolverError(RuntimeError):
 
 if _HAVE_NUMBA:  # pragma: no branch
     _jit = numba.njit(cache=True, nogil=True)
+    _ereach = _jit(_ereach_py)
     _ldl_symbolic = _jit(_ldl_symbolic_py)
     _ldl_numeric = _jit(_ldl_numeric_py)
     _ldl_rows = _jit(_ldl_rows_py)
@@ -791,7 +787,7 @@ if _HAVE_NUMBA:  # pragma: no branch
 else:  # pragma: no cover - pure Python: correct but slow; method="auto" then uses the reference solver
     _ldl_symbolic, _ldl_numeric, _ldl_solve, _symv = _ldl_symbolic_py, _ldl_numeric_py, _ldl_solve_py, _symv_py
     _gate, _newton, _run_step, _gate_change = _gate_py, _newton_py, _run_step_py, _gate_change_py
-    _ldl_rows, _ldl_rows_numeric = _ldl_rows_py, _ldl_rows_numeric_py
+    _ldl_rows, _ldl_rows_numeric, _ereach = _ldl_rows_py, _ldl_rows_numeric_py, _ereach_py
 
 
 @dataclass
