@@ -390,7 +390,7 @@ def main(argv: list[str] | None = None) -> int:
                    help="add the exact mirror images of the training samples (default d4: 8x)")
     p.add_argument("--symmetry", default="auto", choices=("auto", "none", "mirror", "d4"),
                    help="the inverse predicts with the group average over these symmetries (default auto: the "
-                        "--augment group; measured on 483 FEM test samples: inverse R2 0.910 -> 0.918)")
+                        "--augment group; measured on 483 FEM test samples: inverse R2 0.910 -> 0.917)")
     p.add_argument("--forward-symmetry", default="none", choices=("auto", "none", "mirror", "d4"),
                    help="the same for the forward model (default none: d4 gains forward R2 0.856 -> 0.869 but "
                         "costs 8x the evaluations, over the 0.5 ms single-sample budget)")

@@ -153,7 +153,7 @@ class SymmetrisedModule(nn.Module):
     ``f_s(x) = mean_g g^-1 f(g x)`` is exactly equivariant and, because the truth is,
     has an expected squared error no larger than the network's own (the average of
     the transformed errors). Measured on the shipped models (483 held-out FEM samples):
-    forward R2 0.856 -> 0.869, inverse 0.910 -> 0.918.
+    forward R2 0.856 -> 0.869, inverse 0.910 -> 0.917.
 
     Each ``g`` is a signed permutation of the flat inputs and outputs:
     ``(g x)[i] = in_sign[g, i] * x[in_idx[g, i]]`` (likewise for outputs); the
