@@ -261,6 +261,13 @@ def test_cli_trains_and_ships_from_hdf5(tmp_path, data):
     assert m2["evaluation"]["forward_r2"] == pytest.approx(f2.score(d.V[te], d.surface("z")[te]), rel=1e-6)
     assert m2["evaluation"]["forward_r2"] != m["evaluation"]["forward_r2"]
     assert "rescore" in (out / "README.md").read_text() and "--max-files 1" in (out / "README.md").read_text()
+    # distill: the forward ensemble -> one network; the teacher kept, the metrics re-scored
+    assert main(["distill", "--models", str(out), "--synthetic", "100", "--no-progress"]) == 0
+    st, m3 = load_model(out / "forward.pt"), json.loads((out / "metrics.json").read_text())
+    assert (out / "forward_teacher.pt").is_file() and st.metadata["distilled"]["n_synthetic"] == 100
+    assert m3["evaluation"]["forward_r2"] == pytest.approx(st.score(d.V[te], d.surface("z")[te]), rel=1e-6)
+    assert m3["rescored"][-1]["before"] == m2["evaluation"] and "distill" in (out / "README.md").read_text()
+    assert load_model(out / "forward_teacher.pt").symmetry == "d4"          # the teacher as it was shipped
     with pytest.raises(FileNotFoundError):
         load_fem_data(tmp_path / "nothing_here")
     # Sobolev training from the CLI: refused without stored Jacobians, used with them
@@ -524,3 +531,27 @@ def test_symmetrised_displacement_and_inverse_transform_as_vectors(data):
     A = inv.predict(Z[:5])
     B = inv.predict(np.ascontiguousarray(np.flip(Z[:5], -2)))           # y -> -y
     assert np.allclose(B, np.flip(A, -2), atol=1e-5)
+
+
+def test_distilled_student_learns_the_teacher_and_stops_on_fem_data(data):
+    """distill_forward: FEM fit samples plus teacher-labelled synthetic patterns, early stopping on the
+    FEM validation samples only; the student approaches the teacher's accuracy."""
+    from parmslab.models.distill import distill_forward
+
+    V, Z = data
+    teacher = ForwardMLP(hidden=(64, 64), max_epochs=60, patience=30, seed=2, symmetry="d4").fit(
+        V[:1000], Z[:1000], progress=False)
+    with pytest.raises(TypeError, match="teacher must be a ForwardMLP"):
+        distill_forward(object(), V[:10], Z[:10], V[10:20], Z[10:20])
+    with pytest.raises(ValueError, match="n_synthetic"):
+        distill_forward(teacher, V[:10], Z[:10], V[10:20], Z[10:20], n_synthetic=-1)
+    student = ForwardMLP(hidden=(64, 64), max_epochs=60, patience=30, seed=5)
+    st = distill_forward(teacher, V[:300], Z[:300], V[1000:1200], Z[1000:1200], n_synthetic=3000,
+                         student=student)
+    assert st.history.n_val == 200 and st.history.n_train == 3300
+    assert st.metadata["distilled"]["n_synthetic"] == 3000 and st.metadata["distilled"]["teacher_symmetry"] == "d4"
+    held = slice(1500, 1800)
+    r_t, r_s = teacher.score(V[held], Z[held]), st.score(V[held], Z[held])
+    alone = ForwardMLP(hidden=(64, 64), max_epochs=60, patience=30, seed=5).fit(
+        V[:300], Z[:300], X_val=V[1000:1200], Y_val=Z[1000:1200], progress=False).score(V[held], Z[held])
+    assert r_s > alone + 0.01 and r_s > r_t - 0.05          # the labels carry the teacher's knowledge

@@ -243,7 +243,9 @@ Dataset: {files or 'see metrics.json'}.
 
 Remake (CPU, about the training time above; single-threaded torch, `nice` on a shared machine;
 `--max-files` keeps the training set to the files above while the dataset grows; a `rescore` line
-sets the prediction symmetry after training, which `train` itself now does by default):
+sets the prediction symmetry after training, which `train` itself now does by default; a `distill`
+line replaces the forward ensemble by one network trained on the FEM samples and on the
+symmetrised ensemble's labels, keeping the ensemble as `forward_teacher.pt`):
 
 ```sh
 {remake}
@@ -366,6 +368,67 @@ def cmd_rescore(args) -> int:
     return 0
 
 
+def cmd_distill(args) -> int:
+    """Replace the shipped forward model by one network trained on its (symmetrised) labels."""
+    import shutil
+
+    import torch
+
+    from .data import _digest, augmented_split, load_fem_data
+    from .distill import distill_forward
+    from .mlp import load_model
+    from .study import evaluate
+
+    torch.set_num_threads(max(1, args.threads))
+    d = Path(args.models)
+    mpath = d / "metrics.json"
+    res = json.loads(mpath.read_text())
+    root = Path(args.root)
+    files = [root / f["file"] for f in res["dataset"]["files"]]
+    for p, f in zip(files, res["dataset"]["files"]):
+        if not p.is_file() or _digest(p) != f["sha1"]:
+            raise SystemExit(f"{p}: missing or changed since the models were trained (sha1 {f['sha1']}): cannot distill")
+    teacher_path = d / "forward_teacher.pt"
+    if not teacher_path.is_file():
+        fwd0 = load_model(d / "forward.pt")
+        if "distilled" in fwd0.metadata:
+            raise SystemExit(f"{d / 'forward.pt'} is already a distilled student and {teacher_path} is missing")
+        shutil.copyfile(d / "forward.pt", teacher_path)
+    teacher = load_model(teacher_path, device="cpu")
+    teacher.symmetry = args.teacher_symmetry
+    data = load_fem_data(files)
+    te = np.asarray(res["test_indices"], dtype=int)
+    tr = np.setdiff1d(np.arange(len(data)), te)
+    S = data.surface(teacher.field)
+    Vf, Sf, Vv, Sv = augmented_split(data.V[tr], S[tr], 0.1, args.split_seed, res.get("augment", "d4"))
+    student = distill_forward(teacher, Vf, Sf, Vv, Sv, n_synthetic=args.synthetic, seed=args.seed,
+                              progress=not args.no_progress, dataset=teacher.metadata.get("dataset"),
+                              checkpoint=d / ".checkpoints" / "forward_student.ckpt")
+    inv = load_model(d / "inverse.pt")
+    before = res["evaluation"]
+    ev = evaluate(student, data.V[te], data.U[te], inv).as_dict()
+    cmd = "python -m parmslab.models " + " ".join(sys.argv[1:])
+    for k in ("provisional", "note", "command", "augment"):
+        if k in teacher.metadata:
+            student.metadata[k] = teacher.metadata[k]
+    student.metadata["n_train"] = teacher.metadata.get("n_train")
+    student.metadata["test_metrics"] = ev
+    student.save(d / "forward.pt")
+    res["evaluation"] = ev
+    res["distilled"] = {**student.metadata["distilled"], "teacher_file": str(teacher_path)}
+    res.setdefault("rescored", []).append({"command": cmd, "before": before, "after": ev})
+    res["symmetry"] = {**(res.get("symmetry") or {}), "forward": student.symmetry}
+    mpath.write_text(json.dumps(res, indent=2, default=str) + "\n")
+    ck = d / ".checkpoints"
+    (ck / "forward_student.ckpt").unlink(missing_ok=True)
+    if ck.is_dir() and not any(ck.iterdir()):
+        ck.rmdir()
+    if args.readme:
+        _write_readme(d, res, student, inv, "")
+    print(json.dumps({"before": before, "after": ev}, indent=2))
+    return 0
+
+
 def cmd_evaluate(args) -> int:
     from .mlp import load_model
     from .study import evaluate
@@ -420,6 +483,19 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--readme", action=argparse.BooleanOptionalAction, default=True)
     p.set_defaults(func=cmd_rescore)
+    p = sub.add_parser("distill", help="replace the shipped forward model by one network trained on the FEM "
+                                       "samples and on its own (symmetrised) labels at fresh voltages; the "
+                                       "teacher is kept as forward_teacher.pt")
+    p.add_argument("--models", default="data/models")
+    p.add_argument("--root", default=".", help="where the dataset paths of metrics.json are relative to")
+    p.add_argument("--teacher-symmetry", default="d4", choices=("none", "mirror", "d4"))
+    p.add_argument("--synthetic", type=int, default=60000, help="teacher-labelled voltage patterns")
+    p.add_argument("--seed", type=int, default=1000, help="their sampler seed (the dataset uses 0)")
+    p.add_argument("--split-seed", type=int, default=0, help="the early-stopping split of train (its --seed)")
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--readme", action=argparse.BooleanOptionalAction, default=True)
+    p.set_defaults(func=cmd_distill)
     p = sub.add_parser("study", help="R2/MSE against training-set size")
     _common(p)
     p.add_argument("--out", default="docs/models_study.json")

@@ -1,0 +1,83 @@
+"""Distillation: one fast forward network trained to reproduce a slower, more accurate model.
+
+The most accurate forward surrogate here is an ensemble averaged over the sheet's mirror
+group (:class:`~parmslab.models.mlp.SymmetrisedModule`): 8 images x k members per
+prediction, over the 0.5 ms single-sample budget of issue 5. A single network (the
+*student*) is trained on
+
+* the FEM fit samples (with their mirror images) and their FEM surfaces, and
+* ``n_synthetic`` fresh voltage patterns from the dataset's own sampler, with another seed,
+  labelled by the *teacher*,
+
+with early stopping on the FEM validation samples only (never on teacher labels): the
+student is selected by how well it matches the FEM. Measured (shipped teacher: ensemble of 2,
+d4; 60 000 synthetic patterns; the 483 held-out FEM samples): a single network reaches forward
+R2 0.864, against 0.856 for the bare teacher and 0.869 for the symmetrised teacher, at half the
+bare teacher's cost per prediction.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .mlp import ForwardMLP
+
+Array = NDArray[np.float64]
+
+
+def distill_forward(teacher: ForwardMLP, V_fit: Array, S_fit: Array, V_val: Array, S_val: Array, *,
+                    n_synthetic: int = 60_000, seed: int = 1000, sampler: str = "paper",
+                    student: ForwardMLP | None = None, progress: bool = False, checkpoint=None,
+                    dataset: dict[str, Any] | None = None, **fit_kw: Any) -> ForwardMLP:
+    """Train ``student`` on FEM samples plus teacher-labelled synthetic patterns.
+
+    Parameters
+    ----------
+    teacher : ForwardMLP
+        The model to reproduce, as it predicts (set its ``symmetry`` first).
+    V_fit, S_fit, V_val, S_val : ndarray
+        FEM voltages (V) and surfaces (mm, the teacher's field) to fit and to stop on, e.g.
+        from :func:`~parmslab.models.data.augmented_split`.
+    n_synthetic : int
+        Teacher-labelled patterns from :func:`parmslab.dataset.sample_voltages`, >= 0.
+    seed : int
+        Their sampler seed (the shipped dataset uses 0; use another).
+    student : ForwardMLP, optional
+        Default: one network of the teacher's architecture and field (batch 256, patience 15,
+        at most 80 epochs: each epoch holds the synthetic patterns too).
+    fit_kw
+        Passed to :meth:`ForwardMLP.fit` (e.g. ``max_epochs``).
+
+    Returns
+    -------
+    ForwardMLP
+        The student; ``metadata["distilled"]`` records the teacher, the counts and the seed.
+    """
+    from ..dataset import sample_voltages
+
+    if not isinstance(teacher, ForwardMLP):
+        raise TypeError(f"teacher must be a ForwardMLP, got {type(teacher).__name__}")
+    if isinstance(n_synthetic, bool) or not isinstance(n_synthetic, (int, np.integer)) or n_synthetic < 0:
+        raise ValueError(f"n_synthetic must be an integer >= 0, got {n_synthetic!r}")
+    if student is None:
+        student = ForwardMLP(geometry=teacher.geometry, n=teacher.n, field=teacher.field, hidden=teacher.hidden,
+                             activation=teacher.activation, seed=teacher.seed, batch_size=256, patience=15,
+                             max_epochs=80, device="cpu")
+    if (student.field, student.n, student.geometry.shape) != (teacher.field, teacher.n, teacher.geometry.shape):
+        raise ValueError("student and teacher must share the field, the grid and the geometry")
+    k = teacher.n_voltages
+    Vs = sample_voltages(int(n_synthetic), sampler, int(seed), teacher.geometry).reshape(-1, k)
+    Ys = teacher.predict(Vs).reshape(len(Vs), -1) if len(Vs) else np.zeros((0, teacher.n_surface))
+    X = np.concatenate([np.asarray(V_fit, float).reshape(len(V_fit), k), Vs])
+    Y = np.concatenate([np.asarray(S_fit, float).reshape(len(S_fit), -1), Ys])
+    info = {"teacher": repr(teacher), "teacher_file": teacher.metadata.get("file"),
+            "teacher_symmetry": teacher.symmetry, "n_synthetic": int(n_synthetic), "sampler": sampler,
+            "seed": int(seed), "n_fem_fit": int(len(V_fit)), "n_fem_val": int(len(V_val)),
+            "early_stopping": "on the FEM validation samples only"}
+    prov = {**dict(dataset or {}), "distilled": info}
+    student.fit(X, Y, X_val=V_val, Y_val=S_val, progress=progress, checkpoint=checkpoint, dataset=prov, **fit_kw)
+    student.metadata["distilled"] = info
+    return student
