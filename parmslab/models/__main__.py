@@ -330,24 +330,30 @@ def cmd_standin(args) -> int:
     return 0
 
 
-def cmd_rescore(args) -> int:
-    """Set the shipped pair's prediction symmetry and re-score it on its own stated split."""
+def _shipped(args, what: str):
+    """``(models dir, metrics.json path, its content, the FEM data it was made from)`` of a trained
+    pair, after checking every dataset file against its recorded digest."""
     import torch
 
     from .data import _digest, load_fem_data
-    from .mlp import load_model
-    from .study import evaluate
 
     torch.set_num_threads(max(1, args.threads))
     d = Path(args.models)
     mpath = d / "metrics.json"
     res = json.loads(mpath.read_text())
-    root = Path(args.root)
-    files = [root / f["file"] for f in res["dataset"]["files"]]
+    files = [Path(args.root) / f["file"] for f in res["dataset"]["files"]]
     for p, f in zip(files, res["dataset"]["files"]):
         if not p.is_file() or _digest(p) != f["sha1"]:
-            raise SystemExit(f"{p}: missing or changed since the models were trained (sha1 {f['sha1']}): cannot re-score")
-    data = load_fem_data(files)
+            raise SystemExit(f"{p}: missing or changed since the models were trained (sha1 {f['sha1']}): cannot {what}")
+    return d, mpath, res, load_fem_data(files)
+
+
+def cmd_rescore(args) -> int:
+    """Set the shipped pair's prediction symmetry and re-score it on its own stated split."""
+    from .mlp import load_model
+    from .study import evaluate
+
+    d, mpath, res, data = _shipped(args, "re-score")
     te = np.asarray(res["test_indices"], dtype=int)
     fwd, inv = load_model(d / "forward.pt"), load_model(d / "inverse.pt")
     before = res["evaluation"]
@@ -372,22 +378,12 @@ def cmd_distill(args) -> int:
     """Replace the shipped forward model by one network trained on its (symmetrised) labels."""
     import shutil
 
-    import torch
-
-    from .data import _digest, augmented_split, load_fem_data
+    from .data import augmented_split
     from .distill import distill_forward
     from .mlp import load_model
     from .study import evaluate
 
-    torch.set_num_threads(max(1, args.threads))
-    d = Path(args.models)
-    mpath = d / "metrics.json"
-    res = json.loads(mpath.read_text())
-    root = Path(args.root)
-    files = [root / f["file"] for f in res["dataset"]["files"]]
-    for p, f in zip(files, res["dataset"]["files"]):
-        if not p.is_file() or _digest(p) != f["sha1"]:
-            raise SystemExit(f"{p}: missing or changed since the models were trained (sha1 {f['sha1']}): cannot distill")
+    d, mpath, res, data = _shipped(args, "distill")
     teacher_path = d / "forward_teacher.pt"
     if not teacher_path.is_file():
         fwd0 = load_model(d / "forward.pt")
@@ -396,7 +392,6 @@ def cmd_distill(args) -> int:
         shutil.copyfile(d / "forward.pt", teacher_path)
     teacher = load_model(teacher_path, device="cpu")
     teacher.symmetry = args.teacher_symmetry
-    data = load_fem_data(files)
     te = np.asarray(res["test_indices"], dtype=int)
     tr = np.setdiff1d(np.arange(len(data)), te)
     S = data.surface(teacher.field)
