@@ -741,9 +741,11 @@ def inverse(
         ``symmetry``, or, when that is "none", the group its training data were augmented
         with (metadata ``augment``; the shipped model: d4), because such a model is meant to
         be equivariant and the optimiser otherwise exploits its asymmetric errors. Measured
-        by FEM re-simulation of the optimised voltages (``benchmarks/bench_resimulation.py``):
-        the 6 library targets 2.53 -> 1.73 mm mean RMSE, 6 held-out test samples 1.07 -> 1.35
-        (noisy: the FEM's branches). "none" uses the bare network (about 2.5x faster).
+        by FEM re-simulation of the optimised voltages (``benchmarks/bench_resimulation.py``,
+        with the 2-member ensemble that is now ``data/models/forward_teacher.pt``): the 6 library
+        targets 2.53 -> 1.73 mm mean RMSE, 6 held-out test samples 1.07 -> 1.35 (noisy: the FEM's
+        branches); with the shipped distilled forward (averaged): 1.80 and 0.99 mm. "none" uses
+        the bare network (several times faster).
 
     Returns
     -------
