@@ -31,6 +31,8 @@ from parmslab.circuit import Crossbar, _ir_drop_nonlinear, run_spice
 from parmslab.scan import demo_patterns, progressive
 
 ROOT = Path(__file__).resolve().parent.parent
+#: The fast path's Newton before 2026-12-17 (session 7 of the circuit), for the same-run comparison.
+FORMER_NEWTON = dict(_theta_t=0.1, _reuse=False, _tol=1e-9, _cluster=False, _predict=False)
 REF_TIMEOUT = 900.0       # s wall for the reference 12 x 12 frame (it took ~210 s wall / 8 s CPU under load)
 
 
@@ -110,6 +112,17 @@ def run() -> str:
             summary["stats24"] = fst
             rows.append(f"| default (redox gates) | fast (default) | {n} x {n} | {xb.n_nodes} | {len(sch)} | {cold:.3f} | "
                         f"{w:.3f} | {c:.3f} | {goals[n]} | reference not run |")
+            # the former Newton of the fast path (session 3: full factors every sub-step, tol 1e-9, no clusters,
+            # linear predictor), same run: the speed-up and the deviation of the present one
+            xo, scho = _frame(n)
+            for k_, v_ in FORMER_NEWTON.items():
+                setattr(xo, k_, v_)
+            xo.simulate(scho)
+            tro, wo, co = _best(lambda: xo.simulate(scho), 1)
+            summary["former24"] = (co, xo._fast_stats, float(np.max(np.abs(tr.pixel - tro.pixel))),
+                                   float(np.max(np.abs(tr.final - tro.final))), c)
+            rows.append(f"| default, former Newton | fast | {n} x {n} | {xb.n_nodes} | {len(sch)} | | {wo:.3f} | {co:.3f} | "
+                        f"{goals[n]} | every pixel, every step {summary['former24'][2]:.1e} from the present |")
             for dt in (0.2, 0.3):
                 xb2 = Crossbar(ArrayGeometry(rows=n, cols=n), dt=dt)
                 sch2 = progressive(demo_patterns(xb2.geometry.shape)["IV"], dwell=3.0, offset=xb2.level_offset(3.0))
@@ -170,12 +183,21 @@ def run() -> str:
            "the former dense-Newton solver. Since 2026-12-17 (session 3 of the circuit) the numeric LDL^T follows "
            "precomputed row patterns of L and, after the first Newton iteration of a time step, refactorises only "
            "the rows above the gates that changed (identical results, 3e-13 V; about 15 % less CPU at 24 x 24 in "
-           "the same run as the former code: 4.4-4.5 s against 5.1-5.3 s). 24 x 24 counts: "
+           "the same run as the former code: 4.4-4.5 s against 5.1-5.3 s). Since 2026-12-17 (session 7) the "
+           "transient Newton (1) keeps its factors across the sub-steps of a schedule step (a chord Newton: "
+           "refactorised, partially, only when an update shrinks less than 3 x), (2) starts from the previous "
+           "state at the two sub-steps after a switch (the linear extrapolation doubled the lines' jump) and from "
+           "the quadratic extrapolation of the last three states inside a step, (3) shifts every pixel island "
+           "(the stack between its two gates) and every floating line by the 1-D solve of its own net current "
+           "while the update exceeds 10 mV (nodes hung from the rest only through dead-band gates, w = 0.01 V, "
+           "which the full Newton approached by ~w per iteration: the ~30 iterations after each switch), (4) "
+           "stops at 1e-7 V (was 1e-9; 1e-6 drifts 2e-4 V over a 36 s DPA frame) and accepts a first chord "
+           "update from the last contraction rate (CVODE's crate). 24 x 24 counts: "
            f"{summary['stats24']['iterations']} Newton iterations, {summary['stats24']['factorisations']} full and "
-           f"{summary['stats24']['partial']} partial factorisations (one full per time step; the ~30 iterations "
-           "after each topology switch are an active-set search over the gates' sharp dead band, w = 0.01 V, and "
-           "take ~25 factorisations per step; ~64 % of a factorisation's work sits in the last 100 rows of L, the "
-           "top separators, which every gate reaches, so a partial refactorisation costs nearly a full one). "
+           f"{summary['stats24']['partial']} partial factorisations, {summary['stats24']['rows'] / 1e6:.2f} M rows of L "
+           f"recomputed; the former Newton in the same run: {summary['former24'][1]['iterations']}, {summary['former24'][1]['factorisations']} full, "
+           f"{summary['former24'][1]['partial']} partial, {summary['former24'][1]['rows'] / 1e6:.2f} M rows, {summary['former24'][0]:.2f} s CPU against {summary['former24'][4]:.2f} s "
+           f"({summary['former24'][0] / summary['former24'][4]:.1f} x); largest pixel difference {summary['former24'][2]:.1e} V over every time step ({summary['former24'][3]:.1e} V at the end). "
            f"CPU time, fast vs reference: {s6:.0f} x less at 6 x 6, "
            f"{s12:.0f} x less at 12 x 12. Load average {load0:.1f} at the start and {load1:.1f} at the end "
            f"on {os.cpu_count()} cores (this process ran at nice {os.nice(0)} beside the dataset generator): wall times are "

@@ -60,7 +60,14 @@ every gate is implicit. The numeric LDL^T follows precomputed row patterns of L 
 entry, no elimination-tree walk), and after the first iteration of a time step a refactorisation is
 **partial**: only the rows of L above the gates whose conductance changed (their elimination-tree
 ancestors) are recomputed (the same factors; ~15 % less CPU at 24 x 24, where ~64 % of the work sits
-in the last 100 rows, the top separators, which every gate reaches). ``method="reference"`` keeps the former solver (below); the two agree
+in the last 100 rows, the top separators, which every gate reaches). Since 2026-12-17 (session 7) the transient
+Newton keeps its factors across the sub-steps of a schedule step (a chord Newton, refactorised partially only
+when an update shrinks less than 3 x), starts from the previous state after a switch and from the quadratic
+extrapolation of the last three states inside a step, and shifts every pixel island (the stack between its two
+gates) and every floating line by the 1-D solve of its own net current (:func:`_cluster_shift`): those nodes hang
+from the rest only through gates in the sharp dead band, which the full Newton approached by ~w per iteration
+(the ~30 iterations after each switch); it stops at 1e-7 V. At 24 x 24: ~0.1 x the factorisation work and 2 x less
+CPU than the former Newton, within ~1e-7 V of it (docs/benchmarks/circuit.md). ``method="reference"`` keeps the former solver (below); the two agree
 within ~5e-5 V on PS and DPA frames (tests), the reference's lag of the non-conducting gates.
 
 Redox gate (the default pixel interface, :class:`RedoxGate`): each PPy / electrolyte
@@ -587,9 +594,93 @@ def _gate_change_py(j, dd, J, pos_pp, pos_qq, pos_pq, gp, gq, mark, Parent, coun
             i = Parent[i]
 
 
+def _residual_py(n, Ap, Ai, Aval, rhs, x, gp, gq, gg, g0, h, wd, kind, i0, a, r):
+    """``r = A x + E F(E^T x) - rhs``, the residual of the Newton system (currents leaving each node, A)."""
+    _symv(n, Ap, Ai, Aval, x, r)
+    for k in range(n):
+        r[k] -= rhs[k]
+    for j in range(gp.size):
+        f, df = _gate(x[gp[j]] - x[gq[j]], gg, g0, h, wd, kind, i0, a)
+        r[gp[j]] += f
+        r[gq[j]] -= f
+
+
+def _cluster_g_py(n, Ap, Ai, Aval, cid, cg):
+    """``cg[c]`` = the sum of the entries of the matrix over cluster ``c``'s nodes (``cid``: cluster of each node or
+    -1): the conductance, S, that a common shift of the cluster sees through the linear network."""
+    for c in range(cg.size):
+        cg[c] = 0.0
+    for k in range(n):
+        ck = cid[k]
+        if ck < 0:
+            continue
+        for p in range(Ap[k], Ap[k + 1]):
+            if cid[Ai[p]] == ck:
+                cg[ck] += Aval[p] if Ai[p] == k else 2.0 * Aval[p]
+
+
+def _cluster_shift_py(x, r, c0, c1, cptr, cnodes, gptr, cgate, csign, cg, gp, gq, gg, g0, h, wd, kind, i0, a,
+                      skip):
+    """Shift each cluster ``c0 <= c < c1`` (its nodes ``cnodes[cptr[c]:cptr[c + 1]]``) by the common potential that
+    zeroes its net current, all other nodes held (a 1-D monotone equation: the residual ``r`` summed over the
+    cluster, plus ``cg[c]`` per volt, plus its boundary gates ``cgate`` entering with ``csign`` +1 at their p
+    node, -1 at their q node); safeguarded Newton with bisection. Returns the largest shift, V.
+
+    The clusters are the pixel islands between their two gates and the floating lines: nodes that hang from
+    the rest only through gates in the dead band, where the full Newton converges by ~w per iteration."""
+    big = 0.0
+    for c in range(c0, c1):
+        R0 = 0.0
+        for q in range(cptr[c], cptr[c + 1]):
+            R0 += r[cnodes[q]]
+        if abs(R0) < skip * cg[c]:
+            continue                        # the Newton step solved it already (within skip, V; cg <= the slope)
+        for q in range(gptr[c], gptr[c + 1]):
+            j = cgate[q]
+            f, df = _gate(x[gp[j]] - x[gq[j]], gg, g0, h, wd, kind, i0, a)
+            R0 -= csign[q] * f
+        d = 0.0
+        lo, hi = -math.inf, math.inf
+        for it in range(60):
+            R = R0 + cg[c] * d
+            dR = cg[c]
+            for q in range(gptr[c], gptr[c + 1]):
+                j = cgate[q]
+                sg = csign[q]
+                f, df = _gate(x[gp[j]] - x[gq[j]] + sg * d, gg, g0, h, wd, kind, i0, a)
+                R += sg * f
+                dR += df
+            if it == 0 and abs(R) < skip * dR:
+                break
+            if R < 0.0:
+                lo = max(lo, d)
+            elif R > 0.0:
+                hi = min(hi, d)
+            else:
+                break
+            dn = d - R / dR if dR > 0.0 else d - math.copysign(0.1, R)
+            if not (lo < dn < hi):
+                if lo > -math.inf and hi < math.inf:
+                    dn = 0.5 * (lo + hi)
+                elif lo > -math.inf:
+                    dn = lo + 2.0 * max(0.01, abs(lo))
+                else:
+                    dn = hi - 2.0 * max(0.01, abs(hi))
+            dn = min(max(dn, -2.0), 2.0)
+            step = abs(dn - d)
+            d = dn
+            if step < 1e-12:
+                break
+        for q in range(cptr[c], cptr[c + 1]):
+            x[cnodes[q]] += d
+        if abs(d) > big:
+            big = abs(d)
+    return big
+
+
 def _newton_py(n, Ap, Ai, Aval, rhs, x, gp, gq, pos_pp, pos_qq, pos_pq, gg, g0, h, wd, kind, i0, a, lim,
                tol, maxit, theta, fresh, lazy, Lp, Parent, Li, Lx, D, Y, Rp, Ri, Rpos, mark, dfF, tolg, J, r,
-               count):
+               count, cptr, cnodes, gptr, cgate, csign, cg, nlines, cthr, crate):
     """Newton's method on ``A x + E F(E^T x) = rhs`` (the full sparse system), in place on ``x``.
 
     The matrix ``A + E diag(F'(E^T x)) E^T`` is factorised (numeric LDL^T only) in full at the first
@@ -600,8 +691,11 @@ def _newton_py(n, Ap, Ai, Aval, rhs, x, gp, gq, pos_pp, pos_qq, pos_pq, gg, g0, 
     hold the factorised matrix and those conductances), and only the rows of L that depend on them
     (their elimination-tree ancestors) are recomputed; the smaller changes stay out of the Jacobian
     (a simplified Newton step, which the ``theta`` test watches). Stops when the update, or its
-    estimated remainder ``d rho / (1 - rho)``, is below ``tol`` (V). Returns the iterations (-1: zero
-    pivot); ``count`` += [iterations, full factorisations, partial ones, rows recomputed].
+    estimated remainder ``d rho / (1 - rho)``, is below ``tol`` (V); a first update of a lazy call also
+    by the contraction rate ``crate[0]`` of the last iterations (kept across calls; empty: off). While the
+    update exceeds ``cthr`` (V), the clusters (``cptr`` ... ``cg``: the floating lines, the first ``nlines``,
+    then the pixel islands) are shifted by their 1-D solves (:func:`_cluster_shift`). Returns the
+    iterations (-1: zero pivot); ``count`` += [iterations, full factorisations, partial ones, rows recomputed].
     """
     m = gp.size
     refac = fresh or not lazy
@@ -663,9 +757,25 @@ def _newton_py(n, Ap, Ai, Aval, rhs, x, gp, gq, pos_pp, pos_qq, pos_pq, gg, g0, 
                 dmax = abs(d)
         if dmax < tol:
             return it + 1
+        if it == 0 and not fresh and lazy and s == 1.0 and crate.size > 0 and 0.0 < crate[0] < 1.0 and \
+                dmax * crate[0] / (1.0 - crate[0]) < tol:
+            return 1            # the remainder at the contraction rate of the last iterations (CVODE's crate)
+        if cg.size > 0 and dmax > cthr:
+            # the islands hanging from dead-band gates (floating lines, then the pixel islands): each shifted
+            # by the 1-D solve of its own net current, which Newton otherwise approaches by ~w per iteration
+            if nlines > 0:
+                _residual(n, Ap, Ai, Aval, rhs, x, gp, gq, gg, g0, h, wd, kind, i0, a, r)
+                _cluster_shift(x, r, 0, nlines, cptr, cnodes, gptr, cgate, csign, cg, gp, gq, gg, g0, h, wd, kind,
+                               i0, a, 0.1 * cthr)
+            if nlines < cg.size:
+                _residual(n, Ap, Ai, Aval, rhs, x, gp, gq, gg, g0, h, wd, kind, i0, a, r)
+                _cluster_shift(x, r, nlines, cg.size, cptr, cnodes, gptr, cgate, csign, cg, gp, gq, gg, g0, h, wd,
+                               kind, i0, a, 0.1 * cthr)
         refac = False
         if it > 0 and s == 1.0:
             rho = dmax / dprev
+            if crate.size > 0:
+                crate[0] = max(0.3 * crate[0], rho)
             if rho < 1.0 and dmax * rho / (1.0 - rho) < tol:
                 return it + 1
             if rho > 0.5 and dmax < 1e3 * tol:     # stalled at the rounding floor (nearly floating islands)
@@ -680,11 +790,17 @@ def _newton_py(n, Ap, Ai, Aval, rhs, x, gp, gq, pos_pp, pos_qq, pos_pq, gg, g0, 
 
 def _run_step_py(n, Ap, Ai, A1, A2, Cval, b, x1, x0, nsub, h, gp, gq, pos_pp, pos_qq, pos_pq, gg, g0, hth, wd,
                  kind, i0, a, lim, tol, maxit, theta, reuse, Lp, Parent, Li, Lx, D, Y, Rp, Ri, Rpos, mark, tolg,
-                 ia, ib, ic, id_, pads, pix_out, pad_out, iters):
+                 ia, ib, ic, id_, pads, pix_out, pad_out, iters, cptr, cnodes, gptr, cgate, csign, cid, nlines, cthr,
+                 predict):
     """One schedule step: a backward-Euler sub-step (matrix values ``A1``) then ``nsub - 1`` BDF2 ones (``A2``).
 
     ``x1`` (in/out) the state, ``x0`` (in/out) the one before; pixel voltages
-    ``x[ia] - x[ib] + x[ic] - x[id_]`` and pad potentials written per sub-step.
+    ``x[ia] - x[ib] + x[ic] - x[id_]`` and pad potentials written per sub-step. Newton starts from the
+    previous state at the first two sub-steps (the topology switched just before: extrapolating across
+    it doubles the jump of the lines) and, with ``predict``, from the quadratic extrapolation of the
+    last three states from the fourth on (the linear one at the third; without ``predict``, the linear
+    one from the second on, the former predictor). Clusters (:func:`_cluster_shift`): ``cid`` the cluster
+    of each node or -1; ``cptr`` empty for none.
     """
     J = np.empty(A1.size)
     dfF = np.empty(gp.size)
@@ -692,6 +808,14 @@ def _run_step_py(n, Ap, Ai, A1, A2, Cval, b, x1, x0, nsub, h, gp, gq, pos_pp, po
     rhs = np.empty(n)
     hist = np.empty(n)
     x = np.empty(n)
+    xm = np.empty(n)
+    crate = np.zeros(1 if predict else 0)
+    m = cptr.size - 1 if cptr.size > 0 else 0
+    cg1 = np.zeros(m)
+    cg2 = np.zeros(m)
+    if m > 0:
+        _cluster_g(n, Ap, Ai, A1, cid, cg1)
+        _cluster_g(n, Ap, Ai, A2, cid, cg2)
     for k in range(nsub):
         if k == 0:
             for i in range(n):
@@ -700,18 +824,25 @@ def _run_step_py(n, Ap, Ai, A1, A2, Cval, b, x1, x0, nsub, h, gp, gq, pos_pp, po
         else:
             for i in range(n):
                 hist[i] = (2.0 * x1[i] - 0.5 * x0[i]) / h
-                x[i] = 2.0 * x1[i] - x0[i]
+                if predict and k == 1:
+                    x[i] = x1[i]
+                elif predict and k >= 3:
+                    x[i] = 3.0 * x1[i] - 3.0 * x0[i] + xm[i]
+                else:
+                    x[i] = 2.0 * x1[i] - x0[i]
         _symv(n, Ap, Ai, Cval, hist, rhs)
         for i in range(n):
             rhs[i] += b[i]
         Ak = A1 if k == 0 else A2
         fresh = k <= 1 or not reuse          # the matrix changed (new step, or BE -> BDF2)
+        cgk = cg1 if k == 0 else cg2
         it = _newton(n, Ap, Ai, Ak, rhs, x, gp, gq, pos_pp, pos_qq, pos_pq, gg, g0, hth, wd,
                      kind, i0, a, lim, tol, maxit, theta, fresh, reuse, Lp, Parent, Li, Lx, D, Y, Rp, Ri, Rpos, mark,
-                     dfF, tolg, J, r, iters)
+                     dfF, tolg, J, r, iters, cptr, cnodes, gptr, cgate, csign, cgk, nlines, cthr, crate)
         if it < 0:
             return it
         for i in range(n):
+            xm[i] = x0[i]
             x0[i] = x1[i]
             x1[i] = x[i]
         for j in range(ia.size):
@@ -767,6 +898,12 @@ def _nested_dissection(A, xy: Array, leaf: int = 128) -> NDArray[np.int64]:
     return np.concatenate(out)
 
 
+#: No clusters for the compiled Newton (cptr, cnodes, gptr, cgate, csign, cg, nlines, cthr).
+_NO_CLUSTERS = (np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64),
+                np.zeros(0, dtype=np.int64), np.zeros(0), np.zeros(0), 0, 0.0)
+_NO_CRATE = np.zeros(0)
+
+
 class _FastSolverError(RuntimeError):
     """The compiled Newton lost a pivot to rounding or did not converge (``method="auto"`` then uses the reference)."""
 
@@ -782,12 +919,16 @@ if _HAVE_NUMBA:  # pragma: no branch
     _symv = _jit(_symv_py)
     _gate = _jit(_gate_py)
     _gate_change = _jit(_gate_change_py)
+    _residual = _jit(_residual_py)
+    _cluster_g = _jit(_cluster_g_py)
+    _cluster_shift = _jit(_cluster_shift_py)
     _newton = _jit(_newton_py)
     _run_step = _jit(_run_step_py)
 else:  # pragma: no cover - pure Python: correct but slow; method="auto" then uses the reference solver
     _ldl_symbolic, _ldl_numeric, _ldl_solve, _symv = _ldl_symbolic_py, _ldl_numeric_py, _ldl_solve_py, _symv_py
     _gate, _newton, _run_step, _gate_change = _gate_py, _newton_py, _run_step_py, _gate_change_py
     _ldl_rows, _ldl_rows_numeric, _ereach = _ldl_rows_py, _ldl_rows_numeric_py, _ereach_py
+    _residual, _cluster_g, _cluster_shift = _residual_py, _cluster_g_py, _cluster_shift_py
 
 
 @dataclass
@@ -965,9 +1106,12 @@ class Crossbar:
         self._zc: dict = {}
         self._cal: dict = {}
         self._fast: Optional[dict] = None
-        self._theta, self._reuse = 0.1, False    # fast-path Newton: refactorise unless the update shrinks 10x
-        self._tol = 1e-9                         # fast-path Newton: update tolerance, V
+        self._theta = 0.1                        # fast-path DC Newton (ir_drop_map): refactorise unless the update shrinks 10x
+        self._theta_t, self._reuse = 0.3, True   # transient: 3x; the factors are kept across sub-steps (chord Newton)
+        self._tol = 1e-7                         # transient Newton: update tolerance, V (was 1e-9; 1e-6 drifts 2e-4 V in 36 s)
         self._tolg_rel = 0.0                     # fast-path Newton: every changed gate enters a partial refactorisation
+        self._cluster, self._cthr = True, 1e-2   # 1-D solves of the islands on dead-band gates while the update > cthr, V
+        self._predict = True                     # predictor: no extrapolation across a switch, quadratic inside a step
 
     # ------------------------------------------------------------ assembly
     def _build(self) -> None:
@@ -1263,6 +1407,53 @@ class Crossbar:
             ic=inv[self._node("b", I, J).ravel()], id=inv[self._node(oB, I, J).ravel()],
             work=(np.empty(nnz_l), np.empty(n), np.zeros(n)))
         return self._fast
+
+    def _clusters(self, floating: NDArray[np.bool_]) -> tuple:
+        """Clusters of the compiled Newton for a step whose lines ``floating`` (rows then columns) float.
+
+        The floating lines (each line's electrode nodes, its pad and the gap faces hung from it), then every
+        pixel island (the stack between its two gates: t, dT, a, e, b, dB, s); their boundary gates (+1 where
+        the gate's p node is inside, -1 its q node). Returns (cptr, cnodes, gptr, cgate, csign, cid, nlines)
+        in the permuted numbering (cached per set of floating lines).
+        """
+        fs = self._fast_setup()
+        key = tuple(np.flatnonzero(floating))
+        cache = fs.setdefault("clusters", {})
+        if key in cache:
+            return cache[key]
+        nr, nc = self.geometry.shape
+        npx = nr * nc
+        inv = fs["inv"]
+        strip = getattr(self, "_gap_strip", np.zeros(0, dtype=np.int64))
+        nodes, gates, signs = [], [], []
+        for k in key:
+            if k < nr:
+                ln = self._node("r", k, np.arange(nc)).ravel()
+                pad = self._row_pad[k]
+                g, sg = npx + k * nc + np.arange(nc), -1.0          # bottom gates s -> r: r is their q node
+            else:
+                ln = self._node("c", np.arange(nr), k - nr).ravel()
+                pad = self._col_pad[k - nr]
+                g, sg = np.arange(nr) * nc + (k - nr), 1.0          # top gates c -> t: c is their p node
+            gm = self._gap_m[np.isin(strip, ln)] if self._n_gaps else np.zeros(0, dtype=np.int64)
+            nodes.append(np.concatenate([ln, [pad], gm]))
+            gates.append(g)
+            signs.append(np.full(g.size, sg))
+        nlines = len(nodes)
+        blk = [self._blk[b] for b in ("t", "dT", "a", "e", "b", "dB", "s")]
+        for q in range(npx):
+            nodes.append(np.array(blk) * npx + q)
+            gates.append(np.array([q, npx + q]))                   # top gate's q (t), bottom gate's p (s)
+            signs.append(np.array([-1.0, 1.0]))
+        cptr = np.concatenate([[0], np.cumsum([a.size for a in nodes])]).astype(np.int64)
+        gptr = np.concatenate([[0], np.cumsum([a.size for a in gates])]).astype(np.int64)
+        cnodes = inv[np.concatenate(nodes).astype(np.int64)]
+        cid = np.full(fs["n"], -1, dtype=np.int64)
+        cid[cnodes] = np.repeat(np.arange(len(nodes)), np.diff(cptr))
+        out = (cptr, cnodes.astype(np.int64), gptr, np.concatenate(gates).astype(np.int64), np.concatenate(signs),
+               cid, nlines)
+        cache[key] = out
+        return out
 
     def _node_xy(self) -> Array:
         """Grid position (row, column) of every node: pixel nodes at their pixel, pads beyond line ends, gaps between."""
@@ -1688,11 +1879,17 @@ class Crossbar:
             b[fs["pads"]] = gdrv * vsrc
             pix_k = np.empty((nsub, npx))
             pad_k = np.empty((nsub, npad))
+            if self._cluster:
+                cptr, cnodes, gptr, cgate, csign, cid, nlines = self._clusters(gdrv == 0)
+            else:
+                cptr, cnodes, gptr, cgate, csign, _, nlines, _ = _NO_CLUSTERS
+                cid = np.full(n, -1, dtype=np.int64)
             rc = _run_step(n, fs["Ap"], fs["Ai"], A1, A2, Cval, b, x1, x0, nsub, h, fs["gp"], fs["gq"],
                            fs["pos_pp"], fs["pos_qq"], fs["pos_pq"], gg, g0, hh, ww, kind, i0, aa, lim,
-                           self._tol, 100, self._theta, self._reuse, fs["Lp"], fs["Parent"], fs["Li"], Lx, D, Y,
+                           self._tol, 100, self._theta_t, self._reuse, fs["Lp"], fs["Parent"], fs["Li"], Lx, D, Y,
                            Rp, Ri, Rpos, mark, tolg,
-                           fs["ia"], fs["ib"], fs["ic"], fs["id"], fs["pads"], pix_k, pad_k, iters)
+                           fs["ia"], fs["ib"], fs["ic"], fs["id"], fs["pads"], pix_k, pad_k, iters,
+                           cptr, cnodes, gptr, cgate, csign, cid, nlines, self._cthr, self._predict)
             if rc != 0:
                 raise _FastSolverError(f"fast solver: {'zero pivot' if rc == -1 else 'Newton did not converge'} "
                                    f"in schedule step {k}; use method='reference'")
@@ -1815,7 +2012,7 @@ def _ir_drop_nonlinear(xb: Crossbar, g_src: float = 1e6, method: str = "auto") -
                 rc = _newton(n, fs["Ap"], fs["Ai"], A, rhs, x, fs["gp"], fs["gq"], fs["pos_pp"], fs["pos_qq"],
                              fs["pos_pq"], gg, g0, hh, ww, kind, i0, aa, lim, 1e-9, 60, xb._theta, True, False,
                              fs["Lp"], fs["Parent"], fs["Li"], Lx, D, Y, Rp, Ri, Rpos, mark, dfF, xb._tolg(),
-                             J, r, count)
+                             J, r, count, *_NO_CLUSTERS, _NO_CRATE)
                 if rc < 0:
                     if method == "fast":
                         raise _FastSolverError(f"ir_drop_map: the fast Newton failed ({rc}) at pixel ({i}, {j})")

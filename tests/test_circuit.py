@@ -552,3 +552,50 @@ def test_ion_threshold_pwl_solver_converges_in_the_time_step():
             for dt in (0.2, 0.1, 0.05)]
     d1, d2 = np.max(np.abs(ends[0] - ends[2])), np.max(np.abs(ends[1] - ends[2]))
     assert d2 < 0.01 and d2 < d1
+
+
+def test_chord_newton_with_island_solves_matches_the_former_newton():
+    """The transient Newton's shortcuts (factors kept across sub-steps, no extrapolation across a switch,
+    the 1-D solves of the pixel islands and floating lines, tol 1e-7 V) integrate the same BDF2 grid as the
+    former full Newton (factors every sub-step, tol 1e-9 V): every pixel at every step within 1e-5 V, with
+    far fewer factorisations; and a cluster shift zeroes its cluster's net current."""
+    from parmslab import circuit as C
+
+    g = ArrayGeometry(rows=8, cols=8)
+    V = demo_patterns(g.shape)["IV"]
+    new, old = Crossbar(g), Crossbar(g)
+    for k, v in dict(_theta_t=0.1, _reuse=False, _tol=1e-9, _cluster=False, _predict=False).items():
+        setattr(old, k, v)
+    sch = progressive(V, dwell=3.0, offset=new.level_offset(3.0))
+    a, b = new.simulate(sch), old.simulate(sch)
+    assert np.max(np.abs(a.pixel - b.pixel)) < 1e-5
+    assert np.max(np.abs(a.line_currents - b.line_currents)) < 1e-6
+    sn, so = new._fast_stats, old._fast_stats
+    assert sn["rows"] < 0.5 * so["rows"] and sn["iterations"] < 1.5 * so["iterations"]
+    # one cluster shift: the net current of every island / floating line is ~0 afterwards
+    fs = new._fast_setup()
+    n = fs["n"]
+    floating = np.ones(16, dtype=bool)
+    floating[[0, 8]] = False                               # row 0 and column 0 driven
+    cptr, cnodes, gptr, cgate, csign, cid, nlines = new._clusters(floating)
+    assert nlines == 14 and cptr.size - 1 == 14 + 64
+    gdrv = np.where(floating, 0.0, 1.0)
+    A = fs["Gval"] + fs["Cval"] * 10.0
+    A[fs["pad_pos"]] += gdrv
+    cg = np.zeros(cptr.size - 1)
+    C._cluster_g(n, fs["Ap"], fs["Ai"], A, cid, cg)
+    rng = np.random.default_rng(5)
+    x = rng.uniform(-0.5, 0.5, n)
+    rhs = rng.uniform(-1e-3, 1e-3, n)
+    gg, g0, hh, ww, kind, i0, aa, _ = new._gate_args()
+    r = np.empty(n)
+    before, after = [], []
+    for c in range(cg.size):                               # one cluster at a time (neighbours are coupled)
+        C._residual(n, fs["Ap"], fs["Ai"], A, rhs, x, fs["gp"], fs["gq"], gg, g0, hh, ww, kind, i0, aa, r)
+        before.append(abs(r[cnodes[cptr[c]:cptr[c + 1]]].sum()))
+        C._cluster_shift(x, r, c, c + 1, cptr, cnodes, gptr, cgate, csign, cg, fs["gp"], fs["gq"], gg, g0, hh, ww,
+                         kind, i0, aa, 0.0)
+        C._residual(n, fs["Ap"], fs["Ai"], A, rhs, x, fs["gp"], fs["gq"], gg, g0, hh, ww, kind, i0, aa, r)
+        after.append(abs(r[cnodes[cptr[c]:cptr[c + 1]]].sum()))
+    before, after = np.array(before), np.array(after)
+    assert before.min() > 1e-6 and np.all(after < 1e-9 * before + 1e-13)
