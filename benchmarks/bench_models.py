@@ -73,17 +73,35 @@ def run() -> str:
     targets = {k: sample(t, g, 20) for k, t in static_targets(g).items()}
     for k in range(5):
         targets[f"reachable {k}"] = fwd.predict(project_voltages(rng.uniform(-1, 1, (6, 6))))
+    from parmslab.control import _objective_group
+
+    def timed(t, **kw):
+        inverse(t, "optimise", forward=fwd, inverse_model=inv, **kw)        # warm caches
+        t0, c0 = time.perf_counter(), time.process_time()
+        r = inverse(t, "optimise", forward=fwd, inverse_model=inv, return_result=True, **kw)
+        return r, time.perf_counter() - t0, time.process_time() - c0
+
     opt_rows, times, cpu = [], [], []
     for name, t in targets.items():
-        inverse(t, "optimise", forward=fwd, inverse_model=inv)        # warm caches
-        t0, c0 = time.perf_counter(), time.process_time()
-        r = inverse(t, "optimise", forward=fwd, inverse_model=inv, return_result=True)
-        dt, dc = time.perf_counter() - t0, time.process_time() - c0
+        r, dt, dc = timed(t)
         cpu.append(dc)
         rm = inverse(t, "mlp", forward=fwd, inverse_model=inv, return_result=True)
         times.append(dt)
         opt_rows.append(f"| {name} | {rm.residual_rmse:.3f} | {r.residual_rmse:.3f} | {r.iterations} | "
                         f"{dt * 1e3:.1f} ms ({dc * 1e3:.1f} ms CPU) | {'yes' if r.constraints.satisfied else 'NO'} |")
+    # the variants: solver x the group the objective averages the forward model over
+    default_group = _objective_group(fwd, None)
+    var_rows = []
+    for solver in ("gn", "slsqp"):
+        for group in dict.fromkeys((default_group, "none")):
+            res = [timed(t, solver=solver, symmetry=group) for t in targets.values()]
+            ct = np.array([c for _, _, c in res])
+            lib = [r.residual_rmse for (r, _, _), k in zip(res, targets) if not k.startswith("reachable")]
+            rch = [r.residual_rmse for (r, _, _), k in zip(res, targets) if k.startswith("reachable")]
+            tag = " (default)" if (solver, group) == ("gn", default_group) else ""
+            var_rows.append(f"| `solver=\"{solver}\"`, `symmetry=\"{group}\"`{tag} | {np.median(ct) * 1e3:.1f} ms | "
+                            f"{ct.max() * 1e3:.1f} ms | {np.mean(lib):.3f} | {np.mean(rch):.3f} | "
+                            f"{np.median([r.iterations for r, _, _ in res]):.0f} |")
 
     fem_line = "not measured (no dataset with solve times)"
     ds = ROOT / "data" / "dataset"
@@ -109,12 +127,16 @@ def run() -> str:
            "### Inverse control: `inverse(target, method=...)`", "",
            "Surface RMSE against the target through the forward surrogate, mm (the shipped targets are "
            "not all reachable: their residual is the best the 6 x 6 sheet can do under the constraints).", "",
-           "| target | MLP RMSE [mm] | optimised RMSE [mm] | SLSQP iterations | optimise time | constraints |",
+           "| target | MLP RMSE [mm] | optimised RMSE [mm] | iterations | optimise time | constraints |",
            "| --- | ---: | ---: | ---: | ---: | --- |", *opt_rows, "",
-           f"Optimise time per target: median {np.median(times) * 1e3:.1f} ms wall "
+           f"Optimise time per target (defaults): median {np.median(times) * 1e3:.1f} ms wall "
            f"({np.median(cpu) * 1e3:.1f} ms CPU), max {np.max(times) * 1e3:.1f} ms wall (goal <= 20 ms). "
            f"Load average when measured: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores "
-           "(wall time on a shared machine includes waiting for a core).", ""]
+           "(wall time on a shared machine includes waiting for a core).", "",
+           "Solvers and objective groups on the same targets (CPU time; mean surrogate RMSE, mm, of the "
+           "library targets and of the reachable ones):", "",
+           "| variant | median CPU | max CPU | library RMSE | reachable RMSE | median iterations |",
+           "| --- | ---: | ---: | ---: | ---: | ---: |", *var_rows, ""]
     mfile = mdir / "metrics.json"
     if mfile.is_file():
         m = json.loads(mfile.read_text())

@@ -145,6 +145,10 @@ def project_voltages(V: ArrayLike, vmin: float = -1.0, vmax: float = 1.0,
     L = float(neighbour_limit) - float(margin)
     if L <= 0:
         raise ValueError(f"neighbour_limit - margin must be > 0 V, got {neighbour_limit} - {margin}")
+    all_pairs = neighbour_pairs(shape)
+    if (x.min() >= vmin and x.max() <= vmax
+            and np.abs(x[:, all_pairs[:, 0]] - x[:, all_pairs[:, 1]]).max(initial=0.0) <= L):
+        return x.reshape(a.shape)                    # feasible: its own projection
     sets = _pair_sets(shape)
 
     def proj_pairs(y, pairs):
@@ -157,7 +161,6 @@ def project_voltages(V: ArrayLike, vmin: float = -1.0, vmax: float = 1.0,
 
     projs = [lambda y: np.clip(y, vmin, vmax)] + [functools.partial(proj_pairs, pairs=p) for p in sets]
     incr = [np.zeros_like(x) for _ in projs]
-    all_pairs = neighbour_pairs(shape)
     for _ in range(max_iter):
         x_prev = x
         for k, P in enumerate(projs):
@@ -373,6 +376,23 @@ class _Objective:
         self._eval(x)
         return self._g
 
+    def resid(self, x: Array) -> Array:
+        """The weighted problem's residual (free offset removed), float64."""
+        self.calls += 1
+        with torch.no_grad():
+            r, _ = self.residual(torch.as_tensor(x, dtype=self.dtype))
+        return r.numpy().astype(np.float64)
+
+    def rjac(self, x: Array) -> Array:
+        """d residual / d x (n_out, n_in), the free offset's projection included."""
+        return self._centre(_jacobian(self.m, np.asarray(x, float)))
+
+    def _centre(self, J: Array) -> Array:
+        if not self.free:
+            return J
+        w = np.asarray(self.w, float)
+        return J - (w @ J) / w.sum()
+
     def evaluate(self, x: Array) -> tuple[Array, float, float]:
         with torch.no_grad():
             v = torch.as_tensor(x, dtype=self.dtype)
@@ -510,7 +530,29 @@ class _NumpySymmetric(_NumpyMLP):
         return np.take_along_axis(Gx, self.ji, axis=1).sum(axis=0) / len(self.ii)
 
     def jacobian(self, x: Array) -> Array:
-        return self.sym.jacobian(self.net.jacobian, x)
+        net = self.net
+        if type(net) is not _NumpyMLP or not net.layers or net.layers[0][0] != "lin":
+            return self.sym.jacobian(net.jacobian, x)
+        # the G images' Jacobians in one pass: (width, G * n_in) products instead of G (width, n_in)
+        X = self.isg * np.asarray(x, float)[self.ii]                 # (G, n_in): g x
+        G, k = X.shape
+        _, tape = net.forward(X, keep=True)
+        T, li = None, 0
+        for kind, W, _ in net.layers:
+            if kind == "lin":
+                if T is None:
+                    T = np.repeat((W / net.xs.astype(np.float32)[None, :])[:, None, :], G, axis=1)
+                else:
+                    T = (W @ T.reshape(T.shape[0], -1)).reshape(W.shape[0], G, k)
+            else:
+                T = tape[li].T[:, :, None] * T
+                li += 1
+        M = net.ys[None, :, None] * np.transpose(T, (1, 0, 2)).astype(np.float64)   # (G, n_out, n_in)
+        J = 0.0
+        for g in range(G):                                           # g^-1 on the outputs, d(g x)/dx
+            Mg = (self.osg[g][:, None] * M[g])[self.oi[g], :]
+            J = J + (Mg * self.isg[g][None, :])[:, self.ji[g]]
+        return J / G
 
 
 class _NumpyObjective(_Objective):
@@ -538,6 +580,14 @@ class _NumpyObjective(_Objective):
         # with a free offset d(offset)/dy is orthogonal to w r, so df/dy = 2 w r / n either way
         self._x, self._f = np.array(x, float), float(np.mean(self.w * r * r))
         self._g = self.net.vjp(tape, 2.0 * self.w * r / r.size)
+
+    def resid(self, x: Array) -> Array:
+        self.calls += 1
+        y, _ = self.net.forward(np.asarray(x, float))
+        return self._residual(y)[0]
+
+    def rjac(self, x: Array) -> Array:
+        return self._centre(self.net.jacobian(np.asarray(x, float)))
 
     def evaluate(self, x: Array) -> tuple[Array, float, float]:
         y, _ = self.net.forward(np.asarray(x, float))
@@ -604,15 +654,26 @@ def _constraint_matrix(shape: tuple[int, int], neighbours: bool) -> Array:
     return C
 
 
+_POOLS: list = []
+
+
 def _blas_single_thread():
-    """Context limiting BLAS to one thread (SLSQP's small dense algebra slows down badly
-    when OpenBLAS spreads it over busy cores); a no-op without threadpoolctl."""
+    """Context limiting BLAS to one thread (the solvers' small dense algebra slows down badly
+    when OpenBLAS spreads it over busy cores); a no-op without threadpoolctl.
+
+    The library scan is made once per process (``threadpool_limits`` rescans the loaded
+    libraries on every call: 3.5 ms, as much as a whole Gauss-Newton solve of an easy
+    target), after SciPy's linear algebra is loaded, so its OpenBLAS is among them."""
     try:
-        from threadpoolctl import threadpool_limits
+        from threadpoolctl import ThreadpoolController
     except ImportError:  # pragma: no cover
         import contextlib
         return contextlib.nullcontext()
-    return threadpool_limits(limits=1, user_api="blas")
+    if not _POOLS:
+        import scipy.linalg  # noqa: F401 - load SciPy's BLAS before the scan
+        import scipy.optimize  # noqa: F401
+        _POOLS.append(ThreadpoolController())
+    return _POOLS[0].limit(limits=1, user_api="blas")
 
 
 def _slsqp_whitened(obj: "_Objective", module, x0: Array, w: Array, lo: float, hi: float,
@@ -647,6 +708,124 @@ def _slsqp_whitened(obj: "_Objective", module, x0: Array, w: Array, lo: float, h
                        # the objective is evaluated in float32: no tolerance below its round-off
                        options={"maxiter": int(maxiter), "ftol": max(float(ftol), 2e-6 * obj.fun(x0))})
     return x0 + M @ res.x, int(res.nit), bool(res.success), str(res.message)
+
+
+def _ldp_qp(H: Array, g: Array, A: Array, b: Array) -> Array:
+    """``argmin 0.5 d^T H d + g^T d`` subject to ``A d <= b`` (``b >= 0``: ``d = 0`` is feasible).
+
+    ``H`` symmetric positive definite. With ``H = L L^T`` and ``u = L^T d + L^-1 g`` it is the
+    least-distance problem ``min |u|`` s.t. ``(-A L^-T) u >= -(b + A H^-1 g)``, solved by
+    non-negative least squares (Lawson and Hanson, *Solving Least Squares Problems*, ch. 23).
+    """
+    from scipy.linalg import solve_triangular
+    from scipy.optimize import nnls
+
+    L = np.linalg.cholesky(H)
+    Lg = solve_triangular(L, g, lower=True)
+    AL = solve_triangular(L, A.T, lower=True).T                 # A L^-T
+    Gm, h = -AL, -(b + AL @ Lg)
+    n = Gm.shape[1]
+    E = np.vstack([Gm.T, h[None]])
+    f = np.zeros(n + 1)
+    f[-1] = 1.0
+    y, _ = nnls(E, f, maxiter=20 * E.shape[1])
+    r = E @ y - f
+    if abs(r[-1]) < 1e-12:                                       # numerically infeasible: stay
+        return np.zeros(n)
+    return solve_triangular(L.T, -r[:n] / r[-1] - Lg, lower=False)
+
+
+def _solve_gn(resid, jac, x0: Array, w: Array, lo: float, hi: float, neighbour_limit: float | None,
+              margin: float, shape: tuple[int, int], maxiter: int, ftol: float,
+              rtol: float = 5e-4, window: tuple[int, float] = (3, 1e-2)) -> tuple[Array, int, bool, str, int]:
+    """Constrained Gauss-Newton with a trust region, for ``min mean(w r(x)^2)`` under the box
+    and the neighbour limit.
+
+    Each iteration solves the quadratic model ``J^T W J + S`` (``S`` a structured secant
+    estimate of the residual-curvature term, Dennis, Gay and Welsch 1981, so large-residual
+    targets converge faster than plain Gauss-Newton) under the linear constraints and an
+    infinity-norm trust region (:func:`_ldp_qp`); only the constraints that a step inside the
+    trust region can reach are passed. Stops when an accepted step that the trust region did
+    not shorten lowers the objective by less than ``max(ftol, rtol * f)``, or when the last
+    ``window[0]`` accepted steps together lowered it by less than the fraction ``window[1]``
+    (the slow tail of a large-residual target: 1 % of the MSE is 0.5 % of the RMSE, far below
+    the surrogate's own error).
+    Returns ``(x, iterations, converged, message, jacobians)``.
+    """
+    k = x0.size
+    D = _difference_matrix(shape) if neighbour_limit is not None else None
+    lim = (neighbour_limit - margin) if neighbour_limit is not None else None
+    I = np.eye(k)
+    x = x0.copy()
+    r = resid(x)
+    n = r.size
+    f = float(np.mean(w * r * r))
+    delta, S, prev, J, H0 = 0.3, np.zeros((k, k)), None, None, None
+    hist = [f]                                                   # objective after each accepted step
+    it = jacs = 0
+    ok, msg = False, "iteration limit reached"
+    while it < maxiter:
+        it += 1
+        if J is None:
+            J = jac(x)
+            jacs += 1
+            JW = J.T * w
+            H0 = (2.0 / n) * JW @ J
+            grad = (2.0 / n) * JW @ r
+            if prev is not None:                                 # structured secant update of S
+                xo, go, Jo = prev
+                st, yv = x - xo, grad - go
+                ys = (2.0 / n) * ((J - Jo).T * w) @ r
+                sy = float(st @ yv)
+                if sy > 1e-12 * np.linalg.norm(st) * np.linalg.norm(yv):
+                    Ss = S @ st
+                    sSs = float(st @ Ss)
+                    tau = min(1.0, abs(float(st @ ys)) / sSs) if sSs > 0 else 1.0
+                    S, Ss = tau * S, tau * Ss
+                    v = ys - Ss
+                    S = S + (np.outer(v, yv) + np.outer(yv, v)) / sy - float(v @ st) * np.outer(yv, yv) / sy ** 2
+            prev = (x.copy(), grad.copy(), J)
+            reg = 1e-6 * np.trace(H0) / k + 1e-12
+        Hm = H0 + S
+        try:
+            np.linalg.cholesky(Hm + reg * I)
+        except np.linalg.LinAlgError:                            # the secant term made it indefinite
+            Hm = H0
+        rows, b = [I, -I], [np.minimum(hi - x, delta), np.minimum(x - lo, delta)]
+        if D is not None:
+            Ax = D @ x
+            up, dn = lim - Ax <= 2 * delta, lim + Ax <= 2 * delta    # reachable within the region
+            rows += [D[up], -D[dn]]
+            b += [lim - Ax[up], lim + Ax[dn]]
+        dx = _ldp_qp(Hm + reg * I, grad, np.vstack(rows), np.maximum(np.concatenate(b), 0.0))
+        pred = -float(grad @ dx + 0.5 * dx @ Hm @ dx)
+        step = float(np.abs(dx).max()) if k else 0.0
+        if step == 0.0 or pred <= max(ftol, 1e-7 * f):
+            ok, msg = True, "no predicted decrease (stationary point)"
+            break
+        rn = resid(x + dx)
+        fn = float(np.mean(w * rn * rn))
+        rho = (f - fn) / pred
+        inside = step < 0.9 * delta                          # the model's own step, not the region's
+        if rho < 0.25:
+            delta = 0.25 * step
+        elif rho > 0.75 and step > 0.9 * delta:
+            delta = min(2.0 * delta, hi - lo)
+        if fn < f:
+            small = f - fn <= max(ftol, rtol * f) and inside
+            x, r, f, J = x + dx, rn, fn, None
+            hist.append(f)
+            if small:
+                ok, msg = True, "converged (relative decrease below rtol)"
+                break
+            m, wt = window
+            if len(hist) > m and hist[-1 - m] - f <= wt * hist[-1 - m]:
+                ok, msg = True, f"converged (less than {wt:.0%} decrease over the last {m} steps)"
+                break
+        elif delta < 1e-5:
+            ok, msg = True, "trust region collapsed (stationary point)"
+            break
+    return x, it, ok, msg, jacs
 
 
 def _solve_slsqp(obj: "_Objective", module, x0: Array, w: Array, lo: float, hi: float,
@@ -693,6 +872,7 @@ def inverse(
     ftol: float = 1e-8,
     return_result: bool = False,
     symmetry: str | None = None,
+    solver: str = "gn",
 ):
     """Pixel voltages that make a target surface.
 
@@ -729,10 +909,10 @@ def inverse(
         Starting voltages for ``"optimise"`` (V); ``"mlp"`` falls back to zeros when no
         inverse model is available.
     maxiter : int
-        SLSQP iteration limit.
+        Solver iteration limit.
     ftol : float
-        SLSQP tolerance on the objective (mm^2); at least 2e-6 of the starting objective
-        (the float32 round-off of the surrogate).
+        Absolute tolerance on the objective (mm^2); for ``"slsqp"`` at least 2e-6 of the
+        starting objective (the float32 round-off of the surrogate).
     return_result : bool
         Return the :class:`InverseResult` dataclass instead of the voltage array.
     symmetry : {None, "none", "mirror", "d4"}
@@ -746,6 +926,12 @@ def inverse(
         targets 2.53 -> 1.73 mm mean RMSE, 6 held-out test samples 1.07 -> 1.35 (noisy: the FEM's
         branches); with the shipped distilled forward (averaged): 1.80 and 0.99 mm. "none" uses
         the bare network (several times faster).
+    solver : {"gn", "slsqp"}
+        ``"optimise"``'s algorithm. ``"gn"`` (default): constrained Gauss-Newton with a trust
+        region and a structured secant term (:func:`_solve_gn`), one exact Jacobian of the
+        surrogate per accepted step; it stops when a step lowers the MSE by less than 0.05 %.
+        ``"slsqp"``: SciPy's SLSQP in Gauss-Newton-whitened coordinates, restarted every 6
+        iterations (the former default). Measured in ``docs/benchmarks/models.md``.
 
     Returns
     -------
@@ -753,9 +939,30 @@ def inverse(
         By default a ``(rows, cols)`` ndarray of volts that also carries ``.result``,
         ``.surface``, ``.residual_rmse`` and ``.constraints``.
     """
-    with _blas_single_thread():
+    if solver not in _SOLVERS:
+        raise ValueError(f"solver must be one of {_SOLVERS}, got {solver!r}")
+    with _blas_single_thread(), _torch_single_thread():
         return _inverse(target, method, forward, inverse_model, models_dir, vmin, vmax, neighbour_limit,
-                        margin, weights, free_offset, warm_start, maxiter, ftol, return_result, symmetry)
+                        margin, weights, free_offset, warm_start, maxiter, ftol, return_result, symmetry, solver)
+
+
+_SOLVERS = ("gn", "slsqp")
+
+
+class _torch_single_thread:
+    """Context running torch on one thread (a single small network evaluation is slower on
+    two threads of a busy machine than on one), restoring the caller's setting."""
+
+    def __enter__(self):
+        self.n = torch.get_num_threads()
+        if self.n != 1:
+            torch.set_num_threads(1)
+        return self
+
+    def __exit__(self, *exc):
+        if self.n != 1:
+            torch.set_num_threads(self.n)
+        return False
 
 
 _NETS: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
@@ -807,7 +1014,7 @@ def _numpy_net(forward, group: str | None = None) -> "_NumpyMLP | None":
 
 
 def _inverse(target, method, forward, inverse_model, models_dir, vmin, vmax, neighbour_limit, margin,
-             weights, free_offset, warm_start, maxiter, ftol, return_result, symmetry=None):
+             weights, free_offset, warm_start, maxiter, ftol, return_result, symmetry=None, solver="gn"):
     t0 = time.perf_counter()
     if not isinstance(method, str) or method.lower() not in _METHODS:
         raise ValueError(f"method must be 'mlp' or 'optimise', got {method!r}")
@@ -863,9 +1070,15 @@ def _inverse(target, method, forward, inverse_model, models_dir, vmin, vmax, nei
     _, rmse0, _ = obj.evaluate(V0.ravel())
 
     x, it, ok, msg = V0.ravel(), 0, True, "inverse MLP (projected onto the constraints)"
-    if method == "optimise":
+    info = {}
+    if method == "optimise" and solver == "gn":
+        xs, it, ok, msg, nj = _solve_gn(obj.resid, obj.rjac, V0.ravel(), w.ravel(), lo, hi, neighbour_limit,
+                                        margin, g.shape, maxiter, ftol)
+        info["jacobians"] = nj
+    elif method == "optimise":
         xs, it, ok, msg = _solve_slsqp(obj, module, V0.ravel(), w, lo, hi,
                                        neighbour_limit, margin, g.shape, maxiter, ftol)
+    if method == "optimise":
         xs = proj(xs.reshape(g.shape)).ravel()  # remove round-off infeasibility
         if obj.fun(xs) <= obj.fun(x):
             x = xs
@@ -875,7 +1088,8 @@ def _inverse(target, method, forward, inverse_model, models_dir, vmin, vmax, nei
     result = InverseResult(V=V, surface=surf.reshape(n, n) + 0.0, target=t, residual_rmse=rmse, offset=off,
                            constraints=rep, method=method, warm_start_rmse=rmse0, iterations=it,
                            success=ok, message=msg, seconds=time.perf_counter() - t0,
-                           info={"function_calls": obj.calls})
+                           info={"function_calls": obj.calls, "solver": solver if method == "optimise" else None,
+                                 **info})
     return result if return_result else InverseVoltages(result)
 
 

@@ -244,3 +244,62 @@ def test_optimisation_averages_a_mirror_augmented_forward_model_over_its_group()
     assert _objective_group(f, None) == "mirror"
     with pytest.raises(ValueError, match="symmetry must be None or one of"):
         inverse(t, "optimise", forward=f, symmetry="c4")
+
+
+# ------------------------------------------------------------ the solvers
+def test_ldp_qp_solves_the_constrained_quadratic():
+    """_ldp_qp against the KKT conditions and SLSQP on random strictly convex QPs with active rows."""
+    from parmslab.control import _ldp_qp
+
+    rng = np.random.default_rng(11)
+    for _ in range(5):
+        n, m = 8, 20
+        M = rng.normal(size=(30, n))
+        H = M.T @ M / 30 + 0.1 * np.eye(n)
+        g = rng.normal(size=n) * 3
+        A = rng.normal(size=(m, n))
+        b = rng.uniform(0.0, 0.5, m)
+        d = _ldp_qp(H, g, A, b)
+        assert np.all(A @ d <= b + 1e-9)
+        ref = minimize(lambda x: 0.5 * x @ H @ x + g @ x, np.zeros(n), jac=lambda x: H @ x + g, method="SLSQP",
+                       constraints=[{"type": "ineq", "fun": lambda x: b - A @ x, "jac": lambda x: -A}],
+                       options={"ftol": 1e-14, "maxiter": 500})
+        f = lambda x: 0.5 * x @ H @ x + g @ x                              # noqa: E731
+        assert f(d) == pytest.approx(f(ref.x), rel=1e-7, abs=1e-10)
+        act = np.abs(A @ d - b) < 1e-8
+        assert act.any()                                                # the test exercises active rows
+        lam, *_ = np.linalg.lstsq(A[act].T, -(H @ d + g), rcond=None)   # H d + g + A_act^T lam = 0
+        assert np.all(lam > -1e-7) and np.allclose(A[act].T @ lam, -(H @ d + g), atol=1e-7)
+
+
+@pytest.mark.parametrize("solver", ["gn", "slsqp"])
+def test_both_solvers_reach_the_optimum_under_the_constraints(solver):
+    """Reachable targets are made exactly and unreachable ones to the same optimum by either solver;
+    the Gauss-Newton solver needs several times fewer iterations (one Jacobian each)."""
+    f = random_forward(12)
+    rng = np.random.default_rng(13)
+    X, Y = G.sampling_grid(20)
+    Vt = project_voltages(rng.uniform(-0.9, 0.9, (6, 6)))
+    for t in (f.predict(Vt), np.where(X > 0, 4.0, -2.0)):
+        r = inverse(t, "optimise", forward=f, warm_start="zeros", solver=solver, return_result=True)
+        ref = inverse(t, "optimise", forward=f, warm_start="zeros", solver="slsqp", maxiter=400, ftol=1e-12,
+                      return_result=True)
+        assert r.constraints.satisfied and r.info["solver"] == solver
+        assert r.residual_rmse <= ref.residual_rmse * 1.01 + 1e-4
+        if solver == "gn":
+            assert r.info["jacobians"] <= r.iterations <= ref.iterations
+    with pytest.raises(ValueError, match="solver must be one of"):
+        inverse(t, "optimise", forward=f, solver="bfgs")
+
+
+def test_batched_group_jacobian_matches_the_loop():
+    from parmslab.control import _numpy_net
+
+    f = random_forward(14)
+    x = np.random.default_rng(15).uniform(-0.8, 0.8, 36)
+    for group in ("mirror", "d4"):
+        net = _numpy_net(f, group)
+        assert np.allclose(net.jacobian(x), net.sym.jacobian(net.net.jacobian, x), atol=1e-5)
+        f2 = random_forward(14)
+        f2.symmetry = group
+        assert np.allclose(net.jacobian(x), f2.jacobian(x.reshape(6, 6)), atol=1e-4)

@@ -555,3 +555,51 @@ def test_distilled_student_learns_the_teacher_and_stops_on_fem_data(data):
     alone = ForwardMLP(hidden=(64, 64), max_epochs=60, patience=30, seed=5).fit(
         V[:300], Z[:300], X_val=V[1000:1200], Y_val=Z[1000:1200], progress=False).score(V[held], Z[held])
     assert r_s > alone + 0.01 and r_s > r_t - 0.05          # the labels carry the teacher's knowledge
+
+
+def test_jacobian_rows_train_exactly_like_the_dense_nan_array():
+    """JacobianRows (only the rows that have one) and the dense (N, n_z, n_V) array with NaN rows
+    give the same Sobolev training, bit for bit; bad rows are refused."""
+    from parmslab.models.training import JacobianRows
+
+    rng = np.random.default_rng(4)
+    V = rng.uniform(-1, 1, (120, 6, 6))
+    Z = smooth_map(V)
+    J = np.full((120, 400, 36), np.nan, np.float32)
+    J[::3] = rng.normal(size=(40, 400, 36)).astype(np.float32)
+    jr = JacobianRows.from_dense(J)
+    assert jr.shape == J.shape and len(jr.J) == 40 and np.array_equal(jr.dense(), J, equal_nan=True)
+    a = ForwardMLP(hidden=(16,), max_epochs=3, seed=0, sobolev=1.0).fit(V, Z, jacobians=J, progress=False)
+    b = ForwardMLP(hidden=(16,), max_epochs=3, seed=0, sobolev=1.0).fit(V, Z, jacobians=jr, progress=False)
+    for p, q in zip(a.module.parameters(), b.module.parameters()):
+        assert torch.equal(p, q)
+    c = ForwardMLP(hidden=(16,), max_epochs=3, seed=0, sobolev=1.0).fit(V, Z, progress=False)
+    assert not all(torch.equal(p, q) for p, q in zip(a.module.parameters(), c.module.parameters()))
+    with pytest.raises(ValueError, match="rows must be -1"):
+        JacobianRows(np.array([0, 5]), np.zeros((2, 3, 2)))
+
+
+def test_sobolev_distillation_gives_the_student_the_teachers_slopes(data):
+    """distill_forward(sobolev > 0): matching the (symmetrised) teacher's directional derivatives on
+    synthetic patterns brings the student's Jacobian closer to the teacher's than values alone."""
+    from parmslab.control import _numpy_net
+    from parmslab.models.distill import distill_forward, teacher_jacobians
+
+    V, Z = data
+    teacher = ForwardMLP(hidden=(64, 64), max_epochs=25, patience=20, seed=2, symmetry="d4").fit(
+        V[:1000], Z[:1000], progress=False)
+    x = V[1500:1510]
+    Jt = teacher_jacobians(teacher, x)
+    assert np.allclose(Jt[0], teacher.jacobian(x[0]), atol=1e-4 * np.abs(Jt[0]).max())
+    with pytest.raises(ValueError, match="n_jacobian"):
+        distill_forward(teacher, V[:10], Z[:10], V[10:20], Z[10:20], n_synthetic=5, n_jacobian=6, sobolev=1.0)
+    errs = {}
+    for w in (0.0, 1.0):
+        st = distill_forward(teacher, V[:200], Z[:200], V[1000:1200], Z[1000:1200], n_synthetic=600,
+                             sobolev=w, n_jacobian=600 if w else 0,
+                             student=ForwardMLP(hidden=(64, 64), max_epochs=30, patience=30, seed=5))
+        net = _numpy_net(st, "none")
+        errs[w] = np.mean([np.linalg.norm(net.jacobian(v.ravel()) - j) / np.linalg.norm(j) for v, j in zip(x, Jt)])
+        if w:
+            assert st.metadata["distilled"]["sobolev"] == 1.0 and st.metadata["distilled"]["n_jacobian"] == 600
+    assert errs[1.0] < 0.8 * errs[0.0], errs            # measured 0.092 against 0.138

@@ -397,6 +397,7 @@ def cmd_distill(args) -> int:
     S = data.surface(teacher.field)
     Vf, Sf, Vv, Sv = augmented_split(data.V[tr], S[tr], 0.1, args.split_seed, res.get("augment", "d4"))
     student = distill_forward(teacher, Vf, Sf, Vv, Sv, n_synthetic=args.synthetic, seed=args.seed,
+                              sobolev=args.sobolev, n_jacobian=args.jacobian_samples if args.sobolev else 0,
                               progress=not args.no_progress, dataset=teacher.metadata.get("dataset"),
                               checkpoint=d / ".checkpoints" / "forward_student.ckpt")
     inv = load_model(d / "inverse.pt")
@@ -487,6 +488,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--synthetic", type=int, default=60000, help="teacher-labelled voltage patterns")
     p.add_argument("--seed", type=int, default=1000, help="their sampler seed (the dataset uses 0)")
     p.add_argument("--split-seed", type=int, default=0, help="the early-stopping split of train (its --seed)")
+    p.add_argument("--sobolev", type=float, default=0.0,
+                   help="weight of matching the teacher's directional derivatives (0: values only)")
+    p.add_argument("--jacobian-samples", type=int, default=10000,
+                   help="synthetic patterns that carry the teacher's Jacobian (with --sobolev)")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--readme", action=argparse.BooleanOptionalAction, default=True)

@@ -28,10 +28,37 @@ from .mlp import ForwardMLP
 Array = NDArray[np.float64]
 
 
+def teacher_jacobians(teacher: ForwardMLP, V: Array, batch: int = 256) -> NDArray[np.float32]:
+    """``(B, n * n, rows * cols)`` Jacobians ``dz/dV`` of ``teacher`` as it predicts (its symmetry
+    and members), float32: forward mode through the NumPy copy of its network (the group's images
+    in one pass; 3 x faster than ``torch.func.jacfwd`` here), else ``torch.func`` batched."""
+    import torch
+
+    from ..control import _numpy_net
+
+    if teacher.field != "z":
+        raise ValueError(f"teacher Jacobians are dz/dV: the teacher must predict field 'z', got {teacher.field!r}")
+    X = np.asarray(V, dtype=np.float64).reshape(-1, teacher.n_voltages)
+    out = np.empty((len(X), teacher.n_surface, teacher.n_voltages), np.float32)
+    net = _numpy_net(teacher)
+    if net is not None:
+        for i, x in enumerate(X):
+            out[i] = net.jacobian(x)
+        return out
+    from torch.func import jacfwd, vmap
+    m = teacher.torch_module(torch.float32)
+    f = vmap(jacfwd(lambda v: m(v[None])[0]))
+    with torch.no_grad():
+        for s in range(0, len(X), int(batch)):
+            out[s:s + batch] = f(torch.as_tensor(X[s:s + batch], dtype=torch.float32)).numpy()
+    return out
+
+
 def distill_forward(teacher: ForwardMLP, V_fit: Array, S_fit: Array, V_val: Array, S_val: Array, *,
                     n_synthetic: int = 60_000, seed: int = 1000, sampler: str = "paper",
                     student: ForwardMLP | None = None, progress: bool = False, checkpoint=None,
-                    dataset: dict[str, Any] | None = None, **fit_kw: Any) -> ForwardMLP:
+                    dataset: dict[str, Any] | None = None, sobolev: float = 0.0, n_jacobian: int = 0,
+                    **fit_kw: Any) -> ForwardMLP:
     """Train ``student`` on FEM samples plus teacher-labelled synthetic patterns.
 
     Parameters
@@ -48,6 +75,15 @@ def distill_forward(teacher: ForwardMLP, V_fit: Array, S_fit: Array, V_val: Arra
     student : ForwardMLP, optional
         Default: one network of the teacher's architecture and field (batch 256, patience 15,
         at most 80 epochs: each epoch holds the synthetic patterns too).
+    sobolev : float
+        Weight of the derivative loss (``TrainConfig.sobolev``, >= 0): the student's derivative
+        along a random direction matched to the teacher's on the first ``n_jacobian``
+        synthetic patterns. 0 (default): values only. The point: the student's slopes then
+        follow the (symmetrised) teacher's, so the bare student can stand in for the group
+        average inside an optimiser, which uses its Jacobian.
+    n_jacobian : int
+        Synthetic patterns (0..n_synthetic) that carry the teacher's Jacobian
+        (:func:`teacher_jacobians`); used only with ``sobolev > 0``.
     fit_kw
         Passed to :meth:`ForwardMLP.fit` (e.g. ``max_epochs``).
 
@@ -68,6 +104,14 @@ def distill_forward(teacher: ForwardMLP, V_fit: Array, S_fit: Array, V_val: Arra
                              max_epochs=80, device="cpu")
     if (student.field, student.n, student.geometry.shape) != (teacher.field, teacher.n, teacher.geometry.shape):
         raise ValueError("student and teacher must share the field, the grid and the geometry")
+    if not (isinstance(sobolev, (int, float)) and not isinstance(sobolev, bool) and np.isfinite(sobolev)
+            and sobolev >= 0):
+        raise ValueError(f"sobolev must be a finite weight >= 0, got {sobolev!r}")
+    if isinstance(n_jacobian, bool) or not isinstance(n_jacobian, (int, np.integer)) \
+            or not 0 <= n_jacobian <= n_synthetic:
+        raise ValueError(f"n_jacobian must be an integer in 0..n_synthetic ({n_synthetic}), got {n_jacobian!r}")
+    if sobolev > 0 and (n_jacobian == 0 or teacher.field != "z"):
+        raise ValueError("sobolev > 0 needs n_jacobian > 0 synthetic patterns and a teacher of field 'z'")
     k = teacher.n_voltages
     Vs = sample_voltages(int(n_synthetic), sampler, int(seed), teacher.geometry).reshape(-1, k)
     Ys = teacher.predict(Vs).reshape(len(Vs), -1) if len(Vs) else np.zeros((0, teacher.n_surface))
@@ -77,7 +121,17 @@ def distill_forward(teacher: ForwardMLP, V_fit: Array, S_fit: Array, V_val: Arra
             "teacher_symmetry": teacher.symmetry, "n_synthetic": int(n_synthetic), "sampler": sampler,
             "seed": int(seed), "n_fem_fit": int(len(V_fit)), "n_fem_val": int(len(V_val)),
             "early_stopping": "on the FEM validation samples only"}
+    jac_kw: dict[str, Any] = {}
+    if sobolev > 0:
+        from .training import JacobianRows
+        rows = np.full(len(X), -1, np.int64)
+        rows[len(V_fit):len(V_fit) + n_jacobian] = np.arange(int(n_jacobian))
+        jac_kw = {"jacobians": JacobianRows(rows, teacher_jacobians(teacher, Vs[:n_jacobian])),
+                  "sobolev": float(sobolev)}
+        info.update({"sobolev": float(sobolev), "n_jacobian": int(n_jacobian),
+                     "jacobians": "the teacher's, as it predicts (forward mode)"})
     prov = {**dict(dataset or {}), "distilled": info}
-    student.fit(X, Y, X_val=V_val, Y_val=S_val, progress=progress, checkpoint=checkpoint, dataset=prov, **fit_kw)
+    student.fit(X, Y, X_val=V_val, Y_val=S_val, progress=progress, checkpoint=checkpoint, dataset=prov,
+                **jac_kw, **fit_kw)
     student.metadata["distilled"] = info
     return student

@@ -534,9 +534,9 @@ class SurrogateMLP:
             ``callback(epoch, history)`` after each epoch (e.g. to stop a run: raise).
         dataset : dict, optional
             Provenance recorded in the metadata (file names, sample count, solver...).
-        jacobians : array_like, optional
+        jacobians : array_like or JacobianRows, optional
             ``(N, n * n, rows * cols)`` exact ``dz/dV`` of each training sample, mm/V (NaN
-            rows: none; field "z" only), for Sobolev training (``TrainConfig.sobolev``): the
+            rows, or :class:`~parmslab.models.training.JacobianRows` without a row: none; field "z" only), for Sobolev training (``TrainConfig.sobolev``): the
             forward model learns the FEM's slopes, the inverse that a step ``J dV`` along the
             data's tangent maps back to ``dV``.
         sobolev : float, optional
@@ -554,7 +554,8 @@ class SurrogateMLP:
         if jacobians is not None:
             if self.field != "z":
                 raise ValueError(f"jacobians are dz/dV: Sobolev training needs field 'z', this model has {self.field!r}")
-            Jf = np.asarray(jacobians, dtype=np.float32)
+            from .training import JacobianRows
+            Jf = jacobians if isinstance(jacobians, JacobianRows) else np.asarray(jacobians, dtype=np.float32)
             want = (Xf.shape[0], self.n * self.n, self.n_voltages)
             if Jf.shape != want:
                 raise ValueError(f"jacobians must have shape {want} (samples, grid points, pixels), got {Jf.shape}")

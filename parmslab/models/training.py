@@ -23,9 +23,60 @@ import torch
 from numpy.typing import NDArray
 from torch import nn
 
-__all__ = ["TrainConfig", "TrainingHistory", "train_network"]
+__all__ = ["JacobianRows", "TrainConfig", "TrainingHistory", "train_network"]
 
 _CKPT_TAG = "parmslab.models.checkpoint"
+
+
+class JacobianRows:
+    """Jacobians of some of the rows of a training set, without a NaN block for the others.
+
+    ``J[rows[i]]`` is row ``i``'s ``(n_z, n_V)`` Jacobian, ``rows[i] = -1`` where it has none.
+    Accepted wherever :func:`train_network` and ``SurrogateMLP.fit`` take ``jacobians``: a set
+    of 80 000 rows of which 10 000 carry a 400 x 36 Jacobian is 0.6 GB this way, 4.6 GB as a
+    dense array of NaN rows.
+
+    Examples
+    --------
+    >>> jr = JacobianRows(np.array([-1, 0, -1, 1]), np.ones((2, 3, 2), np.float32))
+    >>> jr.shape, jr[np.array([1, 2])].rows.tolist()
+    ((4, 3, 2), [0, -1])
+    """
+
+    def __init__(self, rows: NDArray[np.int64], J: NDArray[np.float32]) -> None:
+        rows = np.asarray(rows, dtype=np.int64)
+        J = np.asarray(J, dtype=np.float32)
+        if rows.ndim != 1 or J.ndim != 3:
+            raise ValueError(f"rows must be 1-D and J (M, n_z, n_V), got shapes {rows.shape} and {J.shape}")
+        if rows.size and (rows.min() < -1 or rows.max() >= J.shape[0]):
+            raise ValueError(f"rows must be -1 (no Jacobian) or in 0..{J.shape[0] - 1}, got {rows.min()}..{rows.max()}")
+        self.rows, self.J = rows, J
+
+    @classmethod
+    def from_dense(cls, J: NDArray[np.float64]) -> "JacobianRows":
+        """From an ``(N, n_z, n_V)`` array whose rows without a Jacobian are NaN."""
+        J = np.asarray(J, dtype=np.float32)
+        has = np.isfinite(J).all(axis=(1, 2))
+        rows = np.full(J.shape[0], -1, np.int64)
+        rows[has] = np.arange(int(has.sum()))
+        return cls(rows, J[has])
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        return (self.rows.shape[0],) + tuple(self.J.shape[1:])
+
+    def __len__(self) -> int:
+        return int(self.rows.shape[0])
+
+    def __getitem__(self, idx) -> "JacobianRows":
+        return JacobianRows(self.rows[idx], self.J)
+
+    def dense(self) -> NDArray[np.float32]:
+        """The ``(N, n_z, n_V)`` array with NaN rows (small sets only)."""
+        out = np.full(self.shape, np.nan, np.float32)
+        has = self.rows >= 0
+        out[has] = self.J[self.rows[has]]
+        return out
 
 
 @dataclass(frozen=True)
@@ -230,7 +281,7 @@ def train_network(
         raise ValueError(f"jacobian_mode must be 'forward' or 'inverse', got {jacobian_mode!r}")
     Jt = None
     if jacobians is not None:
-        jacobians = np.asarray(jacobians)
+        jacobians = jacobians if isinstance(jacobians, JacobianRows) else JacobianRows.from_dense(jacobians)
         nz, nv = (Y.shape[1], X.shape[1]) if jacobian_mode == "forward" else (X.shape[1], Y.shape[1])
         if jacobians.shape != (X.shape[0], nz, nv):
             raise ValueError(f"jacobians must be (N, n_z, n_V) = {(X.shape[0], nz, nv)}, got {jacobians.shape}")
@@ -266,17 +317,18 @@ def train_network(
     use_jac = Jt is not None and cfg.sobolev > 0
     jextra: dict[str, Any] = {}
     if use_jac:
-        has = np.isfinite(Jt).all(axis=(1, 2))
+        has = Jt.rows >= 0
         use_jac = bool(has.any())
     if use_jac:
         jrow = np.full(Jt.shape[0], -1, np.int64)
         jrow[has] = np.arange(int(has.sum()))
-        jt = torch.as_tensor(np.ascontiguousarray(Jt[has], dtype=np.float32), device=device)
+        Jhas = np.ascontiguousarray(Jt.J[Jt.rows[has]], dtype=np.float32)
+        jt = torch.as_tensor(Jhas, device=device)
         jrow_t = torch.as_tensor(jrow, device=device)
         # standardised tangents: forward dV / x_std -> J dV / y_std; inverse J dV / x_std -> dV / y_std
         in_scale = torch.as_tensor(1.0 / xs, dtype=torch.float32, device=device)
         out_scale = torch.as_tensor(1.0 / ys, dtype=torch.float32, device=device)
-        jextra = {"jacobians": hashlib.sha1(np.ascontiguousarray(Jt[has], dtype=np.float32).tobytes()).hexdigest(),
+        jextra = {"jacobians": hashlib.sha1(Jhas.tobytes()).hexdigest(),
                   "mode": jacobian_mode, "rows": int(has.sum())}
     fp = _fingerprint(Xt, Yt, Xv, Yv, extra={"cfg": cfg.as_dict(), "sig": signature or {}, **jextra})
 
