@@ -32,7 +32,7 @@ from parmslab.scan import demo_patterns, progressive
 
 ROOT = Path(__file__).resolve().parent.parent
 #: The fast path's Newton before 2026-12-17 (session 7 of the circuit), for the same-run comparison.
-FORMER_NEWTON = dict(_theta_t=0.1, _reuse=False, _tol=1e-9, _cluster=False, _predict=False)
+FORMER_NEWTON = dict(_theta_t=0.1, _reuse=False, _tol=1e-9, _cluster=False, _predict=0, _preset=False)
 REF_TIMEOUT = 900.0       # s wall for the reference 12 x 12 frame (it took ~210 s wall / 8 s CPU under load)
 
 
@@ -186,8 +186,9 @@ def run() -> str:
            "the same run as the former code: 4.4-4.5 s against 5.1-5.3 s). Since 2026-12-17 (session 7) the "
            "transient Newton (1) keeps its factors across the sub-steps of a schedule step (a chord Newton: "
            "refactorised, partially, only when an update shrinks less than 3 x), (2) starts from the previous "
-           "state at the two sub-steps after a switch (the linear extrapolation doubled the lines' jump) and from "
-           "the quadratic extrapolation of the last three states inside a step, (3) shifts every pixel island "
+           "state at the two sub-steps after a switch (the driven lines moved to their sources; the linear "
+           "extrapolation doubled the lines' jump) and from the linear, quadratic, then cubic extrapolation of the "
+           "last states inside a step, (3) shifts every pixel island "
            "(the stack between its two gates) and every floating line by the 1-D solve of its own net current "
            "while the update exceeds 10 mV (nodes hung from the rest only through dead-band gates, w = 0.01 V, "
            "which the full Newton approached by ~w per iteration: the ~30 iterations after each switch), (4) "

@@ -62,8 +62,9 @@ entry, no elimination-tree walk), and after the first iteration of a time step a
 ancestors) are recomputed (the same factors; ~15 % less CPU at 24 x 24, where ~64 % of the work sits
 in the last 100 rows, the top separators, which every gate reaches). Since 2026-12-17 (session 7) the transient
 Newton keeps its factors across the sub-steps of a schedule step (a chord Newton, refactorised partially only
-when an update shrinks less than 3 x), starts from the previous state after a switch and from the quadratic
-extrapolation of the last three states inside a step, and shifts every pixel island (the stack between its two
+when an update shrinks less than 3 x), starts from the previous state after a switch (the driven lines moved to
+their sources) and from the polynomial extrapolation of the last states inside a step (linear, quadratic, then
+cubic), and shifts every pixel island (the stack between its two
 gates) and every floating line by the 1-D solve of its own net current (:func:`_cluster_shift`): those nodes hang
 from the rest only through gates in the sharp dead band, which the full Newton approached by ~w per iteration
 (the ~30 iterations after each switch); it stops at 1e-7 V. At 24 x 24: ~0.1 x the factorisation work and 2 x less
@@ -791,16 +792,16 @@ def _newton_py(n, Ap, Ai, Aval, rhs, x, gp, gq, pos_pp, pos_qq, pos_pq, gg, g0, 
 def _run_step_py(n, Ap, Ai, A1, A2, Cval, b, x1, x0, nsub, h, gp, gq, pos_pp, pos_qq, pos_pq, gg, g0, hth, wd,
                  kind, i0, a, lim, tol, maxit, theta, reuse, Lp, Parent, Li, Lx, D, Y, Rp, Ri, Rpos, mark, tolg,
                  ia, ib, ic, id_, pads, pix_out, pad_out, iters, cptr, cnodes, gptr, cgate, csign, cid, nlines, cthr,
-                 predict):
+                 predict, shift0):
     """One schedule step: a backward-Euler sub-step (matrix values ``A1``) then ``nsub - 1`` BDF2 ones (``A2``).
 
     ``x1`` (in/out) the state, ``x0`` (in/out) the one before; pixel voltages
     ``x[ia] - x[ib] + x[ic] - x[id_]`` and pad potentials written per sub-step. Newton starts from the
-    previous state at the first two sub-steps (the topology switched just before: extrapolating across
-    it doubles the jump of the lines) and, with ``predict``, from the quadratic extrapolation of the
-    last three states from the fourth on (the linear one at the third; without ``predict``, the linear
-    one from the second on, the former predictor). Clusters (:func:`_cluster_shift`): ``cid`` the cluster
-    of each node or -1; ``cptr`` empty for none.
+    previous state plus ``shift0`` at the first sub-step and, with ``predict`` (1: up to quadratic, 2: up to
+    cubic), from the previous state at the second (the topology switched just before: extrapolating across
+    it doubles the jump of the lines), then from the linear, quadratic (and cubic) extrapolation of the
+    last states; ``predict = 0``: the linear one from the second sub-step on (the former predictor).
+    Clusters (:func:`_cluster_shift`): ``cid`` the cluster of each node or -1; ``cptr`` empty for none.
     """
     J = np.empty(A1.size)
     dfF = np.empty(gp.size)
@@ -809,6 +810,7 @@ def _run_step_py(n, Ap, Ai, A1, A2, Cval, b, x1, x0, nsub, h, gp, gq, pos_pp, po
     hist = np.empty(n)
     x = np.empty(n)
     xm = np.empty(n)
+    xmm = np.empty(n)
     crate = np.zeros(1 if predict else 0)
     m = cptr.size - 1 if cptr.size > 0 else 0
     cg1 = np.zeros(m)
@@ -820,12 +822,14 @@ def _run_step_py(n, Ap, Ai, A1, A2, Cval, b, x1, x0, nsub, h, gp, gq, pos_pp, po
         if k == 0:
             for i in range(n):
                 hist[i] = x1[i] / h
-                x[i] = x1[i]
+                x[i] = x1[i] + shift0[i]
         else:
             for i in range(n):
                 hist[i] = (2.0 * x1[i] - 0.5 * x0[i]) / h
                 if predict and k == 1:
                     x[i] = x1[i]
+                elif predict >= 2 and k >= 4:
+                    x[i] = 4.0 * x1[i] - 6.0 * x0[i] + 4.0 * xm[i] - xmm[i]
                 elif predict and k >= 3:
                     x[i] = 3.0 * x1[i] - 3.0 * x0[i] + xm[i]
                 else:
@@ -842,6 +846,7 @@ def _run_step_py(n, Ap, Ai, A1, A2, Cval, b, x1, x0, nsub, h, gp, gq, pos_pp, po
         if it < 0:
             return it
         for i in range(n):
+            xmm[i] = xm[i]
             xm[i] = x0[i]
             x0[i] = x1[i]
             x1[i] = x[i]
@@ -1111,7 +1116,8 @@ class Crossbar:
         self._tol = 1e-7                         # transient Newton: update tolerance, V (was 1e-9; 1e-6 drifts 2e-4 V in 36 s)
         self._tolg_rel = 0.0                     # fast-path Newton: every changed gate enters a partial refactorisation
         self._cluster, self._cthr = True, 1e-2   # 1-D solves of the islands on dead-band gates while the update > cthr, V
-        self._predict = True                     # predictor: no extrapolation across a switch, quadratic inside a step
+        self._predict = 2                        # predictor: none across a switch, then linear, quadratic, cubic (0: linear)
+        self._preset = True                      # first guess after a switch: the driven lines at their sources
 
     # ------------------------------------------------------------ assembly
     def _build(self) -> None:
@@ -1879,6 +1885,13 @@ class Crossbar:
             b[fs["pads"]] = gdrv * vsrc
             pix_k = np.empty((nsub, npx))
             pad_k = np.empty((nsub, npad))
+            shift0 = np.zeros(n)
+            if self._preset and self._redox:
+                # Newton's first guess: each driven line (with its pad and gap faces) moved to its source (not
+                # with Butler-Volmer: the jump's exponential conductances lose the LDL^T pivots)
+                lc = self._clusters(np.ones(gdrv.size, dtype=bool))
+                for ln in np.flatnonzero(gdrv > 0):
+                    shift0[lc[1][lc[0][ln]:lc[0][ln + 1]]] = vsrc[ln] - x1[fs["pads"][ln]]
             if self._cluster:
                 cptr, cnodes, gptr, cgate, csign, cid, nlines = self._clusters(gdrv == 0)
             else:
@@ -1889,7 +1902,7 @@ class Crossbar:
                            self._tol, 100, self._theta_t, self._reuse, fs["Lp"], fs["Parent"], fs["Li"], Lx, D, Y,
                            Rp, Ri, Rpos, mark, tolg,
                            fs["ia"], fs["ib"], fs["ic"], fs["id"], fs["pads"], pix_k, pad_k, iters,
-                           cptr, cnodes, gptr, cgate, csign, cid, nlines, self._cthr, self._predict)
+                           cptr, cnodes, gptr, cgate, csign, cid, nlines, self._cthr, int(self._predict), shift0)
             if rc != 0:
                 raise _FastSolverError(f"fast solver: {'zero pivot' if rc == -1 else 'Newton did not converge'} "
                                    f"in schedule step {k}; use method='reference'")

@@ -564,7 +564,7 @@ def test_chord_newton_with_island_solves_matches_the_former_newton():
     g = ArrayGeometry(rows=8, cols=8)
     V = demo_patterns(g.shape)["IV"]
     new, old = Crossbar(g), Crossbar(g)
-    for k, v in dict(_theta_t=0.1, _reuse=False, _tol=1e-9, _cluster=False, _predict=False).items():
+    for k, v in dict(_theta_t=0.1, _reuse=False, _tol=1e-9, _cluster=False, _predict=0, _preset=False).items():
         setattr(old, k, v)
     sch = progressive(V, dwell=3.0, offset=new.level_offset(3.0))
     a, b = new.simulate(sch), old.simulate(sch)
