@@ -55,7 +55,7 @@ matrix ``G + alpha C / h + drivers + diag(gate conductances)`` is symmetric posi
 with one sparsity pattern, ordered (minimum degree or a geometric nested dissection on the pixel
 grid, whichever needs fewer flops) and analysed once per Crossbar, so an iteration is a compiled
 numeric sparse LDL^T (numba; with the gap faces ~0.11 M flops at 12 x 12, 1.3 M at 24 x 24, where
-minimum degree needed 18 M) and a solve; the factors are reused while Newton contracts more than 10 x per iteration, and
+minimum degree needed 18 M) and a solve; the factors are reused while Newton contracts more than 10 x per iteration (3 x in the transient), and
 every gate is implicit. The numeric LDL^T follows precomputed row patterns of L (the position of every
 entry, no elimination-tree walk), and after the first iteration of a time step a refactorisation is
 **partial**: only the rows of L above the gates whose conductance changed (their elimination-tree
@@ -67,7 +67,7 @@ their sources) and from the polynomial extrapolation of the last states inside a
 cubic), and shifts every pixel island (the stack between its two
 gates) and every floating line by the 1-D solve of its own net current (:func:`_cluster_shift`): those nodes hang
 from the rest only through gates in the sharp dead band, which the full Newton approached by ~w per iteration
-(the ~30 iterations after each switch); it stops at 1e-7 V. At 24 x 24: ~0.1 x the factorisation work and 2 x less
+(the ~30 iterations after each switch); it stops at 1e-7 V. At 24 x 24: 0.22 x the rows of L refactorised, 2.2 x less
 CPU than the former Newton, within ~1e-7 V of it (docs/benchmarks/circuit.md). ``method="reference"`` keeps the former solver (below); the two agree
 within ~5e-5 V on PS and DPA frames (tests), the reference's lag of the non-conducting gates.
 
