@@ -105,7 +105,8 @@ def test_closed_loop_reduces_rmse_on_a_different_unit(plate_model, target):
     dev = _device(unit=3)
     r = closed_loop(t, dev, plate_model, n_iter=3, measure="grid")
     assert isinstance(r, ClosedLoopResult)
-    assert r.V.shape == (4, 6, 6) and r.measured.shape == (4, 20, 20) and r.rmse.shape == (4,)
+    k = 4 + (r.reapplied is not None)           # open loop, 3 corrections [, the best re-applied]
+    assert r.n_iter == 3 and r.V.shape == (k, 6, 6) and r.measured.shape == (k, 20, 20) and r.rmse.shape == (k,)
     # the model alone reaches far better than the open-loop measurement: the device differs
     model_rmse = np.sqrt(np.mean((r.predicted[0] - t) ** 2))
     assert r.open_loop_rmse > 1.5 * model_rmse
@@ -629,3 +630,108 @@ def test_trust_region_bounds_the_predicted_change_and_step_back_leaves_a_jumped_
     with pytest.raises(ValueError, match="trust"):
         closed_loop(t, _Bistable(plate_model), plate_model, n_iter=1, measure="grid", plan=lambda V: V, trust=-1.0)
 
+
+
+class _LinearDevice:
+    """A device whose surface is a known linear map of the applied voltages, not the model's:
+    pixels wired in another order (two swapped pairs) and per-pixel gains 0.6-1.4."""
+
+    def __init__(self, model, geometry):
+        self.geometry, self.V, self.resets, self.applied = geometry, np.zeros(geometry.shape), 0, 0
+        perm = np.arange(geometry.rows * geometry.cols)
+        perm[[0, 1]], perm[[7, 8]] = perm[[1, 0]], perm[[8, 7]]
+        gains = np.array([1.4, 0.6, 1.0, 1.3, 0.8, 1.0, 0.7, 1.2, 1.0])
+        self.A = model.G[:, perm] * gains[None, :]
+
+    def reset(self):
+        self.V = np.zeros(self.geometry.shape)
+        self.resets += 1
+
+    def apply(self, V):
+        self.V = np.asarray(V, float)
+        self.applied += 1
+
+    def measure_grid(self, n):
+        return (self.A @ self.V.ravel()).reshape(n, n)
+
+
+def _linear_case():
+    g = ArrayGeometry(rows=3, cols=3)
+    model = PlateSurrogate(g, n=12, m=23)
+    Vt = np.random.default_rng(1).uniform(0.1, 0.4, g.shape)
+    dev = _LinearDevice(model, g)
+    return g, model, dev, (dev.A @ Vt.ravel()).reshape(12, 12)
+
+
+def test_broyden_update_learns_the_device_where_the_plain_step_stalls():
+    """On a device whose response is a known linear map different from the model's, the plain
+    step converges to the model's fixed point slowly or not at all; the Broyden-updated Jacobian
+    (``update="broyden"``) learns the measured changes and reaches the target."""
+    g, model, dev, t = _linear_case()
+    plain = closed_loop(t, dev, model, 5, measure="grid", plan=lambda V: V, update=None, keep_best=False)
+    bro = closed_loop(t, _LinearDevice(model, g), model, 5, measure="grid", plan=lambda V: V, update="broyden",
+                      keep_best=False)
+    assert plain.info["update"] is None and bro.info["update"] == "broyden"
+    assert len(bro.info["broyden_updates"]) == 5 and max(bro.info["broyden_updates"]) > 0
+    assert plain.rmse[1:].min() > 0.5 * plain.open_loop_rmse, plain.summary()
+    assert bro.final_rmse < 0.35 * bro.open_loop_rmse, bro.summary()
+    assert all(c.satisfied for c in bro.constraints)
+    # the update is the secant condition: the updated Jacobian reproduces a measured change
+    from parmslab.feedback.loop import BROYDEN_DELTA, _broyden
+    J = model.G.copy()
+    dV = np.full(g.shape, 0.3)
+    dz = (dev.A @ dV.ravel()).reshape(12, 12)
+    J1, rel = _broyden(J, dV, dz)
+    d = dV.ravel()
+    assert rel > 0
+    np.testing.assert_allclose(J1 @ d - J @ d, (dz.ravel() - J @ d) * (d @ d) / (d @ d + BROYDEN_DELTA ** 2))
+    assert _broyden(J, np.full(g.shape, 1e-4), dz)[1] == 0.0          # a tiny step is skipped
+    with pytest.raises(ValueError, match="update"):
+        closed_loop(t, dev, model, 1, measure="grid", plan=lambda V: V, update="secant")
+    with pytest.raises(ValueError, match="identify"):
+        closed_loop(t, dev, model, 1, measure="grid", plan=lambda V: V, update="broyden", identify=True)
+
+
+def test_keep_best_ends_on_the_best_measured_voltages():
+    """When the last correction is not the best, the best voltages are applied again (from a
+    reset) and the result says so; the final state is then the best one."""
+    g, model, dev, t = _linear_case()
+    runs = {kb: closed_loop(t, _LinearDevice(model, g), model, 3, measure="grid", plan=lambda V: V, update=None,
+                            keep_best=kb)
+            for kb in (False, True)}
+    off, on = runs[False], runs[True]
+    np.testing.assert_allclose(on.rmse[:4], off.rmse)                   # the same run up to there
+    j = int(np.argmin(off.rmse))
+    assert j < 3, "this case should end worse than its best (else the test does not test)"
+    assert off.reapplied is None and off.info["final"] == "last correction" and off.final_from == 3
+    assert on.reapplied == j and on.final_from == j and on.info["final"] == f"re-applied iteration {j}"
+    assert on.n_iter == 3 and len(on.rmse) == 5 and on.final == 4 and on.best == j
+    np.testing.assert_allclose(on.V[-1], on.V[j])
+    assert on.final_rmse == pytest.approx(off.rmse[j])                  # a noise-free device: the same surface
+    assert "re-applied" in on.summary()
+    r = closed_loop(t, _LinearDevice(model, g), model, 3, measure="grid", plan=lambda V: V, update="broyden")
+    if r.rmse[-1] == r.rmse.min():
+        assert r.reapplied is None and r.final_from == r.final
+
+
+def test_closed_loop_on_the_fem_device_halves_a_reachable_target():
+    """A reachable target on the FEM-shaped device (3 x 3 pixels, unit 1, ideal electronics):
+    the nominal FEM's surface at known voltages (a cylinder-like gradient 0.2-0.7 V, one branch),
+    which the unit (gain spread, +0.03 V pre-curvature, pixels charged to ~0.72 of the level in
+    one frame) makes only after corrections. From those voltages, 3 corrections at least halve
+    the RMSE, with the default controller (the plate surrogate, Broyden-updated) and with the
+    nominal FEM's exact Jacobian. (A pattern near the sheet's bifurcation, e.g. random
+    0.15-0.45 V, jumps branches between nearby voltages from flat, and at 0.05-0.2 V the open
+    loop is already at the 0.1 mm measurement noise: neither is a test of the loop.)"""
+    from parmslab.feedback import demo_device
+    from parmslab.fem import FEMForward
+    g = ArrayGeometry(rows=3, cols=3)
+    Vt = np.array([[0.7, 0.45, 0.2]] * 3)
+    t = FEMForward(g, 20).predict(Vt)
+    assert np.ptp(t) > 3.0                               # mm: a real shape, not noise
+    for model, kw in ((PlateSurrogate(g, n=20), {}), (FEMForward(g, 20), dict(update=None))):
+        dev = demo_device("ideal", unit=1, shape="fem", camera=None, geometry=g)
+        r = closed_loop(t, dev, model, 3, V0=Vt, measure="grid", **kw)
+        assert r.open_loop_rmse > 0.3, r.summary()      # the unit differs: the open loop misses
+        assert r.n_iter == 3 and all(c.satisfied for c in r.constraints)
+        assert r.improvement <= 0.5, (type(model).__name__, r.summary())

@@ -72,12 +72,12 @@ from .demos import (ForwardDemo, InverseStep, closed_loop_demo, closed_loop_tabl
                     inverse_demo, random_voltages, reference_surface)
 from .drive import DRIVE_MARGIN, device_offset, level_window, measure_camera
 from .identification import Achievable, DeviceResponse, UnitEstimate, achievable, equivalent_voltages
-from .loop import closed_loop, open_loop
+from .loop import BROYDEN_DELTA, closed_loop, open_loop
 from .result import ClosedLoopResult
 from .steps import _CROSS, _MOVE_TOL, _clip_model, _moves, _ratchet_step, dls_step, model_jacobian
 from .surrogates import Array, PlateSurrogate, Voltages, _predict, demo_forward_model, forward_geometry, plate_influence
 
-__all__ = ["closed_loop", "ClosedLoopResult", "model_jacobian", "dls_step", "device_offset", "measure_camera",
+__all__ = ["closed_loop", "ClosedLoopResult", "BROYDEN_DELTA", "model_jacobian", "dls_step", "device_offset", "measure_camera",
            "UnitEstimate", "equivalent_voltages", "DeviceResponse", "Achievable", "achievable", "level_window",
            "closed_loop_demo", "closed_loop_table",
            "PlateSurrogate", "demo_forward_model", "open_loop", "random_voltages", "demo_device",

@@ -87,15 +87,27 @@ def closed_loop(target: ArrayLike, device: Any, forward_model: Any, n_iter: int 
                 frames: int = 1, safeguard: bool = True, identify: Optional[bool] = None,
                 estimate: Optional[UnitEstimate] = None, ratchet: Optional[bool] = None,
                 floor: Union[None, float, str] = None, trust: Union[None, float, str] = "auto",
-                step_back: bool = True) -> ClosedLoopResult:
+                step_back: bool = True, update: Optional[str] = "auto",
+                keep_best: bool = True) -> ClosedLoopResult:
     """Measure, compare with the target, correct through the forward model's Jacobian, repeat.
 
-    **Default** (``reset="auto"``, ``identify=None``): on a device that can reset
-    (``device.reset()``: discharge the pixels, flatten the sheet) every application
-    starts from a reset and the correction is the plain damped least-squares step
-    through the model's Jacobian from the best voltages so far (``reset="each",
-    identify=False``); on a device that cannot, the device state is carried and the
-    unit is identified (``reset=False, identify=True``). Chosen from the FEM-device study
+    **Default** (``reset="auto"``, ``identify=None``, ``update="auto"``, ``keep_best=True``):
+    on a device that can reset (``device.reset()``: discharge the pixels, flatten the
+    sheet) every application starts from a reset and the correction is the plain damped
+    least-squares step from the best voltages so far through the model's Jacobian,
+    Broyden-updated from every measured change (``reset="each", identify=False,
+    update="broyden"``), and the loop ends on the best voltages (re-applied when the last
+    correction was worse); on a device that cannot, the device state is carried and the
+    unit is identified (``reset=False, identify=True``). The Broyden update was chosen on the
+    FEM device (docs/benchmarks/closed_loop_fem.md, session 7: unit 1, six demo targets x
+    ideal and dead-band electronics, plate-model controller, keep-best in both): final /
+    open-loop RMSE lower than without it on 6 of 12 runs, higher by 0.01 on 4, equal on 2; the
+    fair criterion met on 5 of 12 against 3. The nominal FEM's exact Jacobian
+    (:class:`parmslab.fem.FEMForward` as the model) was not better there (best on one wave,
+    worst on the dome, 2-5x the time): it describes the nominal sheet at the commanded
+    voltages, not the unit, whose pixels reach about 0.7 of the level in one frame and whose
+    sheet, ramped from flat, changes branch between nearby voltages. Reset-each was chosen
+    from the session-6 study
     (docs/benchmarks/closed_loop_fem.md: unit 1, plate-model controller, six demo targets,
     ideal and dead-band electronics): reset-each ended worse than its open loop in 1 of 12
     runs, the identified loop that carries the state in 4 of 12 (a multistable sheet's
@@ -188,7 +200,8 @@ def closed_loop(target: ArrayLike, device: Any, forward_model: Any, n_iter: int 
         Trust region on the *predicted* shape change of each correction, mm (the largest
         ``|J dV|`` over the grid): a longer correction is shortened to it. The radius
         grows (x2, up to 4x its start) when the measured change followed the prediction
-        (within half its size) and the error fell, and halves when it did not. This is
+        (within half its size) and the error fell as predicted (at least 3/4 of the predicted
+        drop), and halves when the error fell by less than 1/4 of the predicted drop. This is
         what keeps a correction on a multistable sheet from carrying it across a
         bifurcation on a linear prediction. ``"auto"``: twice the open-loop RMSE, at
         least 1 mm; None: no trust region (the step is only damped).
@@ -199,6 +212,37 @@ def closed_loop(target: ArrayLike, device: Any, forward_model: Any, n_iter: int 
         far again, then continue from there with half the trust radius. Applies only
         with ``reset`` in (True, False) and a device with ``reset``; each step back is
         one more application (counted in the result's iterations).
+    update : {"auto", "broyden", None}
+        How the correction's Jacobian is obtained (plain scheme, ``identify=False``, only).
+        ``"auto"`` (default): ``"broyden"`` when every application starts from a reset
+        (``reset="each"`` on a device with ``reset``) and ``identify`` is off, else None.
+        None: the forward model's Jacobian at the voltages the step starts from, every
+        correction (:func:`model_jacobian`; exact for a model with ``jacobian``, e.g.
+        :class:`parmslab.fem.FEMForward`). ``"broyden"``: the model's Jacobian once (at the
+        open-loop voltages), then a rank-1 "good Broyden" update from every measured change
+        ``dz`` for the applied change ``dV`` (from the voltages the step started from, measured
+        there)::
+
+            J <- J + (dz - J dV) dV^T / (dV^T dV + delta^2),      delta = BROYDEN_DELTA V
+
+        so that ``J`` reproduces the measured change (the secant condition, damped for short
+        steps whose ``dz`` is mostly measurement noise; a change with ``|dV| < 1e-3`` V is
+        skipped; grid points without data in either measurement are not updated). The
+        device's own response is so learnt along the directions the loop has stepped. This is
+        consistent when every application starts from a reset (``reset="each"``: the
+        measured surface is then a function of the voltages); with the state carried it
+        mixes history into ``J``.
+    keep_best : bool
+        When every application starts from a reset (``reset="each"``) and the last one is not
+        the best measured one, apply the best voltages once more (after a reset) and measure:
+        the loop ends on the best surface it has seen (on a multistable sheet or with a noisy
+        measurement the re-application can differ a little). The re-application is the last
+        entry of the history and :attr:`ClosedLoopResult.reapplied` is the iteration whose
+        voltages it holds (None when the last correction was the best). With the state
+        carried from one application to the next the same voltages do not make the same
+        surface again (the identified loop's commands are relative to the state), so nothing is
+        re-applied: the final state is the last correction's, :attr:`ClosedLoopResult.best`
+        says which iteration was best.
 
     Returns
     -------
@@ -263,6 +307,13 @@ def closed_loop(target: ArrayLike, device: Any, forward_model: Any, n_iter: int 
             raise ValueError(f"trust must be a radius in mm (> 0), 'auto' or None, got {trust!r}")
     elif trust is not None and not (isinstance(trust, (int, float)) and math.isfinite(trust) and trust > 0):
         raise ValueError(f"trust must be a radius in mm (> 0), 'auto' or None, got {trust!r}")
+    if update == "auto":
+        update = "broyden" if (reset == "each" and hasattr(device, "reset") and not identify) else None
+    elif update not in (None, "broyden"):
+        raise ValueError(f"update must be 'auto', 'broyden' or None, got {update!r}")
+    if update is not None and identify:
+        raise ValueError("update='broyden' is for the plain scheme (identify=False): the identified loop "
+                         "scales the model's Jacobian by the identified gains")
     if isinstance(floor, str):
         if floor != "device":
             raise ValueError(f"floor must be a number (mm), 'device' or None, got {floor!r}")
@@ -313,7 +364,7 @@ def closed_loop(target: ArrayLike, device: Any, forward_model: Any, n_iter: int 
     reports: list[ConstraintReport] = []
     info = {"window_V": (vmin, vmax), "frames": frames, "reset": reset, "safeguard": safeguard,
             "trust": trust, "trust_mm": [], "step_backs": [], "predicted_change_mm": [], "step_back": step_back,
-            "damping": damping, "gain": gain, "offset_V": offset, "dwell_s": dwell, "identify": identify, "ratchet": ratchet,
+            "damping": damping, "gain": gain, "update": update, "broyden_updates": [], "keep_best": bool(keep_best), "offset_V": offset, "dwell_s": dwell, "identify": identify, "ratchet": ratchet,
             "measure": measure if isinstance(measure, str) else getattr(measure, "__name__", "callable")}
     # every application from a reset: u_next = gain V + bias from the same start, the memory has no
     # data (it multiplies the flat start) and would only shrink the gains' range; it is held at 0
@@ -326,7 +377,7 @@ def closed_loop(target: ArrayLike, device: Any, forward_model: Any, n_iter: int 
             return None
         return ClosedLoopResult(t, np.array(Vs[:k]), np.array(zs), np.array(preds[:k]), np.array(rmses),
                                 np.array(maes), reports[:k], time.perf_counter() - t0, info, floor_mm,
-                                est if identify else None)
+                                est if identify else None, reapplied)
 
     def checked(z, k):
         z = np.asarray(z, dtype=float)
@@ -366,6 +417,9 @@ def closed_loop(target: ArrayLike, device: Any, forward_model: Any, n_iter: int 
     z_pred = None                    # predicted next measurement, (n, n) mm
     step_size = pred_red = rm_ref = 0.0   # its largest predicted change, mm; predicted drop of RMSE^2, mm^2
     can_step_back = bool(step_back) and reset in (True, False) and hasattr(device, "reset")
+    J_b = None                       # the Broyden-updated Jacobian (update="broyden")
+    secant_from = None               # (V, measured z) the last correction was taken from
+    reapplied = None
     for k in range(n_iter + 1):
         rep = check_constraints(V, vmin, vmax, neighbour_limit)
         if not rep.satisfied:  # cannot happen after the projection; never send it
@@ -387,6 +441,7 @@ def closed_loop(target: ArrayLike, device: Any, forward_model: Any, n_iter: int 
         # trust region: did the sheet follow the last correction's prediction?
         jumped = False
         rho = None
+        miss = math.inf
         if z_pred is not None:
             both = ok & np.isfinite(z_pred)
             miss = float(np.max(np.abs(z - z_pred)[both])) if both.any() else math.inf
@@ -398,6 +453,9 @@ def closed_loop(target: ArrayLike, device: Any, forward_model: Any, n_iter: int 
             jumped = rmses[-1] > 1.25 * best[2] and rho < 0
             info.setdefault("prediction_miss_mm", []).append(miss)
             info["predicted_change_mm"].append(step_size)
+        if J_b is not None and secant_from is not None:
+            J_b, rel = _broyden(J_b, V - secant_from[0], z - secant_from[1])
+            info["broyden_updates"].append(rel)
         if identify and not jumped:      # a jump to another shape says nothing about the pixels' gains
             u_k = equivalent_voltages(forward_model, z, u0=u_prev)
             u_from = u_start if reset == "each" else u_prev
@@ -412,7 +470,7 @@ def closed_loop(target: ArrayLike, device: Any, forward_model: Any, n_iter: int 
             elif rho is not None:
                 if rho < 0.25:
                     radius *= 0.5
-                elif rho > 0.75 and step_size >= 0.9 * radius:
+                elif rho > 0.75 and step_size >= 0.9 * radius and miss <= 0.5 * step_size:
                     radius = min(4.0 * radius0, 2.0 * radius)
             info["trust_mm"].append(radius)
         z_now, rm_now = z, rmses[-1]
@@ -460,8 +518,14 @@ def closed_loop(target: ArrayLike, device: Any, forward_model: Any, n_iter: int 
                 return Vn
         else:
             Vb, zb, _ = best if safeguard else (V, z_now, None)
-            J = model_jacobian(forward_model, Vb)
+            if update == "broyden":
+                if J_b is None:
+                    J_b = model_jacobian(forward_model, Vb)
+                J = J_b
+            else:
+                J = model_jacobian(forward_model, Vb)
             v_from, z_ref = Vb, zb
+            secant_from = (Vb.copy(), np.asarray(zb, float).copy())
 
             def correction(sg):
                 return dls_step(J, t - zb, Vb, damping=damping, weights=weights, vmin=vmin, vmax=vmax,
@@ -492,5 +556,48 @@ def closed_loop(target: ArrayLike, device: Any, forward_model: Any, n_iter: int 
         okp = ok & np.isfinite(z_pred)
         rm_ref = rm_now if identify else best[2]
         pred_red = rm_ref ** 2 - float(np.mean((z_pred - t)[okp] ** 2)) if okp.any() else 0.0
+    if keep_best and reset == "each" and hasattr(device, "reset"):
+        j = int(np.argmin(rmses))
+        if rmses[-1] > rmses[j]:
+            # end on the best surface seen: its voltages once more, from a reset when the device has one
+            Vr = Vs[j].copy()
+
+            def reapply():
+                device.reset()
+                return apply_and_measure(Vr)
+            reapplied = j
+            k_re = len(zs)
+            z = checked(device_call(k_re, reapply), k_re)
+            ok = np.isfinite(z)
+            Vs.append(Vr)
+            reports.append(check_constraints(Vr, vmin, vmax, neighbour_limit))
+            preds.append(np.asarray(preds[j]).copy())
+            zs.append(z)
+            rmses.append(float(np.sqrt(np.mean((z - t)[ok] ** 2))))
+            maes.append(float(np.mean(np.abs((z - t)[ok]))))
+    info["final"] = "last correction" if reapplied is None else f"re-applied iteration {reapplied}"
     return ClosedLoopResult(t, np.array(Vs), np.array(zs), np.array(preds), np.array(rmses), np.array(maes),
-                            reports, time.perf_counter() - t0, info, floor_mm, est if identify else None)
+                            reports, time.perf_counter() - t0, info, floor_mm, est if identify else None,
+                            reapplied)
+
+
+BROYDEN_DELTA = 0.02
+"""V: the damping length of :func:`closed_loop`'s Broyden update (``update="broyden"``): a
+voltage change much shorter than it moves the Jacobian by less than its full secant
+correction (the measured change of a short step is mostly noise: the FEM device's grid
+measurement has 0.1 mm of noise, a typical column of the Jacobian 1-10 mm/V)."""
+
+
+def _broyden(J: Array, dV: Array, dz: Array) -> tuple[Array, float]:
+    """The damped good-Broyden update of ``J`` (m, k) from a voltage change ``dV`` (rows, cols)
+    and its measured surface change ``dz`` (n, n), mm (NaN: no data, that grid row is not
+    updated); returns the new ``J`` and the update's size relative to ``||J||`` (0: skipped)."""
+    d = np.asarray(dV, float).ravel()
+    y = np.asarray(dz, float).ravel()
+    nd = float(d @ d)
+    if math.sqrt(nd) < 1e-3:
+        return J, 0.0
+    ok = np.isfinite(y)
+    r = np.where(ok, y - np.where(ok, J @ d, 0.0), 0.0)
+    U = np.outer(r, d) / (nd + BROYDEN_DELTA ** 2)
+    return J + U, float(np.linalg.norm(U) / max(np.linalg.norm(J), 1e-300))

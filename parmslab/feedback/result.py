@@ -35,7 +35,17 @@ class ClosedLoopResult:
     seconds : float
         Wall time of the run, s.
     info : dict
-        Settings (damping, gain, offset, measurement).
+        Settings (damping, gain, offset, measurement); ``info["final"]`` says what the
+        final state is ("last correction" or "re-applied iteration j").
+    floor : float
+        The target's achievable floor, mm (NaN: not given).
+    estimate : UnitEstimate or None
+        The identified unit (identified loop only).
+    reapplied : int or None
+        With ``closed_loop(keep_best=True)``: the iteration whose voltages were applied once
+        more at the end because the last correction was not the best (the history's last
+        entry is that re-application, the final state); None when the last correction was
+        the best (or ``keep_best=False``).
 
     Examples
     --------
@@ -57,11 +67,23 @@ class ClosedLoopResult:
     info: dict[str, Any] = field(default_factory=dict)
     floor: float = float("nan")
     estimate: Any = None
+    reapplied: Any = None
 
     @property
     def n_iter(self) -> int:
-        """Corrections made (iterations after the open loop)."""
+        """Corrections made (iterations after the open loop; a re-application of the best is not one)."""
+        return len(self.rmse) - 1 - (self.reapplied is not None)
+
+    @property
+    def final(self) -> int:
+        """Index of the final state in the history (the last entry): the last correction, or the
+        re-applied best voltages (:attr:`reapplied`)."""
         return len(self.rmse) - 1
+
+    @property
+    def final_from(self) -> int:
+        """The iteration whose voltages the final state holds (:attr:`reapplied`, else the last)."""
+        return self.final if self.reapplied is None else int(self.reapplied)
 
     @property
     def open_loop_rmse(self) -> float:
@@ -70,7 +92,7 @@ class ClosedLoopResult:
 
     @property
     def final_rmse(self) -> float:
-        """RMSE after the last correction, mm."""
+        """RMSE of the final state, mm: after the last correction, or of the re-applied best voltages."""
         return float(self.rmse[-1])
 
     @property
@@ -80,8 +102,9 @@ class ClosedLoopResult:
 
     @property
     def best(self) -> int:
-        """Iteration with the lowest measured RMSE."""
-        return int(np.argmin(self.rmse))
+        """Iteration with the lowest measured RMSE (over the corrections, not the re-application)."""
+        k = len(self.rmse) - (self.reapplied is not None)
+        return int(np.argmin(self.rmse[:k]))
 
     @property
     def excess(self) -> Array:
@@ -106,6 +129,8 @@ class ClosedLoopResult:
         steps = ", ".join(f"{r:.2f}" for r in self.rmse)
         s = (f"RMSE per iteration [{steps}] mm: open loop {self.open_loop_rmse:.2f} mm -> "
              f"{self.final_rmse:.2f} mm after {self.n_iter} corrections ({100 * self.improvement:.0f} %)")
+        if self.reapplied is not None:
+            s += f" (final: iteration {self.reapplied}'s voltages re-applied)"
         if math.isfinite(self.floor):
             s += (f"; floor {self.floor:.2f} mm, excess {self.excess[0]:.2f} -> {self.excess[-1]:.2f} mm "
                   f"({100 * self.fair_improvement:.0f} %)")
