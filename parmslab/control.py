@@ -918,14 +918,20 @@ def inverse(
     symmetry : {None, "none", "mirror", "d4"}
         The mirror group the objective averages the forward model over
         (:class:`~parmslab.models.SymmetrisedModule`). None (default): the forward model's own
-        ``symmetry``, or, when that is "none", the group its training data were augmented
-        with (metadata ``augment``; the shipped model: d4), because such a model is meant to
-        be equivariant and the optimiser otherwise exploits its asymmetric errors. Measured
-        by FEM re-simulation of the optimised voltages (``benchmarks/bench_resimulation.py``,
-        with the 2-member ensemble that is now ``data/models/forward_teacher.pt``): the 6 library
-        targets 2.53 -> 1.73 mm mean RMSE, 6 held-out test samples 1.07 -> 1.35 (noisy: the FEM's
-        branches); with the shipped distilled forward (averaged): 1.80 and 0.99 mm. "none" uses
-        the bare network (several times faster).
+        ``symmetry``; when that is "none", the bare network if it is a student distilled with
+        its symmetrised teacher's slopes (metadata ``distilled``: ``teacher_symmetry`` and
+        ``sobolev > 0``; the shipped model since 2026-12-17: its Jacobian is within 10 % of its
+        own d4 average's, against 29 % for the student distilled on values only), else the
+        group its training data were augmented with (metadata ``augment``), because such a
+        model is meant to be equivariant and the optimiser otherwise exploits its asymmetric
+        errors. Measured by FEM re-simulation of the optimised voltages
+        (``benchmarks/bench_resimulation.py``; 6 library targets / 6 held-out test samples, mean
+        RMSE in mm; noisy: the FEM's branches move single targets by 1 mm between variants):
+        the 2-member ensemble (now ``forward_teacher.pt``), SLSQP, bare 2.53 / 1.07, d4 1.73 /
+        1.35; the value-distilled student, SLSQP, d4 1.80 / 0.99, bare 2.30 / 0.85, and with the
+        Gauss-Newton solver d4 2.03 / 0.97; the slope-distilled student (shipped), Gauss-Newton,
+        bare 2.07 / 0.97 (the default), d4 2.02 / 1.13. The group average costs G evaluations
+        per objective (d4: 8, about 4 x the time of the bare network here).
     solver : {"gn", "slsqp"}
         ``"optimise"``'s algorithm. ``"gn"`` (default): constrained Gauss-Newton with a trust
         region and a structured secant term (:func:`_solve_gn`), one exact Jacobian of the
@@ -981,6 +987,9 @@ def _objective_group(forward, symmetry: str | None) -> str:
     if own != "none":
         return own
     meta = getattr(forward, "metadata", None) or {}
+    dist = meta.get("distilled") or {}
+    if dist.get("teacher_symmetry") in ("mirror", "d4") and float(dist.get("sobolev") or 0) > 0:
+        return "none"     # trained to the group average's values and slopes: it already is one, nearly
     aug = meta.get("augment") or (meta.get("dataset") or {}).get("augment")
     return aug if aug in ("mirror", "d4") else "none"
 

@@ -240,6 +240,11 @@ def test_optimisation_averages_a_mirror_augmented_forward_model_over_its_group()
     net = _numpy_net(f, "d4")
     assert np.allclose(sym.surface.ravel(), net.forward(sym.V.ravel())[0], atol=1e-5)
     assert f.symmetry == "none"
+    # a student distilled with its symmetrised teacher's slopes is used bare; on values alone it is not
+    f.metadata["distilled"] = {"teacher_symmetry": "d4", "sobolev": 1.0}
+    assert _objective_group(f, None) == "none" and _objective_group(f, "d4") == "d4"
+    f.metadata["distilled"] = {"teacher_symmetry": "d4", "sobolev": 0.0}
+    assert _objective_group(f, None) == "d4"
     f.symmetry = "mirror"                                   # the model's own group wins
     assert _objective_group(f, None) == "mirror"
     with pytest.raises(ValueError, match="symmetry must be None or one of"):

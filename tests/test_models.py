@@ -268,6 +268,14 @@ def test_cli_trains_and_ships_from_hdf5(tmp_path, data):
     assert m3["evaluation"]["forward_r2"] == pytest.approx(st.score(d.V[te], d.surface("z")[te]), rel=1e-6)
     assert m3["rescored"][-1]["before"] == m2["evaluation"] and "distill" in (out / "README.md").read_text()
     assert load_model(out / "forward_teacher.pt").symmetry == "d4"          # the teacher as it was shipped
+    # a second distillation (with the teacher's slopes) replaces the first in the remake chain
+    assert main(["distill", "--models", str(out), "--synthetic", "100", "--no-progress", "--sobolev", "1",
+                 "--jacobian-samples", "50"]) == 0
+    m4 = json.loads((out / "metrics.json").read_text())
+    lines = [r["command"] for r in m4["rescored"]]
+    assert sum(" distill " in f" {c} " for c in lines) == 1 and "--sobolev 1" in lines[-1]
+    assert m4["superseded"][0]["command"].endswith("--synthetic 100 --no-progress")
+    assert load_model(out / "forward.pt").metadata["distilled"]["n_jacobian"] == 50
     with pytest.raises(FileNotFoundError):
         load_fem_data(tmp_path / "nothing_here")
     # Sobolev training from the CLI: refused without stored Jacobians, used with them

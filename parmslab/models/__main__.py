@@ -143,7 +143,7 @@ def cmd_train(args) -> int:
     results = {"evaluation": ev.as_dict(), "n_train": int(len(tr)), "n_test": int(len(te)),
                "augment": args.augment, "symmetry": prov["symmetry"], "n_train_augmented": int(len(Vf) + len(Vv)),
                "provisional": provisional, "note": note, "seconds": time.perf_counter() - t0,
-               "command": "python -m parmslab.models " + " ".join(sys.argv[1:]),
+               "command": _command(args),
                "test_indices": [int(i) for i in te], "dataset": prov}
     meta = {"provisional": provisional, "note": note, "test_metrics": ev.as_dict(),
             "command": results["command"], "augment": args.augment}
@@ -301,7 +301,7 @@ def cmd_spread(args) -> int:
                      "solves": args.count + 1})
         print(json.dumps(rows[-1]["rmse"]), f"range {rows[-1]['height_range']:.1f} mm", flush=True)
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.out).write_text(json.dumps({"command": "python -m parmslab.models " + " ".join(sys.argv[1:]),
+        Path(args.out).write_text(json.dumps({"command": _command(args),
                                               "samples": rows}, indent=1) + "\n")
     return 0
 
@@ -359,7 +359,7 @@ def cmd_rescore(args) -> int:
     before = res["evaluation"]
     fwd.symmetry, inv.symmetry = args.forward, args.inverse
     ev = evaluate(fwd, data.V[te], data.U[te], inv).as_dict()
-    cmd = "python -m parmslab.models " + " ".join(sys.argv[1:])
+    cmd = _command(args)
     res["evaluation"] = ev
     res["symmetry"] = {"forward": args.forward, "inverse": args.inverse}
     res.setdefault("rescored", []).append({"command": cmd, "before": before, "after": ev,
@@ -403,7 +403,7 @@ def cmd_distill(args) -> int:
     inv = load_model(d / "inverse.pt")
     before = res["evaluation"]
     ev = evaluate(student, data.V[te], data.U[te], inv).as_dict()
-    cmd = "python -m parmslab.models " + " ".join(sys.argv[1:])
+    cmd = _command(args)
     for k in ("provisional", "note", "command", "augment"):
         if k in teacher.metadata:
             student.metadata[k] = teacher.metadata[k]
@@ -412,7 +412,11 @@ def cmd_distill(args) -> int:
     student.save(d / "forward.pt")
     res["evaluation"] = ev
     res["distilled"] = {**student.metadata["distilled"], "teacher_file": str(teacher_path)}
-    res.setdefault("rescored", []).append({"command": cmd, "before": before, "after": ev})
+    # a new distillation replaces the former student: its line leaves the remake chain
+    old = [r for r in res.get("rescored", []) if " distill " in f" {r['command']} "]
+    res["rescored"] = [r for r in res.get("rescored", []) if r not in old]
+    res.setdefault("superseded", []).extend(old)
+    res["rescored"].append({"command": cmd, "before": before, "after": ev})
     res["symmetry"] = {**(res.get("symmetry") or {}), "forward": student.symmetry}
     mpath.write_text(json.dumps(res, indent=2, default=str) + "\n")
     ck = d / ".checkpoints"
@@ -523,7 +527,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--models", default="data/models")
     p.set_defaults(func=cmd_evaluate)
     args = ap.parse_args(argv)
+    args.argv = list(sys.argv[1:] if argv is None else argv)
     return int(args.func(args))
+
+
+def _command(args) -> str:
+    """The command line of this run (the arguments ``main`` parsed, not the process's)."""
+    return "python -m parmslab.models " + " ".join(getattr(args, "argv", sys.argv[1:]))
 
 
 if __name__ == "__main__":

@@ -13,7 +13,10 @@ with early stopping on the FEM validation samples only (never on teacher labels)
 student is selected by how well it matches the FEM. Measured (shipped teacher: ensemble of 2,
 d4; 60 000 synthetic patterns; the 483 held-out FEM samples): a single network reaches forward
 R2 0.864, against 0.856 for the bare teacher and 0.869 for the symmetrised teacher, at half the
-bare teacher's cost per prediction.
+bare teacher's cost per prediction. With ``sobolev=1`` and the teacher's Jacobians at 10 000 of the
+synthetic patterns (the shipped forward model, 2026-12-17): R2 0.870, forward-model surface RMSE of
+the inverse's voltages 1.37 mm (1.44 on values alone), and its Jacobian within 10 % of its own d4
+average's (29 % on values alone), so an optimiser can use it bare.
 """
 
 from __future__ import annotations
