@@ -15,7 +15,13 @@ applied voltages among its starts (so the floor is at most what any run's voltag
 device's own response, ramped from flat). ``--floor=name:mm`` gives a floor measured before
 (the study then takes the smaller of it and a new one only when ``--refloor``), ``--reuse`` keeps
 runs already in the JSON (same code path: the variant's settings are stored with the run).
-Results go to docs/benchmarks/closed_loop_fem.json, rewritten after every run.
+Results go to docs/benchmarks/closed_loop_fem.json, rewritten after every run (session 6's runs,
+made before ``keep_best`` and the controller-model variants, are kept under ``session6``).
+
+Session 7 variants carry ``model`` (the controller: "plate" = ``demo_forward_model()``'s linear plate,
+"fem" = ``parmslab.fem.FEMForward(follow=True)``, the nominal FEM with its exact Jacobian, "mlp" = the
+shipped ForwardMLP) and ``V0`` ("plate": the plate's open-loop voltages for every model, so each
+target's open loop is the same application in every variant and only the corrections differ).
 """
 import json
 import math
@@ -37,7 +43,38 @@ VARIANTS = {
     # every application from a reset, the unit's per-pixel gain and offset identified (memory held at 0)
     "each_id": dict(reset="each", identify=True, trust="auto", step_back=True),
     "old": dict(reset=False, identify=True, trust=None, step_back=False),
+    # session 7: every application from a reset, plain steps, the best re-applied at the end; the
+    # controller's Jacobian from the plate, the nominal FEM (exact, at the step's voltages) or the
+    # shipped MLP, each either as is or Broyden-updated from the measured changes
+    "plate": dict(model="plate", V0="plate", reset="each", identify=False, update=None, keep_best=True),
+    "plate_broyden": dict(model="plate", V0="plate", reset="each", identify=False, update="broyden",
+                          keep_best=True),
+    "fem": dict(model="fem", V0="plate", reset="each", identify=False, update=None, keep_best=True),
+    "fem_broyden": dict(model="fem", V0="plate", reset="each", identify=False, update="broyden", keep_best=True),
+    "mlp_broyden": dict(model="mlp", V0="plate", reset="each", identify=False, update="broyden", keep_best=True),
+    "mlp": dict(model="mlp", V0="plate", reset="each", identify=False, update=None, keep_best=True),
 }
+
+
+def controller(kind, plate):
+    """The controller's forward model for a variant's ``model`` key."""
+    if kind == "plate":
+        return plate
+    if kind == "fem":
+        from parmslab.fem import FEMForward
+        return FEMForward(n=20, follow=True)
+    if kind == "mlp":
+        from parmslab.feedback import demo_forward_model
+        m, _ = demo_forward_model(min_r2=-math.inf)
+        return m
+    raise ValueError(kind)
+
+
+def plate_open_loop(t, dev, plate, dwell=3.0):
+    """The plate's open-loop voltages in the device's level window (what closed_loop's default computes)."""
+    from parmslab.feedback import device_offset, level_window, open_loop
+    lo, hi = level_window(dev, device_offset(dev, dwell))
+    return open_loop(t, plate, "optimise", vmin=lo, vmax=hi)
 PATH = "docs/benchmarks/closed_loop_fem.json"
 
 
@@ -55,12 +92,27 @@ def fair_fields(run, fl):
     run["raw"] = round(run["rmse"][-1] / run["rmse"][0], 3)
 
 
+TARGETS = ["dome", "saddle", "wave", "ridge", "letter_P", "letter_U"]
+
+
+def _steps(run):
+    r = [f"{x:.2f}" for x in run["rmse"]]
+    if run.get("reapplied") is not None:
+        return " -> ".join(r[:-1]) + f" [-> {r[-1]} (it. {run['reapplied']})]"
+    return " -> ".join(r)
+
+
 def table(out=None):
     """The markdown table of the JSON: per target and electronics, each variant's RMSEs, raw and fair ratios."""
     out = out or _load()
-    rows = ["| target | electronics | floor (mm) | variant | RMSE open -> 3 corrections (mm) | raw final/open | "
-            "fair | step backs | memory | s |", "| --- | --- | ---: | --- | --- | ---: | ---: | --- | ---: | ---: |"]
-    for key, run in out["runs"].items():
+    rows = ["| target | electronics | floor (mm) | variant | RMSE open -> 3 corrections [-> best re-applied] (mm) | "
+            "raw final/open | fair | step backs | memory | s |",
+            "| --- | --- | ---: | --- | --- | ---: | ---: | --- | ---: | ---: |"]
+    order = {v: i for i, v in enumerate(VARIANTS)}
+    keys = sorted(out["runs"], key=lambda k: (TARGETS.index(k.split(" ")[0]) if k.split(" ")[0] in TARGETS else 99,
+                                               k.split(" ")[1], order.get(k.split(" ")[2], 99)))
+    for key in keys:
+        run = out["runs"][key]
         name, el, vn = key.split(" ")
         if "rmse" not in run:
             rows.append(f"| {name} | {el} | | {vn} | error: {run.get('error')} | | | | | |")
@@ -69,7 +121,7 @@ def table(out=None):
         mem = "" if run.get("memory") is None else f"{run['memory']:.2f}"
         sb = ", ".join(f"at {int(k)}: {v:.2f}" for k, v in run.get("step_backs", [])) or "-"
         rows.append(f"| {name} | {el} | {run.get('floor', float('nan')):.3f} | {vn} | "
-                    f"{' -> '.join(f'{x:.2f}' for x in run['rmse'])} | {raw if raw is not None else ''} | "
+                    f"{_steps(run)} | {raw if raw is not None else ''} | "
                     f"{'**%.2f**' % fair if fair is not None and fair < 0.5 else fair} | {sb} | {mem} | "
                     f"{run.get('seconds', '')} |")
     return "\n".join(rows)
@@ -100,10 +152,14 @@ def main(argv):
     targets = load_all("data/targets")
     fwd, desc = demo_forward_model()
     out = _load()
-    out["conditions"] = dict(model=desc, unit=1, shape="fem", measure="grid", corrections=3,
-                             variants=VARIANTS, load=os.getloadavg(),
+    if "session6" not in out:          # the runs before keep_best / controller variants
+        out["session6"] = dict(conditions=out.get("conditions"), runs=out.get("runs", {}))
+        out["runs"] = {}
+    out["conditions"] = dict(plate_model=desc, unit=1, shape="fem", measure="grid", corrections=3,
+                             variants=VARIANTS, load_at_start=os.getloadavg(),
                              note="2 cores shared with the dataset generator (2 workers); this study "
-                                  "single-threaded at nice 0; wall seconds under that load")
+                                  "single-threaded at nice 0; wall seconds under that load (each run stores "
+                                  "its own load average)")
 
     def save():
         with open(PATH, "w") as f:
@@ -124,8 +180,12 @@ def main(argv):
                     continue
                 t0 = time.time()
                 dev = demo_device(el, unit=1, shape="fem", camera=None)
+                kw = dict(VARIANTS[vn])
+                model = controller(kw.pop("model", "plate"), fwd)
+                if kw.pop("V0", None) == "plate":
+                    kw["V0"] = plate_open_loop(t, dev, fwd)
                 try:
-                    r = closed_loop(t, dev, fwd, 3, measure="grid", **VARIANTS[vn])
+                    r = closed_loop(t, dev, model, 3, measure="grid", **kw)
                 except Exception as e:     # noqa: BLE001 - record and go on
                     print(key, "ERROR", repr(e), flush=True)
                     out["runs"][key] = dict(error=repr(e), settings=VARIANTS[vn])
@@ -140,7 +200,11 @@ def main(argv):
                                                                 float(r.estimate.gain.max())],
                     memory=None if r.estimate is None else float(r.estimate.memory),
                     seconds=round(time.time() - t0, 1), load=os.getloadavg()[0],
-                    V_open=np.round(r.V[0], 6).tolist(), V_best=np.round(r.V[int(np.argmin(r.rmse))], 6).tolist())
+                    V_open=np.round(r.V[0], 6).tolist(), V_best=np.round(r.V[int(np.argmin(r.rmse))], 6).tolist(),
+                    reapplied=getattr(r, "reapplied", None), best=int(r.best), final=r.info.get("final"),
+                    controller=type(model).__name__, model_solves=getattr(model, "solves", None),
+                    broyden_updates=[round(float(x), 4) for x in r.info.get("broyden_updates", [])],
+                    prediction_miss_mm=[round(float(x), 3) for x in r.info.get("prediction_miss_mm", [])])
                 if name in given:
                     fair_fields(out["runs"][key], given[name])
                 print(key, rm, "sb", r.info["step_backs"],
@@ -151,7 +215,9 @@ def main(argv):
         if not applied:         # runs reused: their best voltages are not stored, start from the defaults
             applied = None
         if name in given and not refloor:
-            out["floors"][name] = dict(rmse=given[name], start="given (measured before)", seconds=None)
+            if out["floors"].get(name, {}).get("rmse") is None or \
+                    abs(out["floors"][name]["rmse"] - given[name]) > 5e-4:    # keep a stored floor's record
+                out["floors"][name] = dict(rmse=given[name], start="given (measured before)", seconds=None)
             fl = given[name]
         else:
             t0 = time.time()
