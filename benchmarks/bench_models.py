@@ -93,7 +93,7 @@ def run() -> str:
     default_group = _objective_group(fwd, None)
     var_rows = []
     for solver in ("gn", "slsqp"):
-        for group in dict.fromkeys((default_group, "none")):
+        for group in dict.fromkeys((default_group, "none", "d4")):
             res = [timed(t, solver=solver, symmetry=group) for t in targets.values()]
             ct = np.array([c for _, _, c in res])
             lib = [r.residual_rmse for (r, _, _), k in zip(res, targets) if not k.startswith("reachable")]
