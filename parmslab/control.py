@@ -548,11 +548,7 @@ class _NumpySymmetric(_NumpyMLP):
                 T = tape[li].T[:, :, None] * T
                 li += 1
         M = net.ys[None, :, None] * np.transpose(T, (1, 0, 2)).astype(np.float64)   # (G, n_out, n_in)
-        J = 0.0
-        for g in range(G):                                           # g^-1 on the outputs, d(g x)/dx
-            Mg = (self.osg[g][:, None] * M[g])[self.oi[g], :]
-            J = J + (Mg * self.isg[g][None, :])[:, self.ji[g]]
-        return J / G
+        return self.sym.average_jacobians(M)
 
 
 class _NumpyObjective(_Objective):

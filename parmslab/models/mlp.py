@@ -222,14 +222,18 @@ class SymmetrisedModule(nn.Module):
     def jacobian(self, inner_jacobian: Callable[[Array], Array], x: Array) -> Array:
         """d f_s / d x (n_out, n_in) at a flat ``x`` from the inner network's Jacobian function."""
         ii, isg = self.in_idx.numpy(), self.in_sign.double().numpy()
-        oi, osg = self.out_inv.numpy(), self.out_sign.double().numpy()
-        ji = self.in_inv.numpy()
         x = np.asarray(x, dtype=float)
+        return self.average_jacobians([inner_jacobian(isg[g] * x[ii[g]]) for g in range(self.n_group)])
+
+    def average_jacobians(self, M) -> Array:
+        """d f_s / d x from the inner network's Jacobians ``M[g]`` (n_out, n_in) at the images
+        ``g x`` (in the group's order): ``mean_g g^-1 M[g] g``."""
+        isg, ji = self.in_sign.double().numpy(), self.in_inv.numpy()
+        oi, osg = self.out_inv.numpy(), self.out_sign.double().numpy()
         J = 0.0
         for g in range(self.n_group):
-            M = np.asarray(inner_jacobian(isg[g] * x[ii[g]]), dtype=float)
-            M = (osg[g][:, None] * M)[oi[g], :]                   # rows: g^-1 on the outputs
-            J = J + (M * isg[g][None, :])[:, ji[g]]                 # columns: d (g x) / d x
+            Mg = (osg[g][:, None] * np.asarray(M[g], dtype=float))[oi[g], :]   # rows: g^-1 on the outputs
+            J = J + (Mg * isg[g][None, :])[:, ji[g]]                           # columns: d (g x) / d x
         return J / self.n_group
 
 
