@@ -346,7 +346,8 @@ class _Objective:
 
     def __init__(self, module, target: Array, w: Array, free_offset: bool) -> None:
         self.m = module
-        self.dtype = module.x_mean.dtype
+        # the dtype of x_mean (of the inner module when wrapped in a SymmetrisedModule)
+        self.dtype = next(b for b in module.buffers() if b.is_floating_point()).dtype
         self.t = torch.as_tensor(target.ravel(), dtype=self.dtype)
         self.w = torch.as_tensor(w.ravel(), dtype=self.dtype)
         self.free = free_offset
@@ -600,6 +601,12 @@ def _jacobian(module, x: Array) -> Array:
     members = getattr(module, "members", None)
     if members is not None:
         return sum(_jacobian(m, x) for m in members) / len(members)
+    if any(not isinstance(layer, torch.nn.Linear) and any(True for _ in layer.parameters()) for layer in module.net):
+        # a layer with weights that is not Linear (the convolutional trunk): forward mode by torch.func
+        from torch.func import jacfwd
+        v = torch.as_tensor(x, dtype=module.x_mean.dtype)
+        with torch.no_grad():
+            return jacfwd(lambda u: module(u[None])[0])(v).numpy().astype(np.float64)
     with torch.no_grad():
         v = torch.as_tensor(x, dtype=module.x_mean.dtype)
         a = ((v - module.x_mean) / module.x_std).reshape(1, -1)

@@ -160,7 +160,8 @@ def test_save_load_round_trip(trained, data, tmp_path):
     assert m.history.val_loss == trained.history.val_loss
     assert ForwardMLP.load(p, geometry=ArrayGeometry(), n=20).geometry == G
     blob = torch.load(p, weights_only=True)
-    assert blob["format_version"] == FORMAT_VERSION
+    # a plain MLP is written in the oldest layout that describes it (version 3 adds conv trunks)
+    assert blob["format_version"] == 2 < FORMAT_VERSION
     assert len(blob["normalisation"]["y_std"]) == 400
     assert blob["geometry"]["pixel"] == 7.5
 

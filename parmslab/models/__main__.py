@@ -126,6 +126,11 @@ def cmd_train(args) -> int:
         else:
             Vfi, Sfi, Vvi, Svi = augmented_split(data.V[trj], S[trj], 0.1, args.seed, args.augment)
         prov["inverse_training_samples"] = int(len(trj))
+    if args.forward_arch == "conv":       # the convolutional teacher (distil it into an MLP afterwards)
+        from .mlp import CONV_HEAD, CONV_TRUNK
+        fkw = {"trunk": CONV_TRUNK, "hidden": CONV_HEAD, "batch_size": 256, "patience": 15, "max_epochs": 150,
+               **fkw}
+        prov["forward_arch"] = "conv"
     fwd = ForwardMLP(n=n, field=args.field, seed=args.seed, **fkw)
     fwd.fit(Vf, Sf, X_val=Vv, Y_val=Sv, progress=not args.no_progress,
             checkpoint=ck / f"forward{suffix}.ckpt", resume=not args.fresh, dataset=prov,
@@ -183,6 +188,11 @@ def _seconds(m) -> float:
     return float(m.history.seconds)
 
 
+def _trunk(m) -> str:
+    t = getattr(m, "trunk", ())
+    return f"conv 3 x 3 {t} on the pixel grid, then " if t else ""
+
+
 def _write_readme(out: Path, res: dict, fwd, inv, suffix: str) -> None:
     ev = res["evaluation"]
     files = ", ".join(f"`{Path(f['file']).name}` ({f['samples']} samples, sha1 {f['sha1']})"
@@ -224,7 +234,7 @@ inv = load_model("data/models/inverse{suffix}.pt")   # (B, 20, 20) z, mm -> (B, 
 
 | file | model | field | hidden layers | parameters | epochs (best) per member | training time |
 | --- | --- | --- | --- | ---: | --- | ---: |
-| `forward{suffix}.pt` | `ForwardMLP` | {fwd.field} | {fwd.hidden} {fwd.activation}{_ens(fwd)} | {fwd.n_parameters:,} | {_epochs(fwd)} | {_seconds(fwd):.0f} s |
+| `forward{suffix}.pt` | `ForwardMLP` | {fwd.field} | {_trunk(fwd)}{fwd.hidden} {fwd.activation}{_ens(fwd)} | {fwd.n_parameters:,} | {_epochs(fwd)} | {_seconds(fwd):.0f} s |
 | `inverse{suffix}.pt` | `InverseMLP` | {inv.field} | {inv.hidden} {inv.activation}{_ens(inv)} | {inv.n_parameters:,} | {_epochs(inv)} | {_seconds(inv):.0f} s |
 
 Held-out {src} test set: {res['n_test']} samples never used for training or early stopping
@@ -467,6 +477,11 @@ def main(argv: list[str] | None = None) -> int:
                    help="train the inverse on all training samples or only on those that carry their Jacobian")
     p.add_argument("--sobolev-models", default="both", choices=("forward", "inverse", "both"),
                    help="which models get the Sobolev loss (measured: it helps the inverse most)")
+    p.add_argument("--forward-arch", default="mlp", choices=("mlp", "conv"),
+                   help="forward network: 'mlp' (3 x 512) or 'conv' (a convolutional trunk on the pixel grid, "
+                        "CONV_TRUNK + CONV_HEAD: more accurate, about 10 x the cost per prediction; meant as the "
+                        "teacher of 'distill'; measured on the 2417-sample set, one network: held-out R2 0.882 "
+                        "against 0.856 for the MLP ensemble of 2)")
     p.add_argument("--members", type=int, default=4,
                    help="ensemble size of each model (default 4: the mean of 4 networks from seeds seed..seed+3)")
     p.add_argument("--source", default="FEM",

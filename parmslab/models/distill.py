@@ -21,6 +21,7 @@ average's (29 % on values alone), so an optimiser can use it bare.
 
 from __future__ import annotations
 
+import inspect
 from typing import Any
 
 import numpy as np
@@ -102,7 +103,10 @@ def distill_forward(teacher: ForwardMLP, V_fit: Array, S_fit: Array, V_val: Arra
     if isinstance(n_synthetic, bool) or not isinstance(n_synthetic, (int, np.integer)) or n_synthetic < 0:
         raise ValueError(f"n_synthetic must be an integer >= 0, got {n_synthetic!r}")
     if student is None:
-        student = ForwardMLP(geometry=teacher.geometry, n=teacher.n, field=teacher.field, hidden=teacher.hidden,
+        # the teacher's MLP layers; a convolutional teacher (``trunk``) gets a plain MLP of the default widths
+        hidden = teacher.hidden if not getattr(teacher, "trunk", ()) else \
+            inspect.signature(ForwardMLP.__init__).parameters["hidden"].default
+        student = ForwardMLP(geometry=teacher.geometry, n=teacher.n, field=teacher.field, hidden=hidden,
                              activation=teacher.activation, seed=teacher.seed, batch_size=256, patience=15,
                              max_epochs=80, device="cpu")
     if (student.field, student.n, student.geometry.shape) != (teacher.field, teacher.n, teacher.geometry.shape):
