@@ -140,9 +140,17 @@ def test_cli_trains_a_conv_forward(tmp_path, data):
         h["displacement"] = np.stack([0 * z, 0 * z, z], axis=-1)
     out = tmp_path / "models"
     assert main(["train", "--data", str(tmp_path), "--out", str(out), "--n-test", "20", "--max-epochs", "2",
-                 "--no-progress", "--augment", "none", "--members", "1", "--forward-arch", "conv"]) == 0
+                 "--no-progress", "--augment", "none", "--members", "2", "--forward-members", "1",
+                 "--forward-arch", "conv"]) == 0
     fwd = load_model(out / "forward.pt")
     assert fwd.trunk == CONV_TRUNK and fwd.hidden == CONV_HEAD
+    assert fwd.members == 1 and load_model(out / "inverse.pt").members == 2
     assert fwd.metadata["dataset"]["forward_arch"] == "conv"
     assert "conv 3 x 3" in (out / "README.md").read_text()
     assert json.loads((out / "metrics.json").read_text())["evaluation"]["n_test"] == 20
+    # distil the conv forward into an MLP; a new training then drops the stale teacher
+    assert main(["distill", "--models", str(out), "--synthetic", "40", "--no-progress"]) == 0
+    assert load_model(out / "forward.pt").trunk == () and load_model(out / "forward_teacher.pt").trunk == CONV_TRUNK
+    assert main(["train", "--data", str(tmp_path), "--out", str(out), "--n-test", "20", "--max-epochs", "1",
+                 "--no-progress", "--augment", "none", "--members", "1", "--fresh"]) == 0
+    assert not (out / "forward_teacher.pt").exists()

@@ -112,6 +112,8 @@ def cmd_train(args) -> int:
     if args.sobolev:
         prov["sobolev"]["models"] = [k for k, v in use.items() if v]
     fkw = {**kw, "sobolev": args.sobolev} if args.sobolev and use["forward"] else kw
+    if args.forward_members is not None:
+        fkw = {**fkw, "members": args.forward_members}
     ikw = {**kw, "sobolev": args.sobolev} if args.sobolev and use["inverse"] else kw
     Sfi, Vfi, Jfi, Svi, Vvi = Sf, Vf, Jf, Sv, Vv
     if args.inverse_data == "jacobian":      # the inverse learns from the samples that carry their slopes
@@ -157,6 +159,8 @@ def cmd_train(args) -> int:
         mdl.metadata["n_train"] = int(k)
     fwd.save(out / f"forward{suffix}.pt", **meta)
     inv.save(out / f"inverse{suffix}.pt", **meta)
+    # a distillation teacher kept from the former forward model belongs to it, not to this one
+    (out / f"forward_teacher{suffix}.pt").unlink(missing_ok=True)
     (out / f"metrics{suffix}.json").write_text(json.dumps(results, indent=2, default=str) + "\n")
     if args.readme:
         _write_readme(out, results, fwd, inv, suffix)
@@ -482,6 +486,8 @@ def main(argv: list[str] | None = None) -> int:
                         "CONV_TRUNK + CONV_HEAD: more accurate, about 10 x the cost per prediction; meant as the "
                         "teacher of 'distill'; measured on the 2417-sample set, one network: held-out R2 0.882 "
                         "against 0.856 for the MLP ensemble of 2)")
+    p.add_argument("--forward-members", type=int, default=None,
+                   help="ensemble size of the forward model (default: --members)")
     p.add_argument("--members", type=int, default=4,
                    help="ensemble size of each model (default 4: the mean of 4 networks from seeds seed..seed+3)")
     p.add_argument("--source", default="FEM",
