@@ -151,6 +151,25 @@ def test_cli_trains_a_conv_forward(tmp_path, data):
     # distil the conv forward into an MLP; a new training then drops the stale teacher
     assert main(["distill", "--models", str(out), "--synthetic", "40", "--no-progress"]) == 0
     assert load_model(out / "forward.pt").trunk == () and load_model(out / "forward_teacher.pt").trunk == CONV_TRUNK
+    # retrain only the inverse: the student and its teacher stay, the run joins the remake chain
+    w0 = {k: v.clone() for k, v in load_model(out / "forward.pt").module.state_dict().items()}
+    i0 = load_model(out / "inverse.pt")
+    args = ["train", "--data", str(tmp_path), "--out", str(out), "--n-test", "20", "--no-progress",
+            "--augment", "none", "--only", "inverse", "--members", "1", "--max-epochs", "3"]
+    assert main(args) == 0
+    st = load_model(out / "forward.pt")
+    assert "distilled" in st.metadata and all(torch.equal(w0[k], v) for k, v in st.module.state_dict().items())
+    assert load_model(out / "forward_teacher.pt").trunk == CONV_TRUNK
+    i1 = load_model(out / "inverse.pt")
+    assert i0.members == 2 and i1.members == 1 and i1.history.epochs == 3
+    res = json.loads((out / "metrics.json").read_text())
+    assert [r["command"].split()[3] for r in res["rescored"]] == ["distill", "train"]
+    assert res["evaluation"] == i1.metadata["test_metrics"] == st.metadata["test_metrics"]
+    assert "--only inverse" in (out / "README.md").read_text()
+    assert main(args) == 0                                   # a second one replaces the first in the chain
+    assert len(json.loads((out / "metrics.json").read_text())["rescored"]) == 2
+    with pytest.raises(SystemExit, match="held-out split"):
+        main([a if a != "20" else "30" for a in args])
     assert main(["train", "--data", str(tmp_path), "--out", str(out), "--n-test", "20", "--max-epochs", "1",
                  "--no-progress", "--augment", "none", "--members", "1", "--fresh"]) == 0
     assert not (out / "forward_teacher.pt").exists()

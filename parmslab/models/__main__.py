@@ -133,6 +133,8 @@ def cmd_train(args) -> int:
         fkw = {"trunk": CONV_TRUNK, "hidden": CONV_HEAD, "batch_size": 256, "patience": 15, "max_epochs": 150,
                **fkw}
         prov["forward_arch"] = "conv"
+    if args.only == "inverse":
+        return _train_inverse_only(args, out, ck, suffix, data, tr, te, prov, ikw, Sfi, Vfi, Jfi, Svi, Vvi, use)
     fwd = ForwardMLP(n=n, field=args.field, seed=args.seed, **fkw)
     fwd.fit(Vf, Sf, X_val=Vv, Y_val=Sv, progress=not args.no_progress,
             checkpoint=ck / f"forward{suffix}.ckpt", resume=not args.fresh, dataset=prov,
@@ -171,6 +173,60 @@ def cmd_train(args) -> int:
     if ck.is_dir() and not any(ck.iterdir()):
         ck.rmdir()
     print(json.dumps({k: v for k, v in results.items() if k != "dataset"}, indent=2, default=str))
+    return 0
+
+
+def _train_inverse_only(args, out, ck, suffix, data, tr, te, prov, ikw, Sfi, Vfi, Jfi, Svi, Vvi, use) -> int:
+    """``train --only inverse``: retrain the inverse of a shipped pair, keeping its forward model
+    (and any distillation teacher); the run joins the pair's remake chain in metrics.json."""
+    from .mlp import InverseMLP, load_model
+    from .study import evaluate
+
+    mpath, fpath = out / f"metrics{suffix}.json", out / f"forward{suffix}.pt"
+    if not mpath.is_file() or not fpath.is_file():
+        raise SystemExit(f"--only inverse: {out} has no trained pair ({fpath.name} and {mpath.name}); "
+                         "train both first")
+    res = json.loads(mpath.read_text())
+    if [int(i) for i in te] != [int(i) for i in res.get("test_indices", [])]:
+        raise SystemExit(f"--only inverse: the held-out split of these data ({len(te)} samples) is not the one "
+                         f"{mpath} was scored on ({len(res.get('test_indices', []))}): pass the same --data, "
+                         "--max-files, --n-test and --seed")
+    fwd = load_model(fpath)
+    t0 = time.perf_counter()
+    inv = InverseMLP(n=data.n, field=args.field, seed=args.seed, **ikw)
+    inv.fit(Sfi, Vfi, X_val=Svi, Y_val=Vvi, progress=not args.no_progress,
+            checkpoint=ck / f"inverse{suffix}.ckpt", resume=not args.fresh, dataset=prov,
+            jacobians=Jfi if use["inverse"] else None)
+    inv.symmetry = args.augment if args.symmetry == "auto" else args.symmetry
+    before = res["evaluation"]
+    ev = evaluate(fwd, data.V[te], data.U[te], inv).as_dict()
+    cmd = _command(args)
+    inv.metadata["n_train_augmented"] = inv.metadata.get("n_train")
+    inv.metadata["n_train"] = int(prov.get("inverse_training_samples", len(tr)))
+    inv.save(out / f"inverse{suffix}.pt", provisional=res.get("provisional"), note=res.get("note"),
+             test_metrics=ev, command=cmd, augment=args.augment)
+    fwd.metadata["test_metrics"] = ev
+    fwd.save(fpath)
+    res["evaluation"] = ev
+    res["symmetry"] = {**(res.get("symmetry") or {}), "inverse": inv.symmetry}
+    for k in ("inverse_training_samples", "sobolev"):
+        if k in prov:
+            res["dataset"][k] = prov[k]
+    # a new inverse-only run replaces the former one in the remake chain
+    old = [r for r in res.get("rescored", []) if " --only inverse" in f" {r['command']}"]
+    res["rescored"] = [r for r in res.get("rescored", []) if r not in old]
+    res.setdefault("superseded", []).extend(old)
+    res["rescored"].append({"command": cmd, "before": before, "after": ev,
+                            "seconds": time.perf_counter() - t0})
+    mpath.write_text(json.dumps(res, indent=2, default=str) + "\n")
+    (ck / f"inverse{suffix}.ckpt").unlink(missing_ok=True)
+    for f in ck.glob(f"inverse{suffix}.ckpt.m*"):
+        f.unlink(missing_ok=True)
+    if ck.is_dir() and not any(ck.iterdir()):
+        ck.rmdir()
+    if args.readme:
+        _write_readme(out, res, fwd, inv, suffix)
+    print(json.dumps({"before": before, "after": ev}, indent=2))
     return 0
 
 
@@ -463,6 +519,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", default="data/models", help="output directory")
     p.add_argument("--field", default="z", choices=("z", "total", "displacement"))
     p.add_argument("--fresh", action="store_true", help="ignore checkpoints of an interrupted run")
+    p.add_argument("--only", default="both", choices=("both", "inverse"),
+                   help="'inverse': retrain only the inverse of the pair in --out (same data and split), keeping "
+                        "its forward model and distillation teacher; the run joins the remake chain")
     p.add_argument("--augment", default="d4", choices=("none", "mirror", "d4"),
                    help="add the exact mirror images of the training samples (default d4: 8x)")
     p.add_argument("--symmetry", default="auto", choices=("auto", "none", "mirror", "d4"),

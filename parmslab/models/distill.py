@@ -17,6 +17,11 @@ bare teacher's cost per prediction. With ``sobolev=1`` and the teacher's Jacobia
 synthetic patterns (the shipped forward model, 2026-12-17): R2 0.870, forward-model surface RMSE of
 the inverse's voltages 1.37 mm (1.44 on values alone), and its Jacobian within 10 % of its own d4
 average's (29 % on values alone), so an optimiser can use it bare.
+
+The teacher may be a convolutional network (``ForwardMLP(trunk=CONV_TRUNK, hidden=CONV_HEAD)``,
+``train --forward-arch conv``): more accurate than the MLP ensemble but about 10 x the cost per
+prediction (and its Jacobians go through ``torch.func``, ~0.3 s per d4-averaged pattern here), so it
+is only ever used through a student; the default student is then a plain MLP of the default widths.
 """
 
 from __future__ import annotations
