@@ -612,3 +612,32 @@ def test_sobolev_distillation_gives_the_student_the_teachers_slopes(data):
         if w:
             assert st.metadata["distilled"]["sobolev"] == 1.0 and st.metadata["distilled"]["n_jacobian"] == 600
     assert errs[1.0] < 0.8 * errs[0.0], errs            # measured 0.092 against 0.138
+
+
+def test_sobolev_weight_is_per_sample():
+    """The derivative term of a batch weighs the fraction of its rows that carry a Jacobian: a
+    linear network whose Jacobian is twice the target has relative derivative error exactly 1,
+    so the loss grows by sobolev x k / B when k of B rows carry it."""
+    from parmslab.models.training import _sobolev_loss
+
+    class Lin(torch.nn.Module):
+        def __init__(self, A):
+            super().__init__()
+            self.A = torch.nn.Parameter(torch.as_tensor(A, dtype=torch.float32))
+
+        def normalised(self, x):
+            return x @ self.A.T
+
+    rng = np.random.default_rng(0)
+    A = rng.normal(size=(5, 3))
+    m = Lin(A)
+    xb = torch.as_tensor(rng.normal(size=(8, 3)), dtype=torch.float32)
+    yb = m.normalised(xb).detach() + 0.1
+    jt = torch.as_tensor(np.stack([A / 2] * 8), dtype=torch.float32)                 # the target slopes: half the network's
+    one = torch.ones(1, dtype=xb.dtype)
+    for k in (1, 4, 8):
+        jrow = torch.as_tensor(np.r_[np.arange(k), -np.ones(8 - k)].astype(np.int64))
+        base = float(_sobolev_loss(m, xb, yb, jt, jrow, one, one, "forward", 0.0, torch.Generator().manual_seed(0)))
+        with_j = float(_sobolev_loss(m, xb, yb, jt, jrow, one, one, "forward", 2.0, torch.Generator().manual_seed(0)))
+        assert base == pytest.approx(0.01, rel=1e-5)
+        assert with_j - base == pytest.approx(2.0 * k / 8, rel=1e-5), k

@@ -106,7 +106,9 @@ class TrainConfig:
         Weight, >= 0, of the directional-derivative loss when the training samples carry
         their exact Jacobians (:func:`train_network`'s ``jacobians``): per sample and step a
         random direction, the network's derivative along it (forward mode) against the
-        FEM's, relative to the batch's mean square; 0 trains on values only.
+        FEM's, relative to the batch's mean square, weighted by the fraction of the batch that
+        carries a Jacobian (so ``sobolev`` is a per-sample weight, whatever that fraction);
+        0 trains on values only.
 
     Examples
     --------
@@ -225,7 +227,9 @@ def _sobolev_loss(module, xb, yb, jt, jrow, in_scale, out_scale, mode: str, weig
         sq = sq + torch.sum((module.normalised(xb[~sel]) - yb[~sel]) ** 2)
     value = sq / yb.numel()
     deriv = torch.mean((dy - tout) ** 2) / torch.clamp(torch.mean(tout ** 2).detach(), min=1e-12)
-    return value + weight * deriv
+    # per sample: the k rows of the batch that carry a Jacobian weigh k / B of it, as the value term
+    # does (a batch with 4 such rows of 256 must not weigh their slopes like 256 samples' values)
+    return value + weight * (k / xb.shape[0]) * deriv
 
 
 def train_network(
