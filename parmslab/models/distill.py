@@ -22,6 +22,18 @@ The teacher may be a convolutional network (``ForwardMLP(trunk=CONV_TRUNK, hidde
 ``train --forward-arch conv``): more accurate than the MLP ensemble but about 10 x the cost per
 prediction (and its Jacobians go through ``torch.func``, ~0.3 s per d4-averaged pattern here), so it
 is only ever used through a student; the default student is then a plain MLP of the default widths.
+Measured on the 4000-sample set (2026-12-17; teacher R2 0.896 bare, 0.913 d4; 40 000 synthetic
+patterns labelled by the d4 teacher): the student reaches only R2 0.868 (0.865 for the shipped
+one): it fits the labels (normalised training loss 0.017) but not the FEM validation samples
+(0.142), i.e. 40 000 patterns do not pin down the teacher's function in 36 dimensions; fresh
+labels every epoch (the bare teacher labels ~1000 patterns a second) are the next thing to try.
+
+``sobolev`` is a per-sample weight (:class:`~parmslab.models.training.TrainConfig`): the derivative
+term of a batch weighs the fraction of its rows that carry a Jacobian. The shipped student was
+trained under the former weighting, in which it weighed as much as all of the batch's values: with
+10 000 of its 77 400 rows carrying one, that is about ``sobolev=7.7`` now. Under that former weighting
+a conv teacher's 1000 Jacobians among 66 700 rows (an effective weight of ~67) gave a student of R2
+0.822 against 0.868 on values alone.
 """
 
 from __future__ import annotations

@@ -61,7 +61,12 @@ PAPER_INVERSE_HIDDEN = (901, 700, 550, 300, 180)
 #: ``train --forward-arch conv`` teacher): five 3 x 3 layers of 96 channels on the pixel grid, then a
 #: 512-wide layer. Measured (2026-12-17, the 2417 training samples x d4 of the shipped models, one
 #: network, 27 epochs, 12 min on one thread): held-out FEM R2 0.882 (RMSE 1.74 mm), against 0.856 for the
-#: shipped ensemble of two 3 x 512 MLPs and 0.870 for the distilled student.
+#: shipped ensemble of two 3 x 512 MLPs and 0.870 for the distilled student. On the 4000-sample set
+#: (3334 training samples x d4, 30 epochs with the best at 15, 741 s on two threads; the 666 held-out
+#: samples): R2 0.896 bare, 0.913 d4-averaged (RMSE 1.63 / 1.49 mm), against 0.865 for the shipped
+#: student. It is not shipped: bare it costs ~5 ms per prediction and ~7 s per optimised inverse, and
+#: a 3 x 512 student distilled from it on 40 000 synthetic patterns reached only R2 0.868 (it fits the
+#: teacher's labels, normalised loss 0.017, but not the FEM validation samples, 0.142).
 CONV_TRUNK = (96, 96, 96, 96, 96)
 CONV_HEAD = (512,)
 
