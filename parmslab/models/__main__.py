@@ -166,14 +166,20 @@ def cmd_train(args) -> int:
     (out / f"metrics{suffix}.json").write_text(json.dumps(results, indent=2, default=str) + "\n")
     if args.readme:
         _write_readme(out, results, fwd, inv, suffix)
-    for name in (f"forward{suffix}.ckpt", f"inverse{suffix}.ckpt"):   # done: the models are saved
+    _drop_checkpoints(ck, f"forward{suffix}.ckpt", f"inverse{suffix}.ckpt")   # done: the models are saved
+    print(json.dumps({k: v for k, v in results.items() if k != "dataset"}, indent=2, default=str))
+    return 0
+
+
+def _drop_checkpoints(ck: Path, *names: str) -> None:
+    """Delete these checkpoints of a finished run (and their ensemble members' ``.m*``), then the
+    checkpoint directory if that left it empty."""
+    for name in names:
         (ck / name).unlink(missing_ok=True)
-        for f in ck.glob(name + ".m*"):                                  # ensemble members' checkpoints
+        for f in ck.glob(name + ".m*"):
             f.unlink(missing_ok=True)
     if ck.is_dir() and not any(ck.iterdir()):
         ck.rmdir()
-    print(json.dumps({k: v for k, v in results.items() if k != "dataset"}, indent=2, default=str))
-    return 0
 
 
 def _train_inverse_only(args, out, ck, suffix, data, tr, te, prov, ikw, Sfi, Vfi, Jfi, Svi, Vvi, use) -> int:
@@ -219,11 +225,7 @@ def _train_inverse_only(args, out, ck, suffix, data, tr, te, prov, ikw, Sfi, Vfi
     res["rescored"].append({"command": cmd, "before": before, "after": ev,
                             "seconds": time.perf_counter() - t0})
     mpath.write_text(json.dumps(res, indent=2, default=str) + "\n")
-    (ck / f"inverse{suffix}.ckpt").unlink(missing_ok=True)
-    for f in ck.glob(f"inverse{suffix}.ckpt.m*"):
-        f.unlink(missing_ok=True)
-    if ck.is_dir() and not any(ck.iterdir()):
-        ck.rmdir()
+    _drop_checkpoints(ck, f"inverse{suffix}.ckpt")
     if args.readme:
         _write_readme(out, res, fwd, inv, suffix)
     print(json.dumps({"before": before, "after": ev}, indent=2))
@@ -489,10 +491,7 @@ def cmd_distill(args) -> int:
     res["rescored"].append({"command": cmd, "before": before, "after": ev})
     res["symmetry"] = {**(res.get("symmetry") or {}), "forward": student.symmetry}
     mpath.write_text(json.dumps(res, indent=2, default=str) + "\n")
-    ck = d / ".checkpoints"
-    (ck / "forward_student.ckpt").unlink(missing_ok=True)
-    if ck.is_dir() and not any(ck.iterdir()):
-        ck.rmdir()
+    _drop_checkpoints(d / ".checkpoints", "forward_student.ckpt")
     if args.readme:
         _write_readme(d, res, student, inv, "")
     print(json.dumps({"before": before, "after": ev}, indent=2))
