@@ -1355,6 +1355,12 @@ class Crossbar:
         # the pattern: G (which holds the gates' small-signal part), C and the pad diagonals (in G already)
         A = (self.G + self.C * (1.5 / self.dt)).tocsc()
         A = A + sp.csc_matrix((np.ones(self._pads.size), (self._pads, self._pads)), shape=A.shape)
+        # every gate's (p, q) entry, structurally: with a wide dead band (threshold / width >~ 18) the gates'
+        # small-signal conductance underflows to exactly 0 and would leave the pattern
+        gp_, gq_ = self._nl_p, self._nl_q
+        if gp_.size:
+            A = A + sp.csc_matrix((np.full(2 * gp_.size, 1e-300), (np.concatenate([gp_, gq_]), np.concatenate([gq_, gp_]))),
+                                  shape=A.shape)
         lu = spla.splu(A, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options=dict(SymmetricMode=True))
         best = None
         # candidates: minimum degree (either convention of SuperLU's permutation) and a geometric nested

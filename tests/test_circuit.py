@@ -103,6 +103,20 @@ def test_redox_gate_law_and_operating_point():
         RedoxGate(threshold=0.1, share=1.5)
 
 
+def test_wide_dead_band_gate_whose_small_signal_conductance_underflows_still_simulates():
+    """threshold / width = 45: the gate's conductance at 0 V is exactly 0.0 in floating point, so its entry
+    left the sparse pattern of the compiled Newton (an AssertionError in its setup, seen in a calibration
+    scan); the pattern now holds every gate structurally."""
+    gate = RedoxGate(threshold=0.45, share=0.5, width=0.01)
+    xb = Crossbar(ArrayGeometry(rows=3, cols=3), charge_transfer=gate)
+    assert xb._g0 == 0.0
+    V = np.zeros((3, 3))
+    V[1, 2] = 1.0
+    tr = xb.simulate(progressive(V, offset=xb.level_offset()))
+    assert np.all(np.isfinite(tr.final)) and 0.5 < tr.final[1, 2] < 1.1
+    assert 0.5 < ir_drop_map(xb).far_fraction < 1.0
+
+
 def test_charge_transfer_option_operating_point_is_the_butler_volmer_series_circuit():
     """The former default (Butler-Volmer, kept as an option): a microsecond into a step the driver
     current solves V = I (R_s + R_dac + R_gpio) + 2 * 2 v_t asinh(I / (2 i0))."""
