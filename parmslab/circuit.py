@@ -89,69 +89,64 @@ charge transfer (:class:`ChargeTransfer`, :data:`CHARGE_TRANSFER`), is an option
 Parameter choices (the paper's Section S2 / Fig. S7 values are not available):
 
 * pixel elements: the foundation's :class:`~parmslab.actuator.ActuatorParams`;
-* redox gate (:data:`REDOX_GATE`): ``share = 0.5`` and ``w = 0.01 V`` are assumptions (Table 1 does
-  depend on ``w``: 0.02 / 0.04 V give with blockers I DPA 13.3 / 17.9, PS 6.8 / 9.8, IV PS 31.6 / 34.1 %,
-  against 10.3, 5.5, 30.8 at 0.01; ``h`` was fitted at 0.01); ``h = 0.15 V`` per face is **fitted** to the 14 cells of
-  Table 1 on the grid h = 0.10 / 0.15 / 0.20 V (sheet resistance re-fitted to Fig. S7 at each point,
-  lateral 0.063 mS; RMS 8.7 / 8.4 % for 0.10 / 0.15 V, weakly determined; at 0.20 V no sheet
-  resistance in 1e-4..1e3 ohm/sq gives the Fig. S7 79.6 %). The
-  calibrated overdrive is then ``2 h = 0.30 V`` (:meth:`Crossbar.level_offset`), with which an
+* redox gate (:data:`REDOX_GATE`): ``share = 0.5`` and ``w = 0.01 V`` are assumptions; ``h = 0.25 V`` per
+  face is **fitted** (2026-12-19, :func:`table1_fit`): on the grid h = 0.150 ... 0.300 V in steps of
+  0.025 V, each point with its own sheet resistance fitted to Fig. S7, the least RMS deviation from the 14
+  cells of Table 1 among the points that give every ordering the paper reports (PS below DPA for I and
+  II, DPA below PS for III, blockers lower every PS error, IV impossible by DPA): a constrained
+  least-squares fit of one global parameter. RMS 7.7 / 7.5 / 7.6 / 7.9 / **8.3** / 8.7 / 9.2 % for
+  h = 0.150 ... 0.300 V; below 0.25 V blockers raise Demo IV's PS error (by <= 0.1 %) and at 0.20 V also
+  Demo I's, at 0.30 V DPA beats PS on Demo I. The former default (h = 0.15 V, fitted without the
+  orderings and with the one-pixel Fig. S7 reading) had RMS 8.5 % and blockers raised IV. The
+  calibrated overdrive is then ``2 h = 0.50 V`` (:meth:`Crossbar.level_offset`), with which an
   isolated pixel follows the foundation's ``V_1`` within 0.013 V through 3 s steps of 0.2..1 V and
   30 s floating (the former Butler-Volmer default needed 0.70 V and was 0.09 V off at 0.2 V).
-  It is within the 0.1-0.4 V by which the oxidation and reduction waves of PPy stay apart at
-  slow scan rates (an assumption for this film; the shipped strip data were made without it);
+  The 0.25 V per face is within the 0.1-0.4 V by which the oxidation and reduction waves of PPy stay
+  apart at slow scan rates (Heinze et al., Chem. Rev. 2010; an assumption for this film: the shipped
+  strip data were made without it). Table 1 depends on ``w`` too (not fitted);
 * lateral ionic conductance: **not fitted**, the wet separator across the gap
   (:func:`separator_lateral_conductance`: 5.5 mS/cm x 0.70^1.5 x 90 um x 7.5 mm / 1.5 mm =
   0.145 mS, 1/120 of a pixel's ``1 / R_s``; 0.29 mS for each half gap to the gap node);
 * gap faces: **not fitted**, the foundation's areal circuit on ``pixel * gap`` (11.25 mm^2:
   11.7 mF); its ``R_s / 2`` (146 ohm) and reservoir time (``R_2 C_2`` = 4 s) are short next to the
   2 x 3.4 kohm lateral path that charges it (~30 s), so they are lumped away (one node per gap);
-* blocker factor (:data:`BLOCKER_FACTOR`): **fitted**, one global least-squares fit to the 7
+* blocker factor (:data:`BLOCKER_FACTOR`): **fitted** (with the former gate, h = 0.15 V; not re-fitted), one global least-squares fit to the 7
   blocker cells of Table 1 on 0 / 0.01 / 0.03 / 0.1 / 0.3 / 1 (RMS 9.94 / 9.95 / 9.98 / 10.04 / 10.15 /
-  10.18 %): minimum at the bound; 0.01 is kept (no lateral link at all stops ngspice);
+  10.18 %): minimum at the bound; 0.01 is kept (no lateral link at all stops ngspice). Re-checked with
+  h = 0.25 V (2026-12-19): RMS over the 7 blocker cells 8.15 / 8.15 / 8.16 / 8.17 / 8.19 / 8.13 % for
+  0 / 0.003 / 0.01 / 0.03 / 0.1 / 0.3, flat (undetermined), every ordering held at each: kept;
 * ``sheet_resistance``: **fitted** (:func:`fit_sheet_resistance`) so that the far pixel
-  gets 79.6 % of the contact voltage in the Fig. S7 protocol (:func:`ir_drop_map`): 1.447 ohm/sq
-  (a few 100 nm of Pt/Pd; with linear interfaces the same fit gives 0.45 ohm/sq).
+  gets 79.6 % of the contact voltage in the Fig. S7 protocol (:func:`ir_drop_map`, every pixel at
+  1 V at once, the literal reading of "we applied 1 V to each pixel of a PARMS array"): 0.734 ohm/sq
+  (a few 100 nm of Pt/Pd). One pixel at a time (``protocol="pixel"``, the former reading) the far
+  pixel of the default device gets 92 %; that reading fits Table 1 worse at every h tried
+  (RMS 8.5 / 9.1 / 10.2 / 11.8 % at h = 0.15 / 0.20 / 0.25 / 0.30 V, against 7.7 / 7.6 / 8.3 / 9.2 %).
 
 Table 1 with the defaults (:func:`table1_study`, notebook 02; without / with blockers, % of full
-scale): I DPA 10.1 / 10.3, PS 5.547 / 5.549; II DPA 17.2 / 16.9, PS 8.2 / 7.8; III DPA 1.0 / 0.6,
-PS 26.8 / 25.8; IV PS 30.7 / 30.8. PS below DPA for Demos I and II, DPA below PS for III, IV
-impossible by DPA; blockers lower the PS errors of II and III (I: +0.002 %, equal). Not reproduced:
-the size of the blocker effect, and its sign on Demo IV. The gap faces make the lateral path drain
-charged faces and bypass gates, but at the physical separator conductance (0.29 mS per half gap
-against 34 mS of a conducting gate) they move no error by more than ~1 % (the paper: 30-65 %,
-growing with the active pixels). Demo IV's ~31 % is the electronic sneak path of PS through
-the floating lines (the negative round drives data lines near 5 V; loops of held pixels differ by
-more than the gates' 4 h), which no ionic path can cut; lateral coupling even smooths the
-saddle (a harmonic pattern) a little, so blockers raise it by ~0.1 %. Demo III's PS error stays at
-~26 % (paper 15.6 / 9.2 %), set by the foundation's own pixel (3 s reach 85 % of the level,
-then the reservoir ``R_2 C_2`` takes a further ~13 % while the other rows are written).
-Where the PS errors come from (:func:`ps_error_budget`: the frame against each pixel alone, booked per
-pixel to its own step or to the other steps of either round; per pixel the terms add up, their means
-of |.| in % of full scale do not; without / with blockers; total | isolated pixel | own write |
-crosstalk of the positive | negative round): I 5.5 / 5.5 | 0.8 | 0.3 | 4.4 / 4.6 | 0.2 / 0.1 (the
-other pixels of the written pixel's row and column gain 0.10-0.13 V through the floating lines, the
-classic cross, the rest -0.02 V); II 8.2 / 7.8 | 1.6 | 0.4 / 0.3 |
-4.5 / 4.7 | 4.4; III 26.8 / 25.8 | 17.0 (3 s reach 85 %, then the reservoir) | 11.6 / 11.2 (six data
-lines driven at once: the floating rows settle near their mean and take current, plus IR drop) |
-4.3 / 4.0 | 0.3 / 0.4; IV 30.7 / 30.8 | 9.0 | 5.8 / 5.9 | 8.2 / 8.6 | **15.8 / 16.6**. Demo IV's largest
-term is the negative round, the steady state of a transient of a few
-seconds: with the scan line at 5 V its floating data lines sit at 4.4-4.7 V, pulled by the floating rows
-(4.0-4.2 V), which the driven data lines (3.7-4.5 V) hold, so the held pixels of that scan line are rewritten
-(pixel (0, 0), +0.47 V before, loses 0.35 V in the step "row 0 -"): a chain of three pixels, six gates,
-holds 6 h = 0.9 V and the saddle's loops differ by up to ~2 V. The lateral paths change no term by more
-than 1 %. Why the paper's blocker effect is not reached, in numbers (Table 1 study, without -> with
-blockers, PS): scaling the lateral conductance by 10 / 100 / 1000 (1000: 145 mS, 8.5 x a pixel's
-``1 / R_s``, no physical separator) gives IV 30.2 / 29.7 / 36.1 -> 30.8 / 30.7 / 30.2 and III 26.1 /
-19.6 / 13.9 -> 26.1 / 26.8 / 26.1: strong lateral coupling *lowers* III's error (it spreads each
-column strip's level along the strip, which is what column stripes need), so no lateral conductance
-makes blockers lower both III and IV as the paper's devices do (III 15.6 -> 9.2, IV 33.1 -> 11.1); a
-larger dead band holds better (h = 0.3 V: IV 22.1 -> 21.7, I 1.6 -> 1.0, II 3.0 -> 1.8) but still leaves
-IV at twice the paper's, doubles the calibrated overdrive, and already at h = 0.20 V no sheet resistance
-gives the Fig. S7 79.6 % (above). The paper's two rows
-are two devices (with and without blockers), and the model attributes the difference to something a
-network of these elements does not hold (device-to-device variation is the simplest reading); the
-model is left as it is.
+scale; paper in brackets): I DPA 4.7 / 3.2 (16.4 / 13.4), PS 2.1 / 1.8 (5.9 / 3.8); II DPA 13.2 / 12.6
+(22.8 / 15.3), PS 3.8 / 2.9 (5.6 / 4.1); III DPA 0.6 / 0.4 (11.7 / 2.0), PS 22.7 / 22.3 (15.6 / 9.2);
+IV PS 24.4 / 24.3 (33.1 / 11.1). Every ordering of the paper holds (:func:`paper_orderings`); not
+reproduced: the size of the blocker effect on the many-pixel demos (III and IV: <= 0.4 %, the paper
+30-65 %), and Demo III's PS error stays above the paper's. Where the PS errors come from
+(:func:`ps_error_budget`: the frame against each pixel alone, booked per pixel to its own step or to
+the other steps of either round; per pixel the terms add up, their means of |.| in % of full scale do
+not; without / with blockers; total | isolated pixel | own write | crosstalk of the positive |
+negative round): I 2.1 / 1.8 | 0.8 | 0.1 | 1.2 / 0.9 | 0.1 / 0.0; II 3.8 / 2.9 | 1.6 | 0.1 |
+1.3 / 1.0 | 1.3 / 0.9; III 22.7 / 22.3 | 17.0 (3 s reach 85 % of the level, then the reservoir
+``R_2 C_2`` takes a further ~13 % while the other rows are written) | 6.5 / 6.0 (six data lines
+driven at once: IR drop along the scan line, which the Fig. S7 fraction of each pixel does not
+describe) | 0.6 / 0.5 | 0.2 / 0.2; IV 24.4 / 24.3 | 9.0 | 3.7 / 3.7 | 3.5 / 3.4 | **12.3 / 12.9**.
+The dead band holds the sneak paths of few-pixel patterns (a chain of three pixels, six gates, holds
+6 h = 1.5 V), so the crosstalk of Demos I and II is in part the lateral path, which blockers cut
+(Demo II -23 %). Demo IV's largest term is the negative round: with the scan line at 5 V the
+floating lines sit near the driven data lines and the held pixels of the saddle, whose loops differ
+by up to ~2 V, are rewritten through them: an electronic path no ionic blocker cuts. Former model
+(h = 0.15 V, session 9), why no lateral conductance gives the paper's blocker effect: scaling it by
+10 / 100 / 1000 gave IV 30.2 / 29.7 / 36.1 -> 30.8 / 30.7 / 30.2 and III 26.1 / 19.6 / 13.9 -> 26.1 /
+26.8 / 26.1 (strong lateral coupling *lowers* III's error: it spreads each column strip's level along
+the strip). The paper's two rows are two devices, and the model attributes most of their difference to
+something a network of these elements does not hold (device-to-device variation is the simplest
+reading).
 ``gap_faces=False`` gives the former network (direct electrolyte-to-electrolyte links).
 The exploratory ``ion_threshold`` dead band (:data:`EXPLORATORY_THRESHOLD`) is kept as an
 alternative (not exported to SPICE).
@@ -187,7 +182,7 @@ Array = NDArray[np.float64]
 
 #: Fitted sheet resistance of an electrode line (Pt/Pd + PPy), ohm per square
 #: (:func:`fit_sheet_resistance` on the default device; test_circuit re-fits it).
-SHEET_RESISTANCE: float = 1.447
+SHEET_RESISTANCE: float = 0.734
 #: PVDF separator thickness, mm (Fig. 1D).
 SEPARATOR_THICKNESS: float = 0.090
 #: Ratio of diagonal (through the separator outside the pixels) to 4-neighbour conductance.
@@ -376,7 +371,7 @@ class RedoxGate:
 G_ON: float = 0.02
 
 #: Default pixel interface: the redox gate (threshold fitted, see notebook 02).
-REDOX_GATE: RedoxGate = RedoxGate(threshold=0.15, share=0.5, width=0.01)
+REDOX_GATE: RedoxGate = RedoxGate(threshold=0.25, share=0.5, width=0.01)
 #: The former default (Butler-Volmer charge transfer), kept as an option.
 CHARGE_TRANSFER: ChargeTransfer = ChargeTransfer(j0=1.0e-7, v_t=round(SPICE_VT, 5))
 #: Default lateral ionic conductance between 4-neighbour pixels without blockers, S: the wet
@@ -1951,26 +1946,39 @@ class IRDrop:
     far_fraction: float
 
 
-def ir_drop_map(crossbar: Crossbar) -> IRDrop:
+#: Protocols of :func:`ir_drop_map`: ``"array"`` (the default: every pixel at 1 V at once) and ``"pixel"``
+#: (one pixel at a time, the others' lines floating).
+IR_PROTOCOLS = ("array", "pixel")
+
+
+def ir_drop_map(crossbar: Crossbar, protocol: str = "array") -> IRDrop:
     """Fig. S7 protocol: the ohmic share of the contact voltage that reaches each pixel.
 
-    Protocol (our precise reading of "we applied 1 V to each pixel"): one pixel at
-    a time, its scan line at 0 V and its data line at 1 V **at the contacts**
-    (ideal sources at the pads, so driver resistance is excluded), every other
-    line floating, the array discharged. The device voltage is the voltage
-    between the two electrodes at that pixel, ``phi_c[i, j] - phi_r[i, j]``, read
-    in the *ohmic quasi-steady state* of the charging current: after the line
-    and driver transients (micro-seconds), before the double layers charge
-    (t << R_s C_1 = 1.3 s). There the network is a resistive divider between the
-    ionic series resistances (the low resistance through the ionic dielectric) and
-    the electrode segments, which is what the paper's sentence describes. At DC
-    the fraction is ~1 (leakage R_p C ~ 1 h means ~0 current), so "steady state"
-    cannot mean DC. Computed by one LU of the network with capacitors shorted
-    and balanced unit current injections at the pads (superposition).
+    "We applied 1 V to each pixel of a PARMS array": two readings, both in the *ohmic quasi-steady
+    state* of the charging current (after the line and driver transients, micro-seconds; before the
+    double layers charge, t << R_s C_1 = 1.3 s), where the network is a resistive divider between the
+    ionic series resistances (the low resistance through the ionic dielectric) and the electrode
+    segments, which is what the paper's sentence describes (at DC the fraction is ~1: the leakage
+    R_p C ~ 1 h means ~0 current, so "steady state" cannot mean DC):
+
+    * ``"array"`` (the default since 2026-12-19): every pixel at once, each scan line at 0 V and each
+      data line at 1 V at the contacts (ideal sources at the pads, so driver resistance is excluded):
+      one state of the rig, the literal reading, and the one whose calibration fits Table 1 better
+      (RMS over its 14 cells 7.7 / 7.6 / 8.3 / 9.2 % against 8.5 / 9.1 / 10.2 / 11.8 % for ``"pixel"``
+      at h = 0.15 / 0.20 / 0.25 / 0.30 V, each point with its own fitted sheet resistance; notebook 02,
+      :func:`table1_fit`);
+    * ``"pixel"`` (the former default): one pixel at a time, its scan line at 0 V and its data line
+      at 1 V at the contacts, every other line floating.
+
+    The device voltage is the voltage between the two electrodes at the pixel,
+    ``phi_c[i, j] - phi_r[i, j]``, divided by the contact voltage of its two lines. Computed with the
+    double layers shorted (a conductance 1e6 / 1e9 times their capacitance) by the compiled Newton of
+    the transient (the gates at their operating point), or one LU for the linear network.
 
     Parameters
     ----------
     crossbar : Crossbar
+    protocol : {"array", "pixel"}
 
     Returns
     -------
@@ -1978,8 +1986,18 @@ def ir_drop_map(crossbar: Crossbar) -> IRDrop:
     """
     if not isinstance(crossbar, Crossbar):
         raise TypeError(f"crossbar must be a Crossbar, got {type(crossbar).__name__}")
+    if protocol not in IR_PROTOCOLS:
+        raise ValueError(f"protocol must be one of {IR_PROTOCOLS}, got {protocol!r}")
     xb = crossbar
     nr, nc = xb.geometry.shape
+    far = (nr - 1, nc - 1)                    # the longest electrodes: contacts at row 0 / column 0
+    if protocol == "array":
+        x = _ohmic_state(xb, np.arange(nr), np.arange(nc))
+        I, J = np.meshgrid(np.arange(nr), np.arange(nc), indexing="ij")
+        v_dev = x[xb._node("c", I, J)] - x[xb._node("r", I, J)]
+        v_pad = x[xb._col_pad][None, :] - x[xb._row_pad][:, None]
+        frac = v_dev / v_pad
+        return IRDrop(fraction=frac, far_pixel=far, far_fraction=float(frac[far]))
     if xb.charge_transfer is not None:
         return _ir_drop_nonlinear(xb)
     A = (xb.G + xb.C * 1e9).tolil()
@@ -1997,70 +2015,82 @@ def ir_drop_map(crossbar: Crossbar) -> IRDrop:
             v_pad = z[xb._col_pad[j]] - z[xb._row_pad[i]]
             v_dev = z[xb._node("c", i, j)] - z[xb._node("r", i, j)]
             frac[i, j] = v_dev / v_pad
-    far = (nr - 1, nc - 1)                    # the longest electrodes: contacts at row 0 / column 0
     return IRDrop(fraction=frac, far_pixel=far, far_fraction=float(frac[far]))
 
 
+def _ohmic_state(xb: Crossbar, rows, cols, g_src: float = 1e6, method: str = "auto") -> Array:
+    """Node potentials (original order), V, of the ohmic quasi-steady state with the scan lines ``rows`` at
+    0 V and the data lines ``cols`` at 1 V behind ``1 / g_src`` at their pads, the others floating, the
+    double layers shorted; the interfaces (if any) at their operating point."""
+    rows = np.asarray(rows, dtype=np.int64)
+    cols = np.asarray(cols, dtype=np.int64)
+    pr, pc_ = xb._row_pad[rows], xb._col_pad[cols]
+    if xb.charge_transfer is None:
+        A = (xb.G + xb.C * 1e9).tocsc()
+        d = np.zeros(xb.n_nodes)
+        d[pr] += g_src
+        d[pc_] += g_src
+        rhs = np.zeros(xb.n_nodes)
+        rhs[pc_] = g_src
+        return spla.splu((A + sp.diags(d)).tocsc()).solve(rhs)
+    if method == "fast" or (method == "auto" and _HAVE_NUMBA):
+        fs = xb._fast_setup()
+        n, inv = fs["n"], fs["inv"]
+        gg, g0, hh, ww, kind, i0, aa, lim = xb._gate_args()
+        Lx, D, Y = fs["work"]
+        Rp, Ri, Rpos, mark = fs["rows"]
+        A = fs["Gval"] + fs["Cval"] * 1e6    # shorted double layers (1e9 loses the LDL pivots)
+        A[fs["pad_pos"][rows]] += g_src
+        A[fs["pad_pos"][xb.geometry.rows + cols]] += g_src
+        rhs = np.zeros(n)
+        rhs[inv[pc_]] = g_src
+        x = np.zeros(n)
+        J, r, count = np.empty(A.size), np.empty(n), np.zeros(4, dtype=np.int64)
+        rc = _newton(n, fs["Ap"], fs["Ai"], A, rhs, x, fs["gp"], fs["gq"], fs["pos_pp"], fs["pos_qq"],
+                     fs["pos_pq"], gg, g0, hh, ww, kind, i0, aa, lim, 1e-9, 60, xb._theta, True, False,
+                     fs["Lp"], fs["Parent"], fs["Li"], Lx, D, Y, Rp, Ri, Rpos, mark, np.empty(fs["gp"].size),
+                     xb._tolg(), J, r, count, *_NO_CLUSTERS, _NO_CRATE)
+        if rc >= 0:
+            return x[inv]
+        if method == "fast":
+            raise _FastSolverError(f"ir_drop_map: the fast Newton failed ({rc})")
+    base = xb.G + xb.C * 1e9
+    d = np.zeros(xb.n_nodes)
+    d[pr] += g_src
+    d[pc_] += g_src
+    sol = spla.splu((base + sp.diags(d)).tocsc()).solve
+    rhs = np.zeros(xb.n_nodes)
+    rhs[pc_] = g_src
+    saved = getattr(xb, "_on", None)
+    xb._on = np.zeros(xb._nl_p.size, dtype=bool)
+    try:
+        x = xb._nl_solve(sol, ("ohmic", tuple(rows), tuple(cols), g_src), rhs, np.zeros(xb.n_nodes))
+    finally:
+        xb._zc.clear()
+        xb._on = saved
+    return x
+
+
 def _ir_drop_nonlinear(xb: Crossbar, g_src: float = 1e6, method: str = "auto") -> IRDrop:
-    """:func:`ir_drop_map` with the charge-transfer interfaces: one nonlinear DC solve per pixel.
+    """``ir_drop_map(protocol="pixel")`` with the charge-transfer interfaces: one nonlinear DC solve per pixel.
 
     Double layers shorted (the ohmic state), 1 V and 0 V behind ``1 / g_src`` at the
     two pads, the interfaces at their operating point (Newton, as in the transient).
     """
     nr, nc = xb.geometry.shape
     frac = np.empty((nr, nc))
-    if method == "fast" or (method == "auto" and _HAVE_NUMBA):
-        # the compiled sparse Newton of the transient (same pattern: only values change per pixel)
-        fs = xb._fast_setup()
-        n, inv = fs["n"], fs["inv"]
-        gg, g0, hh, ww, kind, i0, aa, lim = xb._gate_args()
-        Lx, D, Y = fs["work"]
-        Rp, Ri, Rpos, mark = fs["rows"]
-        base = fs["Gval"] + fs["Cval"] * 1e6    # shorted double layers (1e9 as below loses the LDL pivots)
-        J, r, count = np.empty(base.size), np.empty(n), np.zeros(4, dtype=np.int64)
-        dfF = np.empty(fs["gp"].size)
-        for i in range(nr):
-            for j in range(nc):
-                A = base.copy()
-                A[fs["pad_pos"][i]] += g_src
-                A[fs["pad_pos"][nr + j]] += g_src
-                pr, pc_ = int(inv[xb._row_pad[i]]), int(inv[xb._col_pad[j]])
-                rhs = np.zeros(n)
-                rhs[pc_] = g_src * 1.0
-                x = np.zeros(n)
-                rc = _newton(n, fs["Ap"], fs["Ai"], A, rhs, x, fs["gp"], fs["gq"], fs["pos_pp"], fs["pos_qq"],
-                             fs["pos_pq"], gg, g0, hh, ww, kind, i0, aa, lim, 1e-9, 60, xb._theta, True, False,
-                             fs["Lp"], fs["Parent"], fs["Li"], Lx, D, Y, Rp, Ri, Rpos, mark, dfF, xb._tolg(),
-                             J, r, count, *_NO_CLUSTERS, _NO_CRATE)
-                if rc < 0:
-                    if method == "fast":
-                        raise _FastSolverError(f"ir_drop_map: the fast Newton failed ({rc}) at pixel ({i}, {j})")
-                    return _ir_drop_nonlinear(xb, g_src, method="reference")
-                frac[i, j] = ((x[inv[xb._node("c", i, j)]] - x[inv[xb._node("r", i, j)]])
-                              / (x[pc_] - x[pr]))
-        far = (nr - 1, nc - 1)
-        return IRDrop(fraction=frac, far_pixel=far, far_fraction=float(frac[far]))
-    base = xb.G + xb.C * 1e9
-    saved = getattr(xb, "_on", None)
     for i in range(nr):
         for j in range(nc):
-            pr, pc_ = int(xb._row_pad[i]), int(xb._col_pad[j])
-            A = (base + sp.csc_matrix(([g_src, g_src], ([pr, pc_], [pr, pc_])), shape=base.shape)).tocsc()
-            sol = spla.splu(A).solve
-            rhs = np.zeros(xb.n_nodes)
-            rhs[pc_] = g_src * 1.0
-            xb._on = np.zeros(xb._nl_p.size, dtype=bool)
-            x = xb._nl_solve(sol, ("ir", i, j, id(A)), rhs, np.zeros(xb.n_nodes))
-            xb._zc.clear()
-            v_pad = x[pc_] - x[pr]
-            frac[i, j] = (x[xb._node("c", i, j)] - x[xb._node("r", i, j)]) / v_pad
-    xb._on = saved
+            x = _ohmic_state(xb, [i], [j], g_src, method)
+            frac[i, j] = ((x[xb._node("c", i, j)] - x[xb._node("r", i, j)])
+                          / (x[xb._col_pad[j]] - x[xb._row_pad[i]]))
     far = (nr - 1, nc - 1)                    # the longest electrodes: contacts at row 0 / column 0
     return IRDrop(fraction=frac, far_pixel=far, far_fraction=float(frac[far]))
 
 
 def fit_sheet_resistance(geometry: Optional[ArrayGeometry] = None, params: Optional[ActuatorParams] = None,
-                         far_fraction: float = FAR_PIXEL_FRACTION, **crossbar_kwargs) -> float:
+                         far_fraction: float = FAR_PIXEL_FRACTION, protocol: str = "array",
+                         **crossbar_kwargs) -> float:
     """Sheet resistance (ohm/sq) that makes the far pixel get ``far_fraction`` in :func:`ir_drop_map`.
 
     Parameters
@@ -2069,6 +2099,8 @@ def fit_sheet_resistance(geometry: Optional[ArrayGeometry] = None, params: Optio
     params : ActuatorParams, optional
     far_fraction : float
         Target fraction, in (0, 1) (paper: 0.796).
+    protocol : {"array", "pixel"}
+        The :func:`ir_drop_map` protocol.
     **crossbar_kwargs
         Other :class:`Crossbar` arguments.
     """
@@ -2078,8 +2110,10 @@ def fit_sheet_resistance(geometry: Optional[ArrayGeometry] = None, params: Optio
 
     def f(rs: float) -> float:
         xb = Crossbar(geometry, params=params, sheet_resistance=rs, **crossbar_kwargs)
-        return ir_drop_map(xb).far_fraction - far_fraction
+        return ir_drop_map(xb, protocol).far_fraction - far_fraction
 
+    if protocol not in IR_PROTOCOLS:
+        raise ValueError(f"protocol must be one of {IR_PROTOCOLS}, got {protocol!r}")
     return float(brentq(f, 1e-4, 1e3, xtol=1e-6, rtol=1e-8))
 
 
@@ -2166,6 +2200,106 @@ def table1_study(geometry: Optional[ArrayGeometry] = None, dwell: float = 3.0,
             a = xb.simulate(progressive(V, dwell, offset=off), record="steps").final
             achieved[(name, "PS", blk)], error[(name, "PS", blk)] = a, voltage_error(a, V)
     return AddressingStudy(targets=targets, achieved=achieved, error=error, possible=possible)
+
+
+#: The paper's Table 1 (average voltage error, % of full scale): (demo, protocol, blockers) -> %.
+PAPER_TABLE1: dict = {
+    ("I", "DPA", False): 16.4, ("I", "PS", False): 5.9, ("II", "DPA", False): 22.8, ("II", "PS", False): 5.6,
+    ("III", "DPA", False): 11.7, ("III", "PS", False): 15.6, ("IV", "PS", False): 33.1,
+    ("I", "DPA", True): 13.4, ("I", "PS", True): 3.8, ("II", "DPA", True): 15.3, ("II", "PS", True): 4.1,
+    ("III", "DPA", True): 2.0, ("III", "PS", True): 9.2, ("IV", "PS", True): 11.1}
+
+
+def paper_orderings(error: dict) -> dict:
+    """The orderings of the paper's Table 1 that a study's ``error`` (:attr:`AddressingStudy.error`) must show.
+
+    Keys: ``"PS < DPA, I"`` and ``"PS < DPA, II"`` (with and without blockers), ``"DPA < PS, III"`` (both),
+    ``"blockers lower PS, <demo>"`` for the four demos, ``"IV not possible by DPA"``; values bool.
+    """
+    e = error
+    out = {}
+    for n in ("I", "II"):
+        out[f"PS < DPA, {n}"] = all(e[(n, "PS", b)] < e[(n, "DPA", b)] for b in (False, True))
+    out["DPA < PS, III"] = all(e[("III", "DPA", b)] < e[("III", "PS", b)] for b in (False, True))
+    for n in ("I", "II", "III", "IV"):
+        out[f"blockers lower PS, {n}"] = bool(e[(n, "PS", True)] < e[(n, "PS", False)])
+    out["IV not possible by DPA"] = bool(np.isnan(e[("IV", "DPA", False)]) and np.isnan(e[("IV", "DPA", True)]))
+    return out
+
+
+@dataclass
+class Table1Fit:
+    """The calibration of the redox gate's dead band against Table 1 (:func:`table1_fit`).
+
+    Attributes
+    ----------
+    rows : list of dict
+        One per threshold: ``threshold`` (V), ``sheet_resistance`` (ohm/sq, fitted to Fig. S7 there),
+        ``rms`` (% over the 14 cells of :data:`PAPER_TABLE1`), ``orderings`` (:func:`paper_orderings`),
+        ``ok`` (all of them hold), ``error`` (the study's cells).
+    best : dict or None
+        The row of least ``rms`` among those with ``ok`` (None if no threshold gives every ordering).
+    protocol : str
+        The :func:`ir_drop_map` protocol of the sheet-resistance fits.
+    """
+
+    rows: list
+    best: Optional[dict]
+    protocol: str
+
+    def table(self) -> str:
+        """The scan as a Markdown table."""
+        lines = ["| h (V) | sheet resistance (ohm/sq) | RMS vs Table 1 (%) | every ordering | failed |",
+                 "|---|---|---|---|---|"]
+        for r in self.rows:
+            bad = ", ".join(k for k, v in r["orderings"].items() if not v) or "-"
+            mark = " (chosen)" if self.best is r else ""
+            lines.append(f"| {r['threshold']:.3f}{mark} | {r['sheet_resistance']:.3f} | {r['rms']:.1f} | "
+                         f"{'yes' if r['ok'] else 'no'} | {bad} |")
+        return "\n".join(lines)
+
+
+def table1_fit(thresholds=(0.15, 0.175, 0.2, 0.225, 0.25, 0.275, 0.3), protocol: str = "array",
+               width: float = 0.01, share: float = 0.5, geometry: Optional[ArrayGeometry] = None,
+               **crossbar_kwargs) -> Table1Fit:
+    """Fit the redox gate's dead band ``h`` to the paper's Table 1 under its orderings (how :data:`REDOX_GATE` was set).
+
+    For each ``h``: the sheet resistance is fitted to Fig. S7 (:func:`fit_sheet_resistance` with
+    ``protocol``), the Table 1 study is run (:func:`table1_study`), and its RMS deviation from the 14
+    cells of :data:`PAPER_TABLE1` is taken. The chosen ``h`` is the least RMS among those that give all of
+    the paper's orderings (:func:`paper_orderings`, which the issue requires: PS below DPA for I and II,
+    DPA below PS for III, blockers lower every PS error, IV impossible by DPA): a constrained least-squares
+    fit on a grid, one global parameter, not tuned per cell. About 10 s per grid point on the 6 x 6 device.
+
+    Parameters
+    ----------
+    thresholds : iterable of float
+        Grid of dead-band half-widths, V.
+    protocol : {"array", "pixel"}
+        Fig. S7 reading for the sheet resistance.
+    width, share : float
+        The gate's other parameters (:class:`RedoxGate`).
+    geometry : ArrayGeometry, optional
+    **crossbar_kwargs
+        Other :class:`Crossbar` arguments (not ``charge_transfer`` nor ``sheet_resistance``).
+    """
+    for k in ("charge_transfer", "sheet_resistance"):
+        if k in crossbar_kwargs:
+            raise ValueError(f"table1_fit sets {k} itself; do not pass it")
+    rows = []
+    for h in thresholds:
+        gate = RedoxGate(threshold=float(h), share=share, width=width)
+        rs = fit_sheet_resistance(geometry, far_fraction=FAR_PIXEL_FRACTION, protocol=protocol,
+                                  charge_transfer=gate, **crossbar_kwargs)
+        st = table1_study(geometry, charge_transfer=gate, sheet_resistance=rs, **crossbar_kwargs)
+        e = st.error
+        rms = float(np.sqrt(np.mean([(e[k] - v) ** 2 for k, v in PAPER_TABLE1.items()])))
+        od = paper_orderings(e)
+        rows.append(dict(threshold=float(h), sheet_resistance=rs, rms=rms, orderings=od, ok=all(od.values()),
+                         error=dict(e)))
+    ok = [r for r in rows if r["ok"]]
+    best = min(ok, key=lambda r: r["rms"]) if ok else None
+    return Table1Fit(rows=rows, best=best, protocol=protocol)
 
 
 def error_vs_size(sizes=(6, 12, 18, 24), pattern: str = "IV", dwell: float = 3.0,
@@ -2360,8 +2494,11 @@ def to_spice(crossbar: Crossbar, schedule: Schedule, v0: Union[None, CrossbarSta
     G = sp.triu(xb.G - xb._G_ct if ct else xb.G, k=1).tocoo()
     G.eliminate_zeros()
     Cm = sp.triu(xb.C, k=1).tocoo()
+    # reltol 1e-4 (ngspice's default is 1e-3): with 1e-5 the deck of a Demo IV frame with the default gate
+    # (h = 0.25 V) stopped at a switch ("timestep too small", ngspice 39); the frame's pixels agree with
+    # the compiled solver within the test's 1 % either way
     lines = [f"* parmslab crossbar {nr}x{nc}, blockers={xb.blockers}, {len(schedule)} steps",
-             ".option reltol=1e-5 abstol=1e-12 vntol=1e-8"]
+             ".option reltol=1e-4 abstol=1e-12 vntol=1e-8"]
     if ct:
         # nodes behind blocked redox gates (and between a series diode and its gate) are nearly
         # floating: trapezoidal integration stopped there ("timestep too small"); Gear (BDF2, as
@@ -2497,7 +2634,7 @@ def run_spice(crossbar: Crossbar, schedule: Schedule, v0: Union[None, CrossbarSt
 
 
 __all__ = ["Crossbar", "RedoxGate", "REDOX_GATE", "ChargeTransfer", "CHARGE_TRANSFER", "LATERAL_CONDUCTANCE",
-           "separator_lateral_conductance", "CrossbarState", "Trace", "IRDrop", "ir_drop_map", "fit_sheet_resistance",
+           "separator_lateral_conductance", "CrossbarState", "Trace", "IRDrop", "ir_drop_map", "IR_PROTOCOLS", "PAPER_TABLE1", "paper_orderings", "Table1Fit", "table1_fit", "fit_sheet_resistance",
            "AddressingStudy", "table1_study", "error_vs_size", "ErrorBudget", "ps_error_budget", "Diode", "SpiceResult", "to_spice", "run_spice",
            "lateral_conductance_estimate", "SHEET_RESISTANCE", "BLOCKER_FACTOR", "FAR_PIXEL_FRACTION",
            "EXPLORATORY_THRESHOLD", "EXPLORATORY_LATERAL"]

@@ -57,18 +57,19 @@ def test_bdf2_converges_at_second_order():
 def test_default_pixel_against_the_foundation_pixel():
     """One isolated default pixel, 3 s steps of 0.2..1 V (the strip bench's) then 30 s floating: driven
     through the calibrated level offset (= the two faces' redox threshold, 2 h) it follows the
-    foundation's V_1 within 0.02 V throughout; at the bare level it stops short by more than h."""
+    foundation's V_1 within 0.02 V throughout; at the bare level it stops short by more than h (or, below
+    the dead band, hardly moves)."""
     params = ActuatorParams()
     xb = _default_single()
     off = xb.level_offset(3.0)
     h = REDOX_GATE.threshold
-    assert off == pytest.approx(2 * h, abs=0.02)                      # documented: 0.30 V
+    assert off == pytest.approx(2 * h, abs=0.02)                      # documented: 0.50 V
     for v in (0.2, 0.4, 0.6, 0.8, 1.0):
         ref = simulate(params, [drive(v, 3.0), float_(30.0)], 56.25, dt=0.01)
         tr = xb.simulate(_one_pixel_schedule(v + off, 3.0, 30.0))
         assert np.max(np.abs(tr.pixel[:, 0, 0] - np.interp(tr.t, ref.t, ref.v1))) < 0.02, v
         raw = xb.simulate(_one_pixel_schedule(v, 3.0, 0.1), record="steps").step_end[0, 0, 0]
-        assert ref.v1[300] - raw > 0.5 * 2 * h, (v, raw)              # the bare level stops short
+        assert ref.v1[300] - raw > min(0.5 * 2 * h, 0.9 * ref.v1[300]), (v, raw)   # the bare level stops short
     # floating, the isolated pixel keeps its charge exactly like the foundation's (leakage only)
     tr = xb.simulate(Schedule([Step(rows=(None,), cols=(None,), dwell=60.0)], shape=(1, 1)), v0=np.full((1, 1), 0.8))
     ref = simulate(params, [float_(60.0)], 56.25, dt=0.01, state=(0.8, 0.8, 0.0)).v1[-1]
@@ -320,7 +321,15 @@ def test_line_currents_obey_charge_balance():
 
 # ------------------------------------------------------------ Fig. S7
 def test_far_pixel_gets_79_6_percent_and_fit_recovers_the_default():
+    """Fig. S7 (the default "array" protocol: every pixel at 1 V at once); the "pixel" protocol (one at a
+    time, the rest floating) loses less on the same lines (one pixel's current per line)."""
     m = ir_drop_map(Crossbar())
+    one = ir_drop_map(Crossbar(), "pixel")
+    assert np.all(one.fraction > m.fraction + 0.01) and one.far_fraction > m.far_fraction + 0.05
+    with pytest.raises(ValueError, match="protocol"):
+        ir_drop_map(Crossbar(), "all")
+    with pytest.raises(ValueError, match="protocol"):
+        fit_sheet_resistance(protocol="all")
     assert m.far_pixel == (5, 5)
     assert m.far_fraction == pytest.approx(FAR_PIXEL_FRACTION, abs=0.03)
     f = m.fraction
@@ -342,7 +351,8 @@ def test_far_pixel_gets_79_6_percent_and_fit_recovers_the_default():
 
 def test_ir_drop_matches_a_transient_ohmic_reading():
     """The divider of ir_drop_map equals the device voltage a few microseconds into
-    the Fig. S7 step, simulated in time with near-ideal drivers."""
+    the Fig. S7 step, simulated in time with near-ideal drivers: one pixel ("pixel") and every pixel
+    at once ("array", every pixel of the map)."""
     g = ArrayGeometry(rows=3, cols=3)
     xb = Crossbar(g, dac_resistance=1e-6, gpio_resistance=1e-6, dt=1e-5, quantise=False)
     sch = Schedule([Step(rows=(None, None, 0.0), cols=(None, None, 1.0), dwell=2e-5)], shape=(3, 3),
@@ -350,40 +360,76 @@ def test_ir_drop_matches_a_transient_ohmic_reading():
     tr = xb.simulate(sch)
     x = tr.state.v
     v_dev = x[xb._node("c", 2, 2)] - x[xb._node("r", 2, 2)]
-    assert v_dev == pytest.approx(ir_drop_map(xb).fraction[2, 2], abs=2e-3)
+    assert v_dev == pytest.approx(ir_drop_map(xb, "pixel").fraction[2, 2], abs=2e-3)
+    sch = Schedule([Step(rows=(0.0,) * 3, cols=(1.0,) * 3, dwell=2e-5)], shape=(3, 3), hardware="ideal")
+    x = xb.simulate(sch).state.v
+    I, J = np.meshgrid(np.arange(3), np.arange(3), indexing="ij")
+    v_dev = x[xb._node("c", I, J)] - x[xb._node("r", I, J)]
+    m = ir_drop_map(xb)
+    assert np.allclose(v_dev, m.fraction, atol=2e-3) and m.far_fraction < ir_drop_map(xb, "pixel").far_fraction
 
 
 # ------------------------------------------------------------ Table 1
 def test_table1_ordering_of_the_paper():
-    """The default parameters give the paper's orderings (PS < DPA for I and II, DPA < PS for III, IV not
-    possible by DPA). With the gap faces and the fitted blocker factor, blockers lower the PS errors of II
-    (8.2 -> 7.8 %) and III (26.8 -> 25.8 %); I is unchanged (5.55 %). Not reproduced (documented in the
-    module and notebook 02): the size of the blocker effect (paper 30-65 %; here <= ~1 % at the physical
-    separator conductance) and its sign on Demo IV (+0.1 %: IV's error is the electronic sneak path)."""
+    """The default parameters give every ordering of the paper's Table 1: PS < DPA for I and II, DPA < PS
+    for III, blockers lower every PS error, IV not possible by DPA (the redox gate's h = 0.25 V is the
+    least-RMS point of the grid that gives them all, :func:`table1_fit`). Not reproduced (documented in
+    the module and notebook 02): the size of the blocker effect (paper 30-65 %; here 0.4-23 %, and on
+    Demo IV 0.4 %: IV's error is the electronic sneak path of the negative round)."""
+    from parmslab.circuit import paper_orderings
+
     st = table1_study()
     e = st.error
+    od = paper_orderings(e)
+    assert all(od.values()), od
     for blk in (False, True):
         assert e[("I", "PS", blk)] < e[("I", "DPA", blk)]
         assert e[("II", "PS", blk)] < e[("II", "DPA", blk)]
         assert e[("III", "DPA", blk)] < e[("III", "PS", blk)]
         assert np.isnan(e[("IV", "DPA", blk)])
-    for n in ("II", "III"):
-        assert e[(n, "PS", True)] < e[(n, "PS", False)] - 0.2, n
-    assert abs(e[("I", "PS", True)] - e[("I", "PS", False)]) < 0.05
-    assert 0.0 < e[("IV", "PS", True)] - e[("IV", "PS", False)] < 0.5     # the known miss, kept visible
     for n in ("I", "II", "III", "IV"):
+        assert e[(n, "PS", True)] < e[(n, "PS", False)], n
+    assert e[("II", "PS", True)] < 0.85 * e[("II", "PS", False)]        # the cross of Demo II: lateral, in part
+    for n in ("III", "IV"):
         assert abs(e[(n, "PS", True)] - e[(n, "PS", False)]) < 1.5, n     # far from the paper's 30-65 %
-    # Demo I within 1 % of the paper without blockers; Demo IV within 3 %
-    assert e[("I", "PS", False)] == pytest.approx(5.9, abs=1.0)
-    assert e[("IV", "PS", False)] == pytest.approx(33.1, abs=3.0)
+    # Demo IV within the paper's two rows; Demo III's PS between them and twice the paper's
+    assert 11.1 < e[("IV", "PS", True)] < 33.1 and 11.1 < e[("IV", "PS", False)] < 33.1
+    assert 9.2 < e[("III", "PS", True)] < 2 * 15.6
     assert st.possible == {"I": True, "II": True, "III": True, "IV": False}
     assert "N/A" in st.table()
+    # the orderings check itself: a study whose blockers raise Demo IV's PS error fails one
+    bad = dict(e)
+    bad[("IV", "PS", True)] = e[("IV", "PS", False)] + 1.0
+    assert paper_orderings(bad)["blockers lower PS, IV"] is False and sum(not v for v in paper_orderings(bad).values()) == 1
+
+
+def test_table1_fit_picks_the_least_rms_threshold_that_gives_every_ordering():
+    """The calibration procedure of the default gate on a coarse grid: each point re-fits the sheet
+    resistance to Fig. S7, the chosen point is the least RMS among those with every ordering."""
+    from parmslab.circuit import PAPER_TABLE1, table1_fit
+
+    fit = table1_fit(thresholds=(0.15, 0.25))
+    assert len(fit.rows) == 2 and fit.protocol == "array"
+    lo, mid = fit.rows
+    assert lo["sheet_resistance"] < mid["sheet_resistance"]                 # a wider dead band draws less current
+    for r in fit.rows:
+        assert ir_drop_map(Crossbar(charge_transfer=RedoxGate(threshold=r["threshold"], width=0.01),
+                                    sheet_resistance=r["sheet_resistance"])).far_fraction == pytest.approx(0.796,
+                                                                                                           abs=1e-3)
+        rms = np.sqrt(np.mean([(r["error"][k] - v) ** 2 for k, v in PAPER_TABLE1.items()]))
+        assert r["rms"] == pytest.approx(rms)
+    assert not lo["ok"] and mid["ok"] and fit.best is mid                   # h = 0.15 V: blockers raise IV
+    assert mid["threshold"] == REDOX_GATE.threshold and mid["sheet_resistance"] == pytest.approx(SHEET_RESISTANCE,
+                                                                                                  rel=2e-3)
+    assert "(chosen)" in fit.table()
+    with pytest.raises(ValueError, match="sheet_resistance"):
+        table1_fit(thresholds=(0.2,), sheet_resistance=1.0)
 
 
 def test_ps_error_budget_adds_up_and_finds_the_negative_round_sneak_of_demo_iv():
     """The budget's terms add up to the frame's error pixel by pixel; a lone pixel has no network
     terms; Demo IV's largest term is the crosstalk of the negative round (the floating lines' sneak
-    paths while the scan line sits at 5 V), Demo I's the positive round's."""
+    paths while the scan line sits at 5 V); Demo I's crosstalk is the positive round's."""
     from parmslab.circuit import ps_error_budget
 
     one = ps_error_budget([[0.6]], Crossbar(ArrayGeometry(rows=1, cols=1), sheet_resistance=0.0))
@@ -401,18 +447,21 @@ def test_ps_error_budget_adds_up_and_finds_the_negative_round_sneak_of_demo_iv()
         s = b.summary()
         assert abs(s["total"] - voltage_error(b.achieved, b.target)) < 1e-9
         big = max(("isolated", "write", "crosstalk_positive", "crosstalk_negative"), key=s.get)
-        assert big == ("crosstalk_negative" if name == "IV" else "crosstalk_positive"), (name, s)
+        if name == "IV":
+            assert big == "crosstalk_negative", (name, s)
+        else:       # Demo I: the lone pixel's own charge, then the positive round's cross (no negative round)
+            assert s["crosstalk_positive"] > 5 * s["crosstalk_negative"], (name, s)
     with pytest.raises(ValueError, match="shape"):
         ps_error_budget(np.zeros((3, 3)), xb)
 
 
 def test_gap_faces_drain_a_held_pixel_into_its_strips_and_blockers_cut_that_path():
-    """A pixel written from rest (3 s at 1.1 V) then held with every line floating shares charge, through
+    """A pixel written from rest (3 s at 1.6 V: past the dead bands of the loop) then held with every line floating shares charge, through
     the gap electrolyte, with the PPy of its own strips over the gaps (not behind its gates); the former
     direct links between electrolytes do not drain it, and the blockers' (fitted) factor nearly removes the path."""
     g = ArrayGeometry(rows=2, cols=2)
     v0 = np.zeros((2, 2))
-    idle = Schedule([Step(rows=(0.0, None), cols=(1.1, None), dwell=3.0),
+    idle = Schedule([Step(rows=(0.0, None), cols=(1.6, None), dwell=3.0),
                      Step(rows=(None,) * 2, cols=(None,) * 2, dwell=30.0)], shape=(2, 2), hardware="ideal")
     out = {}
     for gf in (True, False):
@@ -443,30 +492,37 @@ def test_compensation_reduces_error_and_reports_unreachable():
 
 
 def test_adaptive_is_shorter_than_ps_at_equal_or_lower_error_on_demo_sequences():
+    """Against fixed PS with the same calibrated overdrive (a fair yardstick; the former test compared
+    with PS at the bare levels). Measured 2026-12-19: wave 74.9 s at 3.1 % against 144 s at 13.5 %,
+    grow 105 s at 10.6 % against 144 s at 12.7 %."""
     xb = Crossbar()
+    off = xb.level_offset(3.0)
     for name in ("wave", "grow"):
         total = {}
         for planner in ("ps", "adaptive"):
             prev, dur, errs = None, 0.0, []
             for V in demo_sequence(name, (6, 6), 4):
-                sch = progressive(V) if planner == "ps" else adaptive(V, previous=prev, crossbar=xb)
+                sch = progressive(V, offset=off) if planner == "ps" else adaptive(V, previous=prev, crossbar=xb)
                 prev = xb.simulate(sch, v0=None if prev is None else prev.state, record="steps")
                 dur += sch.duration
                 errs.append(voltage_error(prev.final, V))
             total[planner] = (dur, float(np.mean(errs)))
-        assert total["adaptive"][0] < 0.6 * total["ps"][0], (name, total)
+        assert total["adaptive"][0] < 0.8 * total["ps"][0], (name, total)
         assert total["adaptive"][1] <= total["ps"][1] + 1e-9, (name, total)
+    assert total["adaptive"][1] < 0.9 * total["ps"][1]
 
 
 def test_adaptive_default_refinement_helps_without_an_explicit_crossbar():
-    """previous = the last *target* (no state), default network refinement: still shorter and no worse."""
+    """previous = the last *target* (no state), default network refinement: still shorter and no worse
+    than calibrated PS (wave 65 s at 5.3 %, grow 76 s at 11.7 %)."""
     xb = Crossbar()
+    off = xb.level_offset(3.0)
     for name in ("wave", "grow"):
         total = {}
         for planner in ("ps", "adaptive"):
             prev_tr, prev_v, dur, errs = None, None, 0.0, []
             for V in demo_sequence(name, (6, 6), 4):
-                sch = progressive(V) if planner == "ps" else adaptive(V, previous=prev_v)
+                sch = progressive(V, offset=off) if planner == "ps" else adaptive(V, previous=prev_v)
                 prev_tr = xb.simulate(sch, v0=None if prev_tr is None else prev_tr.state, record="steps")
                 prev_v, dur = V, dur + sch.duration
                 errs.append(voltage_error(prev_tr.final, V))
