@@ -532,7 +532,7 @@ def _default_crossbar(nr: int, nc: int) -> Any:
 def adaptive(target: Any, previous: Any = None, *, crossbar: Any = "default", refine: int = 2,
              dwell_max: float = PS_DWELL, dwell_min: float = 0.2, change_tol: float = 0.02,
              v_limit: float = 1.25, params: Any = None, area: float = 56.25, vref: float = VREF,
-             offset: Optional[float] = None) -> Schedule:
+             offset: Optional[float] = None, disturb_tol: float = 0.05, goal: float = 0.8) -> Schedule:
     """Adaptive progressive scan: only what changed, each dwell from the predicted charge.
 
     Beyond the paper. Compared with :func:`progressive`:
@@ -540,9 +540,12 @@ def adaptive(target: Any, previous: Any = None, *, crossbar: Any = "default", re
     * a pixel is connected only if its target differs from ``previous`` (the
       present pixel voltages, e.g. the last frame's ``Trace``) by more than
       ``change_tol``; scan lines and rounds with nothing to do are skipped;
-    * the round is the sign of the target (a pixel going to 0 V keeps the round of
-      the sign it comes from: DAC 0 V in the positive round, ``vref`` in the
-      negative one);
+    * the level offset (the overdrive of the crossbar's redox gates) follows the
+      **direction of the change**, ``level = target + sign(target - previous) * offset``
+      (a pixel held by its gates moves only when driven past its present voltage:
+      lowering a positive pixel needs a drive below its target), and the round is the
+      sign of that level (positive: scan line 0 V, data line at the level; negative:
+      scan line ``vref``, data line ``vref`` + level);
     * the charge a pixel takes is predicted with the single-pixel circuit
       ``params.circuit(area)`` (fast and reservoir capacitances, from rest): the
       missing fraction ``m(d)`` of a change after a dwell ``d``. Each step's
@@ -552,7 +555,16 @@ def adaptive(target: Any, previous: Any = None, *, crossbar: Any = "default", re
     * with a ``crossbar``, the levels are then refined ``refine`` times on the
       network itself (``u <- u + (T - achieved)`` on the connected pixels,
       clipped to ``[0, v_limit]`` / ``[-v_limit, 0]``), which corrects the
-      electrode drop, the sneak paths and the incomplete charge.
+      electrode drop, the sneak paths and the incomplete charge; held pixels that the
+      network moved by more than ``disturb_tol`` are connected (at their target) from
+      the next try on, and a step whose pixels are still off by more than that gets
+      twice its dwell (up to ``dwell_max``). The yardstick is fixed PS
+      (:func:`progressive` at ``dwell_max``, the same overdrive) of the same target from
+      the same state, simulated once: the tries stop at the first whose mean error is at
+      most ``goal`` times PS's, which is returned (else the most accurate of the tries and
+      that PS frame itself, so a frame is never less accurate than fixed PS from the same
+      state);
+      ``meta["error"]`` / ``meta["ps_error"]`` (% of 1 V) say how it went.
 
     Parameters
     ----------
@@ -580,8 +592,10 @@ def adaptive(target: Any, previous: Any = None, *, crossbar: Any = "default", re
     vref : float
         DAC / GPIO full scale, V.
     offset : float, optional
-        Added to the magnitude of every connected level, V, in [0, 2] (see :func:`progressive`);
+        Overdrive in the direction of each change, V, in [0, 2] (see :func:`progressive`);
         default the crossbar's calibrated ``level_offset(dwell_max)``, 0 without a crossbar.
+    disturb_tol : float
+        A held pixel the refinement finds moved by more than this (V) is connected too.
 
     Returns
     -------
@@ -627,48 +641,83 @@ def adaptive(target: Any, previous: Any = None, *, crossbar: Any = "default", re
     eps = float(miss[-1])
     delta = V - P
     upd = np.abs(delta) > change_tol
-    sign = np.where(np.abs(V) > ZERO_TOL, np.sign(V), np.sign(P))
-    sign[sign == 0] = 1
-    plan = []          # (round sign, row, [cols], dwell)
-    for s in (1, -1):
-        for i in range(nr):
-            js = [j for j in range(nc) if upd[i, j] and sign[i, j] == s]
-            if not js:
-                continue
-            need = max(abs(delta[i, j]) for j in js)
-            ok = np.nonzero(need * miss <= eps + 1e-12)[0]
-            d = float(t_grid[ok[0]]) if ok.size else dmax
-            plan.append((s, i, js, min(dmax, max(dmin, d))))
-    U = V.copy()       # levels applied to the pixels (V, relative to the scan line)
+    # the overdrive follows the direction of the change (a pixel held by its gates moves only when driven
+    # past its present voltage), the round the sign of the drive (data line minus scan line)
+    dirn = np.where(delta >= 0, 1.0, -1.0)
+    lim_u = np.full(V.shape, float(v_limit))
+
+    def drive_of(U: np.ndarray) -> np.ndarray:
+        return U + dirn * off
+
+    D0 = drive_of(V)
+    # a level of 0 V (a pixel discharged without overdrive) keeps the round of the sign it comes from
+    sign = np.where(D0 > ZERO_TOL, 1, np.where(D0 < -ZERO_TOL, -1, np.where(P < 0, -1, 1)))
+    groups: dict = {}            # (round sign, row) -> [cols], dwell
+
+    def add(i: int, j: int, need: float) -> None:
+        s = int(sign[i, j])
+        ok = np.nonzero(need * miss <= eps + 1e-12)[0]
+        d = min(dmax, max(dmin, float(t_grid[ok[0]]) if ok.size else dmax))
+        js, d0 = groups.get((s, i), ([], 0.0))
+        if j not in js:
+            js = sorted(js + [j])
+        groups[(s, i)] = (js, max(d0, d))
+
+    for i, j in zip(*np.nonzero(upd)):
+        add(int(i), int(j), abs(float(delta[i, j])))
+    U = V.copy()       # levels aimed at (V, relative to the scan line), before the overdrive
 
     def build(U: np.ndarray) -> Schedule:
         steps = []
-        for s, i, js, d in plan:
+        D = drive_of(U)
+        for (s, i) in sorted(groups, key=lambda k: (-k[0], k[1])):
+            js, d = groups[(s, i)]
             level = 0.0 if s > 0 else vref
-            cols = tuple(level + float(U[i, j]) + s * off if j in js else None for j in range(nc))
+            dr = np.clip(D[i], 0.0, vref) if s > 0 else np.clip(D[i], -vref, 0.0)
+            cols = tuple(level + float(dr[j]) if j in js else None for j in range(nc))
             rows = tuple(level if k == i else None for k in range(nr))
             steps.append(Step(rows=rows, cols=cols, dwell=d, label=f"row {i} {'+' if s > 0 else '-'}"))
         if not steps:
             steps.append(Step(rows=(None,) * nr, cols=(None,) * nc, dwell=dmin, label="idle"))
         return Schedule(steps, shape=(nr, nc), hardware="rig", vref=vref,
-                        meta={"planner": "adaptive", "target": V.tolist(), "updated": int(upd.sum())})
+                        meta={"planner": "adaptive", "target": V.tolist(), "updated": int(upd.sum()),
+                              "offset": off})
 
     sch = build(U)
-    if crossbar is not None and plan:
-        conn = np.zeros_like(upd)
-        for s, i, js, d in plan:
-            conn[i, js] = True
-        lo = np.where(sign > 0, 0.0, -v_limit)
-        hi = np.where(sign > 0, v_limit, 0.0)
-        best = None
-        for _ in range(refine + 1):
+    if crossbar is not None and groups:
+        conn = upd.copy()
+        # the yardstick: fixed PS of the same target from the same state (same overdrive)
+        if not (isinstance(goal, (int, float)) and 0.0 < goal <= 1.0):
+            raise ValueError(f"goal must be in (0, 1], got {goal!r}")
+        ps = progressive(V, dmax, offset=off, vref=vref)
+        e_ps = float(np.mean(np.abs(crossbar.simulate(ps, v0=v0, record="steps").final - V)))
+        ps.meta["planner"] = "adaptive (fixed PS)"
+        tries = []
+        for it in range(refine + 1):
             ach = crossbar.simulate(sch, v0=v0, record="steps").final
             e = float(np.mean(np.abs(ach - V)))
-            if best is None or e < best[0]:
-                best = (e, sch)
-            U = np.where(conn, np.clip(U + (V - ach), lo, hi), U)
+            tries.append((e, sch.duration, sch))
+            if e <= goal * e_ps or it == refine:
+                break
+            # the connected pixels: level corrected by what the network did; the held ones that the
+            # network disturbed by more than disturb_tol: connected from the next try on
+            U = np.where(conn, np.clip(U + (V - ach), -lim_u, lim_u), U)
+            # a step whose pixels are still off by more than disturb_tol: twice the dwell (up to dwell_max)
+            for key, (js, d) in list(groups.items()):
+                if np.max(np.abs(ach[key[1], js] - V[key[1], js])) > max(change_tol, disturb_tol):
+                    groups[key] = (js, min(dmax, 2.0 * d))
+            dist = ~conn & (np.abs(ach - V) > max(change_tol, disturb_tol))
+            for i, j in zip(*np.nonzero(dist)):
+                dirn[i, j] = 1.0 if V[i, j] >= ach[i, j] else -1.0
+                dd = V[i, j] + dirn[i, j] * off
+                sign[i, j] = 1 if dd > ZERO_TOL else (-1 if dd < -ZERO_TOL else (-1 if ach[i, j] < 0 else 1))
+                add(int(i), int(j), abs(float(V[i, j] - ach[i, j])))
+            conn |= dist
             sch = build(U)
-        sch = best[1]
+        ok = [t for t in tries if t[0] <= goal * e_ps]
+        chosen = min(ok, key=lambda t: t[1]) if ok else min(tries + [(e_ps, ps.duration, ps)], key=lambda t: t[0])
+        sch = chosen[2]
+        sch.meta.update(error=100.0 * chosen[0], ps_error=100.0 * e_ps, tries=len(tries))
     return sch
 
 

@@ -141,6 +141,36 @@ def test_adaptive_skips_unchanged_and_empty_lines():
     assert len(s) == 1 and s.steps[0].rows[0] == VREF and s.steps[0].cols[0] == pytest.approx(VREF)
 
 
+def test_adaptive_overdrive_follows_the_direction_of_the_change():
+    """Lowering a held positive pixel (to 0.3 V) with the redox gates' overdrive (0.5 V) needs a
+    drive of 0.3 - 0.5 = -0.2 V: the negative round (scan line at vref, data line at vref - 0.2), not
+    0.3 + 0.5 V in the positive round, which would leave the pixel where it is; on the default crossbar
+    the planned frame gets there, and no worse than fixed PS from the same state."""
+    from parmslab.circuit import Crossbar
+    from parmslab.geometry import ArrayGeometry
+
+    P = np.zeros((2, 2))
+    P[0, 0] = 0.8
+    V = P.copy()
+    V[0, 0] = 0.3
+    V[1, 1] = 0.4                           # a rising pixel keeps the positive round
+    s = adaptive(V, previous=P, crossbar=None, offset=0.5)
+    by_label = {st.label: st for st in s.steps}
+    assert by_label["row 0 -"].rows[0] == VREF and by_label["row 0 -"].cols[0] == pytest.approx(VREF - 0.2)
+    assert by_label["row 1 +"].rows[1] == 0.0 and by_label["row 1 +"].cols[1] == pytest.approx(0.9)
+    xb = Crossbar(ArrayGeometry(rows=2, cols=2))
+    held = xb.simulate(progressive(P, offset=xb.level_offset()), record="steps")
+    s = adaptive(V, previous=held, crossbar=xb)
+    got = xb.simulate(s, v0=held.state, record="steps").final
+    ps = xb.simulate(progressive(V, offset=xb.level_offset()), v0=held.state, record="steps").final
+    # (held at 0.58 V from PS at 0.8 V; PS's positive-round level cannot lower it: it stays at 0.55 V)
+    assert ps[0, 0] > 0.5 and abs(got[0, 0] - 0.3) < 0.5 * abs(ps[0, 0] - 0.3) and got[0, 0] < 0.45
+    assert np.mean(np.abs(got - V)) <= np.mean(np.abs(ps - V))
+    assert s.meta["error"] <= s.meta["ps_error"] + 1e-9
+    with pytest.raises(ValueError, match="goal"):
+        adaptive(V, previous=held, crossbar=xb, goal=0.0)
+
+
 def test_adaptive_dwell_from_predicted_charge_cross_checked_with_actuator_simulate():
     """The dwell leaves, for the biggest change of the step, the charge that fixed PS
     leaves for a 1 V change; checked with the foundation's exact single-actuator simulate."""
