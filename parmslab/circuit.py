@@ -2046,10 +2046,22 @@ def _ohmic_state(xb: Crossbar, rows, cols, g_src: float = 1e6, method: str = "au
         rhs[inv[pc_]] = g_src
         x = np.zeros(n)
         J, r, count = np.empty(A.size), np.empty(n), np.zeros(4, dtype=np.int64)
+        clusters = _NO_CLUSTERS
+        if xb._redox and xb._cluster:
+            # the floating lines and the pixel islands shifted by their own 1-D solves, as in the transient
+            # (without them the one-pixel protocol's Newton stalled on nearly floating islands from 8 x 8 on)
+            nr_, nc_ = xb.geometry.shape
+            fl = np.ones(nr_ + nc_, dtype=bool)
+            fl[rows] = False
+            fl[nr_ + cols] = False
+            cptr, cnodes, gptr, cgate, csign, cid, nlines = xb._clusters(fl)
+            cg = np.zeros(cptr.size - 1)
+            _cluster_g(n, fs["Ap"], fs["Ai"], A, cid, cg)
+            clusters = (cptr, cnodes, gptr, cgate, csign, cg, nlines, xb._cthr)
         rc = _newton(n, fs["Ap"], fs["Ai"], A, rhs, x, fs["gp"], fs["gq"], fs["pos_pp"], fs["pos_qq"],
-                     fs["pos_pq"], gg, g0, hh, ww, kind, i0, aa, lim, 1e-9, 60, xb._theta, True, False,
+                     fs["pos_pq"], gg, g0, hh, ww, kind, i0, aa, lim, 1e-8, 100, xb._theta, True, False,
                      fs["Lp"], fs["Parent"], fs["Li"], Lx, D, Y, Rp, Ri, Rpos, mark, np.empty(fs["gp"].size),
-                     xb._tolg(), J, r, count, *_NO_CLUSTERS, _NO_CRATE)
+                     xb._tolg(), J, r, count, *clusters, _NO_CRATE)
         if rc >= 0:
             return x[inv]
         if method == "fast":

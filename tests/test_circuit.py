@@ -257,13 +257,19 @@ def test_partial_refactorisation_equals_the_full_one():
 
 
 def test_fast_ir_drop_matches_the_reference_dc_solve():
-    from parmslab.circuit import _ir_drop_nonlinear
+    """Both protocols; at 8 x 8 the one-pixel protocol's compiled Newton needs the cluster shifts of the
+    transient (it stalled on nearly floating islands, and ``method="fast"`` raised)."""
+    from parmslab.circuit import _ir_drop_nonlinear, _ohmic_state
 
-    xb = Crossbar(ArrayGeometry(rows=4, cols=4))
-    a = _ir_drop_nonlinear(xb, method="fast").fraction
-    b = _ir_drop_nonlinear(xb, method="reference").fraction
-    assert np.max(np.abs(a - b)) < 1e-5
-    assert np.all((a > 0.5) & (a < 1.0))
+    for n in (4, 8):
+        xb = Crossbar(ArrayGeometry(rows=n, cols=n))
+        a = _ir_drop_nonlinear(xb, method="fast").fraction
+        b = _ir_drop_nonlinear(xb, method="reference").fraction
+        assert np.max(np.abs(a - b)) < 1e-5, n
+        assert np.all((a > 0.5) & (a < 1.0))
+    xf = _ohmic_state(xb, np.arange(8), np.arange(8), method="fast")
+    xr = _ohmic_state(xb, np.arange(8), np.arange(8), method="reference")
+    assert np.max(np.abs(xf - xr)) < 1e-5
 
 
 # ------------------------------------------------------------ network physics
