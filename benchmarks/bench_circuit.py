@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from parmslab import ArrayGeometry
-from parmslab.circuit import Crossbar, _ir_drop_nonlinear, run_spice
+from parmslab.circuit import Crossbar, _ir_drop_nonlinear, ir_drop_map, run_spice
 from parmslab.scan import demo_patterns, progressive
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -167,10 +167,19 @@ def run() -> str:
                            f"{np.max(np.abs(a.fraction - b.fraction)):.1e} |")
         else:
             ir_rows.append(f"| {n} x {n} | {w:.3f} | {c:.3f} | not run | not run | |")
+    # the default protocol ("array": every pixel at 1 V at once): one DC solve
+    arr_rows = ["| array | fast wall (s) | fast CPU (s) | far-pixel share |", "|---|---|---|---|"]
+    for n in (6, 12, 24):
+        xb = Crossbar(ArrayGeometry(rows=n, cols=n))
+        xb._fast_setup()
+        a, w, c = _timed(lambda: ir_drop_map(xb))
+        arr_rows.append(f"| {n} x {n} | {w:.3f} | {c:.3f} | {100 * a.far_fraction:.1f} % |")
     load1 = os.getloadavg()[0]
     s6 = summary[("reference", 6)] / summary[("fast", 6)]
     s12 = summary[("reference", 12)] / summary[("fast", 12)]
     out = ["## Circuit", "",
+           "Default pixel since 2026-12-19: redox gates h = 0.25 V, sheet resistance 0.734 ohm/sq (the "
+           "constrained Table 1 fit; the runs before that date are of h = 0.15 V, 1.447 ohm/sq). "
            "One progressive-scan frame (Demo IV, 3 s per step, calibrated level offset, BDF2 with "
            "dt = 0.1 s) by `Crossbar(g).simulate(progressive(V, offset=xb.level_offset()))`. "
            "Goals: default pixel 6 x 6 <= 50 ms, 12 x 12 <= 1 s, 24 x 24 <= 2 s (also timed for the linear "
@@ -206,8 +215,11 @@ def run() -> str:
            "time here; an idle-machine wall-clock run is still to be done. "
            f"Kernel load (numba cache) or compile at the first call in a process: {w_jit:.2f} s wall, "
            f"{c_jit:.2f} s CPU (a fresh compile takes a few seconds more).", ""] + rows
-    out += ["", "`ir_drop_map` with the default pixel (one nonlinear DC solve per pixel, now by the same compiled "
-            "Newton; the reference is the former dense Newton, at 12 x 12 not run):", ""] + ir_rows
+    out += ["", "`ir_drop_map(xb, protocol=\"pixel\")` with the default pixel (one nonlinear DC solve per pixel, by "
+            "the compiled Newton with the transient's cluster shifts since 2026-12-19; the reference is the former "
+            "dense Newton, at 12 x 12 not run):", ""] + ir_rows
+    out += ["", "`ir_drop_map(xb)`, the default protocol since 2026-12-19 (every pixel at 1 V at once: one DC solve; "
+            "the ordering and symbolic factorisation done before timing):", ""] + arr_rows
     # does the time grid take more steps than the accuracy needs? (step ends against dt = 0.0125 s)
     xb6, sch6 = _frame(6)
     ends, cpu = {}, {}
