@@ -157,6 +157,7 @@ from __future__ import annotations
 import math
 import subprocess
 import tempfile
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional, Union
@@ -987,6 +988,10 @@ def _positive(name: str, v: float, allow_zero: bool = False) -> float:
     return f
 
 
+class UncalibratedScheduleWarning(UserWarning):
+    """A planner's schedule without the level offset a crossbar's interfaces need (:meth:`Crossbar.level_offset`)."""
+
+
 class Crossbar:
     """Crossbar network of a PARMS array (pixels, electrode lines, lateral ionic paths, drivers).
 
@@ -1522,6 +1527,22 @@ class Crossbar:
             self._cal[key] = 0.0 if f(0.0) >= 0 else float(brentq(f, 0.0, 2.0, xtol=1e-4))
         return self._cal[key]
 
+    def _warn_uncalibrated(self, schedule: Schedule) -> None:
+        m = schedule.meta or {}
+        if getattr(self, "_warned_offset", False) or m.get("planner") not in ("progressive", "direct_passive"):
+            return
+        if m.get("offset", None) != 0.0 or (self.charge_transfer is None and self.ion_threshold == 0):
+            return
+        dwell = float(m.get("dwell", schedule.steps[0].dwell if schedule.steps else 3.0))
+        off = self.level_offset(dwell)
+        if off > 0.05:
+            self._warned_offset = True
+            warnings.warn(f"a {m['planner']} schedule planned with offset=0 on a crossbar whose interfaces need "
+                          f"{off:.2f} V of overdrive (level_offset({dwell:g})): its pixels stop about that short of "
+                          f"the targets; plan with offset=xb.level_offset({dwell:g}) (or filter "
+                          f"UncalibratedScheduleWarning to keep the bare levels)", UncalibratedScheduleWarning,
+                          stacklevel=3)
+
     # ------------------------------------------------------------ charge transfer
     def _F(self, u: Array) -> Array:
         """Nonlinear remainder of the interface current, A (the part beyond its small-signal conductance)."""
@@ -1775,8 +1796,17 @@ class Crossbar:
         Returns
         -------
         Trace
+
+        Warns
+        -----
+        UncalibratedScheduleWarning
+            Once per Crossbar, for a :func:`~parmslab.scan.progressive` or
+            :func:`~parmslab.scan.direct_passive` schedule planned with ``offset=0`` on a network
+            whose interfaces need an overdrive (:meth:`level_offset` > 0.05 V): its pixels stop about
+            that short of their targets.
         """
         self.check_schedule(schedule)
+        self._warn_uncalibrated(schedule)
         if record not in ("all", "steps"):
             raise ValueError(f"record must be 'all' or 'steps', got {record!r}")
         if method not in ("auto", "fast", "reference"):
@@ -2645,7 +2675,7 @@ def run_spice(crossbar: Crossbar, schedule: Schedule, v0: Union[None, CrossbarSt
     return SpiceResult(t=t, pixel=pix, final=pix[-1].copy(), netlist=net)
 
 
-__all__ = ["Crossbar", "RedoxGate", "REDOX_GATE", "ChargeTransfer", "CHARGE_TRANSFER", "LATERAL_CONDUCTANCE",
+__all__ = ["Crossbar", "UncalibratedScheduleWarning", "RedoxGate", "REDOX_GATE", "ChargeTransfer", "CHARGE_TRANSFER", "LATERAL_CONDUCTANCE",
            "separator_lateral_conductance", "CrossbarState", "Trace", "IRDrop", "ir_drop_map", "IR_PROTOCOLS", "PAPER_TABLE1", "paper_orderings", "Table1Fit", "table1_fit", "fit_sheet_resistance",
            "AddressingStudy", "table1_study", "error_vs_size", "ErrorBudget", "ps_error_budget", "Diode", "SpiceResult", "to_spice", "run_spice",
            "lateral_conductance_estimate", "SHEET_RESISTANCE", "BLOCKER_FACTOR", "FAR_PIXEL_FRACTION",

@@ -675,3 +675,23 @@ def test_chord_newton_with_island_solves_matches_the_former_newton():
         after.append(abs(r[cnodes[cptr[c]:cptr[c + 1]]].sum()))
     before, after = np.array(before), np.array(after)
     assert before.min() > 1e-6 and np.all(after < 1e-9 * before + 1e-13)
+
+
+def test_a_schedule_without_the_overdrive_warns_once():
+    """The contract's ``Crossbar(g).simulate(progressive(V))`` plans the bare levels: on the default pixel
+    (redox gates, 2 h = 0.5 V) its pixels stop about 0.5 V short, which the simulation says once."""
+    import warnings
+
+    from parmslab.circuit import UncalibratedScheduleWarning
+
+    g = ArrayGeometry(rows=2, cols=2)
+    V = np.array([[0.8, 0.0], [0.0, -0.6]])
+    xb = Crossbar(g)
+    with pytest.warns(UncalibratedScheduleWarning, match="level_offset"):
+        bare = xb.simulate(progressive(V)).final
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        xb.simulate(progressive(V))                                        # once per crossbar
+        cal = Crossbar(g).simulate(progressive(V, offset=xb.level_offset())).final
+        Crossbar(g, charge_transfer=None).simulate(progressive(V))        # the linear pixel needs none
+    assert np.mean(np.abs(cal - V)) < 0.5 * np.mean(np.abs(bare - V))
