@@ -564,6 +564,12 @@ def test_distilled_student_learns_the_teacher_and_stops_on_fem_data(data):
     alone = ForwardMLP(hidden=(64, 64), max_epochs=60, patience=30, seed=5).fit(
         V[:300], Z[:300], X_val=V[1000:1200], Y_val=Z[1000:1200], progress=False).score(V[held], Z[held])
     assert r_s > alone + 0.01 and r_s > r_t - 0.05          # the labels carry the teacher's knowledge
+    # fresh draws from a labelled pool each epoch (per_epoch): still learns from the teacher
+    sp = distill_forward(teacher, V[:300], Z[:300], V[1000:1200], Z[1000:1200], n_synthetic=3000, per_epoch=1000,
+                         student=ForwardMLP(hidden=(64, 64), max_epochs=60, patience=30, seed=5))
+    assert sp.metadata["distilled"]["per_epoch"] == 1000 and sp.score(V[held], Z[held]) > alone + 0.01
+    with pytest.raises(ValueError, match="per_epoch"):
+        distill_forward(teacher, V[:10], Z[:10], V[10:20], Z[10:20], n_synthetic=5, per_epoch=6)
 
 
 def test_jacobian_rows_train_exactly_like_the_dense_nan_array():
@@ -641,3 +647,46 @@ def test_sobolev_weight_is_per_sample():
         with_j = float(_sobolev_loss(m, xb, yb, jt, jrow, one, one, "forward", 2.0, torch.Generator().manual_seed(0)))
         assert base == pytest.approx(0.01, rel=1e-5)
         assert with_j - base == pytest.approx(2.0 * k / 8, rel=1e-5), k
+
+
+def test_pool_draws_fresh_rows_each_epoch_and_resumes(data, tmp_path):
+    """``fit(pool=(start, per_epoch))``: the rows before ``start`` are in every epoch, ``per_epoch`` of the
+    pool's are drawn afresh (seeded), so an epoch costs start + per_epoch rows; a killed run resumes to the
+    same end; bad pools are refused with one line."""
+    V, Z = data
+    X, Y, Xv, Yv = V[:200], Z[:200], V[300:340], Z[300:340]
+    kw = dict(hidden=(16,), max_epochs=12, patience=1000, seed=3, batch_size=10)
+    seen: list = []
+    m = ForwardMLP(**kw)
+    orig = m.module.normalised
+
+    def spy(x):
+        seen.append(int(x.shape[0]))
+        return orig(x)
+
+    m.module.normalised = spy
+    m.fit(X, Y, X_val=Xv, Y_val=Yv, progress=False, pool=(50, 30))
+    # 12 epochs of (50 + 30) rows in batches of 10, plus one validation pass (40 rows) per epoch
+    assert seen.count(10) == 12 * 8 and seen.count(40) == 12
+    ref = ForwardMLP(**kw).fit(X, Y, X_val=Xv, Y_val=Yv, progress=False, pool=(50, 30))
+    full = ForwardMLP(**kw).fit(X, Y, X_val=Xv, Y_val=Yv, progress=False)
+    assert ref.history.val_loss != full.history.val_loss
+    ck = tmp_path / "p.ckpt"
+
+    def stop(epoch, hist):
+        if epoch == 7:
+            raise _Interrupt
+
+    with pytest.raises(_Interrupt):
+        ForwardMLP(**kw).fit(X, Y, X_val=Xv, Y_val=Yv, progress=False, pool=(50, 30), checkpoint=ck,
+                             checkpoint_every=5, callback=stop)
+    res = ForwardMLP(**kw).fit(X, Y, X_val=Xv, Y_val=Yv, progress=False, pool=(50, 30), checkpoint=ck)
+    assert res.history.resumed_at == [5] and res.history.val_loss == ref.history.val_loss
+    with pytest.raises(ValueError, match="fingerprint"):            # another pool is other settings
+        ForwardMLP(**kw).fit(X, Y, X_val=Xv, Y_val=Yv, progress=False, pool=(50, 20), checkpoint=ck)
+    with pytest.raises(ValueError, match="validation set"):
+        ForwardMLP(**kw).fit(X, Y, progress=False, pool=(50, 30))
+    with pytest.raises(ValueError, match="per_epoch"):
+        ForwardMLP(**kw).fit(X, Y, X_val=Xv, Y_val=Yv, progress=False, pool=(50, 151))
+    with pytest.raises(ValueError, match="two integers"):
+        ForwardMLP(**kw).fit(X, Y, X_val=Xv, Y_val=Yv, progress=False, pool=(50.0, 30))

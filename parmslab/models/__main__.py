@@ -470,6 +470,7 @@ def cmd_distill(args) -> int:
     Vf, Sf, Vv, Sv = augmented_split(data.V[tr], S[tr], 0.1, args.split_seed, res.get("augment", "d4"))
     student = distill_forward(teacher, Vf, Sf, Vv, Sv, n_synthetic=args.synthetic, seed=args.seed,
                               sobolev=args.sobolev, n_jacobian=args.jacobian_samples if args.sobolev else 0,
+                              per_epoch=args.per_epoch,
                               progress=not args.no_progress, dataset=teacher.metadata.get("dataset"),
                               checkpoint=d / ".checkpoints" / "forward_student.ckpt")
     inv = load_model(d / "inverse.pt")
@@ -576,6 +577,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="weight of matching the teacher's directional derivatives (0: values only)")
     p.add_argument("--jacobian-samples", type=int, default=10000,
                    help="synthetic patterns that carry the teacher's Jacobian (with --sobolev)")
+    p.add_argument("--per-epoch", type=int, default=None,
+                   help="synthetic patterns drawn afresh from the --synthetic pool each epoch (default: all)")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--readme", action=argparse.BooleanOptionalAction, default=True)

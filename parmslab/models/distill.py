@@ -79,7 +79,7 @@ def distill_forward(teacher: ForwardMLP, V_fit: Array, S_fit: Array, V_val: Arra
                     n_synthetic: int = 60_000, seed: int = 1000, sampler: str = "paper",
                     student: ForwardMLP | None = None, progress: bool = False, checkpoint=None,
                     dataset: dict[str, Any] | None = None, sobolev: float = 0.0, n_jacobian: int = 0,
-                    **fit_kw: Any) -> ForwardMLP:
+                    per_epoch: int | None = None, **fit_kw: Any) -> ForwardMLP:
     """Train ``student`` on FEM samples plus teacher-labelled synthetic patterns.
 
     Parameters
@@ -105,6 +105,11 @@ def distill_forward(teacher: ForwardMLP, V_fit: Array, S_fit: Array, V_val: Arra
     n_jacobian : int
         Synthetic patterns (0..n_synthetic) that carry the teacher's Jacobian
         (:func:`teacher_jacobians`); used only with ``sobolev > 0``.
+    per_epoch : int, optional
+        Synthetic patterns drawn afresh from the ``n_synthetic`` each epoch (1..n_synthetic; the FEM
+        samples are in every epoch): a large labelled pool (e.g. 500 000 from a bare teacher at
+        ~1000 patterns/s) at the cost per epoch of ``per_epoch`` rows, so that the student meets
+        new teacher labels every epoch instead of fitting a fixed set. Default: all, every epoch.
     fit_kw
         Passed to :meth:`ForwardMLP.fit` (e.g. ``max_epochs``).
 
@@ -136,6 +141,9 @@ def distill_forward(teacher: ForwardMLP, V_fit: Array, S_fit: Array, V_val: Arra
         raise ValueError(f"n_jacobian must be an integer in 0..n_synthetic ({n_synthetic}), got {n_jacobian!r}")
     if sobolev > 0 and (n_jacobian == 0 or teacher.field != "z"):
         raise ValueError("sobolev > 0 needs n_jacobian > 0 synthetic patterns and a teacher of field 'z'")
+    if per_epoch is not None and (isinstance(per_epoch, bool) or not isinstance(per_epoch, (int, np.integer))
+                                  or not 1 <= per_epoch <= n_synthetic):
+        raise ValueError(f"per_epoch must be an integer in 1..n_synthetic ({n_synthetic}), got {per_epoch!r}")
     k = teacher.n_voltages
     Vs = sample_voltages(int(n_synthetic), sampler, int(seed), teacher.geometry).reshape(-1, k)
     Ys = teacher.predict(Vs).reshape(len(Vs), -1) if len(Vs) else np.zeros((0, teacher.n_surface))
@@ -145,6 +153,8 @@ def distill_forward(teacher: ForwardMLP, V_fit: Array, S_fit: Array, V_val: Arra
             "teacher_symmetry": teacher.symmetry, "n_synthetic": int(n_synthetic), "sampler": sampler,
             "seed": int(seed), "n_fem_fit": int(len(V_fit)), "n_fem_val": int(len(V_val)),
             "early_stopping": "on the FEM validation samples only"}
+    if per_epoch is not None:
+        info["per_epoch"] = int(per_epoch)
     jac_kw: dict[str, Any] = {}
     if sobolev > 0:
         from .training import JacobianRows
@@ -155,7 +165,8 @@ def distill_forward(teacher: ForwardMLP, V_fit: Array, S_fit: Array, V_val: Arra
         info.update({"sobolev": float(sobolev), "n_jacobian": int(n_jacobian),
                      "jacobians": "the teacher's, as it predicts (forward mode)"})
     prov = {**dict(dataset or {}), "distilled": info}
+    pool = None if per_epoch is None else (int(len(V_fit)), int(per_epoch))
     student.fit(X, Y, X_val=V_val, Y_val=S_val, progress=progress, checkpoint=checkpoint, dataset=prov,
-                **jac_kw, **fit_kw)
+                pool=pool, **jac_kw, **fit_kw)
     student.metadata["distilled"] = info
     return student

@@ -595,6 +595,7 @@ class SurrogateMLP:
         dataset: dict[str, Any] | None = None,
         jacobians: ArrayLike | None = None,
         sobolev: float | None = None,
+        pool: tuple[int, int] | None = None,
     ) -> "SurrogateMLP":
         """Train on ``(X, Y)`` with Adam(W), early stopping and optional checkpoints.
 
@@ -628,11 +629,18 @@ class SurrogateMLP:
             data's tangent maps back to ``dV``.
         sobolev : float, optional
             Override the weight of that loss for this call (see :class:`TrainConfig`).
+        pool : (int, int), optional
+            ``(start, per_epoch)``: samples ``start:`` of ``(X, Y)`` are a pool from which each epoch
+            draws ``per_epoch`` afresh (the ones before ``start`` are in every epoch); needs
+            ``X_val`` / ``Y_val`` (see :func:`~parmslab.models.training.train_network`).
 
         Returns
         -------
         self
         """
+        if pool is not None and not (isinstance(pool, (tuple, list)) and len(pool) == 2 and all(
+                isinstance(v, (int, np.integer)) and not isinstance(v, bool) for v in pool)):
+            raise ValueError(f"pool must be (start, per_epoch), two integers, got {pool!r}")
         Xf, _ = self._inputs(X)
         Yf, _ = self._targets(Y)
         if Xf.shape[0] != Yf.shape[0]:
@@ -673,9 +681,10 @@ class SurrogateMLP:
             self.module, self.history = train_network(
                 self.module, Xf, Yf, val, cfg, device=self.device, progress=progress, desc=desc,
                 checkpoint=checkpoint, checkpoint_every=checkpoint_every, resume=resume,
-                callback=callback, signature=self._signature(), jacobians=Jf, jacobian_mode=self.kind)
+                callback=callback, signature=self._signature(), jacobians=Jf, jacobian_mode=self.kind, pool=pool)
         else:
-            self._fit_members(Xf, Yf, val, cfg, progress, desc, checkpoint, checkpoint_every, resume, callback, Jf)
+            self._fit_members(Xf, Yf, val, cfg, progress, desc, checkpoint, checkpoint_every, resume, callback, Jf,
+                              pool)
         self._copies = {}
         self.metadata.update({
             "dataset": dict(dataset or {}),
@@ -689,7 +698,7 @@ class SurrogateMLP:
         return self
 
     def _fit_members(self, Xf, Yf, val, cfg, progress, desc, checkpoint, checkpoint_every, resume, callback,
-                     Jf=None):
+                     Jf=None, pool=None):
         """Train each ensemble member in turn (seed + i). With a checkpoint, a finished member
         is saved to ``<checkpoint>.m<i>.done`` and not trained again on resume; the member in
         training checkpoints to ``<checkpoint>.m<i>``."""
@@ -699,7 +708,8 @@ class SurrogateMLP:
             ck = None if checkpoint is None else Path(f"{checkpoint}.m{i}")
             done = None if ck is None else Path(f"{ck}.done")
             sig = {**self._signature(), "member": i, "seed": cfg.seed + i,
-                   **({"sobolev": cfg.sobolev} if Jf is not None else {})}
+                   **({"sobolev": cfg.sobolev} if Jf is not None else {}),
+                   **({"pool": [int(pool[0]), int(pool[1])]} if pool is not None else {})}
             if done is not None and resume and done.is_file():
                 st = torch.load(done, map_location="cpu", weights_only=True)
                 if st.get("signature") == json.loads(json.dumps(sig)) and st.get("n") == int(Xf.shape[0]):
@@ -709,7 +719,7 @@ class SurrogateMLP:
             m, h = train_network(members[i], Xf, Yf, val, cfg.replace(seed=cfg.seed + i), device=self.device,
                                  progress=progress, desc=f"{desc} [{i + 1}/{self.members}]", checkpoint=ck,
                                  checkpoint_every=checkpoint_every, resume=resume, callback=callback,
-                                 signature=sig, jacobians=Jf, jacobian_mode=self.kind)
+                                 signature=sig, jacobians=Jf, jacobian_mode=self.kind, pool=pool)
             members[i] = m
             hists.append(h)
             if done is not None:

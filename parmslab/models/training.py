@@ -249,6 +249,7 @@ def train_network(
     signature: dict[str, Any] | None = None,
     jacobians: NDArray[np.float64] | None = None,
     jacobian_mode: str = "forward",
+    pool: tuple[int, int] | None = None,
 ) -> tuple[nn.Module, TrainingHistory]:
     """Fit a :class:`~parmslab.models.mlp.StandardisedMLP` on flat arrays.
 
@@ -269,6 +270,11 @@ def train_network(
         (X = V, Y = z): the network's derivative along a random ``dV`` must be ``J dV``;
         ``"inverse"`` (X = z, Y = V): along the tangent ``J dV`` of the data it must be
         ``dV`` (exact on the set of reachable surfaces, where the inverse inverts).
+    pool : (int, int), optional
+        ``(start, per_epoch)``: the training rows from ``start`` on are a pool of which each epoch
+        draws ``per_epoch`` afresh (seeded; the rows before ``start`` are in every epoch), e.g. a
+        distillation's teacher-labelled patterns, so that epochs cost what ``per_epoch`` rows cost
+        while the run sees the whole pool. Needs ``val`` (a random split would mix the pool in).
 
     Returns
     -------
@@ -289,6 +295,14 @@ def train_network(
         nz, nv = (Y.shape[1], X.shape[1]) if jacobian_mode == "forward" else (X.shape[1], Y.shape[1])
         if jacobians.shape != (X.shape[0], nz, nv):
             raise ValueError(f"jacobians must be (N, n_z, n_V) = {(X.shape[0], nz, nv)}, got {jacobians.shape}")
+    if pool is not None:
+        p0, pk = (int(pool[0]), int(pool[1])) if len(pool) == 2 else (-1, -1)
+        if val is None:
+            raise ValueError("pool needs an explicit validation set (val): a random split would mix the pool in")
+        if not (0 <= p0 < X.shape[0] and 1 <= pk <= X.shape[0] - p0):
+            raise ValueError(f"pool must be (start, per_epoch) with 0 <= start < {X.shape[0]} and "
+                             f"1 <= per_epoch <= the pool's {X.shape[0] - max(p0, 0)} rows, got {pool!r}")
+        pool = (p0, pk)
     if val is None:
         rng = np.random.default_rng(cfg.seed)
         perm = rng.permutation(X.shape[0])
@@ -334,6 +348,8 @@ def train_network(
         out_scale = torch.as_tensor(1.0 / ys, dtype=torch.float32, device=device)
         jextra = {"jacobians": hashlib.sha1(Jhas.tobytes()).hexdigest(),
                   "mode": jacobian_mode, "rows": int(has.sum())}
+    if pool is not None:
+        jextra = {**jextra, "pool": list(pool)}
     fp = _fingerprint(Xt, Yt, Xv, Yv, extra={"cfg": cfg.as_dict(), "sig": signature or {}, **jextra})
 
     ckpt = Path(checkpoint) if checkpoint is not None else None
@@ -372,9 +388,15 @@ def train_network(
         epoch = start
         while not finished and epoch < cfg.max_epochs:
             module.train()
-            perm = torch.randperm(ntr, generator=gen).to(device)
+            if pool is None:
+                perm = torch.randperm(ntr, generator=gen).to(device)
+            else:
+                pick = pool[0] + torch.randperm(ntr - pool[0], generator=gen)[:pool[1]]
+                rows = torch.cat([torch.arange(pool[0]), pick])
+                perm = rows[torch.randperm(rows.numel(), generator=gen)].to(device)
+            nep = int(perm.numel())
             total = 0.0
-            for s in range(0, ntr, bs):
+            for s in range(0, nep, bs):
                 idx = perm[s:s + bs]
                 opt.zero_grad(set_to_none=True)
                 if use_jac:
@@ -388,7 +410,7 @@ def train_network(
             module.eval()
             with torch.no_grad():
                 vl = float(torch.mean((module.normalised(xv) - yv) ** 2))
-            hist.train_loss.append(total / ntr)
+            hist.train_loss.append(total / nep)
             hist.val_loss.append(vl)
             hist.lr.append(float(opt.param_groups[0]["lr"]))
             if vl < hist.best_val_loss * (1 - 1e-4):
