@@ -25,8 +25,14 @@ is only ever used through a student; the default student is then a plain MLP of 
 Measured on the 4000-sample set (2026-12-17; teacher R2 0.896 bare, 0.913 d4; 40 000 synthetic
 patterns labelled by the d4 teacher): the student reaches only R2 0.868 (0.865 for the shipped
 one): it fits the labels (normalised training loss 0.017) but not the FEM validation samples
-(0.142), i.e. 40 000 patterns do not pin down the teacher's function in 36 dimensions; fresh
-labels every epoch (the bare teacher labels ~1000 patterns a second) are the next thing to try.
+(0.142), i.e. 40 000 patterns do not pin down the teacher's function in 36 dimensions. A large pool
+of which each epoch draws a fresh part (``per_epoch``) closes most of that gap. Measured 2026-12-19 on
+4370 samples (3642 training, 728 held out by the dataset's test flag; 1 thread beside the dataset
+generator): conv teacher R2 0.892 bare, 0.911 d4 (631 s, best epoch 13); students (3 x 512, patience
+20) from a pool of 300 000 bare-teacher labels, 60 000 per epoch: R2 0.8845 (577 s, best epoch 74);
+from 240 000 d4-teacher labels (400 patterns/s to label), 60 000 per epoch: **R2 0.8913** (1535 s,
+best epoch 96 of 117; 0.22 ms per single prediction), against 0.864 for the shipped student on the
+same 728 samples.
 
 ``sobolev`` is a per-sample weight (:class:`~parmslab.models.training.TrainConfig`): the derivative
 term of a batch weighs the fraction of its rows that carry a Jacobian. The shipped student was
