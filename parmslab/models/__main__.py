@@ -580,8 +580,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--per-epoch", type=int, default=None,
                    help="synthetic patterns drawn afresh from the --synthetic pool each epoch (default: all; "
                         "measured with a conv teacher on 4370 samples: --synthetic 240000 --per-epoch 60000 "
-                        "--teacher-symmetry d4 gave a student of held-out R2 0.891, against 0.868 for 40 000 "
-                        "labels every epoch)")
+                        "--teacher-symmetry d4 gave a student of held-out R2 0.891 (0.864 for the shipped "
+                        "student on those 728 samples; 0.868 with 40 000 fixed labels on the 4000-sample set)")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--readme", action=argparse.BooleanOptionalAction, default=True)
