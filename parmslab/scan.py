@@ -554,7 +554,7 @@ def adaptive(target: Any, previous: Any = None, *, crossbar: Any = "default", re
       ``max |T - P| * m(d) <= m(dwell_max)``, clipped to [dwell_min, dwell_max];
     * with a ``crossbar``, the levels are then refined ``refine`` times on the
       network itself (``u <- u + (T - achieved)`` on the connected pixels,
-      clipped to ``[0, v_limit]`` / ``[-v_limit, 0]``), which corrects the
+      clipped to ``[-v_limit, v_limit]``, the drive to its round's side of 0 V), which corrects the
       electrode drop, the sneak paths and the incomplete charge; held pixels that the
       network moved by more than ``disturb_tol`` are connected (at their target) from
       the next try on, and a step whose pixels are still off by more than that gets
@@ -595,7 +595,9 @@ def adaptive(target: Any, previous: Any = None, *, crossbar: Any = "default", re
         Overdrive in the direction of each change, V, in [0, 2] (see :func:`progressive`);
         default the crossbar's calibrated ``level_offset(dwell_max)``, 0 without a crossbar.
     disturb_tol : float
-        A held pixel the refinement finds moved by more than this (V) is connected too.
+        A held pixel the refinement finds moved by more than this (V) is connected too (>= 0).
+    goal : float
+        The refinement stops at a mean error of at most ``goal`` times fixed PS's, in (0, 1].
 
     Returns
     -------
@@ -629,6 +631,11 @@ def adaptive(target: Any, previous: Any = None, *, crossbar: Any = "default", re
         raise ValueError(f"v_limit must be in [1, {vref}] V, got {v_limit!r}")
     if isinstance(refine, bool) or not isinstance(refine, (int, np.integer)) or refine < 0:
         raise ValueError(f"refine must be an integer >= 0, got {refine!r}")
+    if isinstance(goal, bool) or not isinstance(goal, (int, float)) or not 0.0 < goal <= 1.0:
+        raise ValueError(f"goal must be in (0, 1], got {goal!r}")
+    if isinstance(disturb_tol, bool) or not isinstance(disturb_tol, (int, float)) or not (
+            math.isfinite(disturb_tol) and disturb_tol >= 0):
+        raise ValueError(f"disturb_tol must be a finite voltage >= 0 V, got {disturb_tol!r}")
     params = params or ActuatorParams()
     if isinstance(crossbar, str):
         if crossbar != "default":
@@ -687,8 +694,6 @@ def adaptive(target: Any, previous: Any = None, *, crossbar: Any = "default", re
     if crossbar is not None and groups:
         conn = upd.copy()
         # the yardstick: fixed PS of the same target from the same state (same overdrive)
-        if not (isinstance(goal, (int, float)) and 0.0 < goal <= 1.0):
-            raise ValueError(f"goal must be in (0, 1], got {goal!r}")
         ps = progressive(V, dmax, offset=off, vref=vref)
         e_ps = float(np.mean(np.abs(crossbar.simulate(ps, v0=v0, record="steps").final - V)))
         ps.meta["planner"] = "adaptive (fixed PS)"

@@ -169,6 +169,10 @@ def test_adaptive_overdrive_follows_the_direction_of_the_change():
     assert s.meta["error"] <= s.meta["ps_error"] + 1e-9
     with pytest.raises(ValueError, match="goal"):
         adaptive(V, previous=held, crossbar=xb, goal=0.0)
+    with pytest.raises(ValueError, match="goal"):
+        adaptive(V, crossbar=None, goal=1.5)
+    with pytest.raises(ValueError, match="disturb_tol"):
+        adaptive(V, crossbar=None, disturb_tol=-0.1)
 
 
 def test_adaptive_dwell_from_predicted_charge_cross_checked_with_actuator_simulate():
