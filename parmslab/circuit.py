@@ -1420,19 +1420,20 @@ class Crossbar:
             work=(np.empty(nnz_l), np.empty(n), np.zeros(n)))
         return self._fast
 
-    def _clusters(self, floating: NDArray[np.bool_]) -> tuple:
+    def _clusters(self, floating: NDArray[np.bool_], cache: bool = True) -> tuple:
         """Clusters of the compiled Newton for a step whose lines ``floating`` (rows then columns) float.
 
         The floating lines (each line's electrode nodes, its pad and the gap faces hung from it), then every
         pixel island (the stack between its two gates: t, dT, a, e, b, dB, s); their boundary gates (+1 where
         the gate's p node is inside, -1 its q node). Returns (cptr, cnodes, gptr, cgate, csign, cid, nlines)
-        in the permuted numbering (cached per set of floating lines).
+        in the permuted numbering (cached per set of floating lines unless ``cache=False``: the one-pixel
+        Fig. S7 protocol has a different set for every pixel).
         """
         fs = self._fast_setup()
         key = tuple(np.flatnonzero(floating))
-        cache = fs.setdefault("clusters", {})
-        if key in cache:
-            return cache[key]
+        store, use_cache = fs.setdefault("clusters", {}), bool(cache)
+        if key in store:
+            return store[key]
         nr, nc = self.geometry.shape
         npx = nr * nc
         inv = fs["inv"]
@@ -1464,7 +1465,8 @@ class Crossbar:
         cid[cnodes] = np.repeat(np.arange(len(nodes)), np.diff(cptr))
         out = (cptr, cnodes.astype(np.int64), gptr, np.concatenate(gates).astype(np.int64), np.concatenate(signs),
                cid, nlines)
-        cache[key] = out
+        if use_cache:
+            store[key] = out
         return out
 
     def _node_xy(self) -> Array:
@@ -2084,7 +2086,7 @@ def _ohmic_state(xb: Crossbar, rows, cols, g_src: float = 1e6, method: str = "au
             fl = np.ones(nr_ + nc_, dtype=bool)
             fl[rows] = False
             fl[nr_ + cols] = False
-            cptr, cnodes, gptr, cgate, csign, cid, nlines = xb._clusters(fl)
+            cptr, cnodes, gptr, cgate, csign, cid, nlines = xb._clusters(fl, cache=len(rows) == nr_)
             cg = np.zeros(cptr.size - 1)
             _cluster_g(n, fs["Ap"], fs["Ai"], A, cid, cg)
             clusters = (cptr, cnodes, gptr, cgate, csign, cg, nlines, xb._cthr)
