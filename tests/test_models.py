@@ -271,8 +271,11 @@ def test_cli_trains_and_ships_from_hdf5(tmp_path, data):
     assert load_model(out / "forward_teacher.pt").symmetry == "d4"          # the teacher as it was shipped
     # a second distillation (with the teacher's slopes) replaces the first in the remake chain
     assert main(["distill", "--models", str(out), "--synthetic", "100", "--no-progress", "--sobolev", "1",
-                 "--jacobian-samples", "50"]) == 0
+                 "--jacobian-samples", "50", "--max-epochs", "2", "--patience", "1"]) == 0
     m4 = json.loads((out / "metrics.json").read_text())
+    assert 1 <= len(load_model(out / "forward.pt").history.val_loss) <= 2      # the student's epoch limit
+    with pytest.raises(SystemExit, match="--patience must be >= 1"):
+        main(["distill", "--models", str(out), "--synthetic", "100", "--no-progress", "--patience", "0"])
     lines = [r["command"] for r in m4["rescored"]]
     assert sum(" distill " in f" {c} " for c in lines) == 1 and "--sobolev 1" in lines[-1]
     assert m4["superseded"][0]["command"].endswith("--synthetic 100 --no-progress")

@@ -468,11 +468,15 @@ def cmd_distill(args) -> int:
     tr = np.setdiff1d(np.arange(len(data)), te)
     S = data.surface(teacher.field)
     Vf, Sf, Vv, Sv = augmented_split(data.V[tr], S[tr], 0.1, args.split_seed, res.get("augment", "d4"))
+    for k, v in (("--patience", args.patience), ("--max-epochs", args.max_epochs)):
+        if v is not None and v < 1:
+            raise SystemExit(f"{k} must be >= 1, got {v}")
+    fit_kw = {k: v for k, v in (("patience", args.patience), ("max_epochs", args.max_epochs)) if v is not None}
     student = distill_forward(teacher, Vf, Sf, Vv, Sv, n_synthetic=args.synthetic, seed=args.seed,
                               sobolev=args.sobolev, n_jacobian=args.jacobian_samples if args.sobolev else 0,
                               per_epoch=args.per_epoch,
                               progress=not args.no_progress, dataset=teacher.metadata.get("dataset"),
-                              checkpoint=d / ".checkpoints" / "forward_student.ckpt")
+                              checkpoint=d / ".checkpoints" / "forward_student.ckpt", **fit_kw)
     inv = load_model(d / "inverse.pt")
     before = res["evaluation"]
     ev = evaluate(student, data.V[te], data.U[te], inv).as_dict()
@@ -582,6 +586,10 @@ def main(argv: list[str] | None = None) -> int:
                         "measured with a conv teacher on 4370 samples: --synthetic 240000 --per-epoch 60000 "
                         "--teacher-symmetry d4 gave a student of held-out R2 0.891 (0.864 for the shipped "
                         "student on those 728 samples; 0.868 with 40 000 fixed labels on the 4000-sample set)")
+    p.add_argument("--patience", type=int, default=None,
+                   help="the student's early-stopping patience, epochs (default 15; the R2 0.891 run: 20)")
+    p.add_argument("--max-epochs", type=int, default=None,
+                   help="the student's epoch limit (default 80; the R2 0.891 run: 150, best epoch 96)")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--readme", action=argparse.BooleanOptionalAction, default=True)
