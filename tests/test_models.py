@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 import torch
@@ -313,6 +315,58 @@ def test_cli_trains_and_ships_from_hdf5(tmp_path, data):
     assert len(_load(ns)[0]) == 250
     ns.max_files = None
     assert len(_load(ns)[0]) == 270
+
+
+def test_interrupted_study_resumes_to_the_same_points(data, tmp_path):
+    """learning_curve(checkpoint=): a run killed after its second point resumes without retraining
+    the scored points and ends with the points of an uninterrupted run; another study's
+    checkpoint is refused; the CLI resumes from --out's .checkpoints and removes them when done."""
+    from parmslab.models.study import learning_curve
+
+    V, Z = data
+    U = np.stack([0.05 * Z, -0.05 * Z, Z], axis=-1)
+    kw = dict(sizes=[40, 80], fields=("z",), archs=("ours",), max_epochs=3,
+              overrides={"hidden": (16,)}, progress=False)
+    full = learning_curve(V[:120], U[:120], V[1500:1560], U[1500:1560], **kw)
+    ck = tmp_path / "study.ckpt"
+    seen = []
+
+    def stop_after_two(p):
+        seen.append(p)
+        if len(seen) == 2:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        learning_curve(V[:120], U[:120], V[1500:1560], U[1500:1560], checkpoint=ck, on_point=stop_after_two, **kw)
+    assert len(json.loads((ck / "points.json").read_text())["points"]) == 2
+    new = []
+    res = learning_curve(V[:120], U[:120], V[1500:1560], U[1500:1560], checkpoint=ck, on_point=new.append, **kw)
+    assert len(new) == len(full.points) - 2                      # only the unscored ones were trained
+    assert [(p.direction, p.n_train) for p in res.points] == [(p.direction, p.n_train) for p in full.points]
+    assert [p.r2 for p in res.points] == pytest.approx([p.r2 for p in full.points], rel=1e-6)
+    with pytest.raises(ValueError, match="another study"):
+        learning_curve(V[:100], U[:100], V[1500:1560], U[1500:1560], checkpoint=ck, **kw)
+    assert len(learning_curve(V[:100], U[:100], V[1500:1560], U[1500:1560], checkpoint=ck, resume=False,
+                              **kw).points) == 4
+    # the CLI: --patience checked, the checkpoint next to --out removed once the study is written
+    from parmslab.models.__main__ import main
+    with pytest.raises(SystemExit, match="--patience must be >= 1"):
+        main(["study", "--patience", "0", "--data", str(_tiny_h5(tmp_path, V, Z)), "--out", str(tmp_path / "s.json")])
+    out = tmp_path / "s.json"
+    assert main(["study", "--data", str(_tiny_h5(tmp_path, V, Z)), "--out", str(out), "--sizes", "20",
+                 "--fields", "z", "--archs", "ours", "--max-epochs", "1", "--no-progress", "--n-test", "20"]) == 0
+    assert len(json.loads(out.read_text())["points"]) == 2 and not out.with_suffix(".checkpoints").exists()
+
+
+def _tiny_h5(tmp_path, V, Z, n=80):
+    """A small dataset file in the generator's format (only the fields training reads)."""
+    import h5py
+    p = tmp_path / "tiny.h5"
+    if not p.exists():
+        with h5py.File(p, "w") as f:
+            f["V"] = V[:n]
+            f["displacement"] = np.stack([0 * Z[:n], 0 * Z[:n], Z[:n]], axis=-1)
+    return p
 
 
 def test_learning_curve_and_evaluation(data):

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
 import sys
 import time
 from pathlib import Path
@@ -341,12 +342,21 @@ def cmd_study(args) -> int:
         print(f"{p.direction:8s} {p.field:6s} {p.arch:6s} n={p.n_train:5d} R2={p.r2:.4f} MSE={p.mse:.4g} "
               f"({p.epochs} epochs, {p.seconds:.0f} s)", flush=True)
 
-    res = learning_curve(data.V[tr], data.U[tr], data.V[te], data.U[te], sizes=sizes,
-                         directions=args.directions, fields=args.fields, archs=args.archs,
-                         max_epochs=args.max_epochs, progress=not args.no_progress, on_point=show)
-    res.info.update({"dataset": data.provenance, "seed": args.seed})
+    if args.patience is not None and args.patience < 1:
+        raise SystemExit(f"--patience must be >= 1, got {args.patience}")
+    ck = Path(args.checkpoint) if args.checkpoint else Path(args.out).with_suffix(".checkpoints")
+    try:
+        res = learning_curve(data.V[tr], data.U[tr], data.V[te], data.U[te], sizes=sizes,
+                             directions=args.directions, fields=args.fields, archs=args.archs,
+                             max_epochs=args.max_epochs, progress=not args.no_progress, on_point=show,
+                             overrides=None if args.patience is None else {"patience": args.patience},
+                             checkpoint=ck, resume=not args.fresh)
+    except ValueError as e:
+        raise SystemExit(str(e))
+    res.info.update({"dataset": data.provenance, "seed": args.seed, "command": _command(args)})
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(res.as_dict(), indent=2, default=str) + "\n")
+    shutil.rmtree(ck, ignore_errors=True)           # done: every point is in --out
     print(res.to_markdown())
     return 0
 
@@ -601,6 +611,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--directions", nargs="+", default=["forward", "inverse"])
     p.add_argument("--fields", nargs="+", default=["z", "total"])
     p.add_argument("--archs", nargs="+", default=["ours", "paper"])
+    p.add_argument("--patience", type=int, default=None, help="early-stopping patience of every network, epochs")
+    p.add_argument("--checkpoint", default=None,
+                   help="directory of the resumable state (default: --out with the suffix .checkpoints); "
+                        "a killed study resumes from it")
+    p.add_argument("--fresh", action="store_true", help="ignore the checkpoint of an interrupted study")
     p.set_defaults(func=cmd_study)
     p = sub.add_parser("spread", help="FEM surface change under +-eps V perturbations (multistability bound)")
     p.add_argument("--samples", type=int, default=2, help="random voltage patterns (paper's sampler)")

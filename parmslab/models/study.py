@@ -11,8 +11,13 @@ under tiny voltage perturbations (the multistability bound of issue 5).
 
 from __future__ import annotations
 
+import hashlib
+import json
+import os
+import shutil
 import time
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
 from typing import Any, Callable, Sequence
 
 import numpy as np
@@ -115,6 +120,8 @@ def learning_curve(
     overrides: dict[str, Any] | None = None,
     progress: bool = True,
     on_point: Callable[[StudyPoint], Any] | None = None,
+    checkpoint: str | os.PathLike | None = None,
+    resume: bool = True,
 ) -> StudyResult:
     """Test R2 and MSE against training-set size (Fig. 3B/C analogue).
 
@@ -134,6 +141,18 @@ def learning_curve(
         Epoch limit for every model (FAST runs use a few).
     overrides : dict, optional
         Extra constructor arguments for every model (e.g. ``patience``).
+    on_point : callable, optional
+        Called with each new :class:`StudyPoint` as it is scored.
+    checkpoint : path, optional
+        Directory that makes the study resumable (it trains 40 networks at full size: hours):
+        ``points.json`` holds the points scored so far (rewritten atomically after each), and
+        the network in training keeps its own :meth:`~SurrogateMLP.fit` checkpoint there
+        (deleted once its point is scored). With ``resume=True`` a killed run continues where it
+        stopped (scored points are not retrained, the interrupted network resumes from its
+        last checkpoint); a checkpoint of another study (other data, sizes, settings) is
+        refused with a ``ValueError``. ``resume=False`` starts afresh.
+    resume : bool
+        Continue a checkpointed run (default).
     """
     from ..geometry import ArrayGeometry
 
@@ -146,25 +165,70 @@ def learning_curve(
     if max_epochs is not None:
         kw["max_epochs"] = int(max_epochs)
     res = StudyResult(info={"n_test": int(V_test.shape[0]), "n_available": int(N), "sizes": szs})
+    ck = Path(checkpoint) if checkpoint is not None else None
+    done: dict[tuple[str, str, str, int], StudyPoint] = {}
+    if ck is not None:
+        fp = _study_fingerprint(V_train, U_train, V_test, U_test, szs, directions, fields, archs, kw,
+                                g.shape)
+        pfile = ck / "points.json"
+        if not resume and ck.is_dir():
+            shutil.rmtree(ck)
+        ck.mkdir(parents=True, exist_ok=True)
+        if pfile.is_file():
+            st = json.loads(pfile.read_text())
+            if st.get("fingerprint") != fp:
+                raise ValueError(f"{ck}: checkpoint belongs to another study (other data, sizes or settings); "
+                                 "pass resume=False (CLI: --fresh) to start afresh")
+            for d in st["points"]:
+                p = StudyPoint(**d)
+                done[(p.direction, p.field, p.arch, p.n_train)] = p
     for direction in directions:
         for fld in fields:
             S_tr, S_te = surface_field(U_train, fld), surface_field(U_test, fld)
             for arch in archs:
                 for s in szs:
+                    key = (direction, fld, arch, s)
+                    if key in done:                       # scored by an earlier (interrupted) run
+                        res.points.append(done[key])
+                        continue
                     m = _make(direction, fld, arch, g, n, kw)
+                    fk = {} if ck is None else {"checkpoint": ck / f"{direction}_{fld}_{arch}_{s}.ckpt",
+                                                "resume": resume}
                     t0 = time.perf_counter()
                     if direction == "forward":
-                        m.fit(V_train[:s], S_tr[:s], progress=progress)
+                        m.fit(V_train[:s], S_tr[:s], progress=progress, **fk)
                         P, Y = m.predict(V_test), S_te
                     else:
-                        m.fit(S_tr[:s], V_train[:s], progress=progress)
+                        m.fit(S_tr[:s], V_train[:s], progress=progress, **fk)
                         P, Y = m.predict(S_te), V_test
+                    # seconds: of this process's training (a resumed network counts from its restart)
                     pt = StudyPoint(direction, fld, arch, s, r2_score(Y, P), mse(Y, P),
                                     time.perf_counter() - t0, m.history.epochs, int(Y.shape[0]))
                     res.points.append(pt)
+                    if ck is not None:
+                        tmp = ck / "points.json.tmp"
+                        tmp.write_text(json.dumps({"fingerprint": fp, "points": [asdict(q) for q in res.points]
+                                                   + [asdict(q) for k, q in done.items()
+                                                      if q not in res.points]}, indent=1))
+                        os.replace(tmp, ck / "points.json")
+                        for f in ck.glob(f"{direction}_{fld}_{arch}_{s}.ckpt*"):
+                            f.unlink(missing_ok=True)
                     if on_point is not None:
                         on_point(pt)
     return res
+
+
+def _study_fingerprint(V_train: Array, U_train: Array, V_test: Array, U_test: Array, sizes, directions,
+                       fields, archs, kw: dict[str, Any], shape) -> str:
+    h = hashlib.sha1()
+    for a in (V_train, U_train, V_test, U_test):
+        a = np.ascontiguousarray(a, dtype=np.float64)
+        h.update(a.tobytes())
+        h.update(str(a.shape).encode())
+    h.update(json.dumps({"sizes": list(sizes), "directions": list(directions), "fields": list(fields),
+                         "archs": list(archs), "kw": kw, "shape": list(shape)}, sort_keys=True,
+                        default=str).encode())
+    return h.hexdigest()
 
 
 @dataclass
