@@ -79,8 +79,16 @@ def _dataset_stats(path: str = "data/dataset") -> list[str]:
     snap = np.array(["snap" in b for b in br])
     conv = np.asarray(ds.converged, bool)
     stab = np.asarray(ds.stability, float)
-    return ["", f"### Dataset generation ({path}: {len(ds)} samples so far; 2 worker processes, one thread each, "
-            "sharing the 2 cores with other jobs)", "",
+    try:
+        import json
+        target = int(json.loads(Path(path, "manifest.json").read_text())["spec"]["n_samples"])
+    except Exception:  # pragma: no cover
+        target = None
+    status = "complete" if target is not None and len(ds) >= target else "so far"
+    test = int(np.asarray(ds.test, bool).sum()) if getattr(ds, "test", None) is not None else None
+    split = f" ({len(ds) - test} train, {test} test)" if test is not None else ""
+    return ["", f"### Dataset generation ({path}: {len(ds)} samples{split}, {status}; 2 worker processes, one thread "
+            "each, sharing the 2 cores with other jobs)", "",
             "| quantity | median | mean | max |", "|---|---|---|---|",
             f"| wall time per sample [s] | {np.median(sec):.1f} | {sec.mean():.1f} | {sec.max():.1f} |",
             f"| Newton iterations | {np.median(its):.0f} | {its.mean():.0f} | {its.max():.0f} |",
@@ -88,8 +96,10 @@ def _dataset_stats(path: str = "data/dataset") -> list[str]:
             f"{its[~snap].mean() if (~snap).any() else float('nan'):.0f} | - |",
             f"| iterations, samples with a snap | {np.median(its[snap]) if snap.any() else float('nan'):.0f} | "
             f"{its[snap].mean() if snap.any() else float('nan'):.0f} | - |", "",
-            f"Converged: {conv.mean():.1%}; passed a limit point (snap-through): {snap.mean():.1%}; "
-            f"stable (smallest eigenvalue > 0): {np.mean(stab[conv] > 0):.1%}."]
+            f"Converged: {int(conv.sum())} of {len(conv)}; passed a limit point (snap-through): {snap.mean():.1%}; "
+            f"stable (smallest eigenvalue > 0): {int(np.sum(stab[conv] > 0))} of {int(conv.sum())}. "
+            f"Summed over the samples, {sec.sum() / 3600:.1f} worker-hours (the 2 workers shared the machine with other jobs: an upper "
+            "bound of the CPU time)."]
 
 
 def run(n_samples: int = 3, mesh_check: bool = True) -> str:
