@@ -557,9 +557,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--forward-arch", default="mlp", choices=("mlp", "conv"),
                    help="forward network: 'mlp' (3 x 512) or 'conv' (a convolutional trunk on the pixel grid, "
                         "CONV_TRUNK + CONV_HEAD: more accurate, about 10 x the cost per prediction; meant as the "
-                        "teacher of 'distill'; measured on the 2417-sample set, one network: held-out R2 0.882 "
-                        "against 0.856 for the MLP ensemble of 2; on the 4000-sample set 0.896, d4 0.913, but its "
-                        "3 x 512 student only 0.868: see CONV_TRUNK)")
+                        "teacher of 'distill'). Measured, one network, held-out R2: 0.882 on the 2417-sample set "
+                        "(the MLP ensemble of 2: 0.856); 0.892 (d4 0.911) on 4370 samples; 0.897 (d4 0.918) on the "
+                        "complete 5000 + 1000 set. Its 3 x 512 student from 240 000 d4-teacher labels, 60 000 per "
+                        "epoch (distill --per-epoch): 0.891 on the 4370-sample set (see CONV_TRUNK)")
     p.add_argument("--forward-members", type=int, default=None,
                    help="ensemble size of the forward model (default: --members)")
     p.add_argument("--members", type=int, default=4,

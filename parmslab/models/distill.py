@@ -32,7 +32,9 @@ generator): conv teacher R2 0.892 bare, 0.911 d4 (631 s, best epoch 13); student
 20) from a pool of 300 000 bare-teacher labels, 60 000 per epoch: R2 0.8845 (577 s, best epoch 74);
 from 240 000 d4-teacher labels (400 patterns/s to label), 60 000 per epoch: **R2 0.8913** (1535 s,
 best epoch 96 of 117; 0.22 ms per single prediction), against 0.864 for the shipped student on the
-same 728 samples.
+same 728 samples. On the complete dataset (5000 training, 1000 held out; ``train --forward-arch conv``,
+2 threads, 2026-12-19) the conv teacher reaches R2 0.897 bare and 0.918 d4 (464 s, best epoch 15 of
+31), the shipped student 0.865 on those 1000 samples.
 
 ``sobolev`` is a per-sample weight (:class:`~parmslab.models.training.TrainConfig`): the derivative
 term of a batch weighs the fraction of its rows that carry a Jacobian. The shipped student was
