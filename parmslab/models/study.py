@@ -11,11 +11,9 @@ under tiny voltage perturbations (the multistability bound of issue 5).
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import shutil
-import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Sequence
@@ -26,6 +24,7 @@ from numpy.typing import NDArray
 from .data import surface_field
 from .metrics import mse, r2_score
 from .mlp import ForwardMLP, InverseMLP
+from .training import _fingerprint
 
 __all__ = ["StudyPoint", "StudyResult", "learning_curve", "evaluate", "Evaluation",
            "fem_resimulation", "perturbation_spread"]
@@ -168,8 +167,9 @@ def learning_curve(
     ck = Path(checkpoint) if checkpoint is not None else None
     done: dict[tuple[str, str, str, int], StudyPoint] = {}
     if ck is not None:
-        fp = _study_fingerprint(V_train, U_train, V_test, U_test, szs, directions, fields, archs, kw,
-                                g.shape)
+        fp = _fingerprint(V_train, U_train, V_test, U_test,
+                          extra={"sizes": szs, "directions": list(directions), "fields": list(fields),
+                                 "archs": list(archs), "kw": kw, "shape": list(g.shape)})
         pfile = ck / "points.json"
         if not resume and ck.is_dir():
             shutil.rmtree(ck)
@@ -194,16 +194,14 @@ def learning_curve(
                     m = _make(direction, fld, arch, g, n, kw)
                     fk = {} if ck is None else {"checkpoint": ck / f"{direction}_{fld}_{arch}_{s}.ckpt",
                                                 "resume": resume}
-                    t0 = time.perf_counter()
                     if direction == "forward":
                         m.fit(V_train[:s], S_tr[:s], progress=progress, **fk)
                         P, Y = m.predict(V_test), S_te
                     else:
                         m.fit(S_tr[:s], V_train[:s], progress=progress, **fk)
                         P, Y = m.predict(S_te), V_test
-                    # seconds: of this process's training (a resumed network counts from its restart)
-                    pt = StudyPoint(direction, fld, arch, s, r2_score(Y, P), mse(Y, P),
-                                    time.perf_counter() - t0, m.history.epochs, int(Y.shape[0]))
+                    pt = StudyPoint(direction, fld, arch, s, r2_score(Y, P), mse(Y, P),        # seconds: of the
+                                    m.history.seconds, m.history.epochs, int(Y.shape[0]))  # fit, resumes included
                     res.points.append(pt)
                     if ck is not None:
                         tmp = ck / "points.json.tmp"
@@ -216,19 +214,6 @@ def learning_curve(
                     if on_point is not None:
                         on_point(pt)
     return res
-
-
-def _study_fingerprint(V_train: Array, U_train: Array, V_test: Array, U_test: Array, sizes, directions,
-                       fields, archs, kw: dict[str, Any], shape) -> str:
-    h = hashlib.sha1()
-    for a in (V_train, U_train, V_test, U_test):
-        a = np.ascontiguousarray(a, dtype=np.float64)
-        h.update(a.tobytes())
-        h.update(str(a.shape).encode())
-    h.update(json.dumps({"sizes": list(sizes), "directions": list(directions), "fields": list(fields),
-                         "archs": list(archs), "kw": kw, "shape": list(shape)}, sort_keys=True,
-                        default=str).encode())
-    return h.hexdigest()
 
 
 @dataclass
