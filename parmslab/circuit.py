@@ -1431,7 +1431,7 @@ class Crossbar:
         """
         fs = self._fast_setup()
         key = tuple(np.flatnonzero(floating))
-        store, use_cache = fs.setdefault("clusters", {}), bool(cache)
+        store = fs.setdefault("clusters", {})
         if key in store:
             return store[key]
         nr, nc = self.geometry.shape
@@ -1465,7 +1465,7 @@ class Crossbar:
         cid[cnodes] = np.repeat(np.arange(len(nodes)), np.diff(cptr))
         out = (cptr, cnodes.astype(np.int64), gptr, np.concatenate(gates).astype(np.int64), np.concatenate(signs),
                cid, nlines)
-        if use_cache:
+        if cache:
             store[key] = out
         return out
 
