@@ -747,3 +747,90 @@ def test_pool_draws_fresh_rows_each_epoch_and_resumes(data, tmp_path):
         ForwardMLP(**kw).fit(X, Y, X_val=Xv, Y_val=Yv, progress=False, pool=(50, 151))
     with pytest.raises(ValueError, match="two integers"):
         ForwardMLP(**kw).fit(X, Y, X_val=Xv, Y_val=Yv, progress=False, pool=(50.0, 30))
+
+
+# ---- the conditioning bound on the inverse (identifiability_bound) ----
+
+def test_identifiability_bound_matches_monte_carlo_bayes_estimator():
+    """For a linear map with Gaussian voltages the bound is the Bayes estimator's R2: checked by sampling."""
+    from parmslab.models.study import identifiability_bound
+    rng = np.random.default_rng(3)
+    k, m, S = 5, 12, 4
+    A = rng.normal(size=(k, k))
+    C = A @ A.T + 0.2 * np.eye(k)                       # correlated prior
+    Js = rng.normal(size=(S, m, k)) * np.array([3.0, 1.0, 0.3, 0.1, 0.03])   # ill-conditioned columns
+    V = rng.multivariate_normal(np.zeros(k), C, size=40000)
+    sig = 0.2
+    b = identifiability_bound(Js, V, sigma=[sig])
+    Ce = np.cov(V.T)
+    errs = []
+    for J in Js:                                         # Monte Carlo: z = J v + noise, v_hat = E[v | z]
+        Vt = rng.multivariate_normal(np.zeros(k), C, size=20000)
+        Z = Vt @ J.T + sig * rng.normal(size=(20000, m))
+        G = Ce @ J.T @ np.linalg.inv(J @ Ce @ J.T + sig ** 2 * np.eye(m))
+        errs.append(((Vt - Z @ G.T) ** 2).mean(0))
+    r2_mc = 1 - np.mean(errs, 0) / np.diag(Ce)
+    np.testing.assert_allclose(b.r2_pixel[0], r2_mc, atol=0.02)
+    assert abs(b.r2[0] - r2_mc.mean()) < 0.01
+    assert b.samples == S and b.singular_values.shape == (k,)
+    assert np.all(np.diff(b.singular_values) <= 0)
+
+
+def test_identifiability_bound_limits_and_monotone():
+    from parmslab.models.study import identifiability_bound
+    rng = np.random.default_rng(0)
+    J = np.zeros((2, 6, 3)); J[:, :3, :2] = np.eye(3)[:, :2] * 5.0      # pixel 2 moves nothing
+    J[1, 0, 0] = np.nan                                                  # a sample without a Jacobian: skipped
+    V = rng.normal(size=(5000, 3))
+    b = identifiability_bound(J, V, sigma=[1e-3, 0.1, 1.0, 100.0])
+    assert b.samples == 1
+    assert abs(b.r2_pixel[0, 2]) < 0.05                    # invisible pixel: nothing to recover (independent prior)
+    assert b.r2_pixel[0, 0] > 0.999                        # a precise surface recovers a visible pixel
+    assert b.r2_pixel[-1, 0] < 0.01                        # a useless surface recovers nothing
+    assert np.all(np.diff(b.r2) < 0)                       # coarser precision, lower bound
+    s = b.sigma_for(float(b.r2[1]))
+    assert abs(s - 0.1) < 1e-9 and np.isnan(b.sigma_for(1.5))
+    assert set(b.as_dict()) >= {"sigma_mm", "r2", "r2_pixel", "singular_values_mm_per_V", "samples"}
+
+
+@pytest.mark.parametrize("kw, msg", [
+    (dict(J=np.ones((2, 4))), "J must be"),
+    (dict(V_prior=np.ones((10, 5))), "pixels per sample"),
+    (dict(sigma=[0.1, -1.0]), "sigma must be > 0"),
+    (dict(sigma=[np.nan]), "sigma must be > 0"),
+    (dict(J=np.full((2, 4, 3), np.nan)), "no sample without NaN"),
+    (dict(V_prior=np.ones((10, 3))), "zero variance"),
+])
+def test_identifiability_bound_bad_input(kw, msg):
+    from parmslab.models.study import identifiability_bound
+    args = dict(J=np.ones((2, 4, 3)), V_prior=np.random.default_rng(0).normal(size=(10, 3)), sigma=[0.1])
+    args.update(kw)
+    with pytest.raises(ValueError, match=msg):
+        identifiability_bound(**args)
+
+
+def test_identify_cli_reads_the_datasets_jacobians(tmp_path):
+    import h5py
+
+    from parmslab.dataset import _quantise
+    from parmslab.models.__main__ import main
+    from parmslab.models.study import identifiability_bound
+    rng = np.random.default_rng(1)
+    N = 60
+    A = rng.normal(size=(400, 36)) * np.geomspace(3, 0.01, 36)      # a linear sheet with weak directions
+    V = rng.uniform(-1, 1, size=(N, 6, 6))
+    Z = (V.reshape(N, 36) @ A.T).reshape(N, 20, 20)
+    q, sc = _quantise(np.repeat(A[None], N, 0).astype(np.float32))
+    with h5py.File(tmp_path / "chunk_00000.h5", "w") as f:
+        f["V"], f["displacement"] = V, np.stack([0 * Z, 0 * Z, Z], axis=-1)
+        f["dzdV"], f["dzdV_scale"] = q, sc
+    out = tmp_path / "ident.json"
+    assert main(["identify", "--data", str(tmp_path), "--sigma", "0.3", "0.01", "--models", "",
+                 "--out", str(out)]) == 0
+    r = json.loads(out.read_text())
+    assert r["sigma_mm"] == [0.01, 0.3] and r["samples"] == N and "shipped_inverse" not in r
+    b = identifiability_bound(np.repeat(A[None], 2, 0), V, sigma=[0.01, 0.3])
+    np.testing.assert_allclose(r["r2"], b.r2, atol=2e-3)                # int8 storage of J
+    assert r["r2"][0] > r["r2"][1] and r["command"].startswith("python -m parmslab.models identify")
+    with pytest.raises(SystemExit, match="--sigma must be > 0"):
+        main(["identify", "--data", str(tmp_path), "--sigma", "0", "--models", "", "--out", ""])

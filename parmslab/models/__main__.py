@@ -388,6 +388,43 @@ def cmd_spread(args) -> int:
     return 0
 
 
+def cmd_identify(args) -> int:
+    """The conditioning bound on the inverse: voltage R2 against surface precision."""
+    from .data import load_fem_data
+    from .study import identifiability_bound
+
+    if any(x <= 0 for x in args.sigma):
+        raise SystemExit(f"--sigma must be > 0 mm, got {args.sigma}")
+    data = load_fem_data(args.data, jacobians=True)
+    if data.J is None:
+        raise SystemExit(f"{args.data}: no sample carries its Jacobian (dzdV); regenerate with jacobians")
+    test = data.test if data.test is not None else np.zeros(len(data), bool)
+    prior = data.V[~test] if (~test).sum() >= 2 else data.V
+    J = data.J[test] if test.sum() and np.isfinite(data.J[test]).all(axis=(1, 2)).any() else data.J
+    b = identifiability_bound(J, prior, sigma=sorted(args.sigma))
+    res = {"command": _command(args), "jacobians_from": "test split" if J is not data.J else "all samples",
+           **b.as_dict(), "sigma_for_r2": {str(r): b.sigma_for(r) for r in (0.9, 0.95, 0.98)}}
+    if args.models:
+        from .mlp import load_model
+        inv = load_model(Path(args.models) / "inverse.pt")
+        te = np.flatnonzero(test) if test.any() else np.arange(len(data))
+        r2 = inv.score(data.surface(inv.field)[te], data.V[te])
+        res["shipped_inverse"] = {"path": str(Path(args.models) / "inverse.pt"), "voltage_r2": r2,
+                                  "equivalent_sigma_mm": b.sigma_for(r2)}
+    for s_, r in zip(b.sigma, b.r2):
+        print(f"sigma {s_:7.3f} mm per grid point: voltage R2 <= {r:.4f}")
+    for r, s_ in res["sigma_for_r2"].items():
+        print(f"voltage R2 {r} needs the surface to within {s_:.3f} mm per grid point")
+    if "shipped_inverse" in res:
+        si = res["shipped_inverse"]
+        print(f"shipped inverse: voltage R2 {si['voltage_r2']:.4f}, as an ideal inverse at "
+              f"{si['equivalent_sigma_mm']:.3f} mm")
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(json.dumps(res, indent=1) + "\n")
+    return 0
+
+
 def cmd_standin(args) -> int:
     """Stand-in training data from the virtual device's LINEAR plate (not the FEM)."""
     import h5py
@@ -626,6 +663,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--out", default="data/models/multistability.json")
     p.set_defaults(func=cmd_spread)
+    p = sub.add_parser("identify", help="voltage R2 an ideal inverse reaches at a surface precision "
+                                        "(the conditioning bound, from the dataset's Jacobians)")
+    p.add_argument("--data", nargs="+", default=["data/dataset"], help="dataset files or directories (HDF5)")
+    p.add_argument("--sigma", type=float, nargs="+",
+                   default=[0.01, 0.02, 0.03, 0.05, 0.1, 0.2, 0.3, 0.5, 1.0],
+                   help="surface precisions, mm per grid point")
+    p.add_argument("--models", default="data/models", help="score this directory's inverse.pt beside the bound "
+                                                           "('' for none)")
+    p.add_argument("--out", default="data/models/identifiability.json")
+    p.set_defaults(func=cmd_identify)
     p = sub.add_parser("standin", help="stand-in data from the virtual device's linear plate (NOT FEM)")
     p.add_argument("--n", type=int, default=3000)
     p.add_argument("--m", type=int, default=25, help="plate nodes per side (odd)")

@@ -6,7 +6,9 @@ each on a fixed held-out test set: R2 (uniform average over outputs) and MSE.
 :func:`evaluate` scores one trained pair on a test set. :func:`fem_resimulation`
 re-solves the FEM for inverse voltages and reports the surface RMSE against the
 targets; :func:`perturbation_spread` measures how far the FEM's own answer moves
-under tiny voltage perturbations (the multistability bound of issue 5).
+under tiny voltage perturbations (the multistability bound of issue 5), and
+:func:`identifiability_bound` the voltage R2 that any inverse can reach when the surface
+is known only to within a given precision (the conditioning bound of issue 5).
 """
 
 from __future__ import annotations
@@ -27,7 +29,7 @@ from .mlp import ForwardMLP, InverseMLP
 from .training import _fingerprint
 
 __all__ = ["StudyPoint", "StudyResult", "learning_curve", "evaluate", "Evaluation",
-           "fem_resimulation", "perturbation_spread"]
+           "fem_resimulation", "perturbation_spread", "identifiability_bound", "IdentifiabilityBound"]
 
 Array = NDArray[np.float64]
 
@@ -314,3 +316,102 @@ def perturbation_spread(V: Array, *, eps: float = 0.01, count: int = 4, seed: in
         zs.append(z)
         rms.append(float(np.sqrt(np.mean((z - z0) ** 2))))
     return {"z0": z0, "z": np.array(zs), "rmse": np.array(rms), "eps": eps}
+
+
+@dataclass
+class IdentifiabilityBound:
+    """Voltage R2 reachable by an ideal inverse when the surface is known to ``sigma`` mm.
+
+    ``sigma`` (mm, per grid point), ``r2`` the bound at each sigma (averaged over pixels,
+    as :func:`~parmslab.models.metrics.r2_score`), ``r2_pixel`` ``(len(sigma), rows * cols)``
+    per pixel, ``singular_values`` the median over samples of the singular values of
+    dz/dV (mm/V, 2-norm over the n * n grid points), ``samples`` how many Jacobians.
+    """
+
+    sigma: NDArray[np.float64]
+    r2: NDArray[np.float64]
+    r2_pixel: NDArray[np.float64]
+    singular_values: NDArray[np.float64]
+    samples: int
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"sigma_mm": self.sigma.tolist(), "r2": self.r2.tolist(),
+                "r2_pixel": self.r2_pixel.tolist(), "singular_values_mm_per_V": self.singular_values.tolist(),
+                "samples": self.samples}
+
+    def sigma_for(self, r2: float) -> float:
+        """The surface precision (mm per grid point) an inverse needs for voltage R2 ``r2``
+        (log-linear interpolation between the sigmas evaluated; NaN outside them)."""
+        order = np.argsort(self.sigma)
+        s, r = np.log(self.sigma[order]), self.r2[order]
+        if not (r.min() <= r2 <= r.max()):
+            return float("nan")
+        return float(np.exp(np.interp(-r2, -r, s)))     # r decreases with sigma
+
+
+def identifiability_bound(J: Array, V_prior: Array, sigma: Sequence[float] | float = (0.01, 0.03, 0.1, 0.3, 1.0)
+                          ) -> IdentifiabilityBound:
+    """The voltage R2 an ideal inverse reaches when the surface is known to within ``sigma``.
+
+    The FEM map V -> z is smooth but badly conditioned: the singular values of dz/dV at
+    a random 6 x 6 pattern span more than two decades, so some voltage patterns change
+    the surface by hundredths of a millimetre. An inverse that sees z to a precision
+    ``sigma`` cannot recover those directions, whatever its architecture. This bound
+    linearises the map at each sample (z = z0 + J dV), takes the voltages' own
+    distribution as a Gaussian prior (covariance of ``V_prior``) and the surface error
+    as white noise of standard deviation ``sigma``; the Bayes posterior covariance
+    ``(C^-1 + J^T J / sigma^2)^-1`` is the smallest mean squared voltage error of any
+    estimator in that model, so ``1 - diag(posterior) / diag(C)`` averaged over samples
+    is the best per-pixel R2. Exact for a linear map with Gaussian voltages (tested by
+    Monte Carlo); for the FEM it is a local (first-order) statement.
+
+    Parameters
+    ----------
+    J : ndarray
+        ``(S, n * n, rows * cols)`` dz/dV per sample, mm/V (``FEMData.J``; rows with NaN
+        are skipped).
+    V_prior : ndarray
+        ``(N, rows, cols)`` or ``(N, rows * cols)`` voltages whose covariance is the prior
+        (e.g. the training set), V.
+    sigma : float or sequence of float
+        Surface precision, mm per grid point (> 0).
+
+    Returns
+    -------
+    IdentifiabilityBound
+
+    Examples
+    --------
+    >>> J = np.tile(np.eye(4), (3, 1, 1)) * 2.0            # z = 2 V on four independent pixels
+    >>> V = np.random.default_rng(0).normal(size=(20000, 4))
+    >>> b = identifiability_bound(J, V, sigma=[2.0])        # signal variance 4, noise 4
+    >>> round(float(b.r2[0]), 2)
+    0.5
+    """
+    J = np.asarray(J, dtype=np.float64)
+    if J.ndim != 3:
+        raise ValueError(f"J must be (samples, n*n, rows*cols), got shape {J.shape}")
+    k = J.shape[2]
+    V = np.asarray(V_prior, dtype=np.float64).reshape(len(V_prior), -1)
+    if V.shape[1] != k:
+        raise ValueError(f"V_prior has {V.shape[1]} pixels per sample, J has {k} columns")
+    if V.shape[0] < 2 or not np.isfinite(V).all():
+        raise ValueError("V_prior must hold at least 2 finite samples")
+    sig = np.atleast_1d(np.asarray(sigma, dtype=np.float64))
+    if sig.ndim != 1 or not (np.isfinite(sig) & (sig > 0)).all():
+        raise ValueError(f"sigma must be > 0 mm, got {sigma!r}")
+    J = J[np.isfinite(J).all(axis=(1, 2))]
+    if len(J) == 0:
+        raise ValueError("J has no sample without NaN")
+    C = np.atleast_2d(np.cov(V.T))
+    var = np.diag(C)
+    if (var <= 0).any():
+        raise ValueError("V_prior has a pixel with zero variance: its R2 is undefined")
+    Ci = np.linalg.inv(C)
+    JtJ = np.einsum("sij,sik->sjk", J, J)
+    r2p = np.empty((len(sig), k))
+    for a, s in enumerate(sig):
+        post = np.linalg.inv(Ci[None] + JtJ / s ** 2)          # (S, k, k)
+        r2p[a] = 1.0 - np.diagonal(post, axis1=1, axis2=2).mean(0) / var
+    sv = np.median(np.linalg.svd(J, compute_uv=False), axis=0)
+    return IdentifiabilityBound(sig, r2p.mean(1), r2p, sv, int(len(J)))
