@@ -305,6 +305,13 @@ def test_cli_trains_and_ships_from_hdf5(tmp_path, data):
     assert is_.config.sobolev == 1.0 and is_.metadata["dataset"]["sobolev"]["samples_with_jacobian"] == with_j
     assert fs.metadata["n_train"] == 200 and is_.metadata["n_train"] == with_j
     assert is_.metadata["dataset"]["sobolev"]["models"] == ["inverse"]
+    # the conditioning bound beside the trained pair: written next to it and quoted in its README
+    assert main(["identify", "--data", str(tmp_path), "--models", str(out), "--sigma", "0.1", "1",
+                 "--out", str(out / "identifiability.json")]) == 0
+    idf = json.loads((out / "identifiability.json").read_text())
+    assert idf["jacobians_from"] == "all samples" and idf["samples"] == 200     # no test flag in this file
+    assert idf["shipped_inverse"]["voltage_r2"] == pytest.approx(is_.score(dj.surface("z"), dj.V))
+    assert "conditioning bound" in (out / "README.md").read_text()
     # --max-files: a fixed training set while a generation adds chunks
     import argparse
 

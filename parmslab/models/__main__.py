@@ -276,6 +276,20 @@ def _write_readme(out: Path, res: dict, fwd, inv, suffix: str) -> None:
     if isinstance(sy, dict):
         extra += (f" Predictions are averaged over the sheet's mirror group (`SymmetrisedModule`): forward "
                   f"`{sy.get('forward')}`, inverse `{sy.get('inverse')}`.")
+    bound = ""
+    idf = out / "identifiability.json"
+    if idf.is_file():
+        try:
+            b = json.loads(idf.read_text())
+            need = b["sigma_for_r2"]
+            bound = ("\n\nThe conditioning bound (`identifiability.json`, from the dataset's exact Jacobians; "
+                     "`" + b["command"] + "`): an ideal inverse needs the surface to within "
+                     + ", ".join(f"{float(need[k]):.3f} mm for voltage R2 {k}" for k in ("0.9", "0.95", "0.98"))
+                     + " (per grid point); the median singular values of dz/dV run from "
+                     f"{b['singular_values_mm_per_V'][0]:.1f} to {b['singular_values_mm_per_V'][-1]:.2f} mm/V. "
+                     "See notebook 05.")
+        except (KeyError, TypeError, ValueError, IndexError):
+            bound = ""
     remake = "nice .venv/bin/" + res["command"] if res["command"].startswith("python ") else res["command"]
     nfiles = len(res["dataset"].get("files", []))
     if nfiles and "--max-files" not in remake:
@@ -310,7 +324,7 @@ Held-out {src} test set: {res['n_test']} samples never used for training or earl
 | forward RMSE | {ev['forward_rmse']:.3f} mm | |
 | inverse voltage R2 | {ev['inverse_r2']:.4f} | >= 0.98 |
 | inverse voltage RMSE | {ev['inverse_rmse']:.3f} V | |
-| forward-model surface RMSE of the inverse's voltages | {ev['inverse_surface_rmse']:.3f} mm | |
+| forward-model surface RMSE of the inverse's voltages | {ev['inverse_surface_rmse']:.3f} mm | |{bound}
 
 Dataset: {files or 'see metrics.json'}.
 
@@ -422,6 +436,12 @@ def cmd_identify(args) -> int:
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         Path(args.out).write_text(json.dumps(res, indent=1) + "\n")
+        md = Path(args.out).parent
+        if args.models and md.resolve() == Path(args.models).resolve() and (md / "metrics.json").is_file() \
+                and (md / "README.md").is_file():          # the models' README quotes the bound
+            from .mlp import load_model
+            _write_readme(md, json.loads((md / "metrics.json").read_text()), load_model(md / "forward.pt"),
+                          inv, "")
     return 0
 
 
