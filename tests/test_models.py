@@ -220,6 +220,41 @@ def test_interrupted_training_resumes_to_the_same_end(data, tmp_path):
         ForwardMLP(**kw).fit(X, Y + 1.0, progress=False, checkpoint=ck)
 
 
+def test_finish_checkpoint_ends_an_interrupted_fit_at_its_best_epoch(data, tmp_path):
+    from parmslab.models.training import finish_checkpoint
+    V, Z = data
+    X, Y = V[:300], Z[:300]
+    kw = dict(hidden=(32, 32), max_epochs=40, patience=1000, seed=3, lr=0.05)     # a noisy validation loss
+    ck = tmp_path / "run.ckpt"
+    seen = {}
+
+    def stop_at_32(epoch, hist):
+        seen[epoch] = (hist.best_epoch, hist.best_val_loss)
+        if epoch == 32:
+            raise _Interrupt
+
+    with pytest.raises(_Interrupt):
+        ForwardMLP(**kw).fit(X, Y, progress=False, checkpoint=ck, checkpoint_every=5, callback=stop_at_32)
+    r = finish_checkpoint(ck)
+    assert r["epoch"] == 30 and not r["was_finished"] and r["best_epoch"] < 29      # the last epoch was not the best
+    assert (r["best_epoch"], r["best_val_loss"]) == seen[30]
+    calls = []
+    m = ForwardMLP(**kw).fit(X, Y, progress=False, checkpoint=ck, callback=lambda e, h: calls.append(e))
+    assert calls == [] and m.history.stopped_by_user and m.history.epochs == 30     # nothing retrained
+    assert m.history.best_epoch == r["best_epoch"]
+    st = torch.load(ck, weights_only=True)
+    best = st["best_state"]                                 # the best epoch's weights, not the last epoch's
+    assert any(not torch.equal(best[k], v) for k, v in st["module"].items())
+    for k, v in m.module.state_dict().items():
+        assert torch.equal(v, best[k]), k
+    assert finish_checkpoint(ck)["was_finished"]
+    with pytest.raises(FileNotFoundError, match="no training checkpoint"):
+        finish_checkpoint(tmp_path / "none.ckpt")
+    torch.save({"x": 1}, tmp_path / "other.ckpt")
+    with pytest.raises(ValueError, match="not a parmslab training checkpoint"):
+        finish_checkpoint(tmp_path / "other.ckpt")
+
+
 # ------------------------------------------------------------ data + CLI
 def test_cli_trains_and_ships_from_hdf5(tmp_path, data):
     """The data pipeline end to end on an HDF5 file laid out like parmslab.dataset's."""
@@ -841,3 +876,16 @@ def test_identify_cli_reads_the_datasets_jacobians(tmp_path):
     assert r["r2"][0] > r["r2"][1] and r["command"].startswith("python -m parmslab.models identify")
     with pytest.raises(SystemExit, match="--sigma must be > 0"):
         main(["identify", "--data", str(tmp_path), "--sigma", "0", "--models", "", "--out", ""])
+
+
+def test_train_finish_flag(data, tmp_path, capsys):
+    from parmslab.models.__main__ import main
+    V, Z = data
+    src = str(_tiny_h5(tmp_path, V, Z))
+    args = ["train", "--data", src, "--out", str(tmp_path / "m"), "--n-test", "20", "--max-epochs", "1",
+            "--no-progress", "--augment", "none", "--members", "1"]
+    with pytest.raises(SystemExit, match="cannot go with --fresh"):
+        main(args + ["--finish", "--fresh"])
+    assert main(args + ["--finish"]) == 0                  # nothing interrupted: trains as usual
+    assert "no interrupted network" in capsys.readouterr().out
+    assert "--finish" in (tmp_path / "m" / "README.md").read_text()

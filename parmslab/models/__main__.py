@@ -134,6 +134,10 @@ def cmd_train(args) -> int:
         fkw = {"trunk": CONV_TRUNK, "hidden": CONV_HEAD, "batch_size": 256, "patience": 15, "max_epochs": 150,
                **fkw}
         prov["forward_arch"] = "conv"
+    if getattr(args, "finish", False):
+        if args.fresh:
+            raise SystemExit("--finish keeps the interrupted networks' best weights; it cannot go with --fresh")
+        _finish(ck, suffix)
     if args.only == "inverse":
         return _train_inverse_only(args, out, ck, suffix, data, tr, te, prov, ikw, Sfi, Vfi, Jfi, Svi, Vvi, use)
     fwd = ForwardMLP(n=n, field=args.field, seed=args.seed, **fkw)
@@ -170,6 +174,24 @@ def cmd_train(args) -> int:
     _drop_checkpoints(ck, f"forward{suffix}.ckpt", f"inverse{suffix}.ckpt")   # done: the models are saved
     print(json.dumps({k: v for k, v in results.items() if k != "dataset"}, indent=2, default=str))
     return 0
+
+
+def _finish(ck: Path, suffix: str) -> None:
+    """``train --finish``: every interrupted network of this run ends at its best epoch so far."""
+    from .training import finish_checkpoint
+
+    paths = []
+    for base in ("forward", "inverse"):
+        p = ck / f"{base}{suffix}.ckpt"
+        paths += [p] if p.is_file() else []
+        paths += sorted(q for q in ck.glob(f"{base}{suffix}.ckpt.m*") if q.suffix not in (".done", ".tmp"))
+    if not paths:
+        print(f"--finish: no interrupted network in {ck}; training as usual")
+    for p in paths:
+        r = finish_checkpoint(p)
+        print(f"--finish: {p.name} " + ("was already finished" if r["was_finished"] else
+              f"ends at epoch {r['epoch']} with its best epoch {r['best_epoch']} "
+              f"(validation loss {r['best_val_loss']:.4g})"), flush=True)
 
 
 def _drop_checkpoints(ck: Path, *names: str) -> None:
@@ -240,8 +262,10 @@ def _ens(m) -> str:
 def _epochs(m) -> str:
     mem = m.metadata.get("members")
     if getattr(m, "members", 1) > 1 and mem:
-        return ", ".join(f"{d['epochs']} ({d['best_epoch'] + 1})" for d in mem)
-    return f"{m.history.epochs} ({m.history.best_epoch + 1})"
+        return ", ".join(f"{d['epochs']} ({d['best_epoch'] + 1})" + (", stopped by hand" if d.get("stopped_by_user")
+                                                                       else "") for d in mem)
+    return f"{m.history.epochs} ({m.history.best_epoch + 1})" + (", stopped by hand" if m.history.stopped_by_user
+                                                                else "")
 
 
 def _seconds(m) -> float:
@@ -290,6 +314,12 @@ def _write_readme(out: Path, res: dict, fwd, inv, suffix: str) -> None:
                      "See notebook 05.")
         except (KeyError, TypeError, ValueError, IndexError):
             bound = ""
+    if " --finish" in f" {res['command']} ":
+        bound += ("\n\n`--finish` in the command below: a network's fit was interrupted once its validation loss "
+                  "had flattened out and ended at its best epoch so far (\"stopped by hand\" in the table). On a "
+                  "fresh machine the same command has no checkpoint to finish and trains that network until its "
+                  "early-stopping patience runs out: a few more epochs at the smallest learning rate, a marginally "
+                  "different network.")
     remake = "nice .venv/bin/" + res["command"] if res["command"].startswith("python ") else res["command"]
     nfiles = len(res["dataset"].get("files", []))
     if nfiles and "--max-files" not in remake:
@@ -590,6 +620,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", default="data/models", help="output directory")
     p.add_argument("--field", default="z", choices=("z", "total", "displacement"))
     p.add_argument("--fresh", action="store_true", help="ignore checkpoints of an interrupted run")
+    p.add_argument("--finish", action="store_true",
+                   help="end every interrupted network of this run at its best epoch so far (early stopping "
+                        "decided by hand: interrupt a fit whose validation loss has flattened out, re-run the "
+                        "same command with --finish); networks not yet started train as usual")
     p.add_argument("--only", default="both", choices=("both", "inverse"),
                    help="'inverse': retrain only the inverse of the pair in --out (same data and split), keeping "
                         "its forward model and distillation teacher; the run joins the remake chain")

@@ -732,7 +732,7 @@ class SurrogateMLP:
         self.history = hists[0]
         self.metadata["members"] = [{"seed": cfg.seed + i, "best_epoch": h.best_epoch,
                                      "best_val_loss": h.best_val_loss, "epochs": len(h.val_loss),
-                                     "seconds": float(h.seconds)}
+                                     "seconds": float(h.seconds), "stopped_by_user": bool(h.stopped_by_user)}
                                     for i, h in enumerate(hists)]
         if checkpoint is not None:          # all members are in the model now
             for i in range(self.members):

@@ -23,7 +23,7 @@ import torch
 from numpy.typing import NDArray
 from torch import nn
 
-__all__ = ["JacobianRows", "TrainConfig", "TrainingHistory", "train_network"]
+__all__ = ["JacobianRows", "TrainConfig", "TrainingHistory", "train_network", "finish_checkpoint"]
 
 _CKPT_TAG = "parmslab.models.checkpoint"
 
@@ -173,6 +173,8 @@ class TrainingHistory:
     n_train: int = 0
     n_val: int = 0
     resumed_at: list[int] = field(default_factory=list)
+    #: ended by :func:`finish_checkpoint` (early stopping decided by hand), not by patience or max_epochs
+    stopped_by_user: bool = False
 
     @property
     def epochs(self) -> int:
@@ -185,6 +187,41 @@ class TrainingHistory:
     def from_dict(cls, d: dict[str, Any]) -> "TrainingHistory":
         names = {f.name for f in dataclasses.fields(cls)}
         return cls(**{k: v for k, v in d.items() if k in names})
+
+
+def finish_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
+    """Mark an interrupted fit's checkpoint as finished: resuming it ends at once with the
+    weights of its best validation epoch so far (early stopping decided by hand).
+
+    For a long fit whose validation loss has flattened out (e.g. creeping down by 0.01 % per
+    epoch at the smallest learning rate): interrupt it, call this, and re-run the same
+    command; nothing is retrained and ``TrainingHistory.stopped_by_user`` records it.
+
+    Returns ``{"epoch", "best_epoch", "best_val_loss", "was_finished"}``.
+
+    Raises
+    ------
+    FileNotFoundError
+        No checkpoint at ``path``.
+    ValueError
+        The file is not a parmslab training checkpoint.
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"{p}: no training checkpoint")
+    st = torch.load(p, map_location="cpu", weights_only=True)
+    if not isinstance(st, dict) or st.get("format") != _CKPT_TAG:
+        raise ValueError(f"{p}: not a parmslab training checkpoint")
+    was = bool(st["finished"])
+    if not was:
+        st["finished"] = True
+        st["history"] = {**st["history"], "stopped_by_user": True}
+        tmp = p.with_name(p.name + ".tmp")
+        torch.save(st, tmp)
+        os.replace(tmp, p)
+    h = st["history"]
+    return {"epoch": int(st["epoch"]), "best_epoch": int(h.get("best_epoch", -1)),
+            "best_val_loss": float(h.get("best_val_loss", float("inf"))), "was_finished": was}
 
 
 def _stats(a: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
