@@ -889,3 +889,12 @@ def test_train_finish_flag(data, tmp_path, capsys):
     assert main(args + ["--finish"]) == 0                  # nothing interrupted: trains as usual
     assert "no interrupted network" in capsys.readouterr().out
     assert "--finish" in (tmp_path / "m" / "README.md").read_text()
+    # a dataset of many chunks is one line in the README (the digests stay in metrics.json)
+    from parmslab.models.__main__ import _write_readme
+    m = tmp_path / "m"
+    res = json.loads((m / "metrics.json").read_text())
+    f0 = res["dataset"]["files"][0]
+    res["dataset"]["files"] = [{**f0, "file": f"chunk_{i:05d}.h5", "samples": 10} for i in range(600)]
+    _write_readme(m, res, load_model(m / "forward.pt"), load_model(m / "inverse.pt"), "")
+    text = (m / "README.md").read_text()
+    assert "600 files, `chunk_00000.h5` ... `chunk_00599.h5` (6000 samples" in text and f0["sha1"] not in text

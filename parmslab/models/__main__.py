@@ -172,7 +172,8 @@ def cmd_train(args) -> int:
     if args.readme:
         _write_readme(out, results, fwd, inv, suffix)
     _drop_checkpoints(ck, f"forward{suffix}.ckpt", f"inverse{suffix}.ckpt")   # done: the models are saved
-    print(json.dumps({k: v for k, v in results.items() if k != "dataset"}, indent=2, default=str))
+    print(json.dumps({k: v for k, v in results.items() if k not in ("dataset", "test_indices")}, indent=2,
+                     default=str))
     return 0
 
 
@@ -282,8 +283,12 @@ def _trunk(m) -> str:
 
 def _write_readme(out: Path, res: dict, fwd, inv, suffix: str) -> None:
     ev = res["evaluation"]
-    files = ", ".join(f"`{Path(f['file']).name}` ({f['samples']} samples, sha1 {f['sha1']})"
-                      for f in res["dataset"].get("files", []))
+    fl = res["dataset"].get("files", [])
+    if len(fl) > 8:         # the generator's chunks: one line, the digests stay in metrics.json
+        files = (f"{len(fl)} files, `{Path(fl[0]['file']).name}` ... `{Path(fl[-1]['file']).name}` "
+                 f"({sum(int(f['samples']) for f in fl)} samples; each file's sha1 in `metrics{suffix}.json`)")
+    else:
+        files = ", ".join(f"`{Path(f['file']).name}` ({f['samples']} samples, sha1 {f['sha1']})" for f in fl)
     status = (f"**{res['note']}**: a provisional model; the issue asks for at least {PROVISIONAL_BELOW} training "
               "samples and 1000 test samples." if res["provisional"] else res["note"] + ".")
     src = "stand-in (NOT FEM)" if "STAND-IN" in str(res.get("note", "")).upper() else "FEM"
