@@ -898,3 +898,68 @@ def test_train_finish_flag(data, tmp_path, capsys):
     _write_readme(m, res, load_model(m / "forward.pt"), load_model(m / "inverse.pt"), "")
     text = (m / "README.md").read_text()
     assert "600 files, `chunk_00000.h5` ... `chunk_00599.h5` (6000 samples" in text and f0["sha1"] not in text
+
+
+def test_merge_grows_the_shipped_inverse_into_an_ensemble(data, tmp_path):
+    import shutil
+
+    from parmslab.models.__main__ import main
+    from parmslab.models.data import load_fem_data
+    import h5py
+    V, Z = data
+
+    def flagged(path, V, Z, n=90):             # the generator's own test flag: the split does not depend on --seed
+        with h5py.File(path, "w") as f:
+            f["V"], f["displacement"] = V[:n], np.stack([0 * Z[:n], 0 * Z[:n], Z[:n]], axis=-1)
+            f["test"] = np.arange(n) % 6 == 5
+        return str(path)
+
+    src = flagged(tmp_path / "flagged.h5", V, Z)
+    m, m2 = tmp_path / "m", tmp_path / "m2"
+    base = ["train", "--data", src, "--max-epochs", "2", "--no-progress", "--augment", "none",
+            "--members", "1", "--symmetry", "none"]
+    assert main(base + ["--out", str(m)]) == 0
+    shutil.copytree(m, m2)
+    assert main(base + ["--out", str(m2), "--only", "inverse", "--seed", "1", "--no-readme"]) == 0
+    a, b = load_model(m / "inverse.pt"), load_model(m2 / "inverse.pt")
+    assert main(["merge", "--models", str(m), "--add", str(m2 / "inverse.pt")]) == 0
+    e = load_model(m / "inverse.pt")
+    d = load_fem_data(src)
+    S = d.surface("z")[:5]
+    assert e.members == 2 and len(e.metadata["members"]) == 2
+    pa, pb, pe = a.predict(S), b.predict(S), e.predict(S)
+    inside = (np.abs(pa) < 0.999) & (np.abs(pb) < 0.999)     # predictions are clipped to the voltage window
+    assert inside.mean() > 0.8
+    np.testing.assert_allclose(pe[inside], ((pa + pb) / 2)[inside], atol=1e-5)
+    res = json.loads((m / "metrics.json").read_text())
+    te = np.asarray(res["test_indices"])
+    assert res["evaluation"]["inverse_r2"] == pytest.approx(e.score(d.surface("z")[te], d.V[te]))
+    text = (m / "README.md").read_text()
+    assert "--only inverse --seed 1" in text and "# run in a copy of this directory" in text and " merge " in text
+    # a network trained on other data (its training set could hold the held-out samples) is refused
+    other = tmp_path / "o"
+    other.mkdir()
+    src2 = flagged(other / "other.h5", V[100:], Z[100:])
+    assert main(base[:2] + [src2] + base[3:] + ["--out", str(other / "m"), "--no-readme"]) == 0
+    with pytest.raises(SystemExit, match="not trained on this pair's dataset and split"):
+        main(["merge", "--models", str(m), "--add", str(other / "m" / "inverse.pt")])
+    # a later inverse-only run supersedes the merged members in the remake chain
+    assert main(base + ["--out", str(m), "--only", "inverse", "--no-readme"]) == 0
+    res = json.loads((m / "metrics.json").read_text())
+    assert not any(r.get("merged_inverse") for r in res["rescored"])
+    assert load_model(m / "inverse.pt").members == 1
+
+
+def test_merge_models_refuses_other_architectures(data):
+    from parmslab.models import merge_models
+    V, Z = data
+    a = ForwardMLP(hidden=(8,), max_epochs=1).fit(V[:64], Z[:64], progress=False)
+    b = ForwardMLP(hidden=(16,), max_epochs=1).fit(V[:64], Z[:64], progress=False)
+    with pytest.raises(ValueError, match=r"models\[1\].hidden = \(16,\) differs"):
+        merge_models([a, b])
+    with pytest.raises(ValueError, match="at least 2"):
+        merge_models([a])
+    with pytest.raises(ValueError, match="untrained"):
+        merge_models([a, ForwardMLP(hidden=(8,))])
+    c = merge_models([a, merge_models([a, a])])              # ensembles are flattened
+    assert c.members == 3 and c.n_parameters == 3 * a.n_parameters

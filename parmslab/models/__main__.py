@@ -242,8 +242,9 @@ def _train_inverse_only(args, out, ck, suffix, data, tr, te, prov, ikw, Sfi, Vfi
     for k in ("inverse_training_samples", "sobolev"):
         if k in prov:
             res["dataset"][k] = prov[k]
-    # a new inverse-only run replaces the former one in the remake chain
-    old = [r for r in res.get("rescored", []) if " --only inverse" in f" {r['command']}"]
+    # a new inverse-only run replaces the former one in the remake chain, and the members merged into it
+    old = [r for r in res.get("rescored", []) if " --only inverse" in f" {r['command']}"
+           or r.get("merged_inverse")]
     res["rescored"] = [r for r in res.get("rescored", []) if r not in old]
     res.setdefault("superseded", []).extend(old)
     res["rescored"].append({"command": cmd, "before": before, "after": ev,
@@ -330,6 +331,8 @@ def _write_readme(out: Path, res: dict, fwd, inv, suffix: str) -> None:
     if nfiles and "--max-files" not in remake:
         remake += f" --max-files {nfiles}"
     for r in res.get("rescored", []):
+        if r.get("note"):
+            remake += "\n# " + r["note"]
         remake += "\n" + ("nice .venv/bin/" + r["command"] if r["command"].startswith("python ") else r["command"])
     text = f"""# data/models/
 
@@ -605,6 +608,50 @@ def cmd_distill(args) -> int:
     return 0
 
 
+def cmd_merge(args) -> int:
+    """Grow the shipped inverse (or forward) into an ensemble with separately trained networks."""
+    from .mlp import load_model, merge_models
+    from .study import evaluate
+
+    d, mpath, res, data = _shipped(args, "merge")
+    te = np.asarray(res["test_indices"], dtype=int)
+    name = f"{args.what}.pt"
+    base = load_model(d / name)
+    added = [load_model(p) for p in args.add]
+    want = [f["sha1"] for f in res["dataset"]["files"]]
+    for p, m in zip(args.add, added):
+        ds = m.metadata.get("dataset") or {}
+        got = [f.get("sha1") for f in ds.get("files", [])]
+        if got != want or ds.get("split") != res["dataset"].get("split") or \
+                int(ds.get("n_test", -1)) != int(res["dataset"].get("n_test", -2)):
+            raise SystemExit(f"{p}: not trained on this pair's dataset and split (its files, split and n_test must "
+                             f"match {mpath}): its training set could hold the held-out samples")
+    merged = merge_models([base, *added])
+    merged.symmetry = base.symmetry
+    other = load_model(d / ("inverse.pt" if args.what == "forward" else "forward.pt"))
+    fwd, inv = (merged, other) if args.what == "forward" else (other, merged)
+    before = res["evaluation"]
+    ev = evaluate(fwd, data.V[te], data.U[te], inv).as_dict()
+    cmd = _command(args)
+    merged.metadata["test_metrics"] = ev
+    merged.metadata["command"] = base.metadata.get("command")
+    merged.save(d / name)
+    other.metadata["test_metrics"] = ev
+    other.save(d / ("inverse.pt" if args.what == "forward" else "forward.pt"))
+    res["evaluation"] = ev
+    chain = res.setdefault("rescored", [])
+    for m in added:       # how each added network was made, then the merge
+        chain.append({"command": str(m.metadata.get("command")), "merged_inverse": args.what == "inverse",
+                      "note": "run in a copy of this directory (the pair it trains against), output merged below"})
+    chain.append({"command": cmd, "before": before, "after": ev, "merged_inverse": args.what == "inverse",
+                  "members": merged.members})
+    mpath.write_text(json.dumps(res, indent=2, default=str) + "\n")
+    if args.readme:
+        _write_readme(d, res, fwd, inv, "")
+    print(json.dumps({"before": before, "after": ev, "members": merged.members}, indent=2))
+    return 0
+
+
 def cmd_evaluate(args) -> int:
     from .mlp import load_model
     from .study import evaluate
@@ -675,6 +722,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--readme", action=argparse.BooleanOptionalAction, default=True)
     p.set_defaults(func=cmd_rescore)
+    p = sub.add_parser("merge", help="grow a shipped model into an ensemble with networks trained separately on "
+                                     "the same dataset and split (e.g. train --only inverse --seed 1 in a copy); "
+                                     "re-scored on the pair's test split")
+    p.add_argument("--models", default="data/models")
+    p.add_argument("--what", default="inverse", choices=("inverse", "forward"))
+    p.add_argument("--add", nargs="+", required=True, help="model files (.pt) whose networks join the ensemble")
+    p.add_argument("--root", default=".", help="where the dataset paths of metrics.json are relative to")
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--readme", action=argparse.BooleanOptionalAction, default=True)
+    p.set_defaults(func=cmd_merge)
     p = sub.add_parser("distill", help="replace the shipped forward model by one network trained on the FEM "
                                        "samples and on its own (symmetrised) labels at fresh voltages; the "
                                        "teacher is kept as forward_teacher.pt")

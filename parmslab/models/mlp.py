@@ -37,7 +37,7 @@ from .training import TrainConfig, TrainingHistory, train_network
 __all__ = [
     "ForwardMLP", "InverseMLP", "load_model", "SurrogateMLP", "FORMAT_VERSION", "FIELDS",
     "PAPER_FORWARD_HIDDEN", "PAPER_INVERSE_HIDDEN", "SymmetrisedModule", "SYMMETRIES", "PixelConv",
-    "CONV_TRUNK", "CONV_HEAD",
+    "CONV_TRUNK", "CONV_HEAD", "merge_models",
 ]
 
 Array = NDArray[np.float64]
@@ -1047,3 +1047,70 @@ def load_model(path: str | os.PathLike, geometry: ArrayGeometry | None = None,
         ``"auto"`` (GPU when present), ``"cpu"`` or ``"cuda"``.
     """
     return _from_blob(_read_blob(path), path, geometry, n, device)
+
+
+def merge_models(models: Sequence[SurrogateMLP]) -> SurrogateMLP:
+    """One ensemble of trained models of the same kind: the mean of all their networks.
+
+    Each network keeps its own input/output standardisation, so models trained separately
+    (other seeds, other validation splits, at other times: e.g. a second inverse trained
+    later to grow a shipped one) combine exactly as an ensemble trained in one run would.
+    Ensembles are flattened into their members. The first model gives the symmetry,
+    configuration, training history and metadata; ``metadata["members"]`` lists every
+    network (seed, epochs, best epoch, seconds, where it came from) and
+    ``metadata["merged_from"]`` each model's command and training-set size.
+
+    Raises
+    ------
+    ValueError
+        Fewer than two models, an untrained one, or one whose kind, field, grid, layers,
+        trunk, activation, voltage window or geometry differs from the first's (named).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> X, Y = np.random.default_rng(0).uniform(-1, 1, (64, 6, 6)), np.zeros((64, 20, 20))
+    >>> a = ForwardMLP(hidden=(8,), max_epochs=1, seed=0).fit(X, Y, progress=False)
+    >>> b = ForwardMLP(hidden=(8,), max_epochs=1, seed=1).fit(X, Y, progress=False)
+    >>> m = merge_models([a, b])
+    >>> m.members, np.allclose(m.predict(X[:2]), (a.predict(X[:2]) + b.predict(X[:2])) / 2)
+    (2, True)
+    """
+    models = list(models)
+    if len(models) < 2:
+        raise ValueError(f"merge_models needs at least 2 models, got {len(models)}")
+    m0 = models[0]
+    for k, m in enumerate(models):
+        if not isinstance(m, SurrogateMLP):
+            raise ValueError(f"models[{k}] is a {type(m).__name__}, not a ForwardMLP/InverseMLP")
+        if not m.trained:
+            raise ValueError(f"models[{k}] is untrained")
+        for attr in ("kind", "field", "n", "hidden", "trunk", "activation", "vmin", "vmax"):
+            if getattr(m, attr) != getattr(m0, attr):
+                raise ValueError(f"models[{k}].{attr} = {getattr(m, attr)!r} differs from models[0].{attr} = "
+                                 f"{getattr(m0, attr)!r}: only models of one architecture merge")
+        if _geom_dict(m.geometry) != _geom_dict(m0.geometry):
+            raise ValueError(f"models[{k}] was trained for another geometry than models[0]")
+    nets, info = [], []
+    for k, m in enumerate(models):
+        mod = m.module
+        mine = list(mod.members) if isinstance(mod, EnsembleModule) else [mod]
+        rec = m.metadata.get("members") if m.members > 1 else None
+        if not rec or len(rec) != len(mine):
+            h = m.history
+            rec = [{"seed": m.seed, "best_epoch": h.best_epoch, "best_val_loss": h.best_val_loss,
+                    "epochs": h.epochs, "seconds": float(h.seconds), "stopped_by_user": bool(h.stopped_by_user)}]
+        for net, r in zip(mine, rec):
+            nets.append(copy.deepcopy(net).to("cpu"))
+            info.append({**r, "from": str(m.metadata.get("file", f"models[{k}]"))})
+    out = copy.deepcopy(m0)
+    out.module = EnsembleModule(nets).to(m0.device).eval()
+    out.members = len(nets)
+    out._copies = {}
+    out.metadata = dict(m0.metadata)
+    out.metadata["members"] = info
+    out.metadata["merged_from"] = [{"file": str(m.metadata.get("file", f"models[{k}]")),
+                                    "command": m.metadata.get("command"), "n_train": m.metadata.get("n_train"),
+                                    "members": m.members} for k, m in enumerate(models)]
+    out.metadata.pop("file", None)
+    return out
