@@ -703,7 +703,8 @@ def main(argv: list[str] | None = None) -> int:
                         "teacher of 'distill'). Measured, one network, held-out R2: 0.882 on the 2417-sample set "
                         "(the MLP ensemble of 2: 0.856); 0.892 (d4 0.911) on 4370 samples; 0.897 (d4 0.918) on the "
                         "complete 5000 + 1000 set. Its 3 x 512 student from 240 000 d4-teacher labels, 60 000 per "
-                        "epoch (distill --per-epoch): 0.891 on the 4370-sample set (see CONV_TRUNK)")
+                        "epoch (distill --per-epoch): 0.891 on the 4370-sample set; 0.8957 (d4 0.909) on the complete set "
+                        "with the teacher's slopes (distill --sobolev 1 --jacobian-samples 4000: the shipped one)")
     p.add_argument("--forward-members", type=int, default=None,
                    help="ensemble size of the forward model (default: --members)")
     p.add_argument("--members", type=int, default=4,

@@ -34,7 +34,11 @@ from 240 000 d4-teacher labels (400 patterns/s to label), 60 000 per epoch: **R2
 best epoch 96 of 117; 0.22 ms per single prediction), against 0.864 for the shipped student on the
 same 728 samples. On the complete dataset (5000 training, 1000 held out; ``train --forward-arch conv``,
 2 threads, 2026-12-19) the conv teacher reaches R2 0.897 bare and 0.918 d4 (464 s, best epoch 15 of
-31), the shipped student 0.865 on those 1000 samples.
+31), the former shipped student 0.865 on those 1000 samples. Students of that d4 teacher from 240 000
+labels, 60 000 per epoch (patience 20, 2 threads): on values alone R2 0.8925 bare, 0.908 d4
+(221 s, best epoch 62 of 82); with ``sobolev=1`` and the teacher's Jacobians at 4000 of the patterns
+(the shipped forward model since 2026-12-20) **R2 0.8957** bare, 0.909 d4 (538 s, best epoch 113 of
+133; surface RMSE 1.65 mm; 0.22 ms per single prediction bare, 0.40 ms d4).
 
 ``sobolev`` is a per-sample weight (:class:`~parmslab.models.training.TrainConfig`): the derivative
 term of a batch weighs the fraction of its rows that carry a Jacobian. The shipped student was
