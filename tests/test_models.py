@@ -943,6 +943,14 @@ def test_merge_grows_the_shipped_inverse_into_an_ensemble(data, tmp_path):
     assert main(base[:2] + [src2] + base[3:] + ["--out", str(other / "m"), "--no-readme"]) == 0
     with pytest.raises(SystemExit, match="not trained on this pair's dataset and split"):
         main(["merge", "--models", str(m), "--add", str(other / "m" / "inverse.pt")])
+    # --replace: the added network takes the shipped one's place, and the merge leaves the remake chain
+    assert main(["merge", "--models", str(m), "--add", str(m2 / "inverse.pt"), "--replace"]) == 0
+    r = load_model(m / "inverse.pt")
+    assert r.members == 1 and np.allclose(r.predict(S), b.predict(S))
+    res = json.loads((m / "metrics.json").read_text())
+    assert [x["command"].split()[3] for x in res["rescored"]] == ["train", "merge"]     # made by, taken over by
+    assert res["rescored"][-1]["command"].endswith("--replace")
+    assert res["evaluation"]["inverse_r2"] == pytest.approx(r.score(d.surface("z")[te], d.V[te]))
     # a later inverse-only run supersedes the merged members in the remake chain
     assert main(base + ["--out", str(m), "--only", "inverse", "--no-readme"]) == 0
     res = json.loads((m / "metrics.json").read_text())

@@ -609,7 +609,8 @@ def cmd_distill(args) -> int:
 
 
 def cmd_merge(args) -> int:
-    """Grow the shipped inverse (or forward) into an ensemble with separately trained networks."""
+    """Grow the shipped inverse (or forward) into an ensemble with separately trained networks, or
+    (``--replace``) put such networks in its place; either way re-scored on the pair's test split."""
     from .mlp import load_model, merge_models
     from .study import evaluate
 
@@ -626,7 +627,10 @@ def cmd_merge(args) -> int:
                 int(ds.get("n_test", -1)) != int(res["dataset"].get("n_test", -2)):
             raise SystemExit(f"{p}: not trained on this pair's dataset and split (its files, split and n_test must "
                              f"match {mpath}): its training set could hold the held-out samples")
-    merged = merge_models([base, *added])
+    if args.replace:          # the added networks take the shipped one's place
+        merged = added[0] if len(added) == 1 else merge_models(added)
+    else:
+        merged = merge_models([base, *added])
     merged.symmetry = base.symmetry
     other = load_model(d / ("inverse.pt" if args.what == "forward" else "forward.pt"))
     fwd, inv = (merged, other) if args.what == "forward" else (other, merged)
@@ -634,17 +638,27 @@ def cmd_merge(args) -> int:
     ev = evaluate(fwd, data.V[te], data.U[te], inv).as_dict()
     cmd = _command(args)
     merged.metadata["test_metrics"] = ev
-    merged.metadata["command"] = base.metadata.get("command")
+    if not args.replace:
+        merged.metadata["command"] = base.metadata.get("command")
+    merged.metadata.pop("file", None)
     merged.save(d / name)
     other.metadata["test_metrics"] = ev
     other.save(d / ("inverse.pt" if args.what == "forward" else "forward.pt"))
     res["evaluation"] = ev
     chain = res.setdefault("rescored", [])
+    if args.replace:          # how the replaced network was made leaves the remake chain
+        key = "merged_inverse" if args.what == "inverse" else "merged_forward"
+        gone = [r for r in chain if r.get(key) or (args.what == "inverse" and " --only inverse" in f" {r['command']}")
+                or (args.what == "forward" and " distill " in f" {r['command']} ")]
+        res.setdefault("superseded", []).extend(gone)
+        chain[:] = [r for r in chain if r not in gone]
     for m in added:       # how each added network was made, then the merge
         chain.append({"command": str(m.metadata.get("command")), "merged_inverse": args.what == "inverse",
-                      "note": "run in a copy of this directory (the pair it trains against), output merged below"})
+                      "merged_forward": args.what == "forward",
+                      "note": "run in a copy of this directory (the pair it trains against), output "
+                              + ("taken over" if args.replace else "merged") + " below"})
     chain.append({"command": cmd, "before": before, "after": ev, "merged_inverse": args.what == "inverse",
-                  "members": merged.members})
+                  "merged_forward": args.what == "forward", "members": merged.members})
     mpath.write_text(json.dumps(res, indent=2, default=str) + "\n")
     if args.readme:
         _write_readme(d, res, fwd, inv, "")
@@ -729,6 +743,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--models", default="data/models")
     p.add_argument("--what", default="inverse", choices=("inverse", "forward"))
     p.add_argument("--add", nargs="+", required=True, help="model files (.pt) whose networks join the ensemble")
+    p.add_argument("--replace", action="store_true",
+                   help="the added networks replace the shipped one instead of joining it (e.g. the network "
+                        "with the lower validation loss of two trained separately)")
     p.add_argument("--root", default=".", help="where the dataset paths of metrics.json are relative to")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--readme", action=argparse.BooleanOptionalAction, default=True)
