@@ -400,6 +400,42 @@ def test_interrupted_study_resumes_to_the_same_points(data, tmp_path):
     assert len(json.loads(out.read_text())["points"]) == 2 and not out.with_suffix(".checkpoints").exists()
 
 
+def test_study_with_mirror_images_trains_on_them(data, tmp_path):
+    """learning_curve(augment="d4"): each network is fitted on 8 x the mirror images of its 90 %
+    fit part and early-stopped on the others' images; size still counts FEM samples; the setting
+    is part of the checkpoint's identity and of the result; a bad group is refused."""
+    from parmslab.models.study import learning_curve
+
+    V, Z = data
+    U = np.stack([0.05 * Z, -0.05 * Z, Z], axis=-1)
+    kw = dict(sizes=[40], fields=("z",), archs=("ours",), max_epochs=2, overrides={"hidden": (16,)},
+              progress=False, directions=("forward",))
+    ck = tmp_path / "ck"
+    res = learning_curve(V[:60], U[:60], V[1500:1540], U[1500:1540], augment="d4", checkpoint=ck, **kw)
+    (p,) = res.points
+    assert p.n_train == 40 and res.info["augment"] == "d4"
+    plain = learning_curve(V[:60], U[:60], V[1500:1540], U[1500:1540], **kw)
+    assert plain.info["augment"] == "none" and plain.points[0].r2 != p.r2
+    with pytest.raises(ValueError, match="another study"):       # the checkpoint knows its augmentation
+        learning_curve(V[:60], U[:60], V[1500:1540], U[1500:1540], augment="mirror", checkpoint=ck, **kw)
+    with pytest.raises(ValueError, match="augment must be one of"):
+        learning_curve(V[:60], U[:60], V[1500:1540], U[1500:1540], augment="c4", **kw)
+    from parmslab.models import ForwardMLP as F
+    seen = {}
+    orig = F.fit
+
+    def spy(self, X, Y, *a, **k):
+        seen["rows"], seen["val"] = len(X), len(k.get("X_val", ()))
+        return orig(self, X, Y, *a, **k)
+
+    F.fit = spy
+    try:
+        learning_curve(V[:60], U[:60], V[1500:1540], U[1500:1540], augment="d4", **kw)
+    finally:
+        F.fit = orig
+    assert seen == {"rows": 8 * 36, "val": 8 * 4}
+
+
 def _tiny_h5(tmp_path, V, Z, n=80):
     """A small dataset file in the generator's format (only the fields training reads)."""
     import h5py

@@ -402,7 +402,7 @@ def cmd_study(args) -> int:
                              directions=args.directions, fields=args.fields, archs=args.archs,
                              max_epochs=args.max_epochs, progress=not args.no_progress, on_point=show,
                              overrides=None if args.patience is None else {"patience": args.patience},
-                             checkpoint=ck, resume=not args.fresh)
+                             checkpoint=ck, resume=not args.fresh, augment=args.augment)
     except ValueError as e:
         raise SystemExit(str(e))
     res.info.update({"dataset": data.provenance, "seed": args.seed, "command": _command(args)})
@@ -788,6 +788,11 @@ def main(argv: list[str] | None = None) -> int:
                    help="directory of the resumable state (default: --out with the suffix .checkpoints); "
                         "a killed study resumes from it")
     p.add_argument("--fresh", action="store_true", help="ignore the checkpoint of an interrupted study")
+    p.add_argument("--augment", default="d4", choices=("none", "mirror", "d4"),
+                   help="train every network on the sheet's exact mirror images, as the shipped models are "
+                        "(default d4; 'none': the paper's way). Measured, forward z at 5000 samples, patience 60, "
+                        "without them: R2 0.782 (ours) and 0.726 (the paper's architecture): the networks "
+                        "overfit after about 10 epochs")
     p.set_defaults(func=cmd_study)
     p = sub.add_parser("spread", help="FEM surface change under +-eps V perturbations (multistability bound)")
     p.add_argument("--samples", type=int, default=2, help="random voltage patterns (paper's sampler)")

@@ -123,6 +123,7 @@ def learning_curve(
     on_point: Callable[[StudyPoint], Any] | None = None,
     checkpoint: str | os.PathLike | None = None,
     resume: bool = True,
+    augment: str = "none",
 ) -> StudyResult:
     """Test R2 and MSE against training-set size (Fig. 3B/C analogue).
 
@@ -154,7 +155,17 @@ def learning_curve(
         refused with a ``ValueError``. ``resume=False`` starts afresh.
     resume : bool
         Continue a checkpointed run (default).
+    augment : {"none", "mirror", "d4"}
+        Train every network as the shipped models are (``train --augment``): the early-stopping
+        split is 10 % of the ``size`` samples (whole samples), then both parts get the sheet's
+        exact mirror images (:func:`~parmslab.models.data.augmented_split`), so a network sees
+        8 x ``size`` rows (d4); ``size`` counts FEM samples either way. Default "none": the
+        paper's way (each fit's own random 10 % validation split).
     """
+    from .data import augmented_split
+    from .mlp import SYMMETRIES
+    if augment not in SYMMETRIES:
+        raise ValueError(f"augment must be one of {SYMMETRIES}, got {augment!r}")
     from ..geometry import ArrayGeometry
 
     g = geometry or ArrayGeometry(rows=V_train.shape[1], cols=V_train.shape[2])
@@ -165,13 +176,15 @@ def learning_curve(
     kw = dict(overrides or {})
     if max_epochs is not None:
         kw["max_epochs"] = int(max_epochs)
-    res = StudyResult(info={"n_test": int(V_test.shape[0]), "n_available": int(N), "sizes": szs})
+    res = StudyResult(info={"n_test": int(V_test.shape[0]), "n_available": int(N), "sizes": szs,
+                            "augment": augment})
     ck = Path(checkpoint) if checkpoint is not None else None
     done: dict[tuple[str, str, str, int], StudyPoint] = {}
     if ck is not None:
         fp = _fingerprint(V_train, U_train, V_test, U_test,
                           extra={"sizes": szs, "directions": list(directions), "fields": list(fields),
-                                 "archs": list(archs), "kw": kw, "shape": list(g.shape)})
+                                 "archs": list(archs), "kw": kw, "shape": list(g.shape),
+                                 **({"augment": augment} if augment != "none" else {})})
         pfile = ck / "points.json"
         if not resume and ck.is_dir():
             shutil.rmtree(ck)
@@ -196,11 +209,19 @@ def learning_curve(
                     m = _make(direction, fld, arch, g, n, kw)
                     fk = {} if ck is None else {"checkpoint": ck / f"{direction}_{fld}_{arch}_{s}.ckpt",
                                                 "resume": resume}
+                    if augment != "none":
+                        Vf, Sf, Vv, Sv = augmented_split(V_train[:s], S_tr[:s], 0.1, 0, augment)
                     if direction == "forward":
-                        m.fit(V_train[:s], S_tr[:s], progress=progress, **fk)
+                        if augment != "none":
+                            m.fit(Vf, Sf, X_val=Vv, Y_val=Sv, progress=progress, **fk)
+                        else:
+                            m.fit(V_train[:s], S_tr[:s], progress=progress, **fk)
                         P, Y = m.predict(V_test), S_te
                     else:
-                        m.fit(S_tr[:s], V_train[:s], progress=progress, **fk)
+                        if augment != "none":
+                            m.fit(Sf, Vf, X_val=Sv, Y_val=Vv, progress=progress, **fk)
+                        else:
+                            m.fit(S_tr[:s], V_train[:s], progress=progress, **fk)
                         P, Y = m.predict(S_te), V_test
                     pt = StudyPoint(direction, fld, arch, s, r2_score(Y, P), mse(Y, P),        # seconds: of the
                                     m.history.seconds, m.history.epochs, int(Y.shape[0]))  # fit, resumes included
