@@ -632,7 +632,8 @@ def cmd_merge(args) -> int:
     else:
         merged = merge_models([base, *added])
     merged.symmetry = base.symmetry
-    other = load_model(d / ("inverse.pt" if args.what == "forward" else "forward.pt"))
+    other_name = "inverse.pt" if args.what == "forward" else "forward.pt"
+    other = load_model(d / other_name)
     fwd, inv = (merged, other) if args.what == "forward" else (other, merged)
     before = res["evaluation"]
     ev = evaluate(fwd, data.V[te], data.U[te], inv).as_dict()
@@ -643,7 +644,7 @@ def cmd_merge(args) -> int:
     merged.metadata.pop("file", None)
     merged.save(d / name)
     other.metadata["test_metrics"] = ev
-    other.save(d / ("inverse.pt" if args.what == "forward" else "forward.pt"))
+    other.save(d / other_name)
     res["evaluation"] = ev
     chain = res.setdefault("rescored", [])
     if args.replace:          # how the replaced network was made leaves the remake chain

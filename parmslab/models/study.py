@@ -209,20 +209,15 @@ def learning_curve(
                     m = _make(direction, fld, arch, g, n, kw)
                     fk = {} if ck is None else {"checkpoint": ck / f"{direction}_{fld}_{arch}_{s}.ckpt",
                                                 "resume": resume}
-                    if augment != "none":
+                    if augment != "none":           # whole-sample split, then the mirror images
                         Vf, Sf, Vv, Sv = augmented_split(V_train[:s], S_tr[:s], 0.1, 0, augment)
-                    if direction == "forward":
-                        if augment != "none":
-                            m.fit(Vf, Sf, X_val=Vv, Y_val=Sv, progress=progress, **fk)
-                        else:
-                            m.fit(V_train[:s], S_tr[:s], progress=progress, **fk)
-                        P, Y = m.predict(V_test), S_te
-                    else:
-                        if augment != "none":
-                            m.fit(Sf, Vf, X_val=Sv, Y_val=Vv, progress=progress, **fk)
-                        else:
-                            m.fit(S_tr[:s], V_train[:s], progress=progress, **fk)
-                        P, Y = m.predict(S_te), V_test
+                    else:                              # the fit's own random validation split
+                        Vf, Sf, Vv, Sv = V_train[:s], S_tr[:s], None, None
+                    fwd = direction == "forward"
+                    X, T, Xv, Tv = (Vf, Sf, Vv, Sv) if fwd else (Sf, Vf, Sv, Vv)
+                    vk = {} if Xv is None else {"X_val": Xv, "Y_val": Tv}
+                    m.fit(X, T, progress=progress, **vk, **fk)
+                    P, Y = (m.predict(V_test), S_te) if fwd else (m.predict(S_te), V_test)
                     pt = StudyPoint(direction, fld, arch, s, r2_score(Y, P), mse(Y, P),        # seconds: of the
                                     m.history.seconds, m.history.epochs, int(Y.shape[0]))  # fit, resumes included
                     res.points.append(pt)
