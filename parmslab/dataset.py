@@ -323,7 +323,10 @@ def generate(n_samples: int, sampler: str = "paper", seed: int = 0, workers: int
             for c in todo:
                 solve_chunk(sj, c, str(out), progress=(bar.update if bar else None))
         else:
-            with ProcessPoolExecutor(max_workers=workers) as ex:
+            # spawned (not forked: numba's thread pool is not fork-safe), one FEM thread each
+            import multiprocessing
+            with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
+                                     initializer=_one_thread_worker) as ex:
                 futs = {ex.submit(solve_chunk, sj, c, str(out)): c for c in todo}
                 for f in as_completed(futs):
                     m = f.result()
@@ -333,6 +336,12 @@ def generate(n_samples: int, sampler: str = "paper", seed: int = 0, workers: int
         if bar:
             bar.close()
     return out
+
+
+def _one_thread_worker() -> None:
+    """Worker-process initialiser: the workers share the cores, so each FEM solve runs on one."""
+    from .fem.linalg import set_threads
+    set_threads(1)
 
 
 # -------------------------------------------------------------------- loading

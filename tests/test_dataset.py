@@ -54,6 +54,15 @@ def test_generate_resumes_without_loss_or_repeat(tmp_path):
         generate(6, seed=6, out=out, chunk=2, geometry=G, progress=False)
 
 
+def test_parallel_workers_give_the_serial_result(tmp_path):
+    """Two spawned worker processes (one FEM thread each) make the same samples as one process."""
+    generate(4, seed=7, out=tmp_path / "a", chunk=2, geometry=G, progress=False)
+    generate(4, seed=7, out=tmp_path / "b", chunk=2, geometry=G, workers=2, progress=False)
+    a, b = load(tmp_path / "a"), load(tmp_path / "b")
+    assert list(b.index) == [0, 1, 2, 3]
+    assert np.allclose(a.disp, b.disp, atol=1e-9) and np.array_equal(a.V, b.V)
+
+
 def test_cli_info(tmp_path, capsys):
     out = tmp_path / "ds"
     generate(2, seed=1, out=out, chunk=2, geometry=G, progress=False)

@@ -54,3 +54,42 @@ def test_kernel_matches_numpy_path(which, monkeypatch):
     x2, b2 = _state(model, 4)
     monkeypatch.setenv("PARMSLAB_FEM_KERNEL", "numba")
     assert abs(model.gradient_hessian(x2, b2)[2] - K1).max() > 1e-3 * abs(K1).max()
+
+
+def test_partition_is_disjoint_complete_and_thread_count_independent():
+    """The parallel element loop: every triangle once; groups of a stage share no node; the
+    assembled energy, gradient and Hessian are bit-identical on 1 and 2 threads and agree with
+    one serial group to round-off."""
+    from parmslab.fem import linalg
+
+    model = sheet_model(ArrayGeometry(rows=3, cols=3, margin=3.0)).shell
+    st = model.mesh.stencil
+    elems, groups, n_stages = kernel.partition(st, model.mesh.nodes[:, 0])
+    assert n_stages == 2 and len(groups) - 1 == 2 * 4
+    assert np.array_equal(np.sort(elems), np.arange(st.shape[0]))
+    per = (len(groups) - 1) // n_stages
+    for s in range(n_stages):
+        seen = np.zeros(model.mesh.n_nodes, dtype=int)
+        for c in range(s * per, (s + 1) * per):
+            seen[np.unique(st[elems[groups[c]:groups[c + 1]]])] += 1
+        assert seen.max() <= 1
+    # too small a mesh, or strips narrower than a stencil: the trivial partition
+    e1, g1, n1 = kernel.partition(st[:100], model.mesh.nodes[:, 0])
+    assert n1 == 1 and np.array_equal(g1, [0, 100])
+    x, b0 = _state(model, 5)
+    try:
+        out = []
+        for t in (1, 2):
+            linalg.set_threads(t)
+            out.append(model.gradient_hessian(x, b0))
+    finally:
+        linalg.set_threads(None)
+    (ea, ga, Ka), (eb, gb, Kb) = out
+    assert ea == eb and np.array_equal(ga, gb) and np.array_equal(Ka.data, Kb.data)
+    args = model._kernel_args(x, b0)
+    e0, g0, d0 = kernel.assemble(*args, 2)                    # one serial group, element order
+    assert e0 == pytest.approx(ea, rel=1e-13)
+    assert np.abs(g0 - ga).max() < 1e-12 * np.abs(g0).max()
+    assert np.abs(d0 - Ka.data).max() < 1e-12 * np.abs(d0).max()
+    # symmetric to round-off (the coordinate blocks (p, i) are copied from (i, p))
+    assert abs(Ka - Ka.T).max() < 1e-12 * abs(Ka).max()

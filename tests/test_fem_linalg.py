@@ -58,3 +58,32 @@ def test_definite_only_skips_the_indefinite_factorisation(backend):
     b = np.array([1.0, 2.0, 3.0])
     assert np.allclose((K + 2 * sp.identity(3)) @ solve(b), b)
     assert not linalg.Factoriser(backend="superlu").tests_definiteness
+
+
+def test_thread_setting(monkeypatch):
+    old = linalg.threads()
+    try:
+        assert linalg.set_threads(1) == 1 and linalg.threads() == 1
+        if linalg.HAVE_PARDISO:     # a new thread count re-analyses (MKL keeps the analysis' count)
+            K = _laplacian(30, 0.2)
+            b = np.ones(K.shape[0])
+            f = Factoriser(backend="pardiso")
+            x1 = f.factor(K)(b)
+            linalg.set_threads(2)
+            x2 = f.factor(K)(b)
+            assert f._pardiso._threads == 2
+            assert np.allclose(x1, x2, rtol=1e-12, atol=0)
+            linalg.set_threads(1)
+        with pytest.raises(ValueError, match="threads must be an integer >= 1"):
+            linalg.set_threads(0)
+        linalg.set_threads(None)
+        monkeypatch.setenv("PARMSLAB_SOLVER_THREADS", "3")
+        assert linalg.threads() == 3
+        monkeypatch.setenv("PARMSLAB_SOLVER_THREADS", "two")
+        with pytest.raises(ValueError, match="PARMSLAB_SOLVER_THREADS must be an integer >= 1"):
+            linalg.threads()
+        monkeypatch.delenv("PARMSLAB_SOLVER_THREADS")
+        assert linalg.threads() >= 1
+    finally:
+        linalg.set_threads(None)
+    assert linalg.threads() == old

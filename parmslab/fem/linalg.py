@@ -14,7 +14,10 @@ Backends, fastest first (measured on the default 6 x 6 sheet Hessian, 13 224 DOF
   about 0.5-1 s.
 
 ``PARMSLAB_SOLVER=pardiso|cholmod|superlu`` forces a backend (an unavailable one falls
-back to the next).
+back to the next). PARDISO and the compiled element loop run on :func:`threads` threads
+(default: every core; ``PARMSLAB_SOLVER_THREADS`` or :func:`set_threads` change it). On the
+2-core benchmark machine two threads take the PARDISO Cholesky of the default sheet from
+about 37 ms to 21 ms.
 """
 
 from __future__ import annotations
@@ -48,12 +51,107 @@ _MKL = _load_mkl()
 HAVE_PARDISO = _MKL is not None
 
 
+_MKL_NOW: list[int] = [0]
+
+
 def _set_mkl_threads(n: int) -> None:
-    if _MKL is not None:
+    if _MKL is not None and _MKL_NOW[0] != n:
+        _MKL_NOW[0] = n
         try:
             _MKL.MKL_Set_Num_Threads(ctypes.c_int(int(n)))
+            # the PARDISO domain (MKL_DOMAIN_PARDISO = 4): a domain setting made earlier in the
+            # process would otherwise override the global one
+            _MKL.MKL_Domain_Set_Num_Threads(ctypes.c_int(int(n)), ctypes.c_int(4))
         except Exception:  # pragma: no cover
             pass
+
+
+_THREADS: int | None = None
+
+
+def _available_cores() -> int:
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except Exception:  # pragma: no cover - not Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def threads() -> int:
+    """Threads the FEM uses per solve (PARDISO factorisation and the compiled element loop).
+
+    :func:`set_threads` sets it; otherwise ``PARMSLAB_SOLVER_THREADS``, else every core this
+    process may run on. Results do not depend on it (the element loop's partition is fixed;
+    PARDISO's answers agree to round-off). The dataset generator's worker processes use one
+    thread each.
+    """
+    global _AUTO
+    if _THREADS is not None:
+        return _THREADS
+    env = os.environ.get("PARMSLAB_SOLVER_THREADS", "").strip()
+    if env:
+        try:
+            n = int(env)
+        except ValueError:
+            raise ValueError(f"PARMSLAB_SOLVER_THREADS must be an integer >= 1, got {env!r}") from None
+        if n < 1:
+            raise ValueError(f"PARMSLAB_SOLVER_THREADS must be an integer >= 1, got {env!r}")
+        return n
+    if _AUTO is None:
+        _AUTO = _idle_cores()
+    return _AUTO
+
+
+_AUTO: int | None = None
+
+
+def _idle_cores() -> int:
+    """Cores not busy with other processes, estimated once: the 1-minute load average less this
+    process's own average CPU use (Linux; elsewhere every core). Threaded PARDISO and the
+    parallel element loop slow down several-fold when another process holds one of their cores
+    (measured: a sample taking 2 s on 2 idle cores took 18 s with 2 threads beside a busy
+    process, 6.5 s with 1), so a busy machine gets fewer threads."""
+    cores = _available_cores()
+    try:
+        load = os.getloadavg()[0]
+        with open("/proc/self/stat") as f:
+            start = int(f.read().rsplit(")", 1)[1].split()[19])          # field 22: start time, ticks
+        with open("/proc/uptime") as f:
+            up = float(f.read().split()[0])
+        age = max(up - start / os.sysconf("SC_CLK_TCK"), 1.0)
+        t = os.times()
+        own = min((t.user + t.system) / age, float(cores))
+    except Exception:  # pragma: no cover - not Linux
+        return cores
+    return int(max(1, min(cores, round(cores - max(0.0, load - own)))))
+
+
+def set_threads(n: int | None) -> int:
+    """Use ``n`` threads for the FEM from now on (None: back to the default of :func:`threads`).
+    Applies to PARDISO and to numba's element loop; returns the number in effect.
+
+    Examples
+    --------
+    >>> old = threads(); set_threads(1)
+    1
+    >>> set_threads(None) == old
+    True
+    """
+    global _THREADS
+    if n is not None and (isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1):
+        raise ValueError(f"threads must be an integer >= 1 or None, got {n!r}")
+    _THREADS = None if n is None else int(n)
+    return _apply_threads()
+
+
+def _apply_threads() -> int:
+    n = threads()
+    _set_mkl_threads(n)
+    try:
+        import numba  # type: ignore
+        numba.set_num_threads(min(n, numba.config.NUMBA_NUM_THREADS))
+    except Exception:  # pragma: no cover - numba absent
+        pass
+    return n
 
 
 class PardisoError(RuntimeError):
@@ -88,6 +186,7 @@ class _Pardiso:
                 ip[20] = 1      # Bunch-Kaufman pivoting
             self._iparm[mt] = ip
         self._analysed = {2: False, -2: False}
+        self._threads = 0
         self.perm = np.zeros(1, dtype=np.int32)
         self._pattern = None
         self._upper = None
@@ -148,6 +247,16 @@ class _Pardiso:
         """Solve function for K; with ``definite_only`` None (and ``inertia`` None) when K is
         not positive definite, without the indefinite factorisation."""
         data = self._upper_data(K)
+        nt = threads()
+        if nt != self._threads:
+            # PARDISO keeps the thread count of its analysis: a new count needs a new analysis
+            # (changing it between the phases of one analysis crashes MKL)
+            for mt in (2, -2):
+                if self._analysed[mt]:
+                    self._call(mt, -1, np.zeros(1))
+                    self._analysed[mt] = False
+            _set_mkl_threads(nt)
+            self._threads = nt
         for mt in (2, -2):
             if not self._analysed[mt]:
                 self._call(mt, 11, data)
@@ -239,8 +348,7 @@ class Factoriser:
         self.use_cholmod = backend == "cholmod"
         self._symbolic = None
         self._pardiso = _Pardiso() if backend == "pardiso" else None
-        if backend == "pardiso":
-            _set_mkl_threads(int(os.environ.get("PARMSLAB_SOLVER_THREADS", "1")))
+        _apply_threads()
         self.count = 0
         self.last_positive_definite: bool | None = None
         self.last_negative: int | None = None

@@ -310,6 +310,7 @@ class ShellModel:
             self._Gc = np.ascontiguousarray(self._G, dtype=np.float64)
             self._areac = np.ascontiguousarray(self.mesh.area, dtype=np.float64)
             self._pos5c = np.ascontiguousarray(self._pos5, dtype=np.int64)
+            self._parts = _kernel.partition(self._stencil64, self.mesh.nodes[:, 0])
         return (x, self._stencil64, self._Gc, self._areac, np.asarray(b0, float), self.A, self.D,
                 self.nu, self._pos5c, self.mesh.n_dof, self._nnz)
 
@@ -336,7 +337,7 @@ class ShellModel:
     def gradient_hessian(self, x: Array, b0: Array) -> tuple[float, Array, sp.csr_matrix]:
         """Energy (N mm), full gradient (n*3,) N, and the Hessian on the free DOFs (CSR), N/mm."""
         if _kernel.use_kernel():
-            e, g, data = _kernel.assemble(*self._kernel_args(x, b0), 2)
+            e, g, data = _kernel.assemble(*self._kernel_args(x, b0), 2, parts=self._parts)
             K = sp.csr_matrix((data, self._indices, self._indptr), shape=(self._nfree, self._nfree))
             return e, g, K
         e, gu, hu = element_derivatives(self._unum(x), np.asarray(b0, float), self.mesh.area,
