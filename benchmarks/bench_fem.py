@@ -34,29 +34,67 @@ def _backends(m, V) -> list[str]:
         return (time.perf_counter() - t) / n, r
 
     times = {}
+    nt = linalg.threads()
     for name in (["numba"] if kernel.HAVE_NUMBA else []) + ["numpy"]:
         os.environ["PARMSLAB_FEM_KERNEL"] = name
-        times[name] = (_time(lambda: sh.gradient_hessian(x, b0))[0], _time(lambda: sh.gradient(x, b0))[0])
+        for t in ([1, nt] if name == "numba" and nt > 1 else [1]):
+            linalg.set_threads(t)
+            times[f"{name}, {t} thread{'s' if t > 1 else ''}"] = (
+                _time(lambda: sh.gradient_hessian(x, b0))[0], _time(lambda: sh.gradient(x, b0))[0])
+    linalg.set_threads(None)
     os.environ.pop("PARMSLAB_FEM_KERNEL", None)
     # factorisation: the flat sheet's Hessian (positive definite; the pattern, which sets the cost, is
     # the same at every state)
     _, g_, K = sh.gradient_hessian(sh.reference(), b0)
     rows = ["| element loop | energy + gradient + Hessian [ms] | gradient only [ms] |", "|---|---|---|"]
-    rows += [f"| {k} ({'parmslab.fem.kernel' if k == 'numba' else 'element_derivatives'}) | "
+    rows += [f"| {k} ({'parmslab.fem.kernel' if k.startswith('numba') else 'element_derivatives'}) | "
              f"{v[0] * 1e3:.1f} | {v[1] * 1e3:.1f} |" for k, v in times.items()]
     rows += ["", f"Hessian: {K.shape[0]} free DOFs, {K.nnz} nonzeros.", "",
              "| backend | numeric factorisation [ms] | solve [ms] |", "|---|---|---|"]
     names = ["superlu"] + (["cholmod"] if linalg.HAVE_CHOLMOD else []) + (["pardiso"] if linalg.HAVE_PARDISO else [])
     for name in names:
-        f = linalg.Factoriser(backend=name)
-        f.factor(K)
-        t = time.perf_counter()
-        solve = f.factor(K)
-        tf = time.perf_counter() - t
-        t = time.perf_counter()
-        solve(g_[sh.free])
-        rows.append(f"| {name} | {tf * 1e3:.0f} | {(time.perf_counter() - t) * 1e3:.1f} |")
+        for t_ in ([1, nt] if name == "pardiso" and nt > 1 else [1]):
+            linalg.set_threads(t_)
+            f = linalg.Factoriser(backend=name)
+            f.factor(K)
+            t = time.perf_counter()
+            for _ in range(5):
+                solve = f.factor(K)
+            tf = (time.perf_counter() - t) / 5
+            t = time.perf_counter()
+            for _ in range(5):
+                solve(g_[sh.free])
+            rows.append(f"| {name}, {t_} thread{'s' if t_ > 1 else ''} | {tf * 1e3:.0f} | "
+                        f"{(time.perf_counter() - t) / 5 * 1e3:.1f} |")
+    linalg.set_threads(None)
     return rows
+
+
+def _reproduces_dataset(path: str = "data/dataset", n: int = 6) -> list[str]:
+    """Re-solve the first n test samples of the shipped dataset with today's solver."""
+    from pathlib import Path
+
+    from parmslab.dataset import load
+    from parmslab.fem import solve_sheet
+
+    if not Path(path, "manifest.json").exists():
+        return []
+    from parmslab import ArrayGeometry
+
+    ds = load(path)
+    geom = ArrayGeometry(**ds.spec["geometry"])
+    idx = np.flatnonzero(np.asarray(ds.test, bool))[:n]
+    dz, same, tt = [], 0, []
+    for i in idx:
+        t = time.perf_counter()
+        s = solve_sheet(ds.V[i], geometry=geom, beta=float(ds.spec["beta"]), stability=False)
+        tt.append(time.perf_counter() - t)
+        dz.append(float(np.abs(s.grid(20)[..., 2] - ds.z[i]).max()))
+        same += s.branch == (ds.branch[i].decode() if isinstance(ds.branch[i], bytes) else str(ds.branch[i]))
+    return ["", f"Re-solving the first {len(idx)} test samples of `{path}` (made by the serial one-thread "
+            f"solver) with this solver: max |dz| on the 20 x 20 grid {max(dz):.1e} mm, same branch label on "
+            f"{same} of {len(idx)}, {np.median(tt):.1f} s median without the stability check "
+            f"(the dataset recorded {np.median(np.asarray(ds.seconds)[idx]):.1f} s for them, under load)."]
 
 
 def _dataset_stats(path: str = "data/dataset") -> list[str]:
@@ -102,7 +140,7 @@ def _dataset_stats(path: str = "data/dataset") -> list[str]:
             "bound of the CPU time)."]
 
 
-def run(n_samples: int = 3, mesh_check: bool = True) -> str:
+def run(n_samples: int = 12, mesh_check: bool = True) -> str:
     from parmslab import ArrayGeometry
     from parmslab.dataset import sample_voltages
     from parmslab.fem import calibrate_beta, solve_sheet, solve_strip
@@ -117,17 +155,28 @@ def run(n_samples: int = 3, mesh_check: bool = True) -> str:
            f"{m.shell.mesh.n_tris} triangles, {len(m.shell.free)} free DOFs; sparse factorisation backend: "
            f"{default_backend()}. The paper's Abaqus: about 30 min per sample. Target: 2 s per sample.", ""]
     V = sample_voltages(n_samples, "paper", 123, g)
-    out += ["### Cost of one Newton iteration (default mesh, one thread)", ""] + _backends(m, V[0])
-    out += ["", "### Random 6 x 6 samples (paper sampler, seed 123), ramped from flat", "",
+    from parmslab.fem.linalg import threads
+    out += ["### Cost of one Newton iteration (default mesh)", ""] + _backends(m, V[0])
+    out += ["", f"### Random 6 x 6 samples (paper sampler, seed 123), ramped from flat, {threads()} threads "
+            "(the default: every core), stability check included", "",
             "| sample | wall time [s] | Newton iterations | factorisations | load steps | height range [mm] | "
             "smallest eigenvalue [N/mm] | branch |", "|---|---|---|---|---|---|---|---|"]
-    sols = []
+    sols, secs = [], []
+    solve_sheet(np.zeros(g.shape), geometry=g, stability=False)     # compile / load the kernels
     for k in range(n_samples):
         t = time.perf_counter()
         s = solve_sheet(V[k], geometry=g)
+        secs.append(time.perf_counter() - t)
         sols.append(s)
-        out.append(f"| {k} | {time.perf_counter() - t:.1f} | {s.iterations} | {s.factorizations} | "
+        out.append(f"| {k} | {secs[-1]:.1f} | {s.iterations} | {s.factorizations} | "
                    f"{len(s.load_path) - 1} | {s.height_range():.2f} | {s.stability:.3g} | {s.branch} |")
+    secs = np.asarray(secs)
+    its = np.array([s.iterations for s in sols])
+    nsnap = sum("snap" in s.branch for s in sols)
+    out += ["", f"Wall time per sample over these {n_samples}: median {np.median(secs):.1f} s, mean "
+            f"{secs.mean():.1f} s, max {secs.max():.1f} s ({int(np.sum(secs <= 2.0))} of {n_samples} within the "
+            f"2 s target); Newton iterations median {np.median(its):.0f}; {nsnap} passed a limit point."]
+    out += _reproduces_dataset()
     from parmslab.fem import sheet_sensitivity
     t = time.perf_counter()
     J = sheet_sensitivity(sols[0], 20)
