@@ -87,3 +87,21 @@ def test_thread_setting(monkeypatch):
     finally:
         linalg.set_threads(None)
     assert linalg.threads() == old
+
+
+@pytest.mark.skipif(not linalg.HAVE_PARDISO, reason="pypardiso not installed")
+def test_pardiso_survives_a_blas_thread_limit():
+    """threadpoolctl's BLAS limit (used around the kit's small dense algebra) changes MKL's
+    thread-local count; PARDISO must keep the count of its analysis (MKL crashed otherwise)."""
+    threadpoolctl = pytest.importorskip("threadpoolctl")
+    K = _laplacian(60, 0.2)
+    b = np.ones(K.shape[0])
+    try:
+        linalg.set_threads(2)
+        f = Factoriser(backend="pardiso")
+        x1 = f.factor(K)(b)
+        with threadpoolctl.threadpool_limits(limits=1, user_api="blas"):
+            x2 = f.factor(1.5 * K)(b)
+        assert np.allclose(1.5 * x2, x1, rtol=1e-10)
+    finally:
+        linalg.set_threads(None)

@@ -51,19 +51,24 @@ _MKL = _load_mkl()
 HAVE_PARDISO = _MKL is not None
 
 
-_MKL_NOW: list[int] = [0]
-
-
 def _set_mkl_threads(n: int) -> None:
-    if _MKL is not None and _MKL_NOW[0] != n:
-        _MKL_NOW[0] = n
+    """PARDISO's thread count (MKL's PARDISO domain: it takes precedence over the global count,
+    so threadpoolctl's BLAS limits elsewhere in the kit leave PARDISO alone)."""
+    if _MKL is not None:
         try:
-            _MKL.MKL_Set_Num_Threads(ctypes.c_int(int(n)))
-            # the PARDISO domain (MKL_DOMAIN_PARDISO = 4): a domain setting made earlier in the
-            # process would otherwise override the global one
-            _MKL.MKL_Domain_Set_Num_Threads(ctypes.c_int(int(n)), ctypes.c_int(4))
+            _MKL.MKL_Domain_Set_Num_Threads(ctypes.c_int(int(n)), ctypes.c_int(4))   # MKL_DOMAIN_PARDISO
         except Exception:  # pragma: no cover
             pass
+
+
+def _set_local_threads(n: int) -> int:
+    """Set MKL's thread-local count (0 = none, the global settings apply); returns the previous."""
+    if _MKL is None:
+        return 0
+    try:
+        return int(_MKL.MKL_Set_Num_Threads_Local(ctypes.c_int(int(n))))
+    except Exception:  # pragma: no cover
+        return 0
 
 
 _THREADS: int | None = None
@@ -80,9 +85,10 @@ def threads() -> int:
     """Threads the FEM uses per solve (PARDISO factorisation and the compiled element loop).
 
     :func:`set_threads` sets it; otherwise ``PARMSLAB_SOLVER_THREADS``, else every core this
-    process may run on. Results do not depend on it (the element loop's partition is fixed;
-    PARDISO's answers agree to round-off). The dataset generator's worker processes use one
-    thread each.
+    process may run on. Results do not depend on it beyond round-off: the element loop is
+    bit-identical on any count (its partition is fixed), threaded PARDISO is not bitwise
+    reproducible from run to run (measured: 2e-10 mm on a sheet solve; one thread is bitwise
+    reproducible). The dataset generator's worker processes use one thread each.
     """
     global _AUTO
     if _THREADS is not None:
@@ -196,6 +202,18 @@ class _Pardiso:
         self.mtype = 2
 
     def _call(self, mtype: int, phase: int, data: np.ndarray, b: np.ndarray | None = None):
+        # every phase on the thread count of the analysis (MKL crashes when it changes between
+        # the phases of one analysis), whatever else changed MKL's settings meanwhile: the domain
+        # count, and the calling thread's local count (threadpoolctl's BLAS limits set that one)
+        n = self._threads or threads()
+        _set_mkl_threads(n)
+        local = _set_local_threads(n)
+        try:
+            return self._pardiso_call(mtype, phase, data, b)
+        finally:
+            _set_local_threads(local)
+
+    def _pardiso_call(self, mtype: int, phase: int, data: np.ndarray, b: np.ndarray | None = None):
         err = ctypes.c_int32(0)
         i32 = ctypes.POINTER(ctypes.c_int32)
         d64 = ctypes.POINTER(ctypes.c_double)
