@@ -53,6 +53,10 @@ VARIANTS = {
     "fem_broyden": dict(model="fem", V0="plate", reset="each", identify=False, update="broyden", keep_best=True),
     "mlp_broyden": dict(model="mlp", V0="plate", reset="each", identify=False, update="broyden", keep_best=True),
     "mlp": dict(model="mlp", V0="plate", reset="each", identify=False, update=None, keep_best=True),
+    # session 13: plate + Broyden with two scan frames per application (the unit's pixels reach
+    # ~0.72 of the level in one frame: the charge shortfall the corrections otherwise chase)
+    "plate_broyden_f2": dict(model="plate", V0="plate", reset="each", identify=False, update="broyden",
+                             keep_best=True, frames=2),
 }
 
 

@@ -381,6 +381,14 @@ def test_interrupted_study_resumes_to_the_same_points(data, tmp_path):
     with pytest.raises(KeyboardInterrupt):
         learning_curve(V[:120], U[:120], V[1500:1560], U[1500:1560], checkpoint=ck, on_point=stop_after_two, **kw)
     assert len(json.loads((ck / "points.json").read_text())["points"]) == 2
+    # a snapshot (train=False) returns those two points, says it is partial, trains and deletes nothing
+    snap = learning_curve(V[:120], U[:120], V[1500:1560], U[1500:1560], checkpoint=ck, train=False,
+                          on_point=lambda p: pytest.fail("a snapshot trains nothing"), **kw)
+    assert [p.r2 for p in snap.points] == [p.r2 for p in seen]
+    assert snap.info["partial"]["points"] == 2 and snap.info["partial"]["of"] == len(full.points)
+    assert len(snap.info["partial"]["missing"]) == len(full.points) - 2 and (ck / "points.json").is_file()
+    with pytest.raises(ValueError, match="train=False needs the checkpoint"):
+        learning_curve(V[:120], U[:120], V[1500:1560], U[1500:1560], train=False, **kw)
     new = []
     res = learning_curve(V[:120], U[:120], V[1500:1560], U[1500:1560], checkpoint=ck, on_point=new.append, **kw)
     assert len(new) == len(full.points) - 2                      # only the unscored ones were trained
@@ -398,6 +406,37 @@ def test_interrupted_study_resumes_to_the_same_points(data, tmp_path):
     assert main(["study", "--data", str(_tiny_h5(tmp_path, V, Z)), "--out", str(out), "--sizes", "20",
                  "--fields", "z", "--archs", "ours", "--max-epochs", "1", "--no-progress", "--n-test", "20"]) == 0
     assert len(json.loads(out.read_text())["points"]) == 2 and not out.with_suffix(".checkpoints").exists()
+    # --snapshot of a killed CLI run: the record of its points so far, the checkpoint kept
+    ckd = out.with_suffix(".checkpoints")
+    ckd.mkdir()
+    (ckd / "points.json").write_text(json.dumps({"fingerprint": "other", "points": []}))
+    args = ["study", "--data", str(_tiny_h5(tmp_path, V, Z)), "--out", str(out), "--sizes", "20", "--fields", "z",
+            "--archs", "ours", "--max-epochs", "1", "--no-progress", "--n-test", "20"]
+    with pytest.raises(SystemExit, match="another study"):
+        main(args + ["--snapshot"])
+    with pytest.raises(SystemExit, match="cannot be combined with --fresh"):
+        main(args + ["--snapshot", "--fresh"])
+    import shutil
+    shutil.rmtree(ckd)
+    first = []
+    from parmslab.models import study as study_mod
+    orig = study_mod.learning_curve
+
+    def killed(*a, **k):              # the CLI run killed after its first point
+        def stop(p):
+            first.append(p)
+            raise KeyboardInterrupt
+        return orig(*a, **{**k, "on_point": stop})
+    study_mod.learning_curve = killed
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            main(args)
+    finally:
+        study_mod.learning_curve = orig
+    assert main(args + ["--snapshot"]) == 0
+    rec = json.loads(out.read_text())
+    assert len(rec["points"]) == 1 and rec["info"]["partial"]["of"] == 2 and ckd.is_dir()
+    assert "--snapshot" not in rec["info"]["command"] and rec["points"][0]["r2"] == pytest.approx(first[0].r2)
 
 
 def test_study_with_mirror_images_trains_on_them(data, tmp_path):

@@ -396,18 +396,28 @@ def cmd_study(args) -> int:
 
     if args.patience is not None and args.patience < 1:
         raise SystemExit(f"--patience must be >= 1, got {args.patience}")
+    if args.snapshot and args.fresh:
+        raise SystemExit("--snapshot reads the checkpoint of a run: it cannot be combined with --fresh")
     ck = Path(args.checkpoint) if args.checkpoint else Path(args.out).with_suffix(".checkpoints")
     try:
         res = learning_curve(data.V[tr], data.U[tr], data.V[te], data.U[te], sizes=sizes,
                              directions=args.directions, fields=args.fields, archs=args.archs,
                              max_epochs=args.max_epochs, progress=not args.no_progress, on_point=show,
                              overrides=None if args.patience is None else {"patience": args.patience},
-                             checkpoint=ck, resume=not args.fresh, augment=args.augment)
+                             checkpoint=ck, resume=not args.fresh, augment=args.augment,
+                             train=not args.snapshot)
     except ValueError as e:
         raise SystemExit(str(e))
     res.info.update({"dataset": data.provenance, "seed": args.seed, "command": _command(args)})
+    if "partial" in res.info:        # the run's own command (without --snapshot) finishes it
+        res.info["command"] = res.info["command"].replace(" --snapshot", "")
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(res.as_dict(), indent=2, default=str) + "\n")
+    if "partial" in res.info:
+        pa = res.info["partial"]
+        print(f"{args.out}: snapshot of {pa['points']} of {pa['of']} points (the run resumes from {ck})")
+        print(res.to_markdown())
+        return 0
     shutil.rmtree(ck, ignore_errors=True)           # done: every point is in --out
     print(res.to_markdown())
     return 0
@@ -789,6 +799,9 @@ def main(argv: list[str] | None = None) -> int:
                    help="directory of the resumable state (default: --out with the suffix .checkpoints); "
                         "a killed study resumes from it")
     p.add_argument("--fresh", action="store_true", help="ignore the checkpoint of an interrupted study")
+    p.add_argument("--snapshot", action="store_true",
+                   help="train nothing: write --out from the points the checkpoint holds so far (a run still "
+                        "going or killed; the record says it is partial), keeping the checkpoint")
     p.add_argument("--augment", default="d4", choices=("none", "mirror", "d4"),
                    help="train every network on the sheet's exact mirror images, as the shipped models are "
                         "(default d4; 'none': the paper's way). Measured, forward z at 5000 samples, patience 60, "

@@ -124,6 +124,7 @@ def learning_curve(
     checkpoint: str | os.PathLike | None = None,
     resume: bool = True,
     augment: str = "none",
+    train: bool = True,
 ) -> StudyResult:
     """Test R2 and MSE against training-set size (Fig. 3B/C analogue).
 
@@ -161,6 +162,10 @@ def learning_curve(
         exact mirror images (:func:`~parmslab.models.data.augmented_split`), so a network sees
         8 x ``size`` rows (d4); ``size`` counts FEM samples either way. Default "none": the
         paper's way (each fit's own random 10 % validation split).
+    train : bool
+        False: train nothing, return the points the ``checkpoint`` of this same study holds
+        so far (a snapshot of a run still going or killed); ``info["partial"]`` then says how
+        many of how many points it has. Needs ``checkpoint``.
     """
     from .data import augmented_split
     from .mlp import SYMMETRIES
@@ -179,6 +184,9 @@ def learning_curve(
     res = StudyResult(info={"n_test": int(V_test.shape[0]), "n_available": int(N), "sizes": szs,
                             "augment": augment})
     ck = Path(checkpoint) if checkpoint is not None else None
+    if not train and (ck is None or not (ck / "points.json").is_file()):
+        raise ValueError("train=False needs the checkpoint directory of a study run (with its points.json), "
+                         f"got {checkpoint!r}")
     done: dict[tuple[str, str, str, int], StudyPoint] = {}
     if ck is not None:
         fp = _fingerprint(V_train, U_train, V_test, U_test,
@@ -186,7 +194,7 @@ def learning_curve(
                                  "archs": list(archs), "kw": kw, "shape": list(g.shape),
                                  **({"augment": augment} if augment != "none" else {})})
         pfile = ck / "points.json"
-        if not resume and ck.is_dir():
+        if not resume and ck.is_dir() and train:
             shutil.rmtree(ck)
         ck.mkdir(parents=True, exist_ok=True)
         if pfile.is_file():
@@ -197,6 +205,7 @@ def learning_curve(
             for d in st["points"]:
                 p = StudyPoint(**d)
                 done[(p.direction, p.field, p.arch, p.n_train)] = p
+    missing: list[tuple[str, str, str, int]] = []
     for direction in directions:
         for fld in fields:
             S_tr, S_te = surface_field(U_train, fld), surface_field(U_test, fld)
@@ -205,6 +214,9 @@ def learning_curve(
                     key = (direction, fld, arch, s)
                     if key in done:                       # scored by an earlier (interrupted) run
                         res.points.append(done[key])
+                        continue
+                    if not train:
+                        missing.append(key)
                         continue
                     m = _make(direction, fld, arch, g, n, kw)
                     fk = {} if ck is None else {"checkpoint": ck / f"{direction}_{fld}_{arch}_{s}.ckpt",
@@ -231,6 +243,9 @@ def learning_curve(
                             f.unlink(missing_ok=True)
                     if on_point is not None:
                         on_point(pt)
+    if missing:
+        res.info["partial"] = {"points": len(res.points), "of": len(res.points) + len(missing),
+                               "missing": [" ".join(map(str, k)) for k in missing]}
     return res
 
 
