@@ -268,7 +268,10 @@ def generate(n_samples: int, sampler: str = "paper", seed: int = 0, workers: int
     sampler : {"paper", "uniform", "sobol"}
     seed : int
     workers : int
-        Local processes (>= 1); ignored with ``scheduler``.
+        Local processes (>= 1); ignored with ``scheduler``. With more than one, each is a
+        spawned process whose FEM runs on one thread (:func:`parmslab.fem.linalg.set_threads`);
+        with one, the FEM uses :func:`~parmslab.fem.linalg.threads` (the idle cores). On the
+        2-core machine two single-threaded workers give the higher throughput.
     out : path
         Dataset directory (created; resumed if it already holds this dataset).
     chunk : int
