@@ -168,6 +168,23 @@ def test_mirror_symmetry_small_deformation():
     assert np.max(np.abs(by[..., 1] + a[::-1, :, 1])) < 1e-6 * scale
 
 
+def test_reversed_voltages_mirror_the_sheet_in_z_at_large_deformation():
+    """V -> -V reflects the ramped equilibrium in the x-y plane (uz -> -uz, ux and uy unchanged),
+    far into the nonlinear regime: the total displacement |u| cannot tell V from -V, so no
+    inverse from it can recover the voltages' sign (the models study's inverse 'total' column)."""
+    rng = np.random.default_rng(11)
+    g = ArrayGeometry(rows=2, cols=2, margin=1.5)
+    V = rng.uniform(-1, 1, size=g.shape)
+    a = solve_sheet(V, geometry=g, stability=False)
+    b = solve_sheet(-V, geometry=g, stability=False)
+    ua, ub = a.grid(10), b.grid(10)
+    scale = np.abs(ua[..., 2]).max()
+    assert a.height_range() > 3.0                                  # well past small deflection
+    assert np.max(np.abs(ub[..., 2] + ua[..., 2])) < 1e-9 * scale
+    assert np.max(np.abs(ub[..., :2] - ua[..., :2])) < 1e-9 * scale
+    assert np.allclose(np.linalg.norm(ua, axis=-1), np.linalg.norm(ub, axis=-1), rtol=0, atol=1e-9 * scale)
+
+
 def test_equilibrium_is_a_local_energy_minimum():
     rng = np.random.default_rng(5)
     V = 0.3 * rng.uniform(-1, 1, size=SMALL.shape)
