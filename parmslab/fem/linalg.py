@@ -15,9 +15,9 @@ Backends, fastest first (measured on the default 6 x 6 sheet Hessian, 13 224 DOF
 
 ``PARMSLAB_SOLVER=pardiso|cholmod|superlu`` forces a backend (an unavailable one falls
 back to the next). PARDISO and the compiled element loop run on :func:`threads` threads
-(default: every core; ``PARMSLAB_SOLVER_THREADS`` or :func:`set_threads` change it). On the
-2-core benchmark machine two threads take the PARDISO Cholesky of the default sheet from
-about 37 ms to 21 ms.
+(default: the cores idle when the FEM is first used; ``PARMSLAB_SOLVER_THREADS`` or
+:func:`set_threads` change it). On the 2-core benchmark machine two threads take the PARDISO
+Cholesky of the default sheet from about 40 ms to 24 ms.
 """
 
 from __future__ import annotations
@@ -84,8 +84,8 @@ def _available_cores() -> int:
 def threads() -> int:
     """Threads the FEM uses per solve (PARDISO factorisation and the compiled element loop).
 
-    :func:`set_threads` sets it; otherwise ``PARMSLAB_SOLVER_THREADS``, else every core this
-    process may run on. Results do not depend on it beyond round-off: the element loop is
+    :func:`set_threads` sets it; otherwise ``PARMSLAB_SOLVER_THREADS``, else the cores this
+    process may run on that are idle when it is first asked (see :func:`_idle_cores`). Results do not depend on it beyond round-off: the element loop is
     bit-identical on any count (its partition is fixed), threaded PARDISO is not bitwise
     reproducible from run to run (measured: 2e-10 mm on a sheet solve; one thread is bitwise
     reproducible). The dataset generator's worker processes use one thread each.
