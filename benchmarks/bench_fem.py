@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import time
 
 import numpy as np
@@ -19,7 +20,6 @@ def _backends(m, V) -> list[str]:
 
     sh = m.shell
     b0 = m.natural_curvature(V, 0.0118)
-    import os
 
     from parmslab.fem import kernel
 
@@ -157,8 +157,9 @@ def run(n_samples: int = 12, mesh_check: bool = True) -> str:
     V = sample_voltages(n_samples, "paper", 123, g)
     from parmslab.fem.linalg import threads
     out += ["### Cost of one Newton iteration (default mesh)", ""] + _backends(m, V[0])
+    how = "PARMSLAB_SOLVER_THREADS" if os.environ.get("PARMSLAB_SOLVER_THREADS") else "the idle cores, the default"
     out += ["", f"### Random 6 x 6 samples (paper sampler, seed 123), ramped from flat, {threads()} threads "
-            "(the default: every core), stability check included", "",
+            f"({how}), stability check included", "",
             "| sample | wall time [s] | Newton iterations | factorisations | load steps | height range [mm] | "
             "smallest eigenvalue [N/mm] | branch |", "|---|---|---|---|---|---|---|---|"]
     sols, secs = [], []
