@@ -437,6 +437,8 @@ def test_interrupted_study_resumes_to_the_same_points(data, tmp_path):
     rec = json.loads(out.read_text())
     assert len(rec["points"]) == 1 and rec["info"]["partial"]["of"] == 2 and ckd.is_dir()
     assert "--snapshot" not in rec["info"]["command"] and rec["points"][0]["r2"] == pytest.approx(first[0].r2)
+    md = out.with_suffix(".md").read_text()                  # the table beside the record
+    assert "Partial record" in md and "| forward | z | ours | 20 |" in md
 
 
 def test_study_with_mirror_images_trains_on_them(data, tmp_path):

@@ -413,6 +413,7 @@ def cmd_study(args) -> int:
         res.info["command"] = res.info["command"].replace(" --snapshot", "")
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(res.as_dict(), indent=2, default=str) + "\n")
+    _study_markdown(res, Path(args.out).with_suffix(".md"))
     if "partial" in res.info:
         pa = res.info["partial"]
         print(f"{args.out}: snapshot of {pa['points']} of {pa['of']} points (the run resumes from {ck})")
@@ -421,6 +422,26 @@ def cmd_study(args) -> int:
     shutil.rmtree(ck, ignore_errors=True)           # done: every point is in --out
     print(res.to_markdown())
     return 0
+
+
+def _study_markdown(res, path: Path) -> None:
+    """The study's table as Markdown next to its JSON record (what notebook 05 plots)."""
+    info = res.info
+    head = ["## Models: training study (Fig. 3B/C analogue)", "",
+            f"Written by `{info.get('command', 'python -m parmslab.models study')}` from the FEM dataset "
+            f"({info.get('n_available', '?')} training samples available, {info.get('n_test', '?')} held-out test "
+            f"samples, augment {info.get('augment', 'none')}). R2 is the uniform average over outputs (scikit-learn's "
+            "`r2_score`); the inverse's is over the 36 voltages. The paper (5000 samples): forward 0.880 / 0.873, "
+            "inverse 0.822 / 0.855 (z / total).", ""]
+    if "partial" in info:
+        pa = info["partial"]
+        head += [f"**Partial record**: {pa['points']} of {pa['of']} points; not yet trained: "
+                 f"{', '.join(pa['missing'])}.", ""]
+    tail = ["", "The inverse from the total displacement `sqrt(ux^2 + uy^2 + uz^2)` cannot recover the voltages for "
+            "any model: reversing every voltage mirrors the sheet in z exactly, so V and -V give the same total "
+            "(`tests/test_fem.py::test_reversed_voltages_mirror_the_sheet_in_z_at_large_deformation`), and with the "
+            "paper's symmetric sampler the best estimate is 0 (R2 <= 0)."]
+    path.write_text("\n".join(head) + res.to_markdown() + "\n" + "\n".join(tail) + "\n")
 
 
 def cmd_spread(args) -> int:
