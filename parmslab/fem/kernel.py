@@ -10,8 +10,8 @@ gives the same numbers to rounding (``tests/test_fem_kernel.py``).
 The loop runs in parallel over a fixed partition of the triangles (:func:`partition`: strips
 across x, then the triangles on the cuts), so it scales with ``numba`` threads without locks
 and returns bit-identical results on any number of threads (measured on the default sheet:
-Hessian assembly 18.7 ms serial before, 13.2 ms on one thread with the symmetric blocks,
-7.8 ms on two).
+Hessian assembly 18.7 ms serial before, 13-14 ms on one thread with the symmetric blocks,
+about 8 ms on two; ``docs/benchmarks.md``).
 
 ``numba`` is optional: without it (or with ``PARMSLAB_FEM_KERNEL=numpy``) the shell uses
 the NumPy path. The first call in a fresh environment compiles (a few seconds); the result
