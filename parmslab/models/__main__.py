@@ -437,11 +437,13 @@ def _study_markdown(res, path: Path) -> None:
         pa = info["partial"]
         head += [f"**Partial record**: {pa['points']} of {pa['of']} points; not yet trained: "
                  f"{', '.join(pa['missing'])}.", ""]
+    if info.get("note"):
+        head += [str(info["note"]), ""]
     tail = ["", "The inverse from the total displacement `sqrt(ux^2 + uy^2 + uz^2)` cannot recover the voltages for "
             "any model: reversing every voltage mirrors the sheet in z exactly, so V and -V give the same total "
             "(`tests/test_fem.py::test_reversed_voltages_mirror_the_sheet_in_z_at_large_deformation`), and with the "
             "paper's symmetric sampler the best estimate is 0 (R2 <= 0)."]
-    path.write_text("\n".join(head) + res.to_markdown() + "\n" + "\n".join(tail) + "\n")
+    path.write_text("\n".join(head) + "\n" + res.to_markdown() + "\n" + "\n".join(tail) + "\n")
 
 
 def cmd_spread(args) -> int:
