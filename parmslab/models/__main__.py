@@ -417,9 +417,8 @@ def cmd_study(args) -> int:
     if "partial" in res.info:
         pa = res.info["partial"]
         print(f"{args.out}: snapshot of {pa['points']} of {pa['of']} points (the run resumes from {ck})")
-        print(res.to_markdown())
-        return 0
-    shutil.rmtree(ck, ignore_errors=True)           # done: every point is in --out
+    else:
+        shutil.rmtree(ck, ignore_errors=True)       # done: every point is in --out
     print(res.to_markdown())
     return 0
 
@@ -439,11 +438,12 @@ def _study_markdown(res, path: Path) -> None:
                  f"{', '.join(pa['missing'])}.", ""]
     if info.get("note"):
         head += [str(info["note"]), ""]
-    tail = ["", "The inverse from the total displacement `sqrt(ux^2 + uy^2 + uz^2)` cannot recover the voltages for "
+    has_total_inverse = any(p.direction == "inverse" and p.field == "total" for p in res.points)
+    tail = [] if not has_total_inverse else ["", "The inverse from the total displacement `sqrt(ux^2 + uy^2 + uz^2)` cannot recover the voltages for "
             "any model: reversing every voltage mirrors the sheet in z exactly, so V and -V give the same total "
             "(`tests/test_fem.py::test_reversed_voltages_mirror_the_sheet_in_z_at_large_deformation`), and with the "
             "paper's symmetric sampler the best estimate is 0 (R2 <= 0)."]
-    path.write_text("\n".join(head) + "\n" + res.to_markdown() + "\n" + "\n".join(tail) + "\n")
+    path.write_text("\n".join(head) + "\n" + res.to_markdown() + "\n" + "".join(t + "\n" for t in tail))
 
 
 def cmd_spread(args) -> int:
