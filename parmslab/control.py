@@ -476,9 +476,10 @@ class _NumpyMLP:
                 ga = ga * tape[k]
         return ga.astype(np.float64) / self.xs
 
-    def jacobian(self, x: Array) -> Array:
-        """d y / d x, (n_out, n_in)."""
-        _, tape = self.forward(x, keep=True)
+    def jacobian(self, x: Array, tape: list | None = None) -> Array:
+        """d y / d x, (n_out, n_in); ``tape``: a ``forward(x, keep=True)`` tape at this ``x`` (reused)."""
+        if tape is None:
+            _, tape = self.forward(x, keep=True)
         T = np.diag(1.0 / self.xs).astype(np.float32)
         k = 0
         for kind, W, _ in self.layers:
@@ -580,11 +581,20 @@ class _NumpyObjective(_Objective):
 
     def resid(self, x: Array) -> Array:
         self.calls += 1
-        y, _ = self.net.forward(np.asarray(x, float))
+        x = np.array(x, float)
+        if type(self.net) is _NumpyMLP:    # keep the tape: the Jacobian at an accepted step reuses it
+            y, tape = self.net.forward(x, keep=True)
+            self._tape = (x, tape)
+        else:
+            y, _ = self.net.forward(x)
         return self._residual(y)[0]
 
     def rjac(self, x: Array) -> Array:
-        return self._centre(self.net.jacobian(np.asarray(x, float)))
+        x = np.asarray(x, float)
+        cached = getattr(self, "_tape", None)
+        if cached is not None and np.array_equal(cached[0], x):
+            return self._centre(self.net.jacobian(x, tape=cached[1]))
+        return self._centre(self.net.jacobian(x))
 
     def evaluate(self, x: Array) -> tuple[Array, float, float]:
         y, _ = self.net.forward(np.asarray(x, float))
@@ -800,7 +810,11 @@ def _solve_gn(resid, jac, x0: Array, w: Array, lo: float, hi: float, neighbour_l
             up, dn = lim - Ax <= 2 * delta, lim + Ax <= 2 * delta    # reachable within the region
             rows += [D[up], -D[dn]]
             b += [lim - Ax[up], lim + Ax[dn]]
-        dx = _ldp_qp(Hm + reg * I, grad, np.vstack(rows), np.maximum(np.concatenate(b), 0.0))
+        A, bb = np.vstack(rows), np.maximum(np.concatenate(b), 0.0)
+        # the model's own minimiser when it satisfies every constraint (then it is the QP's answer)
+        dx = -np.linalg.solve(Hm + reg * I, grad)
+        if not np.all(A @ dx <= bb):
+            dx = _ldp_qp(Hm + reg * I, grad, A, bb)
         pred = -float(grad @ dx + 0.5 * dx @ Hm @ dx)
         step = float(np.abs(dx).max()) if k else 0.0
         if step == 0.0 or pred <= max(ftol, 1e-7 * f):
@@ -1091,7 +1105,10 @@ def _inverse(target, method, forward, inverse_model, models_dir, vmin, vmax, nei
         xs, it, ok, msg = _solve_slsqp(obj, module, V0.ravel(), w, lo, hi,
                                        neighbour_limit, margin, g.shape, maxiter, ftol)
     if method == "optimise":
-        xs = proj(xs.reshape(g.shape)).ravel()  # remove round-off infeasibility
+        xs = np.clip(xs, lo, hi)               # remove round-off infeasibility
+        if neighbour_limit is not None and np.abs(_difference_matrix(g.shape) @ xs).max(initial=0.0) \
+                > neighbour_limit - margin + 1e-9:
+            xs = proj(xs.reshape(g.shape)).ravel()
         if obj.fun(xs) <= obj.fun(x):
             x = xs
     V = x.reshape(g.shape)
