@@ -57,6 +57,12 @@ VARIANTS = {
     # ~0.72 of the level in one frame: the charge shortfall the corrections otherwise chase)
     "plate_broyden_f2": dict(model="plate", V0="plate", reset="each", identify=False, update="broyden",
                              keep_best=True, frames=2),
+    # session 14: defect correction (closed_loop(step="defect")): the shipped ForwardMLP inverted again
+    # for the target shifted by its measured defect at the best voltages so far
+    "mlp_defect": dict(model="mlp", V0="plate", reset="each", identify=False, update=None, keep_best=True,
+                       step="defect"),
+    "mlp_defect_f2": dict(model="mlp", V0="plate", reset="each", identify=False, update=None, keep_best=True,
+                          step="defect", frames=2),
 }
 
 

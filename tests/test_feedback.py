@@ -735,3 +735,73 @@ def test_closed_loop_on_the_fem_device_halves_a_reachable_target():
         assert r.open_loop_rmse > 0.3, r.summary()      # the unit differs: the open loop misses
         assert r.n_iter == 3 and all(c.satisfied for c in r.constraints)
         assert r.improvement <= 0.5, (type(model).__name__, r.summary())
+
+
+class _Cubic:
+    """A nonlinear model: the plate's response to ``V + 0.5 V^3`` (no torch: the generic inverse)."""
+
+    def __init__(self, plate):
+        self.plate, self.n, self.geometry = plate, plate.n, plate.geometry
+
+    def predict(self, V):
+        V = np.asarray(V, float)
+        return self.plate.predict(V + 0.5 * V ** 3)
+
+
+class _OffsetDevice:
+    """The model's own response plus a fixed surface the model does not know (a pre-curvature)."""
+
+    def __init__(self, model, offset):
+        self.model, self.offset, self.geometry = model, offset, model.geometry
+        self.V = np.zeros(model.geometry.shape)
+
+    def reset(self):
+        self.V = np.zeros(self.geometry.shape)
+
+    def apply(self, V):
+        self.V = np.asarray(V, float)
+
+    def measure_grid(self, n):
+        return self.model.predict(self.V[None])[0] + self.offset
+
+
+def test_defect_correction_removes_a_defect_the_model_does_not_know():
+    """``step="defect"``: the measured defect at the start voltages shifts the target and the
+    (nonlinear) model is inverted again. On a device that is the model plus a fixed surface, the
+    first defect is that surface exactly and the corrections reach the target (the Jacobian step
+    of the same loop is compared); the answer obeys the constraints."""
+    g = ArrayGeometry(rows=3, cols=3)
+    model = _Cubic(PlateSurrogate(g, n=12, m=23))
+    Vt = np.array([[0.5, 0.3, 0.1], [0.4, 0.6, 0.2], [0.2, 0.35, 0.5]])
+    X, Y = g.sampling_grid(12)
+    c = 0.4 * (X / 27.0) ** 2 - 0.2 * Y / 27.0              # mm: a bowl and a tilt the model lacks
+    t = model.predict(Vt[None])[0] + c
+    r = closed_loop(t, _OffsetDevice(model, c), model, 3, V0=np.zeros(g.shape), measure="grid",
+                    plan=lambda V: V, step="defect")
+    assert r.info["step"] == "defect" and r.info["update"] is None
+    assert r.info["defect_rmse_mm"][0] == pytest.approx(float(np.sqrt(np.mean(c ** 2))), rel=1e-9)
+    assert r.final_rmse < 0.02 * r.open_loop_rmse, r.summary()
+    assert all(rep.satisfied for rep in r.constraints)
+    jac = closed_loop(t, _OffsetDevice(model, c), model, 3, V0=np.zeros(g.shape), measure="grid",
+                      plan=lambda V: V)
+    assert r.final_rmse < jac.final_rmse, (r.summary(), jac.summary())
+    for bad, match in ((dict(step="newton"), "step"), (dict(step="defect", identify=True), "identify"),
+                       (dict(step="defect", update="broyden"), "broyden")):
+        with pytest.raises(ValueError, match=match):
+            closed_loop(t, _OffsetDevice(model, c), model, 1, measure="grid", plan=lambda V: V, **bad)
+
+
+def test_defect_correction_with_a_trained_mlp_uses_its_inverse(plate_model):
+    """With a ForwardMLP as the model the defect step goes through ``control.inverse``
+    (warm-started from the best voltages): the loop improves on a unit that differs from it."""
+    from parmslab.models import ForwardMLP
+    plate = PlateSurrogate(G, n=10, m=31)
+    rng = np.random.default_rng(0)
+    X = rng.uniform(-1, 1, (400, 6, 6))
+    fwd = ForwardMLP(G, n=10, hidden=(64,), device="cpu", seed=0, max_epochs=60, patience=20)
+    fwd.fit(X, plate.predict(X), progress=False)
+    t = dome(8.0).grid(G, 10)
+    r = closed_loop(t, _device(unit=4), fwd, n_iter=3, measure="grid", V0="optimise", step="defect")
+    assert all(rep.satisfied for rep in r.constraints)
+    assert len(r.info["defect_rmse_mm"]) == 3
+    assert r.final_rmse < 0.75 * r.open_loop_rmse, r.summary()

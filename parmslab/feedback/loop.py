@@ -88,7 +88,7 @@ def closed_loop(target: ArrayLike, device: Any, forward_model: Any, n_iter: int 
                 estimate: Optional[UnitEstimate] = None, ratchet: Optional[bool] = None,
                 floor: Union[None, float, str] = None, trust: Union[None, float, str] = "auto",
                 step_back: bool = True, update: Optional[str] = "auto",
-                keep_best: bool = True) -> ClosedLoopResult:
+                keep_best: bool = True, step: str = "jacobian") -> ClosedLoopResult:
     """Measure, compare with the target, correct through the forward model's Jacobian, repeat.
 
     **Default** (``reset="auto"``, ``identify=None``, ``update="auto"``, ``keep_best=True``):
@@ -244,6 +244,24 @@ def closed_loop(target: ArrayLike, device: Any, forward_model: Any, n_iter: int 
         re-applied: the final state is the last correction's, :attr:`ClosedLoopResult.best`
         says which iteration was best.
 
+    step : {"jacobian", "defect"}
+        How a correction is computed (plain scheme, ``identify=False``, only).
+        ``"jacobian"`` (default): the damped least-squares step through the model's
+        Jacobian (``update`` above). ``"defect"``: *defect correction* (iterative learning
+        control by model inversion): the measured defect of the model at the voltages the
+        step starts from, ``d = z_measured(V_b) - model(V_b)`` (0 where a grid point has no
+        data), shifts the target, and the model is inverted again for ``target - d``
+        (:func:`parmslab.control.inverse` ``"optimise"`` warm-started from ``V_b`` for a
+        ForwardMLP, :func:`open_loop` from ``V_b`` otherwise); the correction is the way from
+        ``V_b`` to that answer, scaled by the safeguard's step length and shortened to the trust
+        radius on the model's predicted change. It uses the model globally, not only its slope
+        at ``V_b``: with a nonlinear model (the shipped ForwardMLP) it is a different
+        controller; with a linear one (the plate) it is the undamped Gauss-Newton step. A
+        constant defect (a unit whose pixels all reach a fixed fraction of the level, a
+        pre-curvature) is removed in one correction when the model is exact up to it.
+        Measured on the FEM-shaped device in docs/benchmarks/closed_loop_fem.md (session 14).
+        ``update`` is not used (``"auto"`` means None; ``"broyden"`` is refused).
+
     Returns
     -------
     ClosedLoopResult
@@ -307,6 +325,16 @@ def closed_loop(target: ArrayLike, device: Any, forward_model: Any, n_iter: int 
             raise ValueError(f"trust must be a radius in mm (> 0), 'auto' or None, got {trust!r}")
     elif trust is not None and not (isinstance(trust, (int, float)) and math.isfinite(trust) and trust > 0):
         raise ValueError(f"trust must be a radius in mm (> 0), 'auto' or None, got {trust!r}")
+    if step not in ("jacobian", "defect"):
+        raise ValueError(f"step must be 'jacobian' or 'defect', got {step!r}")
+    if step == "defect":
+        if identify:
+            raise ValueError("step='defect' is for the plain scheme (identify=False): the identified loop "
+                             "steps through the model's Jacobian scaled by the identified gains")
+        if update == "broyden":
+            raise ValueError("update='broyden' updates the Jacobian of step='jacobian'; step='defect' inverts "
+                             "the model itself (use update='auto' or None)")
+        update = None
     if update == "auto":
         update = "broyden" if (reset == "each" and hasattr(device, "reset") and not identify) else None
     elif update not in (None, "broyden"):
@@ -364,7 +392,7 @@ def closed_loop(target: ArrayLike, device: Any, forward_model: Any, n_iter: int 
     reports: list[ConstraintReport] = []
     info = {"window_V": (vmin, vmax), "frames": frames, "reset": reset, "safeguard": safeguard,
             "trust": trust, "trust_mm": [], "step_backs": [], "predicted_change_mm": [], "step_back": step_back,
-            "damping": damping, "gain": gain, "update": update, "broyden_updates": [], "keep_best": bool(keep_best), "offset_V": offset, "dwell_s": dwell, "identify": identify, "ratchet": ratchet,
+            "damping": damping, "gain": gain, "update": update, "step": step, "broyden_updates": [], "keep_best": bool(keep_best), "offset_V": offset, "dwell_s": dwell, "identify": identify, "ratchet": ratchet,
             "measure": measure if isinstance(measure, str) else getattr(measure, "__name__", "callable")}
     # every application from a reset: u_next = gain V + bias from the same start, the memory has no
     # data (it multiplies the flat start) and would only shrink the gains' range; it is held at 0
@@ -516,6 +544,21 @@ def closed_loop(target: ArrayLike, device: Any, forward_model: Any, n_iter: int 
                     Vn = _ratchet_step(J, resid, base, Vn, damping=damping, weights=weights, vmin=vmin, vmax=vmax,
                                        neighbour_limit=neighbour_limit, margin=margin, gain=sg)
                 return Vn
+        elif step == "defect":
+            Vb, zb, _ = best if safeguard else (V, z_now, None)
+            zb = np.asarray(zb, float)
+            zm_b = _predict(forward_model, Vb[None])[0]
+            defect = np.where(np.isfinite(zb), zb - zm_b, 0.0)
+            V_inv = _invert(forward_model, t - defect, Vb, vmin, vmax, neighbour_limit, margin, weights)
+            v_from, z_ref = Vb, np.where(np.isfinite(zb), zb, zm_b)
+            info.setdefault("defect_rmse_mm", []).append(float(np.sqrt(np.mean(defect ** 2))))
+
+            def correction(sg):
+                return project_voltages(Vb + sg * (V_inv - Vb), vmin=vmin, vmax=vmax,
+                                        neighbour_limit=neighbour_limit, margin=margin)
+
+            def change(Vn):
+                return _predict(forward_model, Vn[None])[0] - zm_b
         else:
             Vb, zb, _ = best if safeguard else (V, z_now, None)
             if update == "broyden":
@@ -530,10 +573,23 @@ def closed_loop(target: ArrayLike, device: Any, forward_model: Any, n_iter: int 
             def correction(sg):
                 return dls_step(J, t - zb, Vb, damping=damping, weights=weights, vmin=vmin, vmax=vmax,
                                 neighbour_limit=neighbour_limit, margin=margin, gain=sg)
+        if identify or step == "jacobian":
+            def change(Vn):
+                return (J @ (Vn - v_from).ravel()).reshape(t.shape)
         V = correction(step_gain)
-        dz = (J @ (V - v_from).ravel()).reshape(t.shape)
+        dz = change(V)
         if radius is not None and float(np.max(np.abs(dz))) > radius:
-            if identify and reset != "each":
+            if step == "defect":
+                # the model is nonlinear along the way: shorten it a few times (the constraints
+                # are convex, so every shortened step from the admissible V_b stays admissible)
+                for _shrink in range(4):
+                    size = float(np.max(np.abs(dz)))
+                    if size <= radius * 1.05:
+                        break
+                    V = project_voltages(v_from + (radius / size) * (V - v_from), vmin=vmin, vmax=vmax,
+                                         neighbour_limit=neighbour_limit, margin=margin)
+                    dz = change(V)
+            elif identify and reset != "each":
                 # the step is taken from the holding voltages (not a command the device had):
                 # shorten it through the gain (the ratchet keeps its structure); the QP is not
                 # linear in the gain, hence a few passes
@@ -543,14 +599,14 @@ def closed_loop(target: ArrayLike, device: Any, forward_model: Any, n_iter: int 
                         break
                     step_gain *= radius / size
                     V = correction(step_gain)
-                    dz = (J @ (V - v_from).ravel()).reshape(t.shape)
+                    dz = change(V)
             else:
                 # from an admissible command: the constraints are convex, so the shortened
                 # step stays admissible
                 alpha = radius / float(np.max(np.abs(dz)))
                 V = project_voltages(v_from + alpha * (V - v_from), vmin=vmin, vmax=vmax,
                                      neighbour_limit=neighbour_limit, margin=margin)
-                dz = (J @ (V - v_from).ravel()).reshape(t.shape)
+                dz = change(V)
         z_pred = z_ref + dz
         step_size = float(np.max(np.abs(dz)))
         okp = ok & np.isfinite(z_pred)
@@ -579,6 +635,19 @@ def closed_loop(target: ArrayLike, device: Any, forward_model: Any, n_iter: int 
     return ClosedLoopResult(t, np.array(Vs), np.array(zs), np.array(preds), np.array(rmses), np.array(maes),
                             reports, time.perf_counter() - t0, info, floor_mm, est if identify else None,
                             reapplied)
+
+
+def _invert(model: Any, target: Array, start: Array, vmin: float, vmax: float,
+            neighbour_limit: float | None, margin: float, weights: Any) -> Array:
+    """The model's constrained inverse of ``target`` near ``start`` (``step="defect"``): a
+    ForwardMLP by :func:`parmslab.control.inverse` warm-started from ``start``, any other model
+    by :func:`open_loop` from ``start``."""
+    if callable(getattr(model, "torch_module", None)):
+        from ..control import inverse
+        return np.asarray(inverse(target, "optimise", forward=model, warm_start=start, vmin=vmin, vmax=vmax,
+                                  neighbour_limit=neighbour_limit, margin=margin, weights=weights), dtype=float)
+    return open_loop(target, model, vmin=vmin, vmax=vmax, neighbour_limit=neighbour_limit, margin=margin,
+                     weights=weights, start=start)
 
 
 BROYDEN_DELTA = 0.02
