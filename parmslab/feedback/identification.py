@@ -359,6 +359,12 @@ def achievable(target: ArrayLike, device: Any, *, n: int | None = None, vmin: fl
     says which). For a linear shape stage the problem is a convex QP and every start
     gives the same optimum. Targets no voltage can make (letters, steps) have a floor
     > 0; it is what a fair comparison subtracts (:attr:`ClosedLoopResult.excess`).
+
+    On the FEM the result is a local optimum, so an **upper bound** of the true floor that
+    better starts can lower: in session 14 (docs/benchmarks/closed_loop_fem.md) the saddle's
+    floor fell from 2.281 to 1.629 mm when a defect-correction run's best voltages joined the
+    starts, the dome's from 1.478 to 1.295 mm and the wave's from 0.879 to 0.788 mm in a search
+    restricted to the dead-band device's +-0.6 V level window (the same unit response).
     """
     from ..control import project_voltages
     from .loop import open_loop
