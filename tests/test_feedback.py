@@ -134,14 +134,20 @@ def test_closed_loop_through_camera_chain(plate_model):
     assert r.final_rmse < 0.6 * r.open_loop_rmse, r.summary()
 
 
-def test_closed_loop_with_trained_mlp_uses_inverse():
-    """A small ForwardMLP trained on plate shapes: V0 via control.inverse, Jacobian via autograd."""
+@pytest.fixture(scope="module")
+def small_mlp():
+    """A small ForwardMLP trained on plate shapes (10 x 10 grid)."""
     from parmslab.models import ForwardMLP
     plate = PlateSurrogate(G, n=10, m=31)
     rng = np.random.default_rng(0)
     X = rng.uniform(-1, 1, (400, 6, 6))
     fwd = ForwardMLP(G, n=10, hidden=(64,), device="cpu", seed=0, max_epochs=60, patience=20)
-    fwd.fit(X, plate.predict(X), progress=False)
+    return fwd.fit(X, plate.predict(X), progress=False)
+
+
+def test_closed_loop_with_trained_mlp_uses_inverse(small_mlp):
+    """A small ForwardMLP trained on plate shapes: V0 via control.inverse, Jacobian via autograd."""
+    fwd = small_mlp
     t = dome(8.0).grid(G, 10)
     r = closed_loop(t, _device(unit=4), fwd, n_iter=3, measure="grid", V0="optimise")
     assert all(rep.satisfied for rep in r.constraints)
@@ -791,15 +797,10 @@ def test_defect_correction_removes_a_defect_the_model_does_not_know():
             closed_loop(t, _OffsetDevice(model, c), model, 1, measure="grid", plan=lambda V: V, **bad)
 
 
-def test_defect_correction_with_a_trained_mlp_uses_its_inverse(plate_model):
+def test_defect_correction_with_a_trained_mlp_uses_its_inverse(small_mlp):
     """With a ForwardMLP as the model the defect step goes through ``control.inverse``
     (warm-started from the best voltages): the loop improves on a unit that differs from it."""
-    from parmslab.models import ForwardMLP
-    plate = PlateSurrogate(G, n=10, m=31)
-    rng = np.random.default_rng(0)
-    X = rng.uniform(-1, 1, (400, 6, 6))
-    fwd = ForwardMLP(G, n=10, hidden=(64,), device="cpu", seed=0, max_epochs=60, patience=20)
-    fwd.fit(X, plate.predict(X), progress=False)
+    fwd = small_mlp
     t = dome(8.0).grid(G, 10)
     r = closed_loop(t, _device(unit=4), fwd, n_iter=3, measure="grid", V0="optimise", step="defect")
     assert all(rep.satisfied for rep in r.constraints)
