@@ -363,8 +363,9 @@ def achievable(target: ArrayLike, device: Any, *, n: int | None = None, vmin: fl
     On the FEM the result is a local optimum, so an **upper bound** of the true floor that
     better starts can lower: in session 14 (docs/benchmarks/closed_loop_fem.md) the saddle's
     floor fell from 2.281 to 1.629 mm when a defect-correction run's best voltages joined the
-    starts, the dome's from 1.478 to 1.295 mm and the wave's from 0.879 to 0.788 mm in a search
-    restricted to the dead-band device's +-0.6 V level window (the same unit response).
+    starts, the dome's from 1.478 to 1.266 mm and the letter U's from 1.902 to 1.742 mm, and the
+    wave's from 0.879 to 0.788 mm in a search restricted to the dead-band device's +-0.6 V level
+    window (a subset of +-1 V on the same unit response).
     """
     from ..control import project_voltages
     from .loop import open_loop

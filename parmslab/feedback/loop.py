@@ -257,8 +257,9 @@ def closed_loop(target: ArrayLike, device: Any, forward_model: Any, n_iter: int 
         radius on the model's predicted change. It uses the model globally, not only its slope
         at ``V_b``: with a nonlinear model (the shipped ForwardMLP) it is a different
         controller; with a linear one (the plate) it is the undamped Gauss-Newton step. A
-        constant defect (a unit whose pixels all reach a fixed fraction of the level, a
-        pre-curvature) is removed in one correction when the model is exact up to it.
+        defect that does not depend on the voltages (a surface the model lacks, e.g. a
+        pre-curvature) is removed in one correction when the model is exact up to it and the
+        trust radius does not shorten the step.
         Measured on the FEM-shaped device in docs/benchmarks/closed_loop_fem.md (session 14).
         ``update`` is not used (``"auto"`` means None; ``"broyden"`` is refused).
 
