@@ -71,7 +71,8 @@ def _set_local_threads(n: int) -> int:
         return 0
 
 
-_THREADS: int | None = None
+_THREADS: int | None = None      # set_threads's count (None: the default below)
+_AUTO: int | None = None         # the default, estimated once per process (_idle_cores)
 
 
 def _available_cores() -> int:
@@ -85,9 +86,9 @@ def threads() -> int:
     """Threads the FEM uses per solve (PARDISO factorisation and the compiled element loop).
 
     :func:`set_threads` sets it; otherwise ``PARMSLAB_SOLVER_THREADS``, else the cores this
-    process may run on that are idle when it is first asked (see :func:`_idle_cores`). Results do not depend on it beyond round-off: the element loop is
-    bit-identical on any count (its partition is fixed), threaded PARDISO is not bitwise
-    reproducible from run to run (measured: 2e-10 mm on a sheet solve; one thread is bitwise
+    process may run on that are idle when it is first asked (see :func:`_idle_cores`).
+    Results do not depend on it beyond round-off: the element loop is bit-identical on any
+    count (its partition is fixed), threaded PARDISO is not bitwise reproducible from run to run (measured: 2e-10 mm on a sheet solve; one thread is bitwise
     reproducible). The dataset generator's worker processes use one thread each.
     """
     global _AUTO
@@ -105,9 +106,6 @@ def threads() -> int:
     if _AUTO is None:
         _AUTO = _idle_cores()
     return _AUTO
-
-
-_AUTO: int | None = None
 
 
 def _idle_cores() -> int:
