@@ -140,6 +140,33 @@ def _dataset_stats(path: str = "data/dataset") -> list[str]:
             "bound of the CPU time)."]
 
 
+def _mesh_study(V0, default) -> list[str]:
+    """Sample 0 at full amplitude on the default mesh and three finer ones (parmslab.fem.mesh_convergence)."""
+    from parmslab.fem import mesh_convergence
+    from parmslab.fem.convergence import DEFAULT_LEVELS
+    st = mesh_convergence(V0, default.geometry, DEFAULT_LEVELS, solutions={DEFAULT_LEVELS[0]: default})
+    e = st.grid_max
+    return ["### Mesh convergence at full amplitude (sample 0)", "",
+            "`parmslab.fem.mesh_convergence` (the issue asks for a height-range change < 1 % on halving h at the "
+            "default mesh):", "", st.table(), "",
+            f"The height range (an extreme node, at a free corner) converges slowly: observed order "
+            f"p = {st.order:.2f} from h = 1.5, 0.75, 0.5; Richardson limit {st.limit:.3f} mm, so the default mesh's "
+            f"height range is {(st.height_range[0] - st.limit) / st.limit:+.1%} off, and halving h changes it by "
+            f"less than 1 % only from h = {st.halving_size():.2f} mm down. The surface on the sampling grid converges "
+            f"fast: its max error against the finest mesh falls {e[0] / e[2]:.0f}x from h = 1.5 to 0.75 mm.",
+            "",
+            "Measured in session 15 beside this table (sample 0, one thread), to find the cause:",
+            "* the 0.25 mm strip between the pin edge (1 mm) and the central gap's edge (0.75 mm) is not it: with a "
+            "1.5 mm pin (no strip) the max grid error at h = 1.5 is 0.71 mm against 0.78 mm;",
+            "* one element per gap (h = 1.5, 2809 nodes) gives the same height range (22.735 mm) and grid error "
+            "(0.80 mm) as two;",
+            "* extra node lines near the pin (on a tensor grid they run across the sheet as slivers) moved the height "
+            "range away from the limit (23.15 and 23.45 mm).",
+            "",
+            "So the default mesh trades grid accuracy for speed: h = 1.0 mm is about 5x more accurate on the grid and "
+            "about 1.8x slower."]
+
+
 def run(n_samples: int = 12, mesh_check: bool = True) -> str:
     from parmslab import ArrayGeometry
     from parmslab.dataset import sample_voltages
@@ -186,16 +213,7 @@ def run(n_samples: int = 12, mesh_check: bool = True) -> str:
             f"{time.perf_counter() - t:.2f} s (a finite-difference Jacobian would need {2 * J.shape[1]} nonlinear solves)."]
     out += _dataset_stats()
     if mesh_check:
-        a = sols[0]
-        t = time.perf_counter()
-        b = solve_sheet(V[0], geometry=g, h=0.75, gap_elements=4, stability=False)
-        tb = time.perf_counter() - t
-        za, zb = a.grid(20)[..., 2], b.grid(20)[..., 2]
-        out += ["", "### Mesh convergence at full amplitude (sample 0, h = 1.5 mm against h = 0.75 mm)", "",
-                f"Height range {a.height_range():.3f} mm against {b.height_range():.3f} mm "
-                f"({abs(a.height_range() - b.height_range()) / b.height_range():.2%}); max |dz| on the 20 x 20 grid "
-                f"{np.abs(za - zb).max():.3f} mm ({np.abs(za - zb).max() / np.ptp(zb):.2%} of the height range); "
-                f"fine mesh {b.mesh.n_nodes} nodes, {tb:.0f} s, {b.iterations} iterations, branch {b.branch}."]
+        out += [""] + _mesh_study(V[0], sols[0])
     out += ["", "### Strip with uniaxial natural curvature (L = 54 mm, W = 4.5 mm, h = 1 mm)", "",
             "| kL | tip error / L (shell) | CalculiX S8R eigenstrain tip error / L | shell time [s] |",
             "|---|---|---|---|"]

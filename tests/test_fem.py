@@ -300,3 +300,41 @@ def test_continuing_from_a_solution_ramps_its_load_and_matches_the_ramp_on_a_uni
     flat = solve_sheet(np.zeros((2, 2)), geometry=g, stability=False)
     f = solve_sheet(V2, geometry=g, initial=flat, stability=False)
     assert np.abs(f.deformed - r.deformed).max() < 1e-9
+
+
+def test_observed_order_recovers_a_known_power_law_and_refuses_bad_sizes():
+    from parmslab.fem import observed_order
+    for p_true, h in ((0.9, (1.5, 0.75, 0.5)), (2.0, (3.0, 1.5, 0.75)), (3.2, (1.0, 0.6, 0.3))):
+        q = [22.0 - 0.7 * v ** p_true for v in h]
+        p, lim = observed_order(h, q)
+        assert p == pytest.approx(p_true, abs=1e-6) and lim == pytest.approx(22.0, abs=1e-6)
+    # differences of opposite sign: no asymptotic range, no order
+    assert all(np.isnan(observed_order((1.5, 0.75, 0.5), (1.0, 2.0, 1.5))))
+    with pytest.raises(ValueError, match="decreasing"):
+        observed_order((0.5, 0.75, 1.5), (1.0, 2.0, 3.0))
+    with pytest.raises(ValueError, match="three"):
+        observed_order((1.5, 0.75), (1.0, 2.0))
+
+
+def test_mesh_convergence_study_compares_each_mesh_with_the_finest():
+    from parmslab.fem import mesh_convergence
+    g = ArrayGeometry(rows=2, cols=2, margin=1.5)
+    V = 0.3 * np.array([[1.0, -0.6], [0.3, 0.8]])
+    levels = ((3.0, 1), (1.5, 2), (1.0, 2), (0.75, 4))
+    coarse = solve_sheet(V, geometry=g, h=3.0, gap_elements=1, stability=False)
+    st = mesh_convergence(V, g, levels, n=10, solutions={(3.0, 1): coarse})
+    assert st.h == (3.0, 1.5, 1.0, 0.75) and st.nodes[0] == coarse.mesh.n_nodes
+    assert st.height_range[0] == pytest.approx(coarse.height_range())
+    assert list(st.nodes) == sorted(st.nodes) and st.grid_max[-1] == 0.0
+    # the grid error shrinks with h, faster than first order on halving 1.5 -> 0.75
+    assert st.grid_max[0] > st.grid_max[1] > st.grid_max[2] > 0
+    fine = solve_sheet(V, geometry=g, h=0.75, gap_elements=4, stability=False)
+    assert st.halving_change(1.5) == pytest.approx(abs(st.height_range[1] - fine.height_range()) / fine.height_range())
+    assert st.halving_change(1.0) is None
+    # h0 = 3 with h0 / 2 = 1.5 and h0 / 3 = 1.0 present: the order of the height range from those three
+    assert np.isfinite(st.order) and st.order > 0.5
+    assert "| 3 | 1 |" in st.table() and "(reference)" in st.table()
+    with pytest.raises(ValueError, match="coarse to fine"):
+        mesh_convergence(V, g, ((1.5, 2), (3.0, 1)))
+    with pytest.raises(ValueError, match="at least two"):
+        mesh_convergence(V, g, ((1.5, 2),))
