@@ -991,7 +991,7 @@ class _torch_single_thread:
 _NETS: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
 
 
-_SYMMETRIES = ("none", "mirror", "d4")
+_SYMMETRIES = ("none", "mirror", "d4", "sign", "mirror+sign", "d4+sign")
 
 
 def _objective_group(forward, symmetry: str | None) -> str:
@@ -1045,6 +1045,10 @@ def _inverse(target, method, forward, inverse_model, models_dir, vmin, vmax, nei
     if not isinstance(method, str) or method.lower() not in _METHODS:
         raise ValueError(f"method must be 'mlp' or 'optimise', got {method!r}")
     method = _METHODS[method.lower()]
+    for name, v in (("vmin", vmin), ("vmax", vmax)):
+        if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)):
+            raise TypeError(f"{name} must be a number of volts, got {type(v).__name__} {v!r}")
+    vmin, vmax = float(vmin), float(vmax)
     if not (np.isfinite(vmin) and np.isfinite(vmax) and vmin < vmax):
         raise ValueError(f"need finite vmin < vmax (V), got vmin={vmin!r}, vmax={vmax!r}")
     if neighbour_limit is not None and not (np.isfinite(neighbour_limit) and neighbour_limit > margin >= 0):
@@ -1054,6 +1058,10 @@ def _inverse(target, method, forward, inverse_model, models_dir, vmin, vmax, nei
         forward = fwd0
         if inverse_model is None:
             inverse_model = inv0
+    mlo, mhi = float(getattr(forward, "vmin", -1.0)), float(getattr(forward, "vmax", 1.0))
+    if vmin >= mhi or vmax <= mlo:
+        raise ValueError(f"the voltage window [vmin, vmax] = [{vmin:g}, {vmax:g}] V does not overlap the forward "
+                         f"model's input window [{mlo:g}, {mhi:g}] V")
     if method == "optimise" and not callable(getattr(forward, "torch_module", None)) \
             and callable(getattr(forward, "predict", None)) and hasattr(forward, "geometry"):
         return _inverse_generic(target, forward, vmin, vmax, neighbour_limit, margin, weights, return_result, t0)

@@ -78,3 +78,50 @@ def test_mirrored_jacobians_are_the_fem_jacobians_of_the_mirrored_patterns():
         assert np.abs(Jk - Ja[k]).max() < 1e-4 * scale, k
     with pytest.raises(ValueError, match="J must be"):
         augment_symmetry(V0[None], s0.grid(8)[None], "d4", J=J0[None])
+
+
+def test_reversal_images_are_fem_equilibria_and_transform_each_field():
+    """The '+sign' groups add V -> -V: the FEM's equilibrium ramped from flat is reflected
+    through the sheet's plane (z and uz change sign, the in-plane components and |u| do not)."""
+    U0 = solve_sheet(V0, geometry=G, stability=False).grid(8)
+    Va, Ua = augment_symmetry(V0[None], U0[None], "d4+sign")
+    assert Va.shape == (16, 2, 2) and np.array_equal(Va[8:], -Va[:8])
+    direct = solve_sheet(-V0, geometry=G, stability=False).grid(8)
+    assert np.abs(direct - Ua[8]).max() < 1e-4 * np.abs(U0).max()
+    assert np.array_equal(Ua[8][..., :2], U0[..., :2]) and np.array_equal(Ua[8][..., 2], -U0[..., 2])
+    z = U0[None, ..., 2]
+    tot = np.linalg.norm(U0, axis=-1)[None]
+    J = np.arange(64 * 4, dtype=float).reshape(1, 64, 4)
+    Vz, Zz, Jz = augment_symmetry(V0[None], z, "sign", J=J)
+    assert Vz.shape[0] == 2 and np.array_equal(Zz[1], -z[0]) and np.array_equal(Jz[1], J[0])
+    _, Tt = augment_symmetry(V0[None], tot, "mirror+sign", field="total")
+    assert Tt.shape[0] == 8 and np.array_equal(Tt[4], tot[0])
+    with pytest.raises(ValueError, match="field must be"):
+        augment_symmetry(V0[None], z, "sign", field="height")
+
+
+def test_sign_symmetrised_forward_model_is_odd_and_zero_at_zero_volts():
+    import torch
+    from parmslab.models import ForwardMLP
+    from parmslab.models.mlp import SymmetrisedModule, StandardisedMLP
+    inner = StandardisedMLP(4, 9, (8,), "silu")
+    with torch.no_grad():                       # a generic, non-odd network
+        for p in inner.parameters():
+            p.add_(0.3 * torch.randn_like(p))
+    m = SymmetrisedModule.build(inner, "forward", (2, 2), 3, "z", "mirror+sign")
+    x = torch.randn(3, 4)
+    assert m.n_group == 8
+    assert torch.allclose(m(-x), -m(x), atol=1e-6) and torch.abs(m(torch.zeros(1, 4))).max() < 1e-6
+    mt = SymmetrisedModule.build(inner, "forward", (2, 2), 3, "total", "sign")
+    assert torch.allclose(mt(-x), mt(x), atol=1e-6)          # |u| is even in V
+    f = ForwardMLP(geometry=G, n=3, hidden=(8,), symmetry="sign")
+    assert f.symmetry == "sign" and np.abs(f.predict(np.zeros((1, 2, 2)))).max() < 1e-6
+    with pytest.raises(ValueError, match="symmetry must be one of"):
+        f.symmetry = "c4"
+
+
+def test_predict_refuses_a_zero_batch_size():
+    from parmslab.models import ForwardMLP
+    f = ForwardMLP(geometry=G, n=3, hidden=(8,))
+    with pytest.raises(ValueError, match="batch_size must be an int >= 1"):
+        f.predict(np.zeros((1, 2, 2)), batch_size=0)

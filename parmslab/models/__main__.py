@@ -23,6 +23,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .mlp import SYMMETRIES
+
 PROVISIONAL_BELOW = 5000
 
 
@@ -97,13 +99,14 @@ def cmd_train(args) -> int:
     Jf = None
     if args.sobolev:
         Vf, Sf, Jf, Vv, Sv = augmented_split(data.V[tr], S[tr], 0.1, args.seed, args.augment, J=data.J[tr],
-                                             taylor=args.taylor, radius=args.taylor_radius, return_jacobians=True)
+                                             taylor=args.taylor, radius=args.taylor_radius, return_jacobians=True,
+                                             field=args.field)
         prov["sobolev"] = {"weight": args.sobolev,
                            "samples_with_jacobian": int(np.isfinite(data.J[tr]).all(axis=(1, 2)).sum())}
     else:
         Vf, Sf, Vv, Sv = augmented_split(data.V[tr], S[tr], 0.1, args.seed, args.augment,
                                          J=None if data.J is None else data.J[tr], taylor=args.taylor,
-                                         radius=args.taylor_radius)
+                                         radius=args.taylor_radius, field=args.field)
     prov["augment"] = args.augment
     if args.taylor:
         prov["taylor"] = {"k": args.taylor, "radius_V": args.taylor_radius,
@@ -125,9 +128,9 @@ def cmd_train(args) -> int:
             raise SystemExit(f"--inverse-data jacobian: only {len(trj)} training samples carry a Jacobian (need >= 10)")
         if use["inverse"] and args.sobolev:
             Vfi, Sfi, Jfi, Vvi, Svi = augmented_split(data.V[trj], S[trj], 0.1, args.seed, args.augment,
-                                                      J=data.J[trj], return_jacobians=True)
+                                                      J=data.J[trj], return_jacobians=True, field=args.field)
         else:
-            Vfi, Sfi, Vvi, Svi = augmented_split(data.V[trj], S[trj], 0.1, args.seed, args.augment)
+            Vfi, Sfi, Vvi, Svi = augmented_split(data.V[trj], S[trj], 0.1, args.seed, args.augment, field=args.field)
         prov["inverse_training_samples"] = int(len(trj))
     if args.forward_arch == "conv":       # the convolutional teacher (distil it into an MLP afterwards)
         from .mlp import CONV_HEAD, CONV_TRUNK
@@ -304,7 +307,8 @@ def _write_readme(out: Path, res: dict, fwd, inv, suffix: str) -> None:
                   "(see notebook 05).")
     sy = res.get("symmetry")
     if isinstance(sy, dict):
-        extra += (f" Predictions are averaged over the sheet's mirror group (`SymmetrisedModule`): forward "
+        extra += (f" Predictions are averaged over the sheet's symmetry group (`SymmetrisedModule`; mirrors, and "
+                  f"with `+sign` or `sign` the reversal V -> -V, which reflects the sheet through its plane): forward "
                   f"`{sy.get('forward')}`, inverse `{sy.get('inverse')}`.")
     bound = ""
     idf = out / "identifiability.json"
@@ -605,7 +609,8 @@ def cmd_distill(args) -> int:
     te = np.asarray(res["test_indices"], dtype=int)
     tr = np.setdiff1d(np.arange(len(data)), te)
     S = data.surface(teacher.field)
-    Vf, Sf, Vv, Sv = augmented_split(data.V[tr], S[tr], 0.1, args.split_seed, res.get("augment", "d4"))
+    Vf, Sf, Vv, Sv = augmented_split(data.V[tr], S[tr], 0.1, args.split_seed, res.get("augment", "d4"),
+                                     field=teacher.field)
     for k, v in (("--patience", args.patience), ("--max-epochs", args.max_epochs)):
         if v is not None and v < 1:
             raise SystemExit(f"{k} must be >= 1, got {v}")
@@ -727,12 +732,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--only", default="both", choices=("both", "inverse"),
                    help="'inverse': retrain only the inverse of the pair in --out (same data and split), keeping "
                         "its forward model and distillation teacher; the run joins the remake chain")
-    p.add_argument("--augment", default="d4", choices=("none", "mirror", "d4"),
+    p.add_argument("--augment", default="d4", choices=SYMMETRIES,
                    help="add the exact mirror images of the training samples (default d4: 8x)")
-    p.add_argument("--symmetry", default="auto", choices=("auto", "none", "mirror", "d4"),
+    p.add_argument("--symmetry", default="auto", choices=("auto",) + SYMMETRIES,
                    help="the inverse predicts with the group average over these symmetries (default auto: the "
                         "--augment group; measured on 483 FEM test samples: inverse R2 0.910 -> 0.917)")
-    p.add_argument("--forward-symmetry", default="none", choices=("auto", "none", "mirror", "d4"),
+    p.add_argument("--forward-symmetry", default="none", choices=("auto",) + SYMMETRIES,
                    help="the same for the forward model (default none: d4 gains forward R2 0.856 -> 0.869 but "
                         "costs 8x the evaluations, over the 0.5 ms single-sample budget)")
     p.add_argument("--taylor", type=int, default=0,
@@ -766,8 +771,8 @@ def main(argv: list[str] | None = None) -> int:
                                        "their own test split (metrics.json, README and metadata updated)")
     p.add_argument("--models", default="data/models")
     p.add_argument("--root", default=".", help="where the dataset paths of metrics.json are relative to")
-    p.add_argument("--forward", default="none", choices=("none", "mirror", "d4"))
-    p.add_argument("--inverse", default="d4", choices=("none", "mirror", "d4"))
+    p.add_argument("--forward", default="none", choices=SYMMETRIES)
+    p.add_argument("--inverse", default="d4", choices=SYMMETRIES)
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--readme", action=argparse.BooleanOptionalAction, default=True)
     p.set_defaults(func=cmd_rescore)
@@ -789,7 +794,7 @@ def main(argv: list[str] | None = None) -> int:
                                        "teacher is kept as forward_teacher.pt")
     p.add_argument("--models", default="data/models")
     p.add_argument("--root", default=".", help="where the dataset paths of metrics.json are relative to")
-    p.add_argument("--teacher-symmetry", default="d4", choices=("none", "mirror", "d4"))
+    p.add_argument("--teacher-symmetry", default="d4", choices=SYMMETRIES)
     p.add_argument("--synthetic", type=int, default=60000, help="teacher-labelled voltage patterns")
     p.add_argument("--seed", type=int, default=1000, help="their sampler seed (the dataset uses 0)")
     p.add_argument("--split-seed", type=int, default=0, help="the early-stopping split of train (its --seed)")
@@ -825,7 +830,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--snapshot", action="store_true",
                    help="train nothing: write --out from the points the checkpoint holds so far (a run still "
                         "going or killed; the record says it is partial), keeping the checkpoint")
-    p.add_argument("--augment", default="d4", choices=("none", "mirror", "d4"),
+    p.add_argument("--augment", default="d4", choices=SYMMETRIES,
                    help="train every network on the sheet's exact mirror images, as the shipped models are "
                         "(default d4; 'none': the paper's way). Measured, forward z at 5000 samples, patience 60, "
                         "without them: R2 0.782 (ours) and 0.726 (the paper's architecture): the networks "

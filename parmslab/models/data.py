@@ -238,7 +238,12 @@ def load_fem_data(paths, geometry: ArrayGeometry | None = None, jacobians: bool 
                    test if test.any() else None, Jall)
 
 
-def augment_symmetry(V: ArrayLikeV, U: Array, group: str = "d4", J: Array | None = None):
+#: Symmetry groups of the sheet: mirrors, the square's d4, each also with the reversal V -> -V.
+GROUPS = ("none", "mirror", "d4", "sign", "mirror+sign", "d4+sign")
+
+
+def augment_symmetry(V: ArrayLikeV, U: Array, group: str = "d4", J: Array | None = None,
+                     field: str = "z"):
     """Add the mirror images of FEM samples: exact physics, 4x or 8x the data.
 
     The sheet, its centre pin, its mesh and the sampling grid are symmetric under
@@ -262,8 +267,22 @@ def augment_symmetry(V: ArrayLikeV, U: Array, group: str = "d4", J: Array | None
     >>> Va.shape, Ua.shape, Va[1].tolist()
     ((8, 2, 2), (8, 3, 3, 3), [[1.0, 0.0], [3.0, 2.0]])
     """
-    if group not in ("none", "mirror", "d4"):
-        raise ValueError(f"group must be 'none', 'mirror' or 'd4', got {group!r}")
+    if group not in GROUPS:
+        raise ValueError(f"group must be one of {GROUPS}, got {group!r}")
+    if field not in ("z", "total", "displacement"):
+        raise ValueError(f"field must be 'z', 'total' or 'displacement', got {field!r}")
+    if group.endswith("sign"):
+        base = "none" if group == "sign" else group[: -len("+sign")]
+        out = augment_symmetry(V, U, base, J)
+        Vm, Um = out[0], out[1]
+        Ur = Um.copy()
+        if Ur.ndim == 4:
+            Ur[..., 2] *= -1
+        elif field != "total":
+            Ur *= -1
+        if J is None:
+            return np.concatenate([Vm, -Vm]), np.concatenate([Um, Ur])
+        return np.concatenate([Vm, -Vm]), np.concatenate([Um, Ur]), np.concatenate([out[2], out[2]])
     V = np.asarray(V, dtype=float)
     U = np.asarray(U, dtype=float)
     if V.ndim != 3 or U.ndim not in (3, 4) or U.shape[0] != V.shape[0] or U.shape[1] != U.shape[2]:
@@ -363,13 +382,14 @@ def taylor_augment(V: Array, Z: Array, J: Array, k: int = 4, radius: float = 0.1
 
 def augmented_split(V: Array, S: Array, val_fraction: float = 0.1, seed: int = 0,
                     group: str = "d4", J: Array | None = None, taylor: int = 0,
-                    radius: float = 0.1, return_jacobians: bool = False):
+                    radius: float = 0.1, return_jacobians: bool = False, field: str = "z"):
     """Early-stopping split of whole FEM samples, then :func:`augment_symmetry` of each part.
 
     The mirror images of a validation sample stay in the validation set, so early stopping
     never sees a reflection of a training sample. With ``taylor > 0`` and Jacobians ``J``
     (z only) the fit part also gets :func:`taylor_augment` pseudo-samples (before the
-    mirror images, so they are mirrored too); validation stays pure FEM.
+    mirror images, so they are mirrored too); validation stays pure FEM. ``field`` is the
+    surface's ("z", "total", "displacement"), which the reversal of a ``"+sign"`` group needs.
     Returns ``(V_fit, S_fit, V_val, S_val)``, and with ``return_jacobians=True`` (needs ``J``)
     ``(V_fit, S_fit, J_fit, V_val, S_val)``: the fit part's Jacobians, mirrored with it
     (NaN for its Taylor pseudo-samples and for samples without one), for Sobolev training.
@@ -399,9 +419,9 @@ def augmented_split(V: Array, S: Array, val_fraction: float = 0.1, seed: int = 0
         Vfit, Sfit = np.concatenate([Vfit, Vt]), np.concatenate([Sfit, St])
         Jfit = np.concatenate([Jfit, np.full((len(Vt),) + Jfit.shape[1:], np.nan, np.float32)])
     if return_jacobians:
-        Vf, Sf, Jf = augment_symmetry(Vfit, Sfit, group, J=Jfit)
-        Vv, Sv = augment_symmetry(V[val_i], S[val_i], group)
+        Vf, Sf, Jf = augment_symmetry(Vfit, Sfit, group, J=Jfit, field=field)
+        Vv, Sv = augment_symmetry(V[val_i], S[val_i], group, field=field)
         return Vf, Sf, Jf, Vv, Sv
-    Vf, Sf = augment_symmetry(Vfit, Sfit, group)
-    Vv, Sv = augment_symmetry(V[val_i], S[val_i], group)
+    Vf, Sf = augment_symmetry(Vfit, Sfit, group, field=field)
+    Vv, Sv = augment_symmetry(V[val_i], S[val_i], group, field=field)
     return Vf, Sf, Vv, Sv

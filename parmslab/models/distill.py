@@ -38,7 +38,11 @@ same 728 samples. On the complete dataset (5000 training, 1000 held out; ``train
 labels, 60 000 per epoch (patience 20, 2 threads): on values alone R2 0.8925 bare, 0.908 d4
 (221 s, best epoch 62 of 82); with ``sobolev=1`` and the teacher's Jacobians at 4000 of the patterns
 (the shipped forward model since 2026-12-20) **R2 0.8957** bare, 0.909 d4 (538 s, best epoch 113 of
-133; surface RMSE 1.65 mm; 0.22 ms per single prediction bare, 0.40 ms d4).
+133; surface RMSE 1.65 mm; 0.22 ms per single prediction bare, 0.40 ms d4). Averaged with the
+reversal V -> -V as well (2026-12-20; exact for the FEM, and it makes the prediction at V = 0
+exactly flat, where the bare network is 6.7 mm off): ``symmetry="sign"`` R2 0.9074 (0.39 ms),
+``"mirror+sign"`` 0.9129 (0.49 ms), ``"d4+sign"`` 0.9137 (0.70 ms); the shipped model predicts with
+``"sign"``, the largest group inside the 0.5 ms single-prediction budget.
 
 ``sobolev`` is a per-sample weight (:class:`~parmslab.models.training.TrainConfig`): the derivative
 term of a batch weighs the fraction of its rows that carry a Jacobian. The shipped student was

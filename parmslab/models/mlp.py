@@ -51,7 +51,7 @@ _FORMAT_TAG = "parmslab.models"
 FIELDS = ("z", "total", "displacement")
 
 #: Symmetry groups a model can be averaged over (:class:`SymmetrisedModule`).
-SYMMETRIES = ("none", "mirror", "d4")
+SYMMETRIES = ("none", "mirror", "d4", "sign", "mirror+sign", "d4+sign")
 
 #: Hidden sizes of the paper's MLPs (main text, "Machine learning based model-free control").
 PAPER_FORWARD_HIDDEN = (73, 300, 580, 880, 1200)
@@ -261,7 +261,7 @@ class SymmetrisedModule(nn.Module):
         Venc = (np.arange(rows * cols, dtype=float) + 1).reshape(1, rows, cols)
         shape = (1, n, n, 3) if field == "displacement" else (1, n, n)
         Senc = (np.arange(int(np.prod(shape)), dtype=float) + 1).reshape(shape)
-        Va, Sa = augment_symmetry(Venc, Senc, group)
+        Va, Sa = augment_symmetry(Venc, Senc, group, field=field)
         Va, Sa = Va.reshape(Va.shape[0], -1), Sa.reshape(Sa.shape[0], -1)
         return (np.abs(Va).astype(np.int64) - 1, np.sign(Va), np.abs(Sa).astype(np.int64) - 1, np.sign(Sa))
 
@@ -363,9 +363,10 @@ class SurrogateMLP:
         Ensemble size, 1..32: ``members`` networks of this architecture trained from seeds
         ``seed, seed + 1, ...`` (each with its own early stopping) and averaged
         (:class:`EnsembleModule`); 1 is a single network.
-    symmetry : {"none", "mirror", "d4"}
+    symmetry : {"none", "mirror", "d4", "sign", "mirror+sign", "d4+sign"}
         Predict with the group average over the sheet's mirror symmetries
-        (:class:`SymmetrisedModule`): exactly equivariant, as the FEM is, and more
+        (:class:`SymmetrisedModule`; ``"+sign"``: also the reversal V -> -V, which reflects
+        the sheet through its plane, so a forward model then gives exactly 0 at V = 0): exactly equivariant, as the FEM is, and more
         accurate than the bare network when that was trained on mirror-augmented FEM
         data (``parmslab.models train`` sets it to its ``--augment`` group). Training is
         unaffected; it applies to :meth:`predict`, :meth:`torch_module` and
@@ -748,6 +749,8 @@ class SurrogateMLP:
     # ------------------------------------------------------------ prediction
     def predict(self, X: ArrayLike, batch_size: int = 8192) -> Array:
         """Evaluate the model (no gradients), float64 out; see the class for shapes."""
+        if isinstance(batch_size, bool) or not isinstance(batch_size, (int, np.integer)) or batch_size < 1:
+            raise ValueError(f"batch_size must be an int >= 1 (rows per pass), got {batch_size!r}")
         a, single = self._inputs(X)
         m = self.module
         if m.training:

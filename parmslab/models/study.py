@@ -222,7 +222,7 @@ def learning_curve(
                     fk = {} if ck is None else {"checkpoint": ck / f"{direction}_{fld}_{arch}_{s}.ckpt",
                                                 "resume": resume}
                     if augment != "none":           # whole-sample split, then the mirror images
-                        Vf, Sf, Vv, Sv = augmented_split(V_train[:s], S_tr[:s], 0.1, 0, augment)
+                        Vf, Sf, Vv, Sv = augmented_split(V_train[:s], S_tr[:s], 0.1, 0, augment, field=fld)
                     else:                              # the fit's own random validation split
                         Vf, Sf, Vv, Sv = V_train[:s], S_tr[:s], None, None
                     fwd = direction == "forward"
