@@ -21,6 +21,8 @@ from typing import Any, Iterable, Optional
 
 import numpy as np
 
+from .checks import real
+
 #: Full-scale of the rig's DACs and GPIO, V.
 VREF: float = 5.0
 #: DAC resolution, bits.
@@ -625,10 +627,8 @@ def adaptive(target: Any, previous: Any = None, *, crossbar: Any = "default", re
     dmin = _check_dwell(dwell_min, "dwell_min")
     if dmin > dmax:
         raise ValueError(f"dwell_min must be <= dwell_max = {dmax} s, got {dwell_min!r}")
-    if not (math.isfinite(change_tol) and change_tol >= 0):
-        raise ValueError(f"change_tol must be finite and >= 0 V, got {change_tol!r}")
-    if not (1.0 <= float(v_limit) <= vref):
-        raise ValueError(f"v_limit must be in [1, {vref}] V, got {v_limit!r}")
+    change_tol = real("change_tol", change_tol, "V", 0.0)
+    v_limit = real("v_limit", v_limit, "V", 1.0, float(vref))
     if isinstance(refine, bool) or not isinstance(refine, (int, np.integer)) or refine < 0:
         raise ValueError(f"refine must be an integer >= 0, got {refine!r}")
     if isinstance(goal, bool) or not isinstance(goal, (int, float)) or not 0.0 < goal <= 1.0:
@@ -797,15 +797,20 @@ def compensate(target: Any, crossbar: Any, *, dwell: float = PS_DWELL, method: s
     -------
     Compensation
     """
+    if not (callable(getattr(crossbar, "simulate", None)) and hasattr(crossbar, "geometry")):
+        raise TypeError(f"crossbar must be a parmslab.circuit.Crossbar (simulate, geometry), got "
+                        f"{type(crossbar).__name__}")
     V = check_target(target, shape=tuple(crossbar.geometry.shape))
     if method not in ("network", "ir_map"):
         raise ValueError(f"method must be 'network' or 'ir_map', got {method!r}")
-    if not (1.0 <= float(v_limit) <= VREF):
-        raise ValueError(f"v_limit must be in [1, {VREF}] V, got {v_limit!r}")
+    v_limit = real("v_limit", v_limit, "V", 1.0, float(VREF))
     if isinstance(iterations, bool) or not isinstance(iterations, (int, np.integer)) or iterations < 1:
         raise ValueError(f"iterations must be an integer >= 1, got {iterations!r}")
 
     off = float(crossbar.level_offset(dwell)) if hasattr(crossbar, "level_offset") else 0.0
+    # the scan adds the level offset to every drive: an input above VREF - offset would leave the DAC
+    # range, so inputs are clipped there as well (the pixel is then reported as unreachable)
+    v_limit = min(v_limit, float(VREF) - off)
 
     def run(u: np.ndarray) -> np.ndarray:
         return crossbar.simulate(progressive(u, dwell, limit=v_limit, offset=off), v0=v0, record="steps").final

@@ -82,8 +82,16 @@ class Target:
         z0 = float(np.asarray(self.func(np.zeros(1), np.zeros(1))).ravel()[0])
         return np.asarray(self.func(x, y), dtype=float) - z0
 
-    def grid(self, geometry: ArrayGeometry | None = None, n: int = 20) -> Array:
-        """(n, n) heights on ``geometry.sampling_grid(n)``, mm."""
+    def grid(self, geometry: ArrayGeometry | int | None = None, n: int = 20) -> Array:
+        """(n, n) heights on ``geometry.sampling_grid(n)``, mm.
+
+        ``grid(20)`` (an int first, as ``SheetSolution.grid(n)``) is the n of the default geometry.
+        """
+        if isinstance(geometry, (int, np.integer)) and not isinstance(geometry, bool):
+            geometry, n = None, int(geometry)
+        elif geometry is not None and not isinstance(geometry, ArrayGeometry):
+            raise TypeError(f"geometry must be an ArrayGeometry (or the grid size n as an int), "
+                            f"got {type(geometry).__name__}")
         return sample(self, geometry, n)
 
 

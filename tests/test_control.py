@@ -308,3 +308,12 @@ def test_batched_group_jacobian_matches_the_loop():
         f2 = random_forward(14)
         f2.symmetry = group
         assert np.allclose(net.jacobian(x), f2.jacobian(x.reshape(6, 6)), atol=1e-4)
+
+
+def test_inverse_refuses_a_window_outside_the_models_and_non_numeric_bounds():
+    f = ForwardMLP(geometry=ArrayGeometry(rows=2, cols=2), n=4, hidden=(8,))
+    t = np.zeros((4, 4))
+    with pytest.raises(ValueError, match="does not overlap the forward model's input window"):
+        inverse(t, "optimise", forward=f, vmin=2.0, vmax=3.0)
+    with pytest.raises(TypeError, match="vmin must be a number"):
+        inverse(t, "optimise", forward=f, vmin="a")

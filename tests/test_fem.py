@@ -338,3 +338,34 @@ def test_mesh_convergence_study_compares_each_mesh_with_the_finest():
         mesh_convergence(V, g, ((1.5, 2), (3.0, 1)))
     with pytest.raises(ValueError, match="at least two"):
         mesh_convergence(V, g, ((1.5, 2),))
+
+
+def test_bad_initial_shapes_and_a_pin_over_the_whole_sheet_are_refused_clearly():
+    g = ArrayGeometry(rows=2, cols=2, margin=0.0)
+    n = sheet_mesh(g).n_nodes
+    with pytest.raises(ValueError, match="initial contains NaN"):
+        solve_sheet(np.full((2, 2), 0.1), geometry=g, initial=np.full((n, 3), np.nan))
+    with pytest.raises(TypeError, match="initial must be"):
+        solve_sheet(np.full((2, 2), 0.1), geometry=g, initial="flat")
+    with pytest.raises(ValueError, match="pin must leave part of the sheet free"):
+        solve_sheet(np.full((2, 2), 0.2), geometry=ArrayGeometry(rows=2, cols=2, margin=0.0, pin=18.0))
+
+
+@pytest.mark.parametrize("kw,err,match", [
+    (dict(curvature="abc"), TypeError, "curvature must be a number"),
+    (dict(curvature=[0.1]), TypeError, "curvature must be a number"),
+    (dict(voltage=np.array([0.5, 0.2])), TypeError, "voltage must be a number"),
+    (dict(voltage=0.5, beta="a"), TypeError, "beta must be a number"),
+    (dict(voltage=0.5, beta=5.0), ValueError, r"beta must be in \[0, 1\]"),
+    (dict(voltage=0.1, laminate="x"), TypeError, "laminate must be a parmslab.Laminate"),
+])
+def test_solve_strip_bad_input_names_the_field(kw, err, match):
+    with pytest.raises(err, match=match):
+        solve_strip(20.0, 5.0, **kw)
+
+
+def test_numpy_scalars_are_numbers():
+    g = ArrayGeometry(rows=2, cols=2, margin=0.0)
+    assert solve_sheet(np.zeros((2, 2)), geometry=g, beta=np.float32(0.0118), stability=False).converged
+    with pytest.raises(TypeError, match="h must be a number"):
+        solve_sheet(np.zeros((2, 2)), geometry=g, h="a")

@@ -242,3 +242,19 @@ def test_offset_raises_every_connected_level_by_its_magnitude():
     assert d.meta["target"] == II.tolist()
     with pytest.raises(ValueError, match="offset"):
         progressive(V, offset=-0.1)
+
+
+def test_compensate_keeps_drives_inside_the_dac_at_the_top_of_v_limit():
+    """Inputs are clipped to VREF - level offset as well: v_limit = 5 V (allowed) with an
+    unreachable pixel must report it, not build a schedule the DAC cannot send."""
+    from parmslab import ArrayGeometry
+    from parmslab.circuit import Crossbar
+    from parmslab.scan import VREF, compensate
+    xb = Crossbar(ArrayGeometry(rows=2, cols=3), sheet_resistance=2000.0)
+    c = compensate(np.full((2, 3), 1.0), xb, v_limit=5.0, iterations=10)
+    off = xb.level_offset(3.0)
+    assert np.all(np.abs(c.inputs) <= VREF - off + 1e-9)
+    with pytest.raises(TypeError, match="crossbar must be"):
+        compensate(np.zeros((2, 3)), None)
+    with pytest.raises(TypeError, match="v_limit must be a number"):
+        compensate(np.zeros((2, 3)), xb, v_limit="5")

@@ -135,3 +135,10 @@ def test_point_set_targets_and_bad_targets(tmp_path):
         T.sample(lambda x, y: np.where(x > 0, np.nan, 0.0), G)
     with pytest.raises(ValueError, match="width"):
         T.ridge(width=0)
+
+
+def test_target_grid_takes_n_first_as_a_solution_grid_does():
+    d = T.dome()
+    assert d.grid(20).shape == (20, 20) and np.array_equal(d.grid(7), d.grid(ArrayGeometry(), 7))
+    with pytest.raises(TypeError, match="geometry must be an ArrayGeometry"):
+        d.grid("6x6")

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import warnings
 
+from ..checks import real
 from ..geometry import ArrayGeometry
 from .cleaning import clean
 from .cloud import CloudLike
@@ -52,11 +53,12 @@ def to_grid(cloud: CloudLike, geometry: ArrayGeometry | None = None, n: int = 20
         warning); grid points on the clamped pin patch, hidden by the magnet, are
         0 by definition; ``.info`` holds the :class:`CleanResult`.
     """
+    if geometry is not None and not isinstance(geometry, ArrayGeometry):
+        raise TypeError(f"geometry must be an ArrayGeometry, got {type(geometry).__name__}")
     g = geometry or ArrayGeometry()
     if level not in ("table", "fit"):
         raise ValueError(f"level must be 'table' or 'fit', got {level!r}")
-    if not (0.0 <= float(min_coverage) <= 1.0):
-        raise ValueError(f"min_coverage must be in [0, 1], got {min_coverage!r}")
+    min_coverage = real("min_coverage", min_coverage, "", 0.0, 1.0)
     if at is None:
         X, Y = g.sampling_grid(n)
     else:

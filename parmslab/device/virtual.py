@@ -311,8 +311,8 @@ class VirtualDevice:
             wires = schedule_wire_steps(V_or_schedule, V_MIN, V_MAX)
             return self.run_wire(wires, progress, list(V_or_schedule.steps))
         V = self.geometry.check_voltages(V_or_schedule, V_MIN, V_MAX)
-        if not (isinstance(dwell, (int, float)) and 0.001 <= dwell <= 3600):
-            raise ValueError(f"dwell must be a row time in [0.001, 3600] s, got {dwell!r}")
+        from ..checks import real
+        dwell = real("dwell", dwell, "s", 0.001, 3600)
         if not (isinstance(repeat, (int, np.integer)) and 1 <= repeat <= 100000):
             raise ValueError(f"repeat must be an int in 1..100000 frames, got {repeat!r}")
         wires = frame_steps(volts_to_mv(V), int(round(dwell * 1000))) * int(repeat)

@@ -251,6 +251,9 @@ def sheet_mesh(geometry: ArrayGeometry, h: float | None = None, gap_elements: in
     fixed = np.nonzero(geometry.in_pin(nodes[:, 0], nodes[:, 1]))[0]
     if len(fixed) < 3:
         raise ValueError(f"the pin patch ({geometry.pin} mm) holds fewer than 3 nodes; use a smaller h, got {h!r}")
+    if len(fixed) == len(nodes):
+        raise ValueError(f"pin must leave part of the sheet free: a {geometry.pin} mm pin clamps the whole "
+                         f"{2 * hx:g} x {2 * hy:g} mm sheet (use a pin smaller than the sheet or a margin > 0)")
     return ShellMesh(nodes, tris, _stencils(nodes, tris), fixed.astype(np.int64), xs, ys, h)
 
 

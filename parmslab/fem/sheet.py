@@ -202,10 +202,11 @@ def solve_sheet(V, geometry: ArrayGeometry = ArrayGeometry(), *, beta: float = D
     if not isinstance(geometry, ArrayGeometry):
         raise TypeError(f"geometry must be an ArrayGeometry, got {type(geometry).__name__}")
     Vc = geometry.check_voltages(V)
-    if not isinstance(beta, (int, float)) or not np.isfinite(beta) or not (0 <= beta <= 1):
-        raise ValueError(f"beta must be a finite number in [0, 1] 1/V, got {beta!r}")
+    from ..checks import real
+    beta = real("beta", beta, "1/V", 0.0, 1.0)
     if h is None:
         h = default_element_size(geometry)
+    h = real("h", h, "mm", 0.0, lo_open=True)
     model = sheet_model(geometry, float(h), laminate, bool(blockers), int(gap_elements))
     shell = model.shell
     b0 = model.natural_curvature(Vc, float(beta))
@@ -213,9 +214,15 @@ def solve_sheet(V, geometry: ArrayGeometry = ArrayGeometry(), *, beta: float = D
     x0 = None
     branch = "ramp"
     if initial is not None:
-        x0 = initial.deformed if isinstance(initial, SheetSolution) else np.asarray(initial, float)
+        try:
+            x0 = initial.deformed if isinstance(initial, SheetSolution) else np.asarray(initial, float)
+        except (TypeError, ValueError):
+            raise TypeError(f"initial must be a SheetSolution or an ({shell.mesh.n_nodes}, 3) array of node "
+                            f"positions in mm, got {type(initial).__name__}") from None
         if x0.shape != (shell.mesh.n_nodes, 3):
             raise ValueError(f"initial must have shape ({shell.mesh.n_nodes}, 3) mm, got {x0.shape}")
+        if not np.all(np.isfinite(x0)):
+            raise ValueError("initial contains NaN or inf node positions (mm)")
         branch = "continued"
         if isinstance(initial, SheetSolution):
             # the physical path: the load ramped from the previous equilibrium's own natural

@@ -179,6 +179,8 @@ def _damped_newton(model: ShellModel, x: Array, b0: Array, opts: NewtonOptions, 
     x = x.copy()
     e, g, K = model.gradient_hessian(x, b0)
     diag = float(np.abs(K.diagonal()).mean())
+    if not (math.isfinite(diag) and diag > 0 and math.isfinite(e)):
+        return False, x               # a non-finite state: no shift can make it definite
     I = sp.identity(K.shape[0], format="csr")
     mu = 0.0
     for _ in range(max_iter):
@@ -251,6 +253,8 @@ def _lm_newton(model: ShellModel, x: Array, b0: Array, opts: NewtonOptions, fac:
     x = x.copy()
     e, g, K = model.gradient_hessian(x, b0)
     diag = np.abs(K.diagonal()).mean()
+    if not (math.isfinite(diag) and diag > 0 and math.isfinite(e)):
+        return False, x
     mu = 1e-3 * diag
     I = sp.identity(K.shape[0], format="csr")
     for _ in range(max_iter):

@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from ..checks import real
 from ..laminate import DEFAULT_BETA, Laminate
 from .mesh import ShellMesh, strip_mesh
 from .shell import ShellModel
@@ -117,17 +118,16 @@ def solve_strip(length: float = 54.0, width: float = 9.0, *, curvature: float | 
     h = _check("h", h)
     if h > min(L, W) / 2:
         raise ValueError(f"h must be in (0, {min(L, W) / 2}] mm (two elements across), got {h!r}")
+    if not isinstance(laminate, Laminate):
+        raise TypeError(f"laminate must be a parmslab.Laminate, got {type(laminate).__name__}")
     if curvature is not None:
-        k = float(curvature)
+        k = real("curvature", curvature, "1/mm")
         if not math.isfinite(k) or abs(k) * L > 2.2 * math.pi:
             raise ValueError(f"curvature must be finite with |k| * length <= 2.2 pi, got {curvature!r} 1/mm")
         kk = np.array([k, 0.0, 0.0])
     else:
-        v = float(voltage)
-        if not math.isfinite(v) or abs(v) > 1:
-            raise ValueError(f"voltage must be in [-1, 1] V, got {voltage!r}")
-        if not math.isfinite(beta) or beta < 0:
-            raise ValueError(f"beta must be finite and >= 0 1/V, got {beta!r}")
+        v = real("voltage", voltage, "V", -1.0, 1.0)
+        beta = real("beta", beta, "1/V", 0.0, 1.0)
         k = float(laminate.natural_curvature(v, beta, mode="plate"))
         kk = np.array([k, k, 0.0])
     mesh = strip_mesh(L, W, h)

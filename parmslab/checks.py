@@ -1,0 +1,49 @@
+"""Input checks shared by the modules: one clear line naming the field, its unit and its range."""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+
+def real(name: str, value: Any, unit: str = "", lo: float | None = None, hi: float | None = None, *,
+         lo_open: bool = False, hi_open: bool = False) -> float:
+    """``value`` as a finite float in ``[lo, hi]`` (open ends with ``lo_open`` / ``hi_open``).
+
+    Accepts Python and NumPy real scalars (and 0-d arrays); refuses bools, strings, sequences
+    and arrays with a TypeError, and NaN, inf or a value out of range with a ValueError, each
+    naming the field.
+
+    Examples
+    --------
+    >>> real("dwell", np.float32(1.5), "s", 0.001, 3600)
+    1.5
+    >>> real("beta", "a", "1/V", 0, 1)
+    Traceback (most recent call last):
+    ...
+    TypeError: beta must be a number (1/V), got str 'a'
+    """
+    u = f" {unit}" if unit else ""
+    if isinstance(value, (bool, np.bool_)) or not (
+            isinstance(value, (int, float, np.integer, np.floating))
+            or (isinstance(value, np.ndarray) and value.ndim == 0 and value.dtype.kind in "iuf")):
+        raise TypeError(f"{name} must be a number{f' ({unit})' if unit else ''}, got {type(value).__name__} {value!r}")
+    v = float(value)
+    bad = not math.isfinite(v)
+    if lo is not None and (v < lo or (lo_open and v == lo)):
+        bad = True
+    if hi is not None and (v > hi or (hi_open and v == hi)):
+        bad = True
+    if bad:
+        if lo is not None and hi is not None:
+            rng = f"in {'(' if lo_open else '['}{lo:g}, {hi:g}{')' if hi_open else ']'}{u}"
+        elif lo is not None:
+            rng = f"{'>' if lo_open else '>='} {lo:g}{u}"
+        elif hi is not None:
+            rng = f"{'<' if hi_open else '<='} {hi:g}{u}"
+        else:
+            rng = f"finite{u}"
+        raise ValueError(f"{name} must be {rng}, got {value!r}")
+    return v
