@@ -475,6 +475,15 @@ def test_world_frame_and_sheet_only_clouds():
     assert compare(z[ok], want[ok]).rmse < 0.25
     with pytest.raises(ValueError, match="support plane"):
         to_grid(P[only], G, 20, support="ransac")
+    # a few stray points in the sheet's own plane, beyond its edges, must not turn the sheet into a
+    # "table" (the plane's extent is measured robustly, 1st to 99th percentile)
+    ang = rng.uniform(0, 2 * np.pi, 50)
+    rad = rng.uniform(40.0, 70.0, 50)
+    strays = np.column_stack([rad * np.cos(ang), rad * np.sin(ang), rng.normal(0.0, 0.5, 50)])
+    Pst = np.vstack([P[only], strays @ np.linalg.inv(A) + b])
+    with pytest.warns(UserWarning, match="no support plane"):
+        z2 = to_grid(Pst, G, 20, level="fit", method="local")
+    assert compare(z2[ok], want[ok]).rmse < 0.25
 
 
 def test_clean_result_behaves_as_points():
@@ -520,3 +529,29 @@ def test_pin_grid_point_is_zero_by_definition():
     assert z.coverage == 1.0 and z[10, 10] == 0.0
     X, Y = G.sampling_grid(21)
     assert compare(z, surface(X, Y)).rmse <= 1.3 * floor(z, 0.2) + 0.05
+
+
+def test_pin_height_without_a_recognised_magnet_leaves_the_magnet_top_out():
+    """A noise-free scan whose densely sampled magnet top is not recognised as one: the pin height
+    then comes from a fit of the sheet around the footprint centre that must not include the top
+    (it lifted every height by 1.3 mm before 2026-12-20)."""
+    xs = np.arange(-33.0, 33.0 + 1e-9, 0.6)
+    X, Y = np.meshgrid(xs, xs)
+    sheet = np.column_stack([X.ravel(), Y.ravel(), (-6.0 * (X ** 2 + Y ** 2) / (2 * 27.0 ** 2)).ravel()])
+    sheet = sheet[~((np.abs(sheet[:, 0]) <= 1) & (np.abs(sheet[:, 1]) <= 1))]
+    m = np.arange(-1, 1.01, 0.2)
+    MX, MY = np.meshgrid(m, m)
+    top = np.column_stack([MX.ravel(), MY.ravel(), np.full(MX.size, 2.0)])
+    t = np.arange(-150, 150, 2.0)
+    TX, TY = np.meshgrid(t, t)
+    table = np.column_stack([TX.ravel(), TY.ravel(), np.full(TX.size, -30.0)])
+    table = table[~((np.abs(table[:, 0]) <= 33) & (np.abs(table[:, 1]) <= 33))]
+    P = np.vstack([sheet, top, table]) @ np.diag([1.0, -1.0, -1.0]).T + [10.0, -5.0, 300.0]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        res = clean(P, G)
+        z = to_grid(P, G, 20)
+    Xg, Yg = G.sampling_grid(20)
+    want = -6.0 * (Xg ** 2 + Yg ** 2) / (2 * 27.0 ** 2)
+    assert not res.magnet_found
+    assert abs(float(np.nanmean(np.asarray(z) - want))) < 0.1

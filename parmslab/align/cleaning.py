@@ -71,12 +71,15 @@ def _median_spacing(points: Points, rng: np.random.Generator, k: int = 2000) -> 
     return float(np.median(d[:, 1]))
 
 
-def _find_magnet(q: Points, radius: float, magnet_height: float, half: float, centred: bool = False):
+def _find_magnet(q: Points, radius: float, magnet_height: float, half: float, centred: bool = False,
+                 at_origin: bool = False):
     """Locate the magnet top near the origin of q (sheet-ish frame). Returns (cx, cy, z0, ok).
 
     A robust quadratic fit of the sheet around the origin (started without the highest
-    10 % of the points, and without the central box when ``centred``), then the top
-    face: the compact group of points standing > 0.75 magnet_height above the fit.
+    10 % of the points, and without the central box when ``centred``; the outlier
+    rejection then keeps the box's sheet points and drops the top), then the top face: the compact group of points standing > 0.75
+    magnet_height above the fit. ``z0`` is the fit at the top's centre, or at the origin
+    with ``at_origin``.
     """
     r2 = q[:, 0] ** 2 + q[:, 1] ** 2
     sel = r2 <= radius ** 2
@@ -99,8 +102,8 @@ def _find_magnet(q: Points, radius: float, magnet_height: float, half: float, ce
             break
         use = new
     top = res > 0.75 * magnet_height
-    if top.sum() < 2:
-        return 0.0, 0.0, float(coef[0]), False
+    if top.sum() < 2 or at_origin:
+        return 0.0, 0.0, float(coef[0]), bool(top.sum() >= 2)
     # the top face: the compact group of high points (stray outliers dropped)
     mx, my = np.median(x[top]), np.median(y[top])
     near = top & (np.abs(x - mx) <= half + 0.75) & (np.abs(y - my) <= half + 0.75)
@@ -139,7 +142,9 @@ def _support_plane(P: Points, thr: float, g: ArrayGeometry, rng: np.random.Gener
     e1 /= np.linalg.norm(e1)
     e2 = np.cross(n, e1)
     q = P[inl]
-    ext = max(np.ptp(q @ e1), np.ptp(q @ e2))
+    # robust extent (1st to 99th percentile): a few stray points that happen to lie in the
+    # sheet's own plane must not make a sheet-only scan's sheet look like a table
+    ext = max(float(np.subtract(*np.percentile(q @ e, [99.0, 1.0]))) for e in (e1, e2))
     if ext < 1.1 * max(g.sample_size):
         return None, (f"no support plane in view: the largest plane spans {ext:.0f} mm, "
                       f"not more than the {max(g.sample_size):g} mm sheet")
@@ -388,7 +393,10 @@ def clean(cloud: CloudLike, geometry: ArrayGeometry | None = None, *,
         if centre == "magnet" and magnet_height > 0:
             warnings.warn("centre magnet not found: the pin is taken at the footprint centre", stacklevel=2)
         cx, cy = 0.0, 0.0
-        _, _, z0, _ = _find_magnet(q, max(6.0, 3 * g.pin), 1e9, half)
+        # the sheet's height at the footprint centre, from a robust fit that leaves out the
+        # central box (where an unrecognised magnet top would lift it)
+        _, _, z0, _ = _find_magnet(q, max(6.0, 3 * g.pin), magnet_height if magnet_height > 0 else 1e9, half,
+                                   centred=magnet_height > 0, at_origin=True)
     q = q - np.array([cx, cy, z0])
     if magnet_height > 0:
         near = (np.abs(q[:, 0]) <= half + 0.75) & (np.abs(q[:, 1]) <= half + 0.75) & (q[:, 2] > 0.3 * magnet_height)
