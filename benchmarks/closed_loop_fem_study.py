@@ -63,6 +63,11 @@ VARIANTS = {
                        step="defect"),
     "mlp_defect_f2": dict(model="mlp", V0="plate", reset="each", identify=False, update=None, keep_best=True,
                           step="defect", frames=2),
+    # session 15: the shipped ForwardMLP now predicts with the reversal symmetry (forward "sign", held-out
+    # R2 0.907 >= 0.9, so demo_forward_model() returns it instead of the plate); same settings as
+    # mlp_broyden, whose session-7 runs used an earlier network
+    "mlp_broyden_s15": dict(model="mlp", V0="plate", reset="each", identify=False, update="broyden",
+                            keep_best=True),
 }
 
 
@@ -160,7 +165,10 @@ def main(argv):
                 k, v = item.split(":")
                 given[k] = float(v)
     targets = load_all("data/targets")
-    fwd, desc = demo_forward_model()
+    # the plate itself (not demo_forward_model(), which returns the shipped MLP once its R2 >= 0.9):
+    # the "plate" variants and the plate's open loop keep their meaning
+    from parmslab.feedback import PlateSurrogate
+    fwd, desc = PlateSurrogate(), "PlateSurrogate (linear plate)"
     out = _load()
     if "session6" not in out:          # the runs before keep_best / controller variants
         out["session6"] = dict(conditions=out.get("conditions"), runs=out.get("runs", {}))
