@@ -68,13 +68,21 @@ VARIANTS = {
     # mlp_broyden, whose session-7 runs used an earlier network
     "mlp_broyden_s15": dict(model="mlp", V0="plate", reset="each", identify=False, update="broyden",
                             keep_best=True),
+    # session 15: the nominal FEM seen through the device's nominal drive (feedback.DriveModel: the pixel
+    # states a command reaches in one frame, from a copy of the device's electrical stage), its exact
+    # Jacobian at those states times the drive's, no update
+    "fem_drive": dict(model="fem_drive", V0="plate", reset="each", identify=False, update=None, keep_best=True),
 }
 
 
-def controller(kind, plate):
+def controller(kind, plate, device=None):
     """The controller's forward model for a variant's ``model`` key."""
     if kind == "plate":
         return plate
+    if kind == "fem_drive":
+        from parmslab.feedback import DriveModel
+        from parmslab.fem import FEMForward
+        return DriveModel(FEMForward(n=20, follow=True), device)
     if kind == "fem":
         from parmslab.fem import FEMForward
         return FEMForward(n=20, follow=True)
@@ -199,7 +207,7 @@ def main(argv):
                 t0 = time.time()
                 dev = demo_device(el, unit=1, shape="fem", camera=None)
                 kw = dict(VARIANTS[vn])
-                model = controller(kw.pop("model", "plate"), fwd)
+                model = controller(kw.pop("model", "plate"), fwd, dev)
                 if kw.pop("V0", None) == "plate":
                     kw["V0"] = plate_open_loop(t, dev, fwd)
                 try:

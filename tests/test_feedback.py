@@ -806,3 +806,34 @@ def test_defect_correction_with_a_trained_mlp_uses_its_inverse(small_mlp):
     assert all(rep.satisfied for rep in r.constraints)
     assert len(r.info["defect_rmse_mm"]) == 3
     assert r.final_rmse < 0.75 * r.open_loop_rmse, r.summary()
+
+
+@pytest.mark.parametrize("electronics", ["ideal", "deadband"])
+def test_drive_model_predicts_the_devices_pixel_states_and_chains_the_jacobian(electronics, plate_model):
+    from parmslab.feedback import DriveModel, demo_device, device_offset, model_jacobian, random_voltages
+    from parmslab.scan import progressive
+    dev = demo_device(electronics, unit=1, shape="plate", camera=None)
+    m = DriveModel(plate_model, dev)
+    V = np.clip(random_voltages(1, dev.geometry, seed=5)[0], m.vmin, m.vmax)
+    dev.reset()
+    dev.apply(progressive(V, 3.0, offset=device_offset(dev)))
+    assert np.sqrt(np.mean((m.pixels(V) - dev.state.pixel) ** 2)) < 0.01       # the nominal drive is the unit's
+    assert np.allclose(m.predict(V), plate_model.predict(m.pixels(V)[None])[0])
+    J = m.jacobian(V)
+    assert J.shape == (400, 36) and m.vmin <= V.min() and V.max() <= m.vmax
+    if electronics == "ideal":
+        # independent pixels charge to ~0.72 of the level in one frame: the chain rule's drive factor
+        P = model_jacobian(plate_model, V)
+        f = np.sum(J * P, axis=0) / np.sum(P * P, axis=0)
+        assert np.all((f > 0.6) & (f < 0.85))
+
+
+def test_drive_model_bad_input(plate_model):
+    from parmslab.feedback import DriveModel, demo_device
+    dev = demo_device("ideal", unit=1, shape="plate", camera=None)
+    with pytest.raises(TypeError, match="electrical stage"):
+        DriveModel(plate_model, object())
+    with pytest.raises(ValueError, match="frames must be"):
+        DriveModel(plate_model, dev, frames=0)
+    with pytest.raises(TypeError, match="model must have predict"):
+        DriveModel(object(), dev)

@@ -60,7 +60,7 @@ Layout: :mod:`~parmslab.feedback.loop` (:func:`open_loop`, :func:`closed_loop`),
 :mod:`~parmslab.feedback.steps` (Jacobian, damped least-squares and ratchet steps),
 :mod:`~parmslab.feedback.identification` (:class:`UnitEstimate`, :func:`achievable`),
 :mod:`~parmslab.feedback.drive` (:func:`device_offset`, :func:`level_window`,
-:func:`measure_camera`), :mod:`~parmslab.feedback.result` (:class:`ClosedLoopResult`),
+:func:`measure_camera`, :class:`DriveModel`), :mod:`~parmslab.feedback.result` (:class:`ClosedLoopResult`),
 :mod:`~parmslab.feedback.surrogates` (:class:`PlateSurrogate`) and
 :mod:`~parmslab.feedback.demos` (the notebooks' demos and tables); every name is
 importable from :mod:`parmslab.feedback`.
@@ -70,14 +70,14 @@ from __future__ import annotations
 
 from .demos import (ForwardDemo, InverseStep, closed_loop_demo, closed_loop_table, demo_device, forward_demo,
                     inverse_demo, random_voltages, reference_surface)
-from .drive import DRIVE_MARGIN, device_offset, level_window, measure_camera
+from .drive import DRIVE_MARGIN, DriveModel, device_offset, level_window, measure_camera
 from .identification import Achievable, DeviceResponse, UnitEstimate, achievable, equivalent_voltages
 from .loop import BROYDEN_DELTA, closed_loop, open_loop
 from .result import ClosedLoopResult
 from .steps import _CROSS, _MOVE_TOL, _clip_model, _moves, _ratchet_step, dls_step, model_jacobian
 from .surrogates import Array, PlateSurrogate, Voltages, _predict, demo_forward_model, forward_geometry, plate_influence
 
-__all__ = ["closed_loop", "ClosedLoopResult", "BROYDEN_DELTA", "model_jacobian", "dls_step", "device_offset", "measure_camera",
+__all__ = ["closed_loop", "ClosedLoopResult", "DriveModel", "BROYDEN_DELTA", "model_jacobian", "dls_step", "device_offset", "measure_camera",
            "UnitEstimate", "equivalent_voltages", "DeviceResponse", "Achievable", "achievable", "level_window",
            "closed_loop_demo", "closed_loop_table",
            "PlateSurrogate", "demo_forward_model", "open_loop", "random_voltages", "demo_device",
