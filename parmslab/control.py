@@ -932,10 +932,14 @@ def inverse(
         starting objective (the float32 round-off of the surrogate).
     return_result : bool
         Return the :class:`InverseResult` dataclass instead of the voltage array.
-    symmetry : {None, "none", "mirror", "d4"}
-        The mirror group the objective averages the forward model over
-        (:class:`~parmslab.models.SymmetrisedModule`). None (default): the forward model's own
-        ``symmetry``; when that is "none", the bare network if it is a student distilled with
+    symmetry : {None, "none", "mirror", "d4", "sign", "mirror+sign", "d4+sign"}
+        The symmetry group the objective averages the forward model over
+        (:class:`~parmslab.models.SymmetrisedModule`; "+sign": also the reversal V -> -V). None
+        (default): the forward model's own ``symmetry`` (the shipped model's is "sign" since
+        2026-12-20: a flat target then gives exactly 0 V, and the FEM re-simulation of the optimised
+        voltages improved from 2.51 to 2.10 mm on the 6 library targets, 0.61 to 0.58 mm on 6 held-out
+        samples, at 1.4 x the time: ``benchmarks/bench_resimulation.py``, ``docs/benchmarks/models.md``);
+        when that is "none", the bare network if it is a student distilled with
         its symmetrised teacher's slopes (metadata ``distilled``: ``teacher_symmetry`` and
         ``sobolev > 0``; the shipped model since 2026-12-17: its Jacobian is within 10 % of its
         own d4 average's, against 29 % for the student distilled on values only), else the

@@ -86,10 +86,12 @@ class DriveModel:
     it is the *nominal* drive: measured on the demo unit, it matches the device's pixel
     states to 0.002 V rms (the unit's spread is mechanical).
 
-    Measured on the FEM-shaped device (docs/benchmarks/closed_loop_fem.md, session 15): the
-    nominal FEM (:class:`parmslab.fem.FEMForward`) seen through the drive improves the
-    default loop on the dome and the waves, not on the saddle and the dead-band ridge; the
-    linear plate seen through it does not improve.
+    Measured on the FEM-shaped device (docs/benchmarks/closed_loop_fem.md, session 15, 12 runs):
+    the nominal FEM (:class:`parmslab.fem.FEMForward`) seen through the drive as the controller
+    (no Broyden update) beats the default loop (plate + Broyden) on the dome and the waves
+    (dome 1.51 against 1.65 mm) and on letter P with ideal electronics, and loses on the ridge
+    and on both letters with the dead band. Mean final RMSE: 1.93 against 1.96 mm, at 1.5-3x
+    the wall time. The linear plate seen through the drive is no better than without it.
 
     Parameters
     ----------
