@@ -91,7 +91,10 @@ class DriveModel:
     (no Broyden update) beats the default loop (plate + Broyden) on the dome and the waves
     (dome 1.51 against 1.65 mm) and on letter P with ideal electronics, and loses on the ridge
     and on both letters with the dead band. Mean final RMSE: 1.93 against 1.96 mm, at 1.5-3x
-    the wall time. The linear plate seen through the drive is no better than without it.
+    the wall time. The linear plate seen through the drive corrects no better than without
+    it, but its *open loop* (``closed_loop``'s default ``V0="optimise"`` through this wrapper) asks
+    for levels the pixels reach: on the FEM device it is 20-38 % better on the dome, the wave and
+    the ridge, both electronics (dome 2.40 -> 1.94 mm), and slightly worse on the saddle.
 
     Parameters
     ----------
