@@ -72,6 +72,9 @@ VARIANTS = {
     # states a command reaches in one frame, from a copy of the device's electrical stage), its exact
     # Jacobian at those states times the drive's, no update
     "fem_drive": dict(model="fem_drive", V0="plate", reset="each", identify=False, update=None, keep_best=True),
+    # session 15: the plate seen through the drive for the open loop too (closed_loop's default V0="optimise"
+    # through DriveModel(plate): levels the pixels reach in one frame), corrections Broyden-updated
+    "drive_broyden": dict(model="plate_drive", reset="each", identify=False, update="broyden", keep_best=True),
 }
 
 
@@ -79,6 +82,9 @@ def controller(kind, plate, device=None):
     """The controller's forward model for a variant's ``model`` key."""
     if kind == "plate":
         return plate
+    if kind == "plate_drive":
+        from parmslab.feedback import DriveModel
+        return DriveModel(plate, device)
     if kind == "fem_drive":
         from parmslab.feedback import DriveModel
         from parmslab.fem import FEMForward
