@@ -94,7 +94,9 @@ class DriveModel:
     the wall time. The linear plate seen through the drive corrects no better than without
     it, but its *open loop* (``closed_loop``'s default ``V0="optimise"`` through this wrapper) asks
     for levels the pixels reach: on the FEM device it is 20-38 % better on the dome, the wave and
-    the ridge, both electronics (dome 2.40 -> 1.94 mm), and slightly worse on the saddle.
+    the ridge, both electronics (dome 2.40 -> 1.94 mm), and slightly worse on the saddle; after 3
+    Broyden corrections through it the mean final RMSE is 1.99 mm against the default's 1.96 (the
+    corrections stall at the same level from the better start).
 
     Parameters
     ----------
