@@ -436,7 +436,8 @@ def volts_to_mv(V: np.ndarray, vmin: float = -1.0, vmax: float = 1.0) -> np.ndar
 
 def frame_args(V: np.ndarray, dwell: float, vmin: float = -1.0, vmax: float = 1.0) -> list[str]:
     """Arguments of ``FRAME`` for pixel voltages ``V`` (V) and a row time ``dwell`` (s)."""
-    if not (isinstance(dwell, (int, float)) and math.isfinite(dwell) and 0.001 <= dwell <= 3600):
+    if isinstance(dwell, bool) or not (isinstance(dwell, (int, float, np.integer, np.floating)) and math.isfinite(dwell)
+                                       and 0.001 <= dwell <= 3600):
         raise ValueError(f"dwell must be a row time in [0.001, 3600] s, got {dwell!r}")
     mv = volts_to_mv(V, vmin, vmax)
     return [str(int(round(dwell * 1000)))] + [str(int(x)) for x in mv.ravel()]

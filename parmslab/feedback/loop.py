@@ -283,7 +283,7 @@ def closed_loop(target: ArrayLike, device: Any, forward_model: Any, n_iter: int 
         raise TypeError(f"forward_model must have predict(V_batch), got {type(forward_model).__name__}")
     if not hasattr(device, "apply"):
         raise TypeError(f"device must have apply(V_or_schedule), got {type(device).__name__}")
-    if not (isinstance(dwell, (int, float)) and 0.001 <= dwell <= 3600):
+    if isinstance(dwell, bool) or not (isinstance(dwell, (int, float, np.integer, np.floating)) and 0.001 <= dwell <= 3600):
         raise ValueError(f"dwell must be a row time in [0.001, 3600] s, got {dwell!r}")
     if not (isinstance(settle, (int, float)) and 0 <= settle <= 1e6):
         raise ValueError(f"settle must be in [0, 1e6] s, got {settle!r}")
