@@ -995,6 +995,7 @@ class _torch_single_thread:
 _NETS: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
 
 
+#: = parmslab.models.data.GROUPS (not imported here: parmslab.control loads the models lazily)
 _SYMMETRIES = ("none", "mirror", "d4", "sign", "mirror+sign", "d4+sign")
 
 

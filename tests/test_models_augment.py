@@ -125,3 +125,10 @@ def test_predict_refuses_a_zero_batch_size():
     f = ForwardMLP(geometry=G, n=3, hidden=(8,))
     with pytest.raises(ValueError, match="batch_size must be an int >= 1"):
         f.predict(np.zeros((1, 2, 2)), batch_size=0)
+
+
+def test_the_symmetry_group_names_agree_everywhere():
+    from parmslab import control
+    from parmslab.models import mlp
+    from parmslab.models.data import GROUPS
+    assert mlp.SYMMETRIES == GROUPS == control._SYMMETRIES

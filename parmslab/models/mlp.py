@@ -31,6 +31,7 @@ from numpy.typing import ArrayLike, NDArray
 from torch import nn
 
 from ..geometry import ArrayGeometry
+from .data import GROUPS
 from .metrics import r2_score
 from .training import TrainConfig, TrainingHistory, train_network
 
@@ -51,7 +52,7 @@ _FORMAT_TAG = "parmslab.models"
 FIELDS = ("z", "total", "displacement")
 
 #: Symmetry groups a model can be averaged over (:class:`SymmetrisedModule`).
-SYMMETRIES = ("none", "mirror", "d4", "sign", "mirror+sign", "d4+sign")
+SYMMETRIES = GROUPS          # the groups of models.data.augment_symmetry
 
 #: Hidden sizes of the paper's MLPs (main text, "Machine learning based model-free control").
 PAPER_FORWARD_HIDDEN = (73, 300, 580, 880, 1200)
