@@ -447,7 +447,14 @@ class _NumpyMLP:
         tape = []
         for kind, W, b in self.layers:
             if kind == "lin":
-                a = (W @ a if a.ndim == 1 else a @ W.T) + b
+                if a.ndim == 1:
+                    a = W @ a + b
+                elif a.shape[0] <= 4:
+                    # a few rows (a symmetry group's images): matrix-vector products are about
+                    # twice as fast as one small matrix-matrix product here (memory bound)
+                    a = np.stack([W @ row for row in a]) + b
+                else:
+                    a = a @ W.T + b
             else:
                 h = a
                 if kind == "SiLU":
@@ -490,6 +497,66 @@ class _NumpyMLP:
                 k += 1
         return self.ys[:, None] * T.astype(np.float64)
 
+    def jac_curv_batch(self, X: Array, C: Array) -> tuple[Array, Array]:
+        """Jacobians and output-weighted Hessians at a batch of inputs.
+
+        For each row ``X[g]`` (n_in,) and output weights ``C[g]`` (n_out,): ``J[g] = dy/dx``
+        (n_out, n_in) and ``H[g] = d^2 (C[g] . y) / dx^2`` (n_in, n_in). Linear layers have no
+        second derivative, so for an MLP ``H = sum_l T_l^T diag(s''(z_l) * adj_l) T_l`` over
+        its activations, with ``T_l = dz_l/dx`` (the forward-mode tangents the Jacobian
+        needs anyway) and ``adj_l`` the adjoint of ``C . y`` at the activation's output: the
+        exact Hessian costs one backward pass and a few (n_in x width) products more than J.
+        """
+        X = np.atleast_2d(np.asarray(X, float))
+        G, k = X.shape
+        a = ((X - self.xm) / self.xs).astype(np.float32)               # (G, n_in)
+        T = None                                                        # (width, G, k)
+        saved = []
+        for kind, W, b in self.layers:
+            if kind == "lin":
+                a = a @ W.T + b
+                if T is None:
+                    T = np.repeat((W / self.xs.astype(np.float32)[None, :])[:, None, :], G, axis=1)
+                else:
+                    T = (W @ T.reshape(T.shape[0], -1)).reshape(W.shape[0], G, k)
+            else:
+                z = a
+                if kind == "SiLU":
+                    sg = 1.0 / (1.0 + np.exp(-z))
+                    a = z * sg
+                    d1 = sg * (1.0 + z * (1.0 - sg))
+                    d2 = sg * (1.0 - sg) * (2.0 + z * (1.0 - 2.0 * sg))
+                elif kind == "ReLU":
+                    a = np.maximum(z, 0.0)
+                    d1 = (z > 0).astype(np.float32)
+                    d2 = None
+                else:
+                    a = np.tanh(z)
+                    d1 = 1.0 - a * a
+                    d2 = -2.0 * a * d1
+                saved.append((T, d1, d2))
+                T = d1.T[:, :, None] * T
+        J = np.transpose(T, (1, 0, 2)).astype(np.float64) * self.ys[None, :, None]     # (G, n_out, k)
+        adj = (np.asarray(C, float) * self.ys).astype(np.float32)                     # (G, n_out)
+        H = np.zeros((G, k, k))
+        li = len(saved)
+        for kind, W, _ in reversed(self.layers):
+            if kind == "lin":
+                adj = adj @ W
+            else:
+                li -= 1
+                Tl, d1, d2 = saved[li]
+                if d2 is not None:
+                    Tg = np.ascontiguousarray(np.transpose(Tl, (1, 0, 2)))      # (G, width, k)
+                    H += np.matmul(np.transpose(Tg, (0, 2, 1)), (d2 * adj)[:, :, None] * Tg)
+                adj = adj * d1
+        return J, H
+
+    def jac_curv(self, x: Array, c: Array) -> tuple[Array, Array]:
+        """``(dy/dx, d^2 (c . y)/dx^2)`` at one input (see :meth:`jac_curv_batch`)."""
+        J, H = self.jac_curv_batch(np.asarray(x, float)[None], np.asarray(c, float)[None])
+        return J[0], H[0]
+
 
 class _NumpyEnsemble(_NumpyMLP):
     """The mean of several :class:`_NumpyMLP` (an ensemble's members): same interface."""
@@ -506,6 +573,10 @@ class _NumpyEnsemble(_NumpyMLP):
 
     def jacobian(self, x: Array) -> Array:
         return sum(m.jacobian(x) for m in self.nets) / len(self.nets)
+
+    def jac_curv(self, x: Array, c: Array) -> tuple[Array, Array]:
+        out = [m.jac_curv(x, c) for m in self.nets]
+        return sum(o[0] for o in out) / len(out), sum(o[1] for o in out) / len(out)
 
 
 class _NumpySymmetric(_NumpyMLP):
@@ -552,6 +623,22 @@ class _NumpySymmetric(_NumpyMLP):
         M = net.ys[None, :, None] * np.transpose(T, (1, 0, 2)).astype(np.float64)   # (G, n_out, n_in)
         return self.sym.average_jacobians(M)
 
+    def jac_curv(self, x: Array, c: Array) -> tuple[Array, Array]:
+        """The group average's Jacobian and ``d^2 (c . y)/dx^2`` (the images in one batch)."""
+        G = len(self.ii)
+        X = self.isg * np.asarray(x, float)[self.ii]                 # (G, n_in): g x
+        C = self.osg * np.asarray(c, float)[self.oidx] / G           # c . y = sum_g C[g] . f(g x)
+        if type(self.net) is _NumpyMLP:
+            M, Hg = self.net.jac_curv_batch(X, C)
+        else:
+            out = [self.net.jac_curv(X[g], C[g]) for g in range(G)]
+            M, Hg = np.stack([o[0] for o in out]), np.stack([o[1] for o in out])
+        H = 0.0
+        for g in range(G):                                          # d(g x)/dx: signs, then a permutation
+            Hp = self.isg[g][:, None] * Hg[g] * self.isg[g][None, :]
+            H = H + Hp[self.ji[g]][:, self.ji[g]]
+        return self.sym.average_jacobians(M), H
+
 
 class _NumpyObjective(_Objective):
     """:class:`_Objective` in NumPy (same ``fun``/``jac``/``evaluate``), without torch's per-call overhead."""
@@ -595,6 +682,15 @@ class _NumpyObjective(_Objective):
         if cached is not None and np.array_equal(cached[0], x):
             return self._centre(self.net.jacobian(x, tape=cached[1]))
         return self._centre(self.net.jacobian(x))
+
+    def rjac_curv(self, x: Array, r: Array) -> tuple[Array, Array]:
+        """The residual's Jacobian (as :meth:`rjac`) and the residual-curvature term
+        ``sum_i (2/n) w_i r_i d^2 r_i/dx^2`` of the objective's Hessian at ``x`` (``r`` = the
+        residual there). With a free offset ``sum_i w_i r_i = 0``, so the offset's own second
+        derivative drops out and the network's outputs' Hessians are all that is needed."""
+        x = np.asarray(x, float)
+        J, H = self.net.jac_curv(x, (2.0 / r.size) * self.w * np.asarray(r, float))
+        return self._centre(J), 0.5 * (H + H.T)
 
     def evaluate(self, x: Array) -> tuple[Array, float, float]:
         y, _ = self.net.forward(np.asarray(x, float))
@@ -668,6 +764,9 @@ def _constraint_matrix(shape: tuple[int, int], neighbours: bool) -> Array:
 
 
 _POOLS: list = []
+#: "gn" uses the NumPy networks' exact residual curvature (NL2SOL's model switch); False:
+#: the structured secant estimate of Dennis, Gay and Welsch (the solver before 2026-12-22)
+_EXACT = True
 
 
 def _blas_single_thread():
@@ -750,7 +849,8 @@ def _ldp_qp(H: Array, g: Array, A: Array, b: Array) -> Array:
 
 def _solve_gn(resid, jac, x0: Array, w: Array, lo: float, hi: float, neighbour_limit: float | None,
               margin: float, shape: tuple[int, int], maxiter: int, ftol: float,
-              rtol: float = 5e-4, window: tuple[int, float] = (3, 1e-2)) -> tuple[Array, int, bool, str, int]:
+              rtol: float = 5e-4, window: tuple[int, float] = (3, 1e-2),
+              curv=None) -> tuple[Array, int, bool, str, int]:
     """Constrained Gauss-Newton with a trust region, for ``min mean(w r(x)^2)`` under the box
     and the neighbour limit.
 
@@ -763,6 +863,18 @@ def _solve_gn(resid, jac, x0: Array, w: Array, lo: float, hi: float, neighbour_l
     ``window[0]`` accepted steps together lowered it by less than the fraction ``window[1]``
     (the slow tail of a large-residual target: 1 % of the MSE is 0.5 % of the RMSE, far below
     the surrogate's own error).
+
+    ``curv(x, r) -> (J, S)``, when given, returns the Jacobian together with the *exact*
+    residual-curvature term ``S = sum_i (2/n) w_i r_i d^2 r_i/dx^2`` (the NumPy networks
+    compute it for little more than J) and replaces the secant estimate. Each step uses
+    either Gauss-Newton's model or the exact (Newton's, shifted to positive definite where it
+    is not) one: whichever predicted the previous step's actual decrease better (the model
+    switch of NL2SOL, Dennis, Gay and Welsch 1981), Gauss-Newton's first. Measured on the
+    shipped model: on the saddle Gauss-Newton's model overestimated the decrease by a factor
+    of about 2 even at 0.02 V steps, so its trust region stayed small and it crept (34
+    iterations); the exact model predicts it to 1 % (12 iterations, a lower residual); on
+    small-residual targets (the dome) the exact model alone overshoots and the switch keeps
+    Gauss-Newton's.
     Returns ``(x, iterations, converged, message, jacobians)``.
     """
     k = x0.size
@@ -775,17 +887,21 @@ def _solve_gn(resid, jac, x0: Array, w: Array, lo: float, hi: float, neighbour_l
     f = float(np.mean(w * r * r))
     delta, S, prev, J, H0 = 0.3, np.zeros((k, k)), None, None, None
     hist = [f]                                                   # objective after each accepted step
+    use_full = False                                             # exact model (with ``curv``): start with GN's
     it = jacs = 0
     ok, msg = False, "iteration limit reached"
     while it < maxiter:
         it += 1
         if J is None:
-            J = jac(x)
+            if curv is not None:
+                J, S = curv(x, r)
+            else:
+                J = jac(x)
             jacs += 1
             JW = J.T * w
             H0 = (2.0 / n) * JW @ J
             grad = (2.0 / n) * JW @ r
-            if prev is not None:                                 # structured secant update of S
+            if curv is None and prev is not None:                # structured secant update of S
                 xo, go, Jo = prev
                 st, yv = x - xo, grad - go
                 ys = (2.0 / n) * ((J - Jo).T * w) @ r
@@ -799,11 +915,15 @@ def _solve_gn(resid, jac, x0: Array, w: Array, lo: float, hi: float, neighbour_l
                     S = S + (np.outer(v, yv) + np.outer(yv, v)) / sy - float(v @ st) * np.outer(yv, yv) / sy ** 2
             prev = (x.copy(), grad.copy(), J)
             reg = 1e-6 * np.trace(H0) / k + 1e-12
-        Hm = H0 + S
+        Hm = H0 + S if (curv is None or use_full) else H0
         try:
             np.linalg.cholesky(Hm + reg * I)
-        except np.linalg.LinAlgError:                            # the secant term made it indefinite
-            Hm = H0
+        except np.linalg.LinAlgError:                            # the curvature term made it indefinite
+            if curv is None:
+                Hm = H0
+            else:                                                # shift to definite (Levenberg)
+                lmin = float(np.linalg.eigvalsh(Hm)[0])
+                Hm = Hm + (max(-lmin, 0.0) + 1e-3 * np.trace(H0) / k) * I
         rows, b = [I, -I], [np.minimum(hi - x, delta), np.minimum(x - lo, delta)]
         if D is not None:
             Ax = D @ x
@@ -823,6 +943,13 @@ def _solve_gn(resid, jac, x0: Array, w: Array, lo: float, hi: float, neighbour_l
         rn = resid(x + dx)
         fn = float(np.mean(w * rn * rn))
         rho = (f - fn) / pred
+        if curv is not None:
+            # NL2SOL's model switch: the next step uses whichever model (Gauss-Newton's or the
+            # exact one) predicted this step's actual decrease better
+            lin = float(grad @ dx)
+            p_gn = -(lin + 0.5 * float(dx @ H0 @ dx))
+            p_full = -(lin + 0.5 * float(dx @ (H0 + S) @ dx))
+            use_full = abs((f - fn) - p_full) < abs((f - fn) - p_gn)
         inside = step < 0.9 * delta                          # the model's own step, not the region's
         if rho < 0.25:
             delta = 0.25 * step
@@ -1112,7 +1239,8 @@ def _inverse(target, method, forward, inverse_model, models_dir, vmin, vmax, nei
     info = {}
     if method == "optimise" and solver == "gn":
         xs, it, ok, msg, nj = _solve_gn(obj.resid, obj.rjac, V0.ravel(), w.ravel(), lo, hi, neighbour_limit,
-                                        margin, g.shape, maxiter, ftol)
+                                        margin, g.shape, maxiter, ftol,
+                                        curv=getattr(obj, "rjac_curv", None) if _EXACT else None)
         info["jacobians"] = nj
     elif method == "optimise":
         xs, it, ok, msg = _solve_slsqp(obj, module, V0.ravel(), w, lo, hi,

@@ -317,3 +317,54 @@ def test_inverse_refuses_a_window_outside_the_models_and_non_numeric_bounds():
         inverse(t, "optimise", forward=f, vmin=2.0, vmax=3.0)
     with pytest.raises(TypeError, match="vmin must be a number"):
         inverse(t, "optimise", forward=f, vmin="a")
+
+
+@pytest.mark.parametrize("activation", ["silu", "relu", "tanh"])
+@pytest.mark.parametrize("group", ["none", "sign", "d4+sign"])
+def test_exact_curvature_term_matches_finite_differences(activation, group):
+    """``jac_curv``: d^2 (c . y)/dx^2 of the NumPy network (and of its group average) is the
+    finite-difference derivative of the exact gradient J^T c; J is the plain Jacobian."""
+    from parmslab.control import _numpy_net
+
+    f = ForwardMLP(hidden=(48, 32), activation=activation, seed=21, device="cpu")
+    with torch.no_grad():
+        f.module.y_std.fill_(3.0)
+    f.history = None
+    net = _numpy_net(f, group)
+    rng = np.random.default_rng(22)
+    x, c = rng.uniform(-0.8, 0.8, 36), rng.normal(size=400)
+    J, H = net.jac_curv(x, c)
+    assert np.allclose(J, net.jacobian(x), atol=1e-6 * np.abs(J).max())
+    h = 1e-2
+    grad = lambda v: net.jacobian(v).T @ c  # noqa: E731
+    Hn = np.stack([(grad(x + h * e) - grad(x - h * e)) / (2 * h) for e in np.eye(36)], axis=1)
+    scale = np.abs(Hn).max()
+    if activation == "relu":
+        assert np.abs(H).max() == 0.0          # piecewise linear: no curvature (almost everywhere)
+    else:
+        assert scale > 0 and np.abs(H - Hn).max() < 2e-2 * scale
+        assert np.abs(H - H.T).max() < 1e-5 * scale
+
+
+def test_exact_model_beats_the_secant_model_on_a_large_residual_target():
+    """On the shipped forward model and the saddle (no voltage makes it: a large residual),
+    the exact residual curvature (NL2SOL's switch between it and Gauss-Newton's model) reaches
+    a lower objective than the secant estimate in fewer Jacobians (measured: 12 against 34)."""
+    import parmslab.control as C
+    from parmslab.control import default_models
+    from parmslab.targets import saddle
+
+    fwd, inv = default_models()
+    if fwd is None or inv is None:
+        pytest.skip("no shipped models")
+    t = saddle().grid(G, 20)
+    kw = dict(forward=fwd, inverse_model=inv, return_result=True)
+    exact = inverse(t, "optimise", **kw)
+    old = C._EXACT
+    try:
+        C._EXACT = False
+        secant = inverse(t, "optimise", **kw)
+    finally:
+        C._EXACT = old
+    assert exact.residual_rmse < secant.residual_rmse
+    assert exact.info["jacobians"] < secant.info["jacobians"]
