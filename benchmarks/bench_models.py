@@ -92,16 +92,25 @@ def run() -> str:
     # the variants: solver x the group the objective averages the forward model over
     default_group = _objective_group(fwd, None)
     var_rows = []
-    for solver in ("gn", "slsqp"):
-        for group in dict.fromkeys((default_group, "none", "d4")):
+    import parmslab.control as _control
+    variants = [(solver, group, True) for solver in ("gn", "slsqp")
+                for group in dict.fromkeys((default_group, "none", "d4"))]
+    variants.insert(1, ("gn", default_group, False))      # the secant model (the solver before 2026-12-22)
+    for solver, group, exact in variants:
+        _control._EXACT = exact
+        try:
             res = [timed(t, solver=solver, symmetry=group) for t in targets.values()]
-            ct = np.array([c for _, _, c in res])
-            lib = [r.residual_rmse for (r, _, _), k in zip(res, targets) if not k.startswith("reachable")]
-            rch = [r.residual_rmse for (r, _, _), k in zip(res, targets) if k.startswith("reachable")]
-            tag = " (default)" if (solver, group) == ("gn", default_group) else ""
-            var_rows.append(f"| `solver=\"{solver}\"`, `symmetry=\"{group}\"`{tag} | {np.median(ct) * 1e3:.1f} ms | "
-                            f"{ct.max() * 1e3:.1f} ms | {np.mean(lib):.3f} | {np.mean(rch):.3f} | "
-                            f"{np.median([r.iterations for r, _, _ in res]):.0f} |")
+        finally:
+            _control._EXACT = True
+        ct = np.array([c for _, _, c in res])
+        lib = [r.residual_rmse for (r, _, _), k in zip(res, targets) if not k.startswith("reachable")]
+        rch = [r.residual_rmse for (r, _, _), k in zip(res, targets) if k.startswith("reachable")]
+        tag = " (default)" if (solver, group, exact) == ("gn", default_group, True) else ""
+        if not exact:
+            tag = ", secant residual curvature (before 2026-12-22)"
+        var_rows.append(f"| `solver=\"{solver}\"`, `symmetry=\"{group}\"`{tag} | {np.median(ct) * 1e3:.1f} ms | "
+                        f"{ct.max() * 1e3:.1f} ms | {np.mean(lib):.3f} | {np.mean(rch):.3f} | "
+                        f"{np.median([r.iterations for r, _, _ in res]):.0f} |")
 
     fem_line = "not measured (no dataset with solve times)"
     ds = ROOT / "data" / "dataset"
@@ -136,7 +145,11 @@ def run() -> str:
            "Solvers and objective groups on the same targets (CPU time; mean surrogate RMSE, mm, of the "
            "library targets and of the reachable ones):", "",
            "| variant | median CPU | max CPU | library RMSE | reachable RMSE | median iterations |",
-           "| --- | ---: | ---: | ---: | ---: | ---: |", *var_rows, ""]
+           "| --- | ---: | ---: | ---: | ---: | ---: |", *var_rows, "",
+           "`solver=\"gn\"` uses the exact residual curvature of the NumPy networks with NL2SOL's switch "
+           "between it and Gauss-Newton's model since 2026-12-22 (the secant row: the solver before): "
+           "fewer iterations and lower residuals on the large-residual targets (saddle, letters), more "
+           "iterations on some reachable ones. Its FEM re-simulation: `resimulation.md`.", ""]
     mfile = mdir / "metrics.json"
     if mfile.is_file():
         m = json.loads(mfile.read_text())
