@@ -1082,8 +1082,12 @@ def inverse(
         per objective (d4: 8, about 4 x the time of the bare network here).
     solver : {"gn", "slsqp"}
         ``"optimise"``'s algorithm. ``"gn"`` (default): constrained Gauss-Newton with a trust
-        region and a structured secant term (:func:`_solve_gn`), one exact Jacobian of the
-        surrogate per accepted step; it stops when a step lowers the MSE by less than 0.05 %.
+        region (:func:`_solve_gn`), one exact Jacobian of the surrogate per accepted step; with
+        the NumPy networks (MLPs) also the exact residual curvature, each step taking Gauss-Newton's
+        or the exact model, whichever predicted the last step better (NL2SOL's switch; since
+        2026-12-22: FEM re-simulation of the 6 library targets 2.10 -> 2.02 mm, letter P 3.19 ->
+        2.48 mm, at about 1.3 x the median time); other networks use a structured secant term.
+        It stops when a step lowers the MSE by less than 0.05 %.
         ``"slsqp"``: SciPy's SLSQP in Gauss-Newton-whitened coordinates, restarted every 6
         iterations (the former default). Measured in ``docs/benchmarks/models.md``.
 
