@@ -403,6 +403,27 @@ class _Objective:
         return s.numpy().astype(np.float64), rmse, float(c)
 
 
+def _activate(kind: str, z: Array, second: bool = False):
+    """An activation's value and first derivative at ``z`` (and with ``second`` its second
+    derivative; None where it vanishes)."""
+    d2 = None
+    if kind == "SiLU":
+        sg = 1.0 / (1.0 + np.exp(-z))
+        a = z * sg
+        d1 = sg * (1.0 + z * (1.0 - sg))
+        if second:
+            d2 = sg * (1.0 - sg) * (2.0 + z * (1.0 - 2.0 * sg))
+    elif kind == "ReLU":
+        a = np.maximum(z, 0.0)
+        d1 = (z > 0).astype(z.dtype)
+    else:
+        a = np.tanh(z)
+        d1 = 1.0 - a * a
+        if second:
+            d2 = -2.0 * a * d1
+    return a, d1, d2
+
+
 class _NumpyMLP:
     """A StandardisedMLP's weights as NumPy arrays: value, gradient and Jacobian
     without torch's per-call overhead (a single 36-voltage sample is dominated by it).
@@ -456,17 +477,7 @@ class _NumpyMLP:
                 else:
                     a = a @ W.T + b
             else:
-                h = a
-                if kind == "SiLU":
-                    sg = 1.0 / (1.0 + np.exp(-h))
-                    a = h * sg
-                    d = sg * (1.0 + h * (1.0 - sg))
-                elif kind == "ReLU":
-                    a = np.maximum(h, 0.0)
-                    d = (h > 0).astype(float)
-                else:
-                    a = np.tanh(h)
-                    d = 1.0 - a * a
+                a, d, _ = _activate(kind, a)
                 if keep:
                     tape.append(d)
         return a.astype(np.float64) * self.ys + self.ym, tape
@@ -520,20 +531,7 @@ class _NumpyMLP:
                 else:
                     T = (W @ T.reshape(T.shape[0], -1)).reshape(W.shape[0], G, k)
             else:
-                z = a
-                if kind == "SiLU":
-                    sg = 1.0 / (1.0 + np.exp(-z))
-                    a = z * sg
-                    d1 = sg * (1.0 + z * (1.0 - sg))
-                    d2 = sg * (1.0 - sg) * (2.0 + z * (1.0 - 2.0 * sg))
-                elif kind == "ReLU":
-                    a = np.maximum(z, 0.0)
-                    d1 = (z > 0).astype(np.float32)
-                    d2 = None
-                else:
-                    a = np.tanh(z)
-                    d1 = 1.0 - a * a
-                    d2 = -2.0 * a * d1
+                a, d1, d2 = _activate(kind, a, second=True)
                 saved.append((T, d1, d2))
                 T = d1.T[:, :, None] * T
         J = np.transpose(T, (1, 0, 2)).astype(np.float64) * self.ys[None, :, None]     # (G, n_out, k)
