@@ -36,8 +36,8 @@ from .geometry import ArrayGeometry
 Array = NDArray[np.float64]
 HeightFunction = Callable[[Array, Array], Array]
 
-__all__ = ["Target", "dome", "saddle", "ridge", "wave", "letter", "sequence", "static_targets",
-           "all_targets", "sample", "write_stl", "read_stl", "write_all", "load_all", "main"]
+__all__ = ["Target", "dome", "saddle", "ridge", "wave", "letter", "strokes", "random_target", "sequence",
+           "static_targets", "all_targets", "sample", "write_stl", "read_stl", "write_all", "load_all", "main"]
 
 
 def _pos(name: str, v: Any, allow_zero: bool = False, signed: bool = False) -> float:
@@ -238,6 +238,78 @@ def letter(ch: str = "P", height: float = 6.0, stroke: float = 3.5, size: float 
         d, _ = tree.query(np.column_stack([x.ravel(), y.ravel()]))
         return (h * np.exp(-0.5 * (d / w) ** 2)).reshape(x.shape)
     return Target(f"letter_{ch}", f, f"letter {ch}, strokes {h:g} mm high")
+
+
+def strokes(points: Sequence[Sequence[tuple[float, float]]], height: float = 6.0, stroke: float = 3.5,
+            name: str = "strokes") -> Target:
+    """A raised drawing: a Gaussian ridge along polylines (what a user sketches).
+
+    Parameters
+    ----------
+    points : sequence of polylines
+        Each a sequence of ``(x, y)`` vertices, mm, sheet coordinates (origin at the centre).
+    height : float
+        Height of the strokes, mm (signed: negative for grooves).
+    stroke : float
+        Gaussian half-width of a stroke, mm (> 0).
+    """
+    from scipy.spatial import cKDTree
+    h = _pos("height", height, signed=True)
+    w = _pos("stroke", stroke)
+    lines = [np.asarray(p, float) for p in points]
+    if not lines or any(p.ndim != 2 or p.shape[1] != 2 or len(p) < 1 for p in lines):
+        raise ValueError("points must be a non-empty sequence of polylines of (x, y) vertices in mm")
+    tree = cKDTree(np.vstack([_polyline([tuple(v) for v in p]) for p in lines]))
+
+    def f(x, y):
+        x, y = np.broadcast_arrays(np.asarray(x, float), np.asarray(y, float))
+        d, _ = tree.query(np.column_stack([x.ravel(), y.ravel()]))
+        return (h * np.exp(-0.5 * (d / w) ** 2)).reshape(x.shape)
+    return Target(name, f, f"{len(lines)} strokes, {h:g} mm high")
+
+
+def random_target(rng: np.random.Generator | int | None = None, geometry: ArrayGeometry | None = None) -> Target:
+    """A random design target of the kinds a user asks the sheet for (our choice of families).
+
+    40 %: 1-3 random strokes (straight polylines of 2-3 vertices in the central 40 x 40 mm, or
+    arcs of radius 5-14 mm over 90-300 degrees), 2-9 mm high (a fifth of them grooves),
+    half-width 2.5-5 mm; 12 % each: a dome (+-2-12 mm), a saddle (+-2-9 mm, any angle), a ridge
+    (+-2-9 mm, width 5-16 mm, any angle, offset +-12 mm); 24 %: a wave (amplitude 1-4 mm,
+    wavelength 20-70 mm, any angle and phase). A quarter of them get a second such shape added,
+    scaled by 0.3-0.8. Used to train the inverse on targets no voltage makes exactly (the
+    optimiser's answers as labels); the library targets (:func:`static_targets`) are not drawn
+    from it (the letters P and U in particular are not among the strokes' shapes).
+    """
+    rng = np.random.default_rng(rng)
+
+    def one() -> Target:
+        u = rng.random()
+        if u < 0.4:
+            lines = []
+            for _ in range(int(rng.integers(1, 4))):
+                if rng.random() < 0.35:
+                    cx, cy = rng.uniform(-12, 12, 2)
+                    r, a0 = rng.uniform(5, 14), rng.uniform(0, 360)
+                    a1 = a0 + rng.uniform(90, 300) * rng.choice([-1, 1])
+                    lines.append(_arc(cx, cy, r, a0, a1))
+                else:
+                    lines.append([tuple(p) for p in rng.uniform(-20, 20, (int(rng.integers(2, 4)), 2))])
+            h = rng.uniform(2, 9) * rng.choice([-1, 1], p=[0.2, 0.8])
+            return strokes(lines, h, rng.uniform(2.5, 5))
+        if u < 0.52:
+            return dome(rng.uniform(2, 12) * rng.choice([-1, 1]), geometry)
+        if u < 0.64:
+            return saddle(rng.uniform(2, 9) * rng.choice([-1, 1]), rng.uniform(0, 180), geometry)
+        if u < 0.76:
+            return ridge(rng.uniform(2, 9) * rng.choice([-1, 1]), rng.uniform(5, 16), rng.uniform(0, 180),
+                         rng.uniform(-12, 12))
+        return wave(rng.uniform(1, 4), rng.uniform(20, 70), rng.uniform(0, 180), rng.uniform(0, 360))
+
+    a = one()
+    if rng.random() >= 0.25:
+        return Target("random", a.func, a.description)
+    b, k = one(), rng.uniform(0.3, 0.8)
+    return Target("random", lambda x, y: a.func(x, y) + k * b.func(x, y), f"{a.description} + {k:.2f} x {b.description}")
 
 
 def _renamed(t: Target, name: str) -> Target:

@@ -171,6 +171,7 @@ def cmd_train(args) -> int:
     inv.save(out / f"inverse{suffix}.pt", **meta)
     # a distillation teacher kept from the former forward model belongs to it, not to this one
     (out / f"forward_teacher{suffix}.pt").unlink(missing_ok=True)
+    (out / f"inverse_base{suffix}.pt").unlink(missing_ok=True)      # likewise a design fine-tune's start
     (out / f"metrics{suffix}.json").write_text(json.dumps(results, indent=2, default=str) + "\n")
     if args.readme:
         _write_readme(out, results, fwd, inv, suffix)
@@ -374,7 +375,9 @@ Remake (CPU, about the training time above; single-threaded torch, `nice` on a s
 `--max-files` keeps the training set to the files above while the dataset grows; a `rescore` line
 sets the prediction symmetry after training, which `train` itself now does by default; a `distill`
 line replaces the forward ensemble by one network trained on the FEM samples and on the
-symmetrised ensemble's labels, keeping the ensemble as `forward_teacher.pt`):
+symmetrised ensemble's labels, keeping the ensemble as `forward_teacher.pt`; a `design` line
+fine-tunes the inverse on the FEM samples and on the optimiser's voltages for random design
+targets, keeping the network it started from as `inverse_base.pt`):
 
 ```sh
 {remake}
@@ -588,22 +591,44 @@ def cmd_rescore(args) -> int:
     return 0
 
 
+def _keep_original(d: Path, what: str, keep: str, marker: str, made: str) -> Path:
+    """``d / keep``: the shipped ``what`` model a run starts from, copied there on the first run
+    (a later run starts from it again, not from its own earlier result)."""
+    from .mlp import load_model
+    path = d / keep
+    if not path.is_file():
+        if marker in load_model(d / f"{what}.pt").metadata:
+            raise SystemExit(f"{d / f'{what}.pt'} is already {made} and {path} is missing")
+        shutil.copyfile(d / f"{what}.pt", path)
+    return path
+
+
+def _inherit(dst, src) -> None:
+    """Copy the shipped-pair metadata (provisional flag, note, training command, augmentation)
+    from the model ``dst`` replaces."""
+    for k in ("provisional", "note", "command", "augment"):
+        if k in src.metadata:
+            dst.metadata[k] = src.metadata[k]
+
+
+def _chain_replace(res: dict, word: str, cmd: str, before: dict, ev: dict) -> None:
+    """Append this run to the remake chain; earlier lines of the same subcommand ``word`` (which
+    this run supersedes) move to ``superseded``."""
+    old = [r for r in res.get("rescored", []) if f" {word} " in f" {r['command']} "]
+    res["rescored"] = [r for r in res.get("rescored", []) if r not in old]
+    res.setdefault("superseded", []).extend(old)
+    res["rescored"].append({"command": cmd, "before": before, "after": ev})
+
+
 def cmd_distill(args) -> int:
     """Replace the shipped forward model by one network trained on its (symmetrised) labels."""
-    import shutil
-
     from .data import augmented_split
     from .distill import distill_forward
     from .mlp import load_model
     from .study import evaluate
 
     d, mpath, res, data = _shipped(args, "distill")
-    teacher_path = d / "forward_teacher.pt"
-    if not teacher_path.is_file():
-        fwd0 = load_model(d / "forward.pt")
-        if "distilled" in fwd0.metadata:
-            raise SystemExit(f"{d / 'forward.pt'} is already a distilled student and {teacher_path} is missing")
-        shutil.copyfile(d / "forward.pt", teacher_path)
+    teacher_path = _keep_original(d, "forward", "forward_teacher.pt", "distilled", "a distilled student")
     teacher = load_model(teacher_path, device="cpu")
     teacher.symmetry = args.teacher_symmetry
     te = np.asarray(res["test_indices"], dtype=int)
@@ -624,24 +649,78 @@ def cmd_distill(args) -> int:
     before = res["evaluation"]
     ev = evaluate(student, data.V[te], data.U[te], inv).as_dict()
     cmd = _command(args)
-    for k in ("provisional", "note", "command", "augment"):
-        if k in teacher.metadata:
-            student.metadata[k] = teacher.metadata[k]
+    _inherit(student, teacher)
     student.metadata["n_train"] = teacher.metadata.get("n_train")
     student.metadata["test_metrics"] = ev
     student.save(d / "forward.pt")
     res["evaluation"] = ev
     res["distilled"] = {**student.metadata["distilled"], "teacher_file": str(teacher_path)}
     # a new distillation replaces the former student: its line leaves the remake chain
-    old = [r for r in res.get("rescored", []) if " distill " in f" {r['command']} "]
-    res["rescored"] = [r for r in res.get("rescored", []) if r not in old]
-    res.setdefault("superseded", []).extend(old)
-    res["rescored"].append({"command": cmd, "before": before, "after": ev})
+    _chain_replace(res, "distill", cmd, before, ev)
     res["symmetry"] = {**(res.get("symmetry") or {}), "forward": student.symmetry}
     mpath.write_text(json.dumps(res, indent=2, default=str) + "\n")
     _drop_checkpoints(d / ".checkpoints", "forward_student.ckpt")
     if args.readme:
         _write_readme(d, res, student, inv, "")
+    print(json.dumps({"before": before, "after": ev}, indent=2))
+    return 0
+
+
+def cmd_design(args) -> int:
+    """Fine-tune the shipped inverse on the FEM samples and on the optimiser's answers to random
+    design targets (:mod:`.design`); the network it starts from is kept as ``inverse_base.pt``."""
+    from .data import load_fem_data
+    from .design import design_labels, finetune_inverse
+    from .mlp import load_model
+    from .study import evaluate
+
+    d, mpath, res, data = _shipped(args, "fine-tune the inverse")
+    for k, v in (("--targets", args.targets), ("--workers", args.workers), ("--max-epochs", args.max_epochs),
+                 ("--patience", args.patience)):
+        if v < 1:
+            raise SystemExit(f"{k} must be >= 1, got {v}")
+    base_path = _keep_original(d, "inverse", "inverse_base.pt", "design", "fine-tuned on design targets")
+    ck = d / ".checkpoints"
+    Z, V, R = design_labels(d / "forward.pt", base_path, args.targets, args.seed, workers=args.workers,
+                            checkpoint_dir=ck / "design", progress=not args.no_progress)
+    te = np.asarray(res["test_indices"], dtype=int)
+    tr = np.setdiff1d(np.arange(len(data)), te)
+    base = load_model(base_path, device="cpu")
+    n_fem = base.metadata.get("n_train")
+    J = None
+    if args.sobolev > 0:
+        files = [Path(args.root) / f["file"] for f in res["dataset"]["files"]]
+        J = load_fem_data(files, jacobians=True).J
+        J = None if J is None else J[tr]
+    S = data.surface(base.field)
+    prov = {**(base.metadata.get("dataset") or {}),
+            "design": {"targets": int(args.targets), "seed": int(args.seed), "generator": "parmslab.targets.random_target",
+                       "labels": "inverse(target, 'optimise') through forward.pt, warm start inverse_base.pt",
+                       "label_rmse_median_mm": float(np.median(R))}}
+    inv = finetune_inverse(base, data.V[tr], S[tr], V, Z, fem_J=J, augment=res.get("augment", "d4"),
+                           sobolev=args.sobolev, max_epochs=args.max_epochs, lr=args.lr, patience=args.patience,
+                           seed=args.split_seed, progress=not args.no_progress,
+                           checkpoint=ck / "inverse_design.ckpt", dataset=prov)
+    fwd = load_model(d / "forward.pt")
+    before = res["evaluation"]
+    ev = evaluate(fwd, data.V[te], data.U[te], inv).as_dict()
+    cmd = _command(args)
+    _inherit(inv, base)
+    inv.metadata["n_train_augmented"] = inv.metadata.get("n_train")   # rows fitted (mirror images, design)
+    inv.metadata["n_train"] = n_fem                                    # FEM samples, as ``train`` counts them
+    inv.metadata["design"] = prov["design"]
+    inv.metadata["test_metrics"] = ev
+    inv.save(d / "inverse.pt")
+    fwd.metadata["test_metrics"] = ev
+    fwd.save(d / "forward.pt")
+    res["evaluation"] = ev
+    res["design"] = {**prov["design"], "base_file": str(base_path), "epochs": int(inv.history.epochs),
+                     "seconds": float(inv.history.seconds)}
+    _chain_replace(res, "design", cmd, before, ev)
+    mpath.write_text(json.dumps(res, indent=2, default=str) + "\n")
+    _drop_checkpoints(ck, "inverse_design.ckpt")
+    if args.readme:
+        _write_readme(d, res, fwd, inv, "")
     print(json.dumps({"before": before, "after": ev}, indent=2))
     return 0
 
@@ -815,6 +894,23 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--readme", action=argparse.BooleanOptionalAction, default=True)
     p.set_defaults(func=cmd_distill)
+    p = sub.add_parser("design", help="fine-tune the shipped inverse on the FEM samples and on the optimiser's "
+                                      "voltages for random design targets (strokes, domes, saddles, ridges, "
+                                      "waves); the starting network is kept as inverse_base.pt")
+    p.add_argument("--models", default="data/models")
+    p.add_argument("--root", default=".", help="where the dataset paths of metrics.json are relative to")
+    p.add_argument("--targets", type=int, default=8000, help="random design targets labelled by the optimiser")
+    p.add_argument("--seed", type=int, default=1, help="their seed (target i: random_target(seed * 10^6 + i))")
+    p.add_argument("--workers", type=int, default=2, help="labelling processes")
+    p.add_argument("--sobolev", type=float, default=1.0, help="weight of the FEM Jacobians' loss (0: values only)")
+    p.add_argument("--max-epochs", type=int, default=40)
+    p.add_argument("--patience", type=int, default=15)
+    p.add_argument("--lr", type=float, default=3e-4)
+    p.add_argument("--split-seed", type=int, default=0, help="the early-stopping split's seed")
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--readme", action=argparse.BooleanOptionalAction, default=True)
+    p.set_defaults(func=cmd_design)
     p = sub.add_parser("study", help="R2/MSE against training-set size")
     _common(p)
     p.add_argument("--out", default="docs/models_study.json")
