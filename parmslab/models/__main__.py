@@ -306,6 +306,15 @@ def _write_readme(out: Path, res: dict, fwd, inv, suffix: str) -> None:
         extra += (f" Sobolev training (weight {ds['sobolev']['weight']}, models: {', '.join(ds['sobolev'].get('models', []))}): "
                   "the network's directional derivatives are fitted to the FEM's exact ones as well as its values "
                   "(see notebook 05).")
+    dz = res.get("design")
+    if isinstance(dz, dict):
+        extra += (f" The inverse was then fine-tuned (`design`, {dz.get('epochs', '?')} epochs, "
+                  f"{float(dz.get('seconds', 0)):.0f} s: the table's figures for it) from `inverse_base.pt` on all the "
+                  f"FEM training samples (those with a Jacobian under the Sobolev loss) and on {dz['targets']} random "
+                  "design targets (`parmslab.targets.random_target`: strokes, "
+                  "domes, saddles, ridges, waves; not the library targets) labelled with the optimiser's voltages "
+                  f"(median residual {float(dz.get('label_rmse_median_mm', float('nan'))):.2f} mm through the "
+                  "forward model): it answers unreachable targets as the optimiser would (notebook 05).")
     sy = res.get("symmetry")
     if isinstance(sy, dict):
         extra += (f" Predictions are averaged over the sheet's symmetry group (`SymmetrisedModule`; mirrors, and "
