@@ -1084,7 +1084,8 @@ def inverse(
         the NumPy networks (MLPs) also the exact residual curvature, each step taking Gauss-Newton's
         or the exact model, whichever predicted the last step better (NL2SOL's switch; since
         2026-12-22: FEM re-simulation of the 6 library targets 2.10 -> 2.02 mm, letter P 3.19 ->
-        2.48 mm, at about 1.3 x the median time); other networks use a structured secant term.
+        2.48 mm, warm-started from the FEM-trained inverse, at 1.2-1.3 x the median time; the
+        secant row of ``docs/benchmarks/models.md``); other networks use a structured secant term.
         It stops when a step lowers the MSE by less than 0.05 %.
         ``"slsqp"``: SciPy's SLSQP in Gauss-Newton-whitened coordinates, restarted every 6
         iterations (the former default). Measured in ``docs/benchmarks/models.md``.
