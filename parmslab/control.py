@@ -508,17 +508,10 @@ class _NumpyMLP:
                 k += 1
         return self.ys[:, None] * T.astype(np.float64)
 
-    def jac_curv_batch(self, X: Array, C: Array) -> tuple[Array, Array]:
-        """Jacobians and output-weighted Hessians at a batch of inputs.
-
-        For each row ``X[g]`` (n_in,) and output weights ``C[g]`` (n_out,): ``J[g] = dy/dx``
-        (n_out, n_in) and ``H[g] = d^2 (C[g] . y) / dx^2`` (n_in, n_in). Linear layers have no
-        second derivative, so for an MLP ``H = sum_l T_l^T diag(s''(z_l) * adj_l) T_l`` over
-        its activations, with ``T_l = dz_l/dx`` (the forward-mode tangents the Jacobian
-        needs anyway) and ``adj_l`` the adjoint of ``C . y`` at the activation's output: the
-        exact Hessian costs one backward pass and a few (n_in x width) products more than J.
-        """
-        X = np.atleast_2d(np.asarray(X, float))
+    def _tangent_pass(self, X: Array, second: bool = False) -> tuple[Array, list]:
+        """The Jacobians ``(G, n_out, n_in)`` at a batch of inputs ``X`` (G, n_in) in one forward-mode
+        pass ((width, G * n_in) products instead of G (width, n_in) ones), and per activation
+        ``(T, s', s'')``: the tangents of its input and its derivatives there (with ``second``)."""
         G, k = X.shape
         a = ((X - self.xm) / self.xs).astype(np.float32)               # (G, n_in)
         T = None                                                        # (width, G, k)
@@ -531,10 +524,24 @@ class _NumpyMLP:
                 else:
                     T = (W @ T.reshape(T.shape[0], -1)).reshape(W.shape[0], G, k)
             else:
-                a, d1, d2 = _activate(kind, a, second=True)
+                a, d1, d2 = _activate(kind, a, second=second)
                 saved.append((T, d1, d2))
                 T = d1.T[:, :, None] * T
-        J = np.transpose(T, (1, 0, 2)).astype(np.float64) * self.ys[None, :, None]     # (G, n_out, k)
+        return np.transpose(T, (1, 0, 2)).astype(np.float64) * self.ys[None, :, None], saved
+
+    def jac_curv_batch(self, X: Array, C: Array) -> tuple[Array, Array]:
+        """Jacobians and output-weighted Hessians at a batch of inputs.
+
+        For each row ``X[g]`` (n_in,) and output weights ``C[g]`` (n_out,): ``J[g] = dy/dx``
+        (n_out, n_in) and ``H[g] = d^2 (C[g] . y) / dx^2`` (n_in, n_in). Linear layers have no
+        second derivative, so for an MLP ``H = sum_l T_l^T diag(s''(z_l) * adj_l) T_l`` over
+        its activations, with ``T_l = dz_l/dx`` (the forward-mode tangents the Jacobian
+        needs anyway) and ``adj_l`` the adjoint of ``C . y`` at the activation's output: the
+        exact Hessian costs one backward pass and a few (n_in x width) products more than J.
+        """
+        X = np.atleast_2d(np.asarray(X, float))
+        G, k = X.shape
+        J, saved = self._tangent_pass(X, second=True)
         adj = (np.asarray(C, float) * self.ys).astype(np.float32)                     # (G, n_out)
         H = np.zeros((G, k, k))
         li = len(saved)
@@ -606,19 +613,7 @@ class _NumpySymmetric(_NumpyMLP):
             return self.sym.jacobian(net.jacobian, x)
         # the G images' Jacobians in one pass: (width, G * n_in) products instead of G (width, n_in)
         X = self.isg * np.asarray(x, float)[self.ii]                 # (G, n_in): g x
-        G, k = X.shape
-        _, tape = net.forward(X, keep=True)
-        T, li = None, 0
-        for kind, W, _ in net.layers:
-            if kind == "lin":
-                if T is None:
-                    T = np.repeat((W / net.xs.astype(np.float32)[None, :])[:, None, :], G, axis=1)
-                else:
-                    T = (W @ T.reshape(T.shape[0], -1)).reshape(W.shape[0], G, k)
-            else:
-                T = tape[li].T[:, :, None] * T
-                li += 1
-        M = net.ys[None, :, None] * np.transpose(T, (1, 0, 2)).astype(np.float64)   # (G, n_out, n_in)
+        M, _ = net._tangent_pass(X)                                  # (G, n_out, n_in)
         return self.sym.average_jacobians(M)
 
     def jac_curv(self, x: Array, c: Array) -> tuple[Array, Array]:
