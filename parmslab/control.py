@@ -843,7 +843,7 @@ def _ldp_qp(H: Array, g: Array, A: Array, b: Array) -> Array:
 def _solve_gn(resid, jac, x0: Array, w: Array, lo: float, hi: float, neighbour_limit: float | None,
               margin: float, shape: tuple[int, int], maxiter: int, ftol: float,
               rtol: float = 5e-4, window: tuple[int, float] = (3, 1e-2),
-              curv=None) -> tuple[Array, int, bool, str, int]:
+              curv=None, atol: float = 0.0) -> tuple[Array, int, bool, str, int]:
     """Constrained Gauss-Newton with a trust region, for ``min mean(w r(x)^2)`` under the box
     and the neighbour limit.
 
@@ -855,7 +855,8 @@ def _solve_gn(resid, jac, x0: Array, w: Array, lo: float, hi: float, neighbour_l
     not shorten lowers the objective by less than ``max(ftol, rtol * f)``, or when the last
     ``window[0]`` accepted steps together lowered it by less than the fraction ``window[1]``
     (the slow tail of a large-residual target: 1 % of the MSE is 0.5 % of the RMSE, far below
-    the surrogate's own error).
+    the surrogate's own error), or when the weighted RMSE ``sqrt(f)`` is at most ``atol`` (a
+    target made to that tolerance; also checked at ``x0``).
 
     ``curv(x, r) -> (J, S)``, when given, returns the Jacobian together with the *exact*
     residual-curvature term ``S = sum_i (2/n) w_i r_i d^2 r_i/dx^2`` (the NumPy networks
@@ -883,6 +884,9 @@ def _solve_gn(resid, jac, x0: Array, w: Array, lo: float, hi: float, neighbour_l
     use_full = False                                             # exact model (with ``curv``): start with GN's
     it = jacs = 0
     ok, msg = False, "iteration limit reached"
+    atol2 = float(atol) ** 2
+    if f <= atol2:
+        return x, 0, True, f"converged (RMSE at most atol = {atol:g} at the start)", 0
     while it < maxiter:
         it += 1
         if J is None:
@@ -952,6 +956,9 @@ def _solve_gn(resid, jac, x0: Array, w: Array, lo: float, hi: float, neighbour_l
             small = f - fn <= max(ftol, rtol * f) and inside
             x, r, f, J = x + dx, rn, fn, None
             hist.append(f)
+            if f <= atol2:
+                ok, msg = True, f"converged (RMSE at most atol = {atol:g})"
+                break
             if small:
                 ok, msg = True, "converged (relative decrease below rtol)"
                 break
@@ -967,15 +974,18 @@ def _solve_gn(resid, jac, x0: Array, w: Array, lo: float, hi: float, neighbour_l
 
 def _solve_slsqp(obj: "_Objective", module, x0: Array, w: Array, lo: float, hi: float,
                  neighbour_limit: float | None, margin: float, shape: tuple[int, int],
-                 maxiter: int, ftol: float, inner: int = 6) -> tuple[Array, int, bool, str]:
+                 maxiter: int, ftol: float, inner: int = 6, atol: float = 0.0) -> tuple[Array, int, bool, str]:
     """Whitened SLSQP restarted from its own result with a fresh Gauss-Newton whitening.
 
     Short inner runs (``inner`` iterations) re-linearise often, so a poor warm start
-    far from the optimum costs a few cheap restarts instead of many BFGS updates.
+    far from the optimum costs a few cheap restarts instead of many BFGS updates. Stops
+    between runs once the RMSE is at most ``atol``.
     """
     x, total, ok, msg = x0, 0, False, ""
     f = obj.fun(x0)
     while total < maxiter:
+        if f <= atol ** 2:
+            return x, total, True, f"converged (RMSE at most atol = {atol:g})"
         n = min(inner, maxiter - total)
         xn, it, ok, msg = _slsqp_whitened(obj, module, x, w, lo, hi, neighbour_limit, margin, shape, n, ftol)
         total += max(it, 1)
@@ -1010,6 +1020,7 @@ def inverse(
     return_result: bool = False,
     symmetry: str | None = None,
     solver: str = "gn",
+    atol: float | None = None,
 ):
     """Pixel voltages that make a target surface.
 
@@ -1052,6 +1063,15 @@ def inverse(
         starting objective (the float32 round-off of the surrogate).
     return_result : bool
         Return the :class:`InverseResult` dataclass instead of the voltage array.
+    atol : float, optional
+        Surface RMSE (weighted, mm) at which ``"optimise"`` stops: the target counts as made.
+        Default: ``min(0.01 mm, 5e-4 x the target's height range)`` (0.01 mm for the 20 mm
+        targets of the library: a tenth of the depth camera's noise on the 20 x 20 grid, a
+        hundredth of the surrogate's own error against the FEM). Below it only the voltage
+        combinations the sheet barely shows are left (singular values of dz/dV down to 0.24 mm/V on
+        the grid: an RMSE of 0.01 mm along them is a change of about 1 V), and the solver crept
+        there for 10-25 iterations on reachable targets (measured 2026-12-23 on 20 targets made by
+        the shipped forward model: median 24.4 -> 16.6 ms, max 82 -> 57 ms). 0: run to ``ftol``.
     symmetry : {None, "none", "mirror", "d4", "sign", "mirror+sign", "d4+sign"}
         The symmetry group the objective averages the forward model over
         (:class:`~parmslab.models.SymmetrisedModule`; "+sign": also the reversal V -> -V). None
@@ -1093,9 +1113,13 @@ def inverse(
     """
     if solver not in _SOLVERS:
         raise ValueError(f"solver must be one of {_SOLVERS}, got {solver!r}")
+    if atol is not None and (isinstance(atol, bool) or not isinstance(atol, (int, float, np.integer, np.floating))
+                             or not (np.isfinite(atol) and atol >= 0)):
+        raise ValueError(f"atol must be a surface RMSE >= 0 (mm) or None, got {atol!r}")
     with _blas_single_thread(), _torch_single_thread():
         return _inverse(target, method, forward, inverse_model, models_dir, vmin, vmax, neighbour_limit,
-                        margin, weights, free_offset, warm_start, maxiter, ftol, return_result, symmetry, solver)
+                        margin, weights, free_offset, warm_start, maxiter, ftol, return_result, symmetry, solver,
+                        None if atol is None else float(atol))
 
 
 _SOLVERS = ("gn", "slsqp")
@@ -1170,7 +1194,8 @@ def _numpy_net(forward, group: str | None = None) -> "_NumpyMLP | None":
 
 
 def _inverse(target, method, forward, inverse_model, models_dir, vmin, vmax, neighbour_limit, margin,
-             weights, free_offset, warm_start, maxiter, ftol, return_result, symmetry=None, solver="gn"):
+             weights, free_offset, warm_start, maxiter, ftol, return_result, symmetry=None, solver="gn",
+             atol=None):
     t0 = time.perf_counter()
     if not isinstance(method, str) or method.lower() not in _METHODS:
         raise ValueError(f"method must be 'mlp' or 'optimise', got {method!r}")
@@ -1205,6 +1230,9 @@ def _inverse(target, method, forward, inverse_model, models_dir, vmin, vmax, nei
     n = forward.n
     t = _target_z(target, n)
     w = _weights(weights, n)
+    if atol is None:                # a hundredth of a millimetre, tighter for a low target
+        seen = t[w > 0]
+        atol = min(0.01, 5e-4 * float(seen.max() - seen.min()))
     lo, hi = max(vmin, forward.vmin), min(vmax, forward.vmax)
     proj = functools.partial(project_voltages, vmin=lo, vmax=hi, neighbour_limit=neighbour_limit, margin=margin)
 
@@ -1238,11 +1266,11 @@ def _inverse(target, method, forward, inverse_model, models_dir, vmin, vmax, nei
     if method == "optimise" and solver == "gn":
         xs, it, ok, msg, nj = _solve_gn(obj.resid, obj.rjac, V0.ravel(), w.ravel(), lo, hi, neighbour_limit,
                                         margin, g.shape, maxiter, ftol,
-                                        curv=getattr(obj, "rjac_curv", None) if _EXACT else None)
+                                        curv=getattr(obj, "rjac_curv", None) if _EXACT else None, atol=atol)
         info["jacobians"] = nj
     elif method == "optimise":
         xs, it, ok, msg = _solve_slsqp(obj, module, V0.ravel(), w, lo, hi,
-                                       neighbour_limit, margin, g.shape, maxiter, ftol)
+                                       neighbour_limit, margin, g.shape, maxiter, ftol, atol=atol)
     if method == "optimise":
         xs = np.clip(xs, lo, hi)               # remove round-off infeasibility
         if neighbour_limit is not None and np.abs(_difference_matrix(g.shape) @ xs).max(initial=0.0) \

@@ -368,3 +368,24 @@ def test_exact_model_beats_the_secant_model_on_a_large_residual_target():
         C._EXACT = old
     assert exact.residual_rmse < secant.residual_rmse
     assert exact.info["jacobians"] < secant.info["jacobians"]
+
+
+def test_atol_stops_a_reachable_target_once_it_is_made():
+    """The default stops at min(0.01 mm, 5e-4 x the height range); atol=0 runs to ftol."""
+    f10 = random_forward(21)
+    with torch.no_grad():
+        f10.module.y_std.fill_(30.0)                             # targets of several mm
+    rng = np.random.default_rng(22)
+    for _ in range(3):
+        Vt = project_voltages(rng.uniform(-0.9, 0.9, (6, 6)))
+        t = f10.predict(Vt)
+        tol = min(0.01, 5e-4 * float(t.max() - t.min()))
+        d = inverse(t, "optimise", forward=f10, warm_start="zeros", return_result=True)
+        z = inverse(t, "optimise", forward=f10, warm_start="zeros", atol=0, return_result=True)
+        loose = inverse(t, "optimise", forward=f10, warm_start="zeros", atol=0.2, return_result=True)
+        assert d.residual_rmse <= tol and "atol" in d.message, d.message
+        assert z.residual_rmse < 0.1 * tol and z.iterations >= d.iterations
+        assert loose.residual_rmse <= 0.2 and loose.iterations <= d.iterations
+    for bad in (-1.0, float("nan"), "0.01", True):
+        with pytest.raises(ValueError, match="atol must be"):
+            inverse(t, "optimise", forward=f10, atol=bad)
