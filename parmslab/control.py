@@ -21,6 +21,7 @@ Sections: constraints (``neighbour_pairs``, ``check_constraints``,
 from __future__ import annotations
 
 import functools
+import math
 import os
 import time
 import warnings
@@ -876,7 +877,9 @@ def _solve_gn(resid, jac, x0: Array, w: Array, lo: float, hi: float, neighbour_l
     ``window[0]`` accepted steps together lowered it by less than the fraction ``window[1]``
     (the slow tail of a large-residual target: 1 % of the MSE is 0.5 % of the RMSE, far below
     the surrogate's own error), or when the weighted RMSE ``sqrt(f)`` is at most ``atol`` (a
-    target made to that tolerance; also checked at ``x0``).
+    target made to that tolerance; also checked at ``x0``), or when those steps together lowered
+    the RMSE by less than ``atol`` (measured 2026-12-23 on 40 held-out FEM surfaces through the
+    shipped pair: 13.5 -> 9.0 Jacobians per target, final RMSE 0.210 -> 0.213 mm).
 
     ``curv(x, r) -> (J, S)``, when given, returns the Jacobian together with the *exact*
     residual-curvature term ``S = sum_i (2/n) w_i r_i d^2 r_i/dx^2`` (the NumPy networks
@@ -986,6 +989,9 @@ def _solve_gn(resid, jac, x0: Array, w: Array, lo: float, hi: float, neighbour_l
             if len(hist) > m and hist[-1 - m] - f <= wt * hist[-1 - m]:
                 ok, msg = True, f"converged (less than {wt:.0%} decrease over the last {m} steps)"
                 break
+            if atol > 0 and len(hist) > m and math.sqrt(hist[-1 - m]) - math.sqrt(f) <= atol:
+                ok, msg = True, f"converged (the RMSE fell by less than atol = {atol:g} over the last {m} steps)"
+                break
         elif delta < 1e-5:
             ok, msg = True, "trust region collapsed (stationary point)"
             break
@@ -1091,7 +1097,10 @@ def inverse(
         combinations the sheet barely shows are left (singular values of dz/dV down to 0.24 mm/V on
         the grid: an RMSE of 0.01 mm along them is a change of about 1 V), and the solver crept
         there for 10-25 iterations on reachable targets (measured 2026-12-23 on 20 targets made by
-        the shipped forward model: median 24.4 -> 16.6 ms, max 82 -> 57 ms). 0: run to ``ftol``.
+        the shipped forward model: median 24.4 -> 16.6 ms, max 82 -> 57 ms). The solver also stops
+        when its last 3 accepted steps together lowered the RMSE by less than ``atol`` (held-out
+        FEM surfaces, which the surrogate cannot make exactly: 13.5 -> 9.0 Jacobians, final RMSE
+        +0.003 mm on average). 0: run to ``ftol``.
     symmetry : {None, "none", "mirror", "d4", "sign", "mirror+sign", "d4+sign"}
         The symmetry group the objective averages the forward model over
         (:class:`~parmslab.models.SymmetrisedModule`; "+sign": also the reversal V -> -V). None
