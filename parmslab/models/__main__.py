@@ -685,7 +685,7 @@ def cmd_design(args) -> int:
 
     d, mpath, res, data = _shipped(args, "fine-tune the inverse")
     for k, v in (("--targets", args.targets), ("--workers", args.workers), ("--max-epochs", args.max_epochs),
-                 ("--patience", args.patience)):
+                 ("--patience", args.patience), ("--fem-weight", args.fem_weight)):
         if v < 1:
             raise SystemExit(f"{k} must be >= 1, got {v}")
     base_path = _keep_original(d, "inverse", "inverse_base.pt", "design", "fine-tuned on design targets")
@@ -705,10 +705,10 @@ def cmd_design(args) -> int:
     prov = {**(base.metadata.get("dataset") or {}),
             "design": {"targets": int(args.targets), "seed": int(args.seed), "generator": "parmslab.targets.random_target",
                        "labels": "inverse(target, 'optimise') through forward.pt, warm start inverse_base.pt",
-                       "label_rmse_median_mm": float(np.median(R))}}
+                       "label_rmse_median_mm": float(np.median(R)), "fem_weight": int(args.fem_weight)}}
     inv = finetune_inverse(base, data.V[tr], S[tr], V, Z, fem_J=J, augment=res.get("augment", "d4"),
                            sobolev=args.sobolev, max_epochs=args.max_epochs, lr=args.lr, patience=args.patience,
-                           seed=args.split_seed, progress=not args.no_progress,
+                           seed=args.split_seed, fem_weight=args.fem_weight, progress=not args.no_progress,
                            checkpoint=ck / "inverse_design.ckpt", dataset=prov)
     fwd = load_model(d / "forward.pt")
     before = res["evaluation"]
@@ -916,6 +916,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--patience", type=int, default=15)
     p.add_argument("--lr", type=float, default=3e-4)
     p.add_argument("--split-seed", type=int, default=0, help="the early-stopping split's seed")
+    p.add_argument("--fem-weight", type=int, default=1,
+                   help="repeats of the FEM training rows per epoch (their weight against the design rows)")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--readme", action=argparse.BooleanOptionalAction, default=True)

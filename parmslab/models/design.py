@@ -34,6 +34,12 @@ Array = NDArray[np.float64]
 __all__ = ["design_seed", "design_labels", "finetune_inverse"]
 
 
+#: The labeller's version, part of the checkpoint names: chunks labelled by an earlier optimiser
+#: (other stopping rules give other voltages in the directions the sheet barely shows) are
+#: recomputed, not mixed in. Bump it when ``inverse(method="optimise")`` changes its answers.
+LABELLER = "gn-exact-atol-1"
+
+
 def design_seed(seed: int, i: int) -> int:
     """The random-target seed of design target ``i`` of a set drawn with ``seed``."""
     return int(seed) * 1_000_000 + int(i)
@@ -75,7 +81,8 @@ def design_labels(forward_path: str | os.PathLike, inverse_path: str | os.PathLi
         Processes (each single-threaded), >= 1.
     checkpoint_dir : path, optional
         Finished chunks of ``chunk`` targets are saved there and not computed again (a killed
-        run resumes); a chunk made with other model files is recomputed.
+        run resumes); a chunk made with other model files or by another labeller version
+        (:data:`LABELLER`) is recomputed.
     progress : bool
         Print a line per finished chunk.
 
@@ -94,7 +101,7 @@ def design_labels(forward_path: str | os.PathLike, inverse_path: str | os.PathLi
     n, workers, chunk = int(n), int(workers), int(chunk)
     fwd = load_model(forward_path, device="cpu")
     geometry = fwd.geometry
-    tag = f"{_digest(Path(forward_path))[:12]}-{_digest(Path(inverse_path))[:12]}-{int(seed)}"
+    tag = f"{_digest(Path(forward_path))[:12]}-{_digest(Path(inverse_path))[:12]}-{LABELLER}-{int(seed)}"
     bounds = [(lo, min(n, lo + chunk)) for lo in range(0, n, chunk)]
     ck = None if checkpoint_dir is None else Path(checkpoint_dir)
     if ck is not None:
@@ -134,16 +141,21 @@ def design_labels(forward_path: str | os.PathLike, inverse_path: str | os.PathLi
 def finetune_inverse(base, fem_V: Array, fem_S: Array, design_V: Array, design_Z: Array, *,
                      fem_J: Array | None = None, augment: str = "d4", sobolev: float = 1.0,
                      max_epochs: int = 40, lr: float = 3e-4, patience: int = 15, seed: int = 0,
-                     progress: bool = True, checkpoint: str | os.PathLike | None = None,
+                     fem_weight: int = 1, progress: bool = True, checkpoint: str | os.PathLike | None = None,
                      dataset: dict[str, Any] | None = None):
     """Train ``base`` (an :class:`~parmslab.models.InverseMLP`, modified in place and returned) on
     FEM samples and labelled design targets together.
 
     Both sets are split 90/10 for early stopping (``seed``) and augmented by the sheet's mirror
     group ``augment``; FEM rows that carry their Jacobian (``fem_J``, NaN rows: none) add the
-    Sobolev loss with weight ``sobolev``. The network starts from ``base``'s weights; its
+    Sobolev loss with weight ``sobolev``. ``fem_weight`` (an integer >= 1) repeats the FEM
+    training rows that many times in each epoch, so they weigh more against the design rows (the
+    validation rows are not repeated). The network starts from ``base``'s weights; its
     prediction symmetry is kept.
     """
+    if isinstance(fem_weight, bool) or int(fem_weight) != fem_weight or fem_weight < 1:
+        raise ValueError(f"fem_weight must be an integer >= 1 (repeats of the FEM rows), got {fem_weight!r}")
+    fem_weight = int(fem_weight)
     from .data import augmented_split
     from .training import JacobianRows
     sym = base.symmetry
@@ -157,9 +169,10 @@ def finetune_inverse(base, fem_V: Array, fem_S: Array, design_V: Array, design_Z
         Vf, Sf, Vv, Sv = augmented_split(fem_V, fem_S, 0.1, seed, augment, field=field)
         Jf = None
     Vd, Zd, Vdv, Zdv = augmented_split(design_V, design_Z, 0.1, seed, augment, field=field)
-    X, Y = np.concatenate([Sf, Zd]), np.concatenate([Vf, Vd])
+    X, Y = np.concatenate([Sf] * fem_weight + [Zd]), np.concatenate([Vf] * fem_weight + [Vd])
     Xv, Yv = np.concatenate([Sv, Zdv]), np.concatenate([Vv, Vdv])
-    jac = None if Jf is None else JacobianRows(np.concatenate([Jf.rows, -np.ones(len(Zd), np.int64)]), Jf.J)
+    jac = None if Jf is None else JacobianRows(np.concatenate([Jf.rows] * fem_weight + [-np.ones(len(Zd), np.int64)]),
+                                               Jf.J)
     base.fit(X, Y, X_val=Xv, Y_val=Yv, max_epochs=max_epochs, lr=lr, patience=patience, seed=seed,
              progress=progress, jacobians=jac, sobolev=sobolev if jac is not None else None,
              checkpoint=checkpoint, dataset=dataset)
