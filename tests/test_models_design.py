@@ -132,3 +132,25 @@ def test_cli_design_fine_tunes_the_shipped_inverse_and_records_it(tmp_path):
     assert any(p.name.startswith("design_") for p in (out / ".checkpoints" / "design").iterdir())
     with pytest.raises(SystemExit, match="--targets must be >= 1"):
         main(["design", "--models", str(out), "--targets", "0", "--no-progress"])
+
+
+def test_fem_weight_repeats_the_fem_rows_and_is_checked():
+    from parmslab.models.design import finetune_inverse
+
+    rng = np.random.default_rng(3)
+    Vf = rng.uniform(-1, 1, (60, 6, 6))
+    Sf = np.stack([np.kron(v, np.ones((4, 4)))[2:22, 2:22] * 3.0 for v in Vf])
+    Vd = rng.uniform(-0.5, 0.5, (40, 6, 6))
+    Zd = np.stack([np.kron(v, np.ones((4, 4)))[2:22, 2:22] * 3.0 for v in Vd])
+    rows = {}
+    for w in (1, 3):
+        inv = InverseMLP(hidden=(16,), seed=0, device="cpu", max_epochs=1)
+        inv.fit(Sf, Vf, progress=False)
+        finetune_inverse(inv, Vf, Sf, Vd, Zd, augment="none", sobolev=0.0, max_epochs=1, fem_weight=w,
+                         progress=False)
+        rows[w] = inv.metadata["n_train"]
+    n_fem_fit = 54                                      # 90 % of the FEM rows are fitted (and repeated)
+    assert rows[3] - rows[1] == 2 * n_fem_fit, rows
+    for bad in (0, 1.5, True):
+        with pytest.raises(ValueError, match="fem_weight must be an integer >= 1"):
+            finetune_inverse(inv, Vf, Sf, Vd, Zd, augment="none", sobolev=0.0, fem_weight=bad, progress=False)
