@@ -335,6 +335,30 @@ def test_paint_brush(sketch):
         sketch.paint(0, 0, mode="smudge")
 
 
+def test_stroke_brush_draws_a_polyline_ridge(sketch):
+    sketch.paint(2, 2, height=4.0, radius=8.0)                 # something under the strokes
+    before = sketch.target.copy()
+    sketch.brush_mode.value = "stroke"
+    for r, c in ((1, 1), (1, 8), (8, 8)):                      # an L across the sheet
+        sketch.paint(r, c, height=6.0, radius=6.0)
+    pts = [(sketch.cell_x[c], sketch.cell_y[r]) for r, c in ((1, 1), (1, 8), (8, 8))]
+    ridge = T.strokes([pts], height=6.0, stroke=3.0)
+    np.testing.assert_allclose(sketch.target, before + ridge.func(sketch.X, sketch.Y))
+    # a point on the stroke's corner is 6 mm above what was there, one far from it unchanged
+    k = np.unravel_index(np.argmin(np.hypot(sketch.X - pts[1][0], sketch.Y - pts[1][1])), sketch.X.shape)
+    assert sketch.target[k] - before[k] > 4.0
+    assert sketch.end_stroke() == 3 and sketch.end_stroke() == 0
+    kept = sketch.target.copy()
+    sketch.paint(5, 1, height=-3.0, radius=4.0)                # a new stroke (a groove) starts from the kept target
+    sketch.paint(5, 4, height=-3.0, radius=4.0)
+    groove = T.strokes([[(sketch.cell_x[1], sketch.cell_y[5]), (sketch.cell_x[4], sketch.cell_y[5])]],
+                       height=-3.0, stroke=2.0)
+    np.testing.assert_allclose(sketch.target, kept + groove.func(sketch.X, sketch.Y))
+    assert "stroke" in sketch.status.value
+    sketch.clear()
+    assert np.all(sketch.target == 0) and sketch.end_stroke() == 0
+
+
 def test_shapes_and_stl(sketch):
     assert {"dome", "saddle", "ridge", "wave", "letter_P", "letter_U"} <= set(sketch.shapes)
     sketch.choose("saddle")

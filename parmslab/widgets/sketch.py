@@ -92,7 +92,10 @@ class TargetSketch(_FramePanel):
 
     Painting: a click on cell ``(r, c)`` (``r`` = 0 at the lowest y) applies the brush
     centred there: weight ``w = exp(-(d / radius)^2)``; mode ``"add"`` adds
-    ``height * w``, mode ``"set"`` blends towards ``height`` by ``w``.
+    ``height * w``, mode ``"set"`` blends towards ``height`` by ``w``. Mode ``"stroke"``
+    draws: each click adds a vertex to a polyline, shown at once as a ridge of ``height``
+    (:func:`parmslab.targets.strokes`, Gaussian half-width ``radius / 2``) on the target as it
+    was before the stroke; "End stroke" (:meth:`end_stroke`) keeps it and starts the next.
 
     Examples
     --------
@@ -139,6 +142,8 @@ class TargetSketch(_FramePanel):
         self.history: list[tuple[str, InverseOutcome, FrameResult]] = []
         self.paints = 0
         self._stale = True
+        self._stroke: list[tuple[float, float]] = []         # the polyline being drawn, mm
+        self._stroke_base: Optional[np.ndarray] = None        # the target before it
 
         # --- canvas: cells x cells buttons, top row = highest y
         self.canvas: list[list[Any]] = []
@@ -158,9 +163,11 @@ class TargetSketch(_FramePanel):
         self.brush_height = w.FloatSlider(value=4.0, min=-self.zlim, max=self.zlim, step=0.5,
                                           description="height", readout_format="+.1f")
         self.brush_radius = w.FloatSlider(value=8.0, min=2.0, max=30.0, step=1.0, description="radius")
-        self.brush_mode = w.ToggleButtons(options=["add", "set"], value="add", description="brush")
+        self.brush_mode = w.ToggleButtons(options=["add", "set", "stroke"], value="add", description="brush")
         self.clear_button = w.Button(description="Clear", icon="eraser")
         self.clear_button.on_click(lambda _: self._guard(self.clear))
+        self.end_stroke_button = w.Button(description="End stroke", icon="pencil")
+        self.end_stroke_button.on_click(lambda _: self._guard(self.end_stroke))
         self.shape_menu = w.Dropdown(options=sorted(self.shapes) or ["(none)"], description="shape",
                                      layout=w.Layout(width="220px"))
         self.shape_button = w.Button(description="Use shape")
@@ -196,7 +203,8 @@ class TargetSketch(_FramePanel):
         self.meas_map = _ImagePane("measured z (mm)", self.zlim, "parms-sketch-meas-map")
         self.view3d = SurfaceView(self.X, self.Y, backend=view, clim=(-self.zlim, self.zlim),
                                   title="target (surface) and measured cloud (points)")
-        brush = w.VBox([self.brush_height, self.brush_radius, self.brush_mode, self.clear_button,
+        brush = w.VBox([self.brush_height, self.brush_radius, self.brush_mode,
+                        w.HBox([self.clear_button, self.end_stroke_button]),
                         w.HBox([self.shape_menu, self.shape_button]), self.upload])
         actions = w.HBox([self.method_menu, self.solve_button, self.actuate_button, self.progress])
         seq = w.HBox([self.add_seq_button, self.seq_menu, self.seq_load_button, self.play_button,
@@ -238,8 +246,13 @@ class TargetSketch(_FramePanel):
             raise ValueError(f"brush height must be finite within +-{3 * self.zlim:g} mm, got {h!r}")
         if not (math.isfinite(rad) and rad > 0):
             raise ValueError(f"brush radius must be finite and > 0 mm, got {rad!r}")
-        if mode not in ("add", "set"):
-            raise ValueError(f"brush mode must be 'add' or 'set', got {mode!r}")
+        if mode not in ("add", "set", "stroke"):
+            raise ValueError(f"brush mode must be 'add', 'set' or 'stroke', got {mode!r}")
+        if mode == "stroke":
+            self._stroke_to(float(self.cell_x[c]), float(self.cell_y[r]), h, rad)
+            self.paints += 1
+            return
+        self._stroke, self._stroke_base = [], None          # another brush ends a stroke
         d2 = (self.X - self.cell_x[c]) ** 2 + (self.Y - self.cell_y[r]) ** 2
         wgt = np.exp(-d2 / rad ** 2)
         if mode == "add":
@@ -252,8 +265,31 @@ class TargetSketch(_FramePanel):
                                          f"target {self.target.min():+.1f}..{self.target.max():+.1f} mm")
         self._redraw_target()
 
+    def _stroke_to(self, x: float, y: float, height: float, radius: float) -> None:
+        from ..targets import strokes
+        if self._stroke_base is None:
+            self._stroke_base = self.target.copy()
+        if not self._stroke or self._stroke[-1] != (x, y):
+            self._stroke.append((x, y))
+        t = strokes([self._stroke], height=height, stroke=radius / 2)
+        self.target = self._stroke_base + np.asarray(t.func(self.X, self.Y), float)   # as the brush: not pin-referenced
+        self._stale = True
+        self.status.value = _html_status(f"stroke: {len(self._stroke)} point(s), {height:+.1f} mm high; click more "
+                                         f"cells, then End stroke; target {self.target.min():+.1f}.."
+                                         f"{self.target.max():+.1f} mm")
+        self._redraw_target()
+
+    @_locked
+    def end_stroke(self) -> int:
+        """Keep the stroke being drawn (the next click starts a new one); its number of points."""
+        k = len(self._stroke)
+        self._stroke, self._stroke_base = [], None
+        self.status.value = _html_status(f"stroke of {k} point(s) kept" if k else "no stroke being drawn")
+        return k
+
     def clear(self) -> None:
         """Flat target."""
+        self._stroke, self._stroke_base = [], None
         self.set_target(np.zeros((self.n, self.n)), name="flat")
 
     @_locked
