@@ -29,6 +29,15 @@ def _time(fn, repeat: int) -> tuple[float, float]:
     return float(np.median(ts)), float(np.percentile(ts, 90))
 
 
+def _by_kind(targets: dict, values) -> dict:
+    """``values`` (one per target) grouped as library targets, reachable ones and FEM test surfaces."""
+    out: dict = {}
+    for name, v in zip(targets, values):
+        kind = "reachable" if name.startswith("reachable") else "FEM test" if name.startswith("FEM") else "library"
+        out.setdefault(kind, []).append(v)
+    return out
+
+
 def run() -> str:
     from parmslab import ArrayGeometry
     from parmslab.control import inverse, project_voltages
@@ -73,6 +82,15 @@ def run() -> str:
     targets = {k: sample(t, g, 20) for k, t in static_targets(g).items()}
     for k in range(5):
         targets[f"reachable {k}"] = fwd.predict(project_voltages(rng.uniform(-1, 1, (6, 6))))
+    # surfaces the sheet makes: held-out FEM samples (the surrogate's own error is left over)
+    try:
+        from parmslab.models.data import load_fem_data
+        te = json.loads((mdir / "metrics.json").read_text())["test_indices"]
+        zt = load_fem_data(ROOT / "data" / "dataset").surface("z")
+        for k, i in enumerate(te[::200][:5]):
+            targets[f"FEM test {k}"] = zt[i].reshape(20, 20)
+    except Exception:  # noqa: BLE001 - no dataset or no shipped metrics
+        pass
     from parmslab.control import _objective_group
 
     def timed(t, **kw):
@@ -95,21 +113,27 @@ def run() -> str:
     import parmslab.control as _control
     variants = [(solver, group, True) for solver in ("gn", "slsqp")
                 for group in dict.fromkeys((default_group, "none", "d4"))]
-    variants.insert(1, ("gn", default_group, False))      # the secant model (the solver before 2026-12-22)
-    for solver, group, exact in variants:
+    variants = [(s, g, e, {}) for s, g, e in variants]
+    variants.insert(1, ("gn", default_group, True, {"atol": 0.0}))   # to ftol (the solver before 2026-12-23)
+    variants.insert(2, ("gn", default_group, False, {"atol": 0.0}))  # the secant model (before 2026-12-22)
+    for solver, group, exact, kw in variants:
         _control._EXACT = exact
         try:
-            res = [timed(t, solver=solver, symmetry=group) for t in targets.values()]
+            res = [timed(t, solver=solver, symmetry=group, **kw) for t in targets.values()]
         finally:
             _control._EXACT = True
         ct = np.array([c for _, _, c in res])
-        lib = [r.residual_rmse for (r, _, _), k in zip(res, targets) if not k.startswith("reachable")]
+        lib = [r.residual_rmse for (r, _, _), k in zip(res, targets) if not k.startswith(("reachable", "FEM"))]
         rch = [r.residual_rmse for (r, _, _), k in zip(res, targets) if k.startswith("reachable")]
-        tag = " (default)" if (solver, group, exact) == ("gn", default_group, True) else ""
+        tag = " (default)" if (solver, group, exact, kw) == ("gn", default_group, True, {}) else ""
+        if "atol" in kw:
+            tag = f", `atol={kw['atol']:g}` (to ftol: before 2026-12-23)"
         if not exact:
-            tag = ", secant residual curvature (before 2026-12-22)"
+            tag = ", secant residual curvature, `atol=0` (before 2026-12-22)"
+        fem = [r.residual_rmse for (r, _, _), k in zip(res, targets) if k.startswith("FEM")]
         var_rows.append(f"| `solver=\"{solver}\"`, `symmetry=\"{group}\"`{tag} | {np.median(ct) * 1e3:.1f} ms | "
                         f"{ct.max() * 1e3:.1f} ms | {np.mean(lib):.3f} | {np.mean(rch):.3f} | "
+                        f"{np.mean(fem) if fem else float('nan'):.3f} | "
                         f"{np.median([r.iterations for r, _, _ in res]):.0f} |")
 
     fem_line = "not measured (no dataset with solve times)"
@@ -140,16 +164,23 @@ def run() -> str:
            "| --- | ---: | ---: | ---: | ---: | --- |", *opt_rows, "",
            f"Optimise time per target (defaults): median {np.median(times) * 1e3:.1f} ms wall "
            f"({np.median(cpu) * 1e3:.1f} ms CPU), max {np.max(times) * 1e3:.1f} ms wall (goal <= 20 ms). "
+           + "By kind, median / max CPU: " + "; ".join(
+               f"{kind} {np.median(v) * 1e3:.1f} / {np.max(v) * 1e3:.1f} ms"
+               for kind, v in _by_kind(targets, cpu).items()) + ". "
            f"Load average when measured: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores "
            "(wall time on a shared machine includes waiting for a core).", "",
            "Solvers and objective groups on the same targets (CPU time; mean surrogate RMSE, mm, of the "
            "library targets and of the reachable ones):", "",
-           "| variant | median CPU | max CPU | library RMSE | reachable RMSE | median iterations |",
-           "| --- | ---: | ---: | ---: | ---: | ---: |", *var_rows, "",
+           "| variant | median CPU | max CPU | library RMSE | reachable RMSE | FEM test RMSE | median iterations |",
+           "| --- | ---: | ---: | ---: | ---: | ---: | ---: |", *var_rows, "",
            "`solver=\"gn\"` uses the exact residual curvature of the NumPy networks with NL2SOL's switch "
            "between it and Gauss-Newton's model since 2026-12-22 (the secant row: the solver before): "
            "fewer iterations and lower residuals on the large-residual targets (saddle, letters), more "
-           "iterations on some reachable ones. Its FEM re-simulation: `resimulation.md`.", ""]
+           "iterations on some reachable ones. Its FEM re-simulation: `resimulation.md`. Since 2026-12-23 it "
+           "stops once the surface RMSE is at most `atol` (default min(0.01 mm, 5e-4 x the target's height "
+           "range)): the `atol=0` row runs on to `ftol` through the voltage combinations the sheet barely "
+           "shows. The FEM test surfaces are held-out samples of the dataset: made by the sheet, so what is "
+           "left is the surrogate's own error.", ""]
     mfile = mdir / "metrics.json"
     if mfile.is_file():
         m = json.loads(mfile.read_text())

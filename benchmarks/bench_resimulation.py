@@ -10,6 +10,7 @@ on the FEM's ramp branch). Single-threaded; about 2 FEM solves per target.
 
     python benchmarks/run.py resimulation
     PARMSLAB_RESIM_TEST=6 python benchmarks/run.py resimulation   # test samples (default 6)
+    PARMSLAB_RESIM_MODELS=/tmp/models python benchmarks/bench_resimulation.py   # another pair, printed
 """
 
 from __future__ import annotations
@@ -35,7 +36,7 @@ def run() -> str:
 
     torch.set_num_threads(1)
     g = ArrayGeometry()
-    mdir = ROOT / "data" / "models"
+    mdir = Path(os.environ.get("PARMSLAB_RESIM_MODELS", ROOT / "data" / "models"))
     fwd, inv = load_model(mdir / "forward.pt", device="cpu"), load_model(mdir / "inverse.pt", device="cpu")
     targets = {k: sample(t, g, 20) for k, t in static_targets(g).items()}
     m = json.loads((mdir / "metrics.json").read_text())
@@ -67,6 +68,13 @@ def run() -> str:
     lib = [r for n, r in zip(names, ratios) if not n.startswith("test")]
     tst = [r for n, r in zip(names, ratios) if n.startswith("test")]
     la = os.getloadavg()[0]
+    means = []
+    for label, pick in (("library targets", [not n.startswith("test") for n in names]),
+                        ("held-out test samples", [n.startswith("test") for n in names])):
+        if any(pick):
+            idx = np.flatnonzero(pick)
+            means.append(f"{label}: MLP {np.nanmean(fem['mlp'][idx]):.2f} mm, optimised "
+                         f"{np.nanmean(fem['opt'][idx]):.2f} mm")
     out = ["## Inverse through the FEM", "",
            f"Shipped models ({fwd.metadata.get('note', '')}; inverse symmetry `{inv.symmetry}`). Each method's "
            "voltages re-solved by the FEM from flat (the dataset's ramp); RMSE against the target in mm. "
@@ -77,7 +85,8 @@ def run() -> str:
            f"Median ratio: library targets {np.nanmedian(lib):.2f}, held-out test samples "
            f"{np.nanmedian(tst) if tst else float('nan'):.2f}; targets within 1.10: "
            f"{int(np.sum(np.asarray(ratios) <= 1.10))} of {len(ratios)}. {2 * len(names)} FEM solves in "
-           f"{secs:.0f} s (load average {la:.1f} on {os.cpu_count()} cores when measured).", ""]
+           f"{secs:.0f} s (load average {la:.1f} on {os.cpu_count()} cores when measured).", "",
+           "Mean FEM RMSE: " + "; ".join(means) + ".", ""]
     return "\n".join(out)
 
 
