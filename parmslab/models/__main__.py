@@ -310,7 +310,9 @@ def _write_readme(out: Path, res: dict, fwd, inv, suffix: str) -> None:
     if isinstance(dz, dict):
         extra += (f" The inverse was then fine-tuned (`design`, {dz.get('epochs', '?')} epochs, "
                   f"{float(dz.get('seconds', 0)):.0f} s: the table's figures for it) from `inverse_base.pt` on all the "
-                  f"FEM training samples (those with a Jacobian under the Sobolev loss) and on {dz['targets']} random "
+                  f"FEM training samples (those with a Jacobian under the Sobolev loss"
+                  + (f"; each FEM row {int(dz['fem_weight'])} times per epoch" if int(dz.get("fem_weight", 1)) > 1 else "")
+                  + f") and on {dz['targets']} random "
                   "design targets (`parmslab.targets.random_target`: strokes, "
                   "domes, saddles, ridges, waves; not the library targets) labelled with the optimiser's voltages "
                   f"(median residual {float(dz.get('label_rmse_median_mm', float('nan'))):.2f} mm through the "
