@@ -781,6 +781,9 @@ _POOLS: list = []
 #: "gn" uses the NumPy networks' exact residual curvature (NL2SOL's model switch); False:
 #: the structured secant estimate of Dennis, Gay and Welsch (the solver before 2026-12-22)
 _EXACT = True
+#: ``inverse(method="optimise")``'s default pull towards the inverse MLP's answer, mm^2 per V^2
+#: (see ``prior`` there)
+PRIOR = 0.3
 
 
 def _blas_single_thread():
@@ -864,7 +867,8 @@ def _ldp_qp(H: Array, g: Array, A: Array, b: Array) -> Array:
 def _solve_gn(resid, jac, x0: Array, w: Array, lo: float, hi: float, neighbour_limit: float | None,
               margin: float, shape: tuple[int, int], maxiter: int, ftol: float,
               rtol: float = 5e-4, window: tuple[int, float] = (3, 1e-2),
-              curv=None, atol: float = 0.0) -> tuple[Array, int, bool, str, int]:
+              curv=None, atol: float = 0.0, prior: tuple[float, Array] | None = None
+              ) -> tuple[Array, int, bool, str, int]:
     """Constrained Gauss-Newton with a trust region, for ``min mean(w r(x)^2)`` under the box
     and the neighbour limit.
 
@@ -892,23 +896,30 @@ def _solve_gn(resid, jac, x0: Array, w: Array, lo: float, hi: float, neighbour_l
     iterations); the exact model predicts it to 1 % (12 iterations, a lower residual); on
     small-residual targets (the dome) the exact model alone overshoots and the switch keeps
     Gauss-Newton's.
+    ``prior = (lam, xa)`` adds ``lam * mean((x - xa)^2)`` (mm^2 per V^2) to the objective: the
+    stopping tests on the objective include it, ``atol`` compares the surface part alone.
     Returns ``(x, iterations, converged, message, jacobians)``.
     """
     k = x0.size
+    lam, xa = (0.0, None) if prior is None else (float(prior[0]), np.asarray(prior[1], float).ravel())
+
+    def total(x, r):                                             # the objective and its surface part
+        fs = float(np.mean(w * r * r))
+        return (fs + lam * float(np.mean((x - xa) ** 2)) if lam else fs), fs
     D = _difference_matrix(shape) if neighbour_limit is not None else None
     lim = (neighbour_limit - margin) if neighbour_limit is not None else None
     I = np.eye(k)
     x = x0.copy()
     r = resid(x)
     n = r.size
-    f = float(np.mean(w * r * r))
+    f, fs = total(x, r)
     delta, S, prev, J, H0 = 0.3, np.zeros((k, k)), None, None, None
     hist = [f]                                                   # objective after each accepted step
     use_full = False                                             # exact model (with ``curv``): start with GN's
     it = jacs = 0
     ok, msg = False, "iteration limit reached"
     atol2 = float(atol) ** 2
-    if f <= atol2:
+    if fs <= atol2:
         return x, 0, True, f"converged (RMSE at most atol = {atol:g} at the start)", 0
     while it < maxiter:
         it += 1
@@ -934,6 +945,9 @@ def _solve_gn(resid, jac, x0: Array, w: Array, lo: float, hi: float, neighbour_l
                     v = ys - Ss
                     S = S + (np.outer(v, yv) + np.outer(yv, v)) / sy - float(v @ st) * np.outer(yv, yv) / sy ** 2
             prev = (x.copy(), grad.copy(), J)
+            if lam:                                              # the prior's exact gradient and Hessian
+                grad = grad + (2.0 * lam / k) * (x - xa)
+                H0 = H0 + (2.0 * lam / k) * I
             reg = 1e-6 * np.trace(H0) / k + 1e-12
         Hm = H0 + S if (curv is None or use_full) else H0
         try:
@@ -961,7 +975,7 @@ def _solve_gn(resid, jac, x0: Array, w: Array, lo: float, hi: float, neighbour_l
             ok, msg = True, "no predicted decrease (stationary point)"
             break
         rn = resid(x + dx)
-        fn = float(np.mean(w * rn * rn))
+        fn, fsn = total(x + dx, rn)
         rho = (f - fn) / pred
         if curv is not None:
             # NL2SOL's model switch: the next step uses whichever model (Gauss-Newton's or the
@@ -977,9 +991,9 @@ def _solve_gn(resid, jac, x0: Array, w: Array, lo: float, hi: float, neighbour_l
             delta = min(2.0 * delta, hi - lo)
         if fn < f:
             small = f - fn <= max(ftol, rtol * f) and inside
-            x, r, f, J = x + dx, rn, fn, None
+            x, r, f, fs, J = x + dx, rn, fn, fsn, None
             hist.append(f)
-            if f <= atol2:
+            if fs <= atol2:
                 ok, msg = True, f"converged (RMSE at most atol = {atol:g})"
                 break
             if small:
@@ -1047,6 +1061,7 @@ def inverse(
     symmetry: str | None = None,
     solver: str = "gn",
     atol: float | None = None,
+    prior: float | None = None,
 ):
     """Pixel voltages that make a target surface.
 
@@ -1101,6 +1116,18 @@ def inverse(
         when its last 3 accepted steps together lowered the RMSE by less than ``atol`` (held-out
         FEM surfaces, which the surrogate cannot make exactly: 13.5 -> 9.0 Jacobians, final RMSE
         +0.003 mm on average). 0: run to ``ftol``.
+    prior : float, optional
+        Weight of a pull towards the warm start, mm^2 per V^2: ``"optimise"`` minimises
+        ``mean(w (surface - target)^2) + prior * mean((V - V_warm)^2)`` (``solver="gn"`` only).
+        Default: 0.3 when the warm start is the inverse MLP's answer, else 0. The surrogate is
+        about 1 mm RMS off the FEM, and an unregularised optimum fits its errors; the MLP, trained
+        on the FEM, is the better guess in the directions the surrogate gets wrong. Measured
+        2026-12-23 by FEM re-simulation (mean RMSE, mm, prior 0 -> 0.3), for about 0.01 mm more
+        surrogate residual: 15 held-out FEM samples 0.70 -> 0.62 (3: 0.66) and 15 random design
+        targets 2.22 -> 2.12 (3: 2.14) with one inverse; again with the shipped one on 15 other
+        samples 0.74 -> 0.63 (better on 8 by more than 0.05 mm, worse on 1) and 15 other design
+        targets 1.90 -> 2.05 (4 better, 4 worse: two FEM branch jumps); the 6 library targets 2.33
+        -> 2.05 (``docs/benchmarks/resimulation.md``). 0: the surrogate's own optimum.
     symmetry : {None, "none", "mirror", "d4", "sign", "mirror+sign", "d4+sign"}
         The symmetry group the objective averages the forward model over
         (:class:`~parmslab.models.SymmetrisedModule`; "+sign": also the reversal V -> -V). None
@@ -1145,10 +1172,15 @@ def inverse(
     if atol is not None and (isinstance(atol, bool) or not isinstance(atol, (int, float, np.integer, np.floating))
                              or not (np.isfinite(atol) and atol >= 0)):
         raise ValueError(f"atol must be a surface RMSE >= 0 (mm) or None, got {atol!r}")
+    if prior is not None and (isinstance(prior, bool) or not isinstance(prior, (int, float, np.integer, np.floating))
+                              or not (np.isfinite(prior) and prior >= 0)):
+        raise ValueError(f"prior must be a weight >= 0 (mm^2 per V^2) or None, got {prior!r}")
+    if prior and solver != "gn":
+        raise ValueError(f"prior > 0 needs solver='gn', got solver={solver!r}")
     with _blas_single_thread(), _torch_single_thread():
         return _inverse(target, method, forward, inverse_model, models_dir, vmin, vmax, neighbour_limit,
                         margin, weights, free_offset, warm_start, maxiter, ftol, return_result, symmetry, solver,
-                        None if atol is None else float(atol))
+                        None if atol is None else float(atol), None if prior is None else float(prior))
 
 
 _SOLVERS = ("gn", "slsqp")
@@ -1224,7 +1256,7 @@ def _numpy_net(forward, group: str | None = None) -> "_NumpyMLP | None":
 
 def _inverse(target, method, forward, inverse_model, models_dir, vmin, vmax, neighbour_limit, margin,
              weights, free_offset, warm_start, maxiter, ftol, return_result, symmetry=None, solver="gn",
-             atol=None):
+             atol=None, prior=None):
     t0 = time.perf_counter()
     if not isinstance(method, str) or method.lower() not in _METHODS:
         raise ValueError(f"method must be 'mlp' or 'optimise', got {method!r}")
@@ -1266,6 +1298,7 @@ def _inverse(target, method, forward, inverse_model, models_dir, vmin, vmax, nei
     proj = functools.partial(project_voltages, vmin=lo, vmax=hi, neighbour_limit=neighbour_limit, margin=margin)
 
     # --- starting point
+    from_mlp = False
     if method == "mlp":
         if inverse_model is None:
             raise ValueError("method='mlp' needs an inverse model (none given and none shipped)")
@@ -1273,7 +1306,8 @@ def _inverse(target, method, forward, inverse_model, models_dir, vmin, vmax, nei
     elif isinstance(warm_start, str):
         if warm_start not in ("mlp", "zeros"):
             raise ValueError(f"warm_start must be 'mlp', 'zeros' or a {g.shape} array (V), got {warm_start!r}")
-        V0 = inverse_model.predict(t) if (warm_start == "mlp" and inverse_model is not None) else np.zeros(g.shape)
+        from_mlp = warm_start == "mlp" and inverse_model is not None
+        V0 = inverse_model.predict(t) if from_mlp else np.zeros(g.shape)
     else:
         V0 = np.asarray(warm_start, dtype=float)
         if V0.shape != g.shape or not np.all(np.isfinite(V0)):
@@ -1293,10 +1327,14 @@ def _inverse(target, method, forward, inverse_model, models_dir, vmin, vmax, nei
     x, it, ok, msg = V0.ravel(), 0, True, "inverse MLP (projected onto the constraints)"
     info = {}
     if method == "optimise" and solver == "gn":
+        if prior is None:
+            prior = PRIOR if from_mlp else 0.0
         xs, it, ok, msg, nj = _solve_gn(obj.resid, obj.rjac, V0.ravel(), w.ravel(), lo, hi, neighbour_limit,
                                         margin, g.shape, maxiter, ftol,
-                                        curv=getattr(obj, "rjac_curv", None) if _EXACT else None, atol=atol)
+                                        curv=getattr(obj, "rjac_curv", None) if _EXACT else None, atol=atol,
+                                        prior=(prior, V0.ravel()) if prior else None)
         info["jacobians"] = nj
+        info["prior"] = float(prior)
     elif method == "optimise":
         xs, it, ok, msg = _solve_slsqp(obj, module, V0.ravel(), w, lo, hi,
                                        neighbour_limit, margin, g.shape, maxiter, ftol, atol=atol)

@@ -389,3 +389,41 @@ def test_atol_stops_a_reachable_target_once_it_is_made():
     for bad in (-1.0, float("nan"), "0.01", True):
         with pytest.raises(ValueError, match="atol must be"):
             inverse(t, "optimise", forward=f10, atol=bad)
+
+
+def test_prior_pulls_the_optimum_towards_the_mlp_answer():
+    """``prior`` adds lam * mean((V - V_mlp)^2): the default 0.3 from the MLP's answer, 0 otherwise."""
+    import parmslab.control as C
+
+    f = random_forward(23)
+    with torch.no_grad():
+        f.module.y_std.fill_(30.0)
+    rng = np.random.default_rng(24)
+    V = project_voltages(rng.uniform(-1, 1, (300, 6, 6)))
+    inv = InverseMLP(hidden=(32,), max_epochs=3, seed=0).fit(f.predict(V), V, progress=False)
+    t = f.predict(project_voltages(rng.uniform(-0.8, 0.8, (6, 6)))) + 2.0 * (G.sampling_grid(20)[0] > 0)
+    kw = dict(forward=f, inverse_model=inv, return_result=True, atol=0)
+    Vm = np.asarray(inverse(t, "mlp", forward=f, inverse_model=inv))
+    free = inverse(t, "optimise", prior=0, **kw)
+    assert free.info["prior"] == 0.0
+    dflt = inverse(t, "optimise", **kw)
+    assert dflt.info["prior"] == C.PRIOR == 0.3
+    assert inverse(t, "optimise", warm_start="zeros", **kw).info["prior"] == 0.0
+    dist, res = [], []
+    for lam in (0.0, 0.3, 3.0, 300.0):
+        r = free if lam == 0 else inverse(t, "optimise", prior=lam, **kw)
+        assert r.constraints.satisfied
+        dist.append(float(np.sqrt(np.mean((r.V - Vm) ** 2))))
+        res.append(r.residual_rmse)
+        # the solver minimised the regularised objective: no better point on the way to V_mlp
+        def J(V):
+            return float(np.mean((f.predict(V) - t) ** 2) + lam * np.mean((V - Vm) ** 2))
+        for s in (0.05, 0.2):
+            assert J(r.V) <= J((1 - s) * r.V + s * Vm) + 1e-9
+    assert dist[0] > dist[1] > dist[2] > dist[3] and dist[3] < 0.05 * dist[0]
+    assert res[0] <= res[1] <= res[2] <= res[3] <= inverse(t, "mlp", **kw).residual_rmse + 1e-9
+    for bad in (-0.1, float("inf"), "1", True):
+        with pytest.raises(ValueError, match="prior must be"):
+            inverse(t, "optimise", forward=f, inverse_model=inv, prior=bad)
+    with pytest.raises(ValueError, match="needs solver='gn'"):
+        inverse(t, "optimise", forward=f, inverse_model=inv, prior=0.3, solver="slsqp")

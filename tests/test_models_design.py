@@ -65,7 +65,7 @@ def test_design_labels_are_the_optimisers_answers_and_resume_from_chunks(tmp_pat
     fwd, inv = load_model(fp), load_model(ip)
     z2 = sample(random_target(D.design_seed(2, 4)), fwd.geometry, 20)
     assert np.array_equal(Z[4], z2)
-    r = inverse(z2, "optimise", forward=fwd, inverse_model=inv, return_result=True)
+    r = inverse(z2, "optimise", forward=fwd, inverse_model=inv, return_result=True, prior=0.0)
     assert np.allclose(V[4], r.V) and R[4] == pytest.approx(r.residual_rmse)
     assert np.all(np.abs(V) <= 1.0 + 1e-9)
     # a killed run resumes: finished chunks are not computed again

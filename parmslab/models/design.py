@@ -57,7 +57,9 @@ def _label_chunk(job: tuple) -> tuple[Array, Array, Array]:
     Z, V, R = [], [], []
     for i in range(lo, hi):
         z = sample(random_target(design_seed(seed, i), geometry), geometry, fwd.n)
-        r = inverse(z, "optimise", forward=fwd, inverse_model=inv, return_result=True)
+        # the surrogate's own optimum (no pull towards the warm start: the labels teach the network
+        # what the optimiser finds, not its own guess back)
+        r = inverse(z, "optimise", forward=fwd, inverse_model=inv, return_result=True, prior=0.0)
         Z.append(z)
         V.append(np.asarray(r.V, dtype=float))
         R.append(r.residual_rmse)
