@@ -114,8 +114,9 @@ def run() -> str:
     variants = [(solver, group, True) for solver in ("gn", "slsqp")
                 for group in dict.fromkeys((default_group, "none", "d4"))]
     variants = [(s, g, e, {}) for s, g, e in variants]
-    variants.insert(1, ("gn", default_group, True, {"atol": 0.0}))   # to ftol (the solver before 2026-12-23)
-    variants.insert(2, ("gn", default_group, False, {"atol": 0.0}))  # the secant model (before 2026-12-22)
+    variants.insert(1, ("gn", default_group, True, {"prior": 0.0}))               # the surrogate's own optimum
+    variants.insert(2, ("gn", default_group, True, {"atol": 0.0, "prior": 0.0}))  # the solver before 2026-12-23
+    variants.insert(3, ("gn", default_group, False, {"atol": 0.0, "prior": 0.0}))  # the secant model (before 12-22)
     for solver, group, exact, kw in variants:
         _control._EXACT = exact
         try:
@@ -126,10 +127,12 @@ def run() -> str:
         lib = [r.residual_rmse for (r, _, _), k in zip(res, targets) if not k.startswith(("reachable", "FEM"))]
         rch = [r.residual_rmse for (r, _, _), k in zip(res, targets) if k.startswith("reachable")]
         tag = " (default)" if (solver, group, exact, kw) == ("gn", default_group, True, {}) else ""
-        if "atol" in kw:
-            tag = f", `atol={kw['atol']:g}` (to ftol: before 2026-12-23)"
+        if kw == {"prior": 0.0}:
+            tag = ", `prior=0` (the surrogate's own optimum)"
+        elif "atol" in kw:
+            tag = ", `atol=0, prior=0` (the solver before 2026-12-23)"
         if not exact:
-            tag = ", secant residual curvature, `atol=0` (before 2026-12-22)"
+            tag = ", secant residual curvature, `atol=0, prior=0` (before 2026-12-22)"
         fem = [r.residual_rmse for (r, _, _), k in zip(res, targets) if k.startswith("FEM")]
         var_rows.append(f"| `solver=\"{solver}\"`, `symmetry=\"{group}\"`{tag} | {np.median(ct) * 1e3:.1f} ms | "
                         f"{ct.max() * 1e3:.1f} ms | {np.mean(lib):.3f} | {np.mean(rch):.3f} | "
@@ -178,9 +181,12 @@ def run() -> str:
            "fewer iterations and lower residuals on the large-residual targets (saddle, letters), more "
            "iterations on some reachable ones. Its FEM re-simulation: `resimulation.md`. Since 2026-12-23 it "
            "stops once the surface RMSE is at most `atol` (default min(0.01 mm, 5e-4 x the target's height "
-           "range)): the `atol=0` row runs on to `ftol` through the voltage combinations the sheet barely "
-           "shows. The FEM test surfaces are held-out samples of the dataset: made by the sheet, so what is "
-           "left is the surrogate's own error.", ""]
+           "range)) or when 3 steps lowered it by less than that, and it pulls the voltages towards the "
+           "inverse MLP's answer (`prior=0.3` mm^2/V^2 from the MLP warm start): the surrogate's own optimum "
+           "fits its errors, and the FEM re-simulation of the optimised voltages is better with the pull "
+           "(`resimulation.md`; here the pull costs 0.03 mm on the reachable targets, which the surrogate "
+           "itself made). The FEM test surfaces are held-out samples of the dataset: made by the sheet, so "
+           "what is left is the surrogate's own error.", ""]
     mfile = mdir / "metrics.json"
     if mfile.is_file():
         m = json.loads(mfile.read_text())
