@@ -512,35 +512,23 @@ class _NumpyMLP:
     def _tangent_pass(self, X: Array, second: bool = False) -> tuple[Array, list]:
         """The Jacobians ``(G, n_out, n_in)`` at a batch of inputs ``X`` (G, n_in) in one forward-mode
         pass ((width, G * n_in) products instead of G (width, n_in) ones), and per activation
-        ``(T, s', s'')``: the tangents ``(width, G, n_in)`` of its input and its derivatives there,
-        ``(G, width)`` (with ``second``).
-
-        The values ride along as one more column per input: each weight matrix is read once per
-        layer for values and tangents together (a separate (G, width) product for the values costs
-        as much memory traffic as the tangents' product: 0.3 of 1.6 ms for the shipped network).
-        """
+        ``(T, s', s'')``: the tangents of its input and its derivatives there (with ``second``)."""
         G, k = X.shape
-        xs32 = self.xs.astype(np.float32)
         a = ((X - self.xm) / self.xs).astype(np.float32)               # (G, n_in)
-        A = None                                                        # (width, G, 1 + k): value, tangents
+        T = None                                                        # (width, G, k)
         saved = []
         for kind, W, b in self.layers:
             if kind == "lin":
-                if A is None:
-                    A = np.empty((W.shape[0], G, k + 1), np.float32)
-                    A[:, :, 0] = (a @ W.T + b).T
-                    A[:, :, 1:] = (W / xs32[None, :])[:, None, :]
+                a = a @ W.T + b
+                if T is None:
+                    T = np.repeat((W / self.xs.astype(np.float32)[None, :])[:, None, :], G, axis=1)
                 else:
-                    A = (W @ A.reshape(A.shape[0], -1)).reshape(W.shape[0], G, k + 1)
-                    A[:, :, 0] += b[:, None]
+                    T = (W @ T.reshape(T.shape[0], -1)).reshape(W.shape[0], G, k)
             else:
-                v, d1, d2 = _activate(kind, A[:, :, 0].T, second=second)   # (G, width)
-                saved.append((A[:, :, 1:], d1, d2))
-                An = np.empty_like(A)
-                An[:, :, 0] = v.T
-                np.multiply(d1.T[:, :, None], A[:, :, 1:], out=An[:, :, 1:])
-                A = An
-        return np.transpose(A[:, :, 1:], (1, 0, 2)).astype(np.float64) * self.ys[None, :, None], saved
+                a, d1, d2 = _activate(kind, a, second=second)
+                saved.append((T, d1, d2))
+                T = d1.T[:, :, None] * T
+        return np.transpose(T, (1, 0, 2)).astype(np.float64) * self.ys[None, :, None], saved
 
     def jac_curv_batch(self, X: Array, C: Array) -> tuple[Array, Array]:
         """Jacobians and output-weighted Hessians at a batch of inputs.
@@ -551,32 +539,24 @@ class _NumpyMLP:
         its activations, with ``T_l = dz_l/dx`` (the forward-mode tangents the Jacobian
         needs anyway) and ``adj_l`` the adjoint of ``C . y`` at the activation's output: the
         exact Hessian costs one backward pass and a few (n_in x width) products more than J.
-        The G rows' Hessians come from one ``(G n_in, width) x (width, G n_in)`` product per
-        activation (its diagonal blocks), not G small ones.
         """
         X = np.atleast_2d(np.asarray(X, float))
         G, k = X.shape
         J, saved = self._tangent_pass(X, second=True)
         adj = (np.asarray(C, float) * self.ys).astype(np.float32)                     # (G, n_out)
-        H = np.zeros((G * k, G * k), np.float32)
+        H = np.zeros((G, k, k))
         li = len(saved)
         for kind, W, _ in reversed(self.layers):
             if kind == "lin":
-                # a few rows: matrix-vector products with W^T (about 1.7 x faster than OpenBLAS's
-                # (G, n) x (n, m) product here, which is memory bound)
-                adj = np.stack([W.T @ row for row in adj]) if G <= 4 else adj @ W
+                adj = adj @ W
             else:
                 li -= 1
                 Tl, d1, d2 = saved[li]
                 if d2 is not None:
-                    width = Tl.shape[0]
-                    Tf = Tl.reshape(width, G * k) if Tl.flags.c_contiguous else \
-                        np.ascontiguousarray(Tl).reshape(width, G * k)
-                    S = ((d2 * adj).T[:, :, None] * Tl).reshape(width, G * k)             # diag(s'' adj) T
-                    H += Tf.T @ S
+                    Tg = np.ascontiguousarray(np.transpose(Tl, (1, 0, 2)))      # (G, width, k)
+                    H += np.matmul(np.transpose(Tg, (0, 2, 1)), (d2 * adj)[:, :, None] * Tg)
                 adj = adj * d1
-        Hb = np.stack([H[g * k:(g + 1) * k, g * k:(g + 1) * k] for g in range(G)]).astype(np.float64)
-        return J, Hb
+        return J, H
 
     def jac_curv(self, x: Array, c: Array) -> tuple[Array, Array]:
         """``(dy/dx, d^2 (c . y)/dx^2)`` at one input (see :meth:`jac_curv_batch`)."""
