@@ -75,6 +75,18 @@ def test_design_labels_are_the_optimisers_answers_and_resume_from_chunks(tmp_pat
     monkeypatch.setattr(D, "_label_chunk", lambda job: calls.append(job[3:5]) or orig(job))
     Z2, V2, R2 = D.design_labels(fp, ip, 5, seed=2, checkpoint_dir=ck, chunk=2)
     assert calls == [(4, 5)] and np.array_equal(Z2, Z) and np.allclose(V2, V)
+    # re-saved with new metadata (as ``design`` and ``rescore`` do): the chunks still count
+    fwd.metadata["test_metrics"] = {"forward_r2": 0.5}
+    fwd.save(fp)
+    calls.clear()
+    D.design_labels(fp, ip, 5, seed=2, checkpoint_dir=ck, chunk=2)
+    assert calls == []
+    # other weights: every chunk is labelled again
+    with torch.no_grad():
+        fwd.module.y_std.fill_(2.0)
+    fwd.save(fp)
+    D.design_labels(fp, ip, 5, seed=2, checkpoint_dir=ck, chunk=2)
+    assert calls == [(0, 2), (2, 4), (4, 5)]
     with pytest.raises(ValueError, match="n must be an integer"):
         D.design_labels(fp, ip, 2.5)
     with pytest.raises(ValueError, match="workers"):

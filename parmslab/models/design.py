@@ -40,6 +40,18 @@ __all__ = ["design_seed", "design_labels", "finetune_inverse"]
 LABELLER = "gn-exact-atol-1"
 
 
+def _weights_digest(model) -> str:
+    """12 hex digits of a model's weights and buffers (not of its file: re-saving a model with new
+    metadata, as ``design`` and ``rescore`` do, must not invalidate labels made with it)."""
+    import hashlib
+    h = hashlib.sha1()
+    for name, t in sorted(model.module.state_dict().items()):
+        h.update(name.encode())
+        h.update(t.detach().cpu().contiguous().numpy().tobytes())
+    h.update(str(getattr(model, "symmetry", "")).encode())
+    return h.hexdigest()[:12]
+
+
 def design_seed(seed: int, i: int) -> int:
     """The random-target seed of design target ``i`` of a set drawn with ``seed``."""
     return int(seed) * 1_000_000 + int(i)
@@ -83,8 +95,8 @@ def design_labels(forward_path: str | os.PathLike, inverse_path: str | os.PathLi
         Processes (each single-threaded), >= 1.
     checkpoint_dir : path, optional
         Finished chunks of ``chunk`` targets are saved there and not computed again (a killed
-        run resumes); a chunk made with other model files or by another labeller version
-        (:data:`LABELLER`) is recomputed.
+        run resumes); a chunk made with other model weights (or prediction symmetry) or by
+        another labeller version (:data:`LABELLER`) is recomputed; new metadata alone keeps it.
     progress : bool
         Print a line per finished chunk.
 
@@ -95,7 +107,6 @@ def design_labels(forward_path: str | os.PathLike, inverse_path: str | os.PathLi
         optimiser's residual through the surrogate, mm.
     """
     from ..checks import real
-    from .data import _digest
     from .mlp import load_model
     for name, v in (("n", n), ("workers", workers), ("chunk", chunk)):
         if real(name, v, "", 1, None) != int(v):
@@ -103,7 +114,7 @@ def design_labels(forward_path: str | os.PathLike, inverse_path: str | os.PathLi
     n, workers, chunk = int(n), int(workers), int(chunk)
     fwd = load_model(forward_path, device="cpu")
     geometry = fwd.geometry
-    tag = f"{_digest(Path(forward_path))[:12]}-{_digest(Path(inverse_path))[:12]}-{LABELLER}-{int(seed)}"
+    tag = f"{_weights_digest(fwd)}-{_weights_digest(load_model(inverse_path, device='cpu'))}-{LABELLER}-{int(seed)}"
     bounds = [(lo, min(n, lo + chunk)) for lo in range(0, n, chunk)]
     ck = None if checkpoint_dir is None else Path(checkpoint_dir)
     if ck is not None:
