@@ -355,6 +355,12 @@ def test_stroke_brush_draws_a_polyline_ridge(sketch):
                        height=-3.0, stroke=2.0)
     np.testing.assert_allclose(sketch.target, kept + groove.func(sketch.X, sketch.Y))
     assert "stroke" in sketch.status.value
+    # choosing a shape mid-stroke ends the stroke: the next click starts a new one on the shape
+    sketch.choose("dome")
+    dome = sketch.target.copy()
+    sketch.paint(5, 7, height=2.0, radius=4.0)
+    dot = T.strokes([[(sketch.cell_x[7], sketch.cell_y[5])]], height=2.0, stroke=2.0)
+    np.testing.assert_allclose(sketch.target, dome + dot.func(sketch.X, sketch.Y))
     sketch.clear()
     assert np.all(sketch.target == 0) and sketch.end_stroke() == 0
 

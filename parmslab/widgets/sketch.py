@@ -228,6 +228,7 @@ class TargetSketch(_FramePanel):
         if not np.all(np.isfinite(a)):
             raise ValueError("target contains NaN or inf; heights must be finite mm")
         self.target = a.copy()
+        self._stroke, self._stroke_base = [], None          # a new target ends a stroke being drawn
         self._stale = True
         self.status.value = _html_status(f"{name}: heights {a.min():+.1f}..{a.max():+.1f} mm; press Solve or Actuate")
         self._redraw_target()
@@ -289,7 +290,6 @@ class TargetSketch(_FramePanel):
 
     def clear(self) -> None:
         """Flat target."""
-        self._stroke, self._stroke_base = [], None
         self.set_target(np.zeros((self.n, self.n)), name="flat")
 
     @_locked
