@@ -423,14 +423,33 @@ def frame_steps(mv: np.ndarray, dwell_ms: int) -> list[WireStep]:
     return out
 
 
+def as_volts(V, vmin: float = -1.0, vmax: float = 1.0, name: str = "V") -> np.ndarray:
+    """``V`` as a float array of volts; TypeError (naming the field and the window) for
+    anything that is not real numbers: strings, None, complex values (whose imaginary
+    part NumPy would silently drop)."""
+    what = f"{name} must be real pixel voltages in [{vmin}, {vmax}] V"
+    try:
+        a0 = np.asarray(V)
+    except Exception:
+        raise TypeError(f"{what}, got {type(V).__name__}") from None
+    if a0.dtype.kind == "c":
+        raise TypeError(f"{what}, got complex values")
+    try:
+        return np.asarray(a0, dtype=float)
+    except (TypeError, ValueError):
+        raise TypeError(f"{what}, got {type(V).__name__} of {a0.dtype}") from None
+
+
 def volts_to_mv(V: np.ndarray, vmin: float = -1.0, vmax: float = 1.0) -> np.ndarray:
     """Pixel voltages (V) to the integer mV of a ``FRAME``; raises ValueError outside the window."""
-    a = np.asarray(V, dtype=float)
-    if a.ndim != 2 or not np.all(np.isfinite(a)):
-        raise ValueError(f"V must be a finite (rows, cols) array of volts, got shape {a.shape}")
+    a = as_volts(V, vmin, vmax)
+    if a.ndim != 2:
+        raise ValueError(f"V must be a (rows, cols) array of volts in [{vmin}, {vmax}] V, got shape {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"V must be finite volts in the window [{vmin}, {vmax}] V, got NaN or inf")
     lo, hi = float(a.min()), float(a.max())
     if lo < vmin - 1e-9 or hi > vmax + 1e-9:
-        raise ValueError(f"V must lie in the window [{vmin}, {vmax}] V, got values in [{lo:.4g}, {hi:.4g}]")
+        raise ValueError(f"V must lie in the window [{vmin}, {vmax}] V, got values in [{lo:.10g}, {hi:.10g}]")
     return np.rint(np.clip(a, vmin, vmax) * 1000.0).astype(int)
 
 
@@ -443,24 +462,42 @@ def frame_args(V: np.ndarray, dwell: float, vmin: float = -1.0, vmax: float = 1.
     return [str(int(round(dwell * 1000)))] + [str(int(x)) for x in mv.ravel()]
 
 
-def schedule_wire_steps(schedule: Schedule, vmin: float = -1.0, vmax: float = 1.0) -> list[WireStep]:
+#: Longest dwell of one step the controller takes, ms (the firmware's limit).
+DWELL_MS_MAX: int = 3_600_000
+
+
+def schedule_wire_steps(schedule: Schedule, vmin: float = -1.0, vmax: float = 1.0, *,
+                        device_vref: float = VREF) -> list[WireStep]:
     """Convert and check a schedule for the rig: every driven pixel inside the window.
 
-    Raises ValueError naming the step and pixel that leaves ``[vmin, vmax]`` V.
+    ``device_vref`` is the controller's DAC and GPIO full scale, V: the schedule must
+    have been planned for it (its codes are fractions of ``schedule.vref``).
+
+    Raises ValueError naming the step and pixel that leaves ``[vmin, vmax]`` V, a
+    schedule planned for another full scale, or a step longer than the controller takes.
     """
     if not isinstance(schedule, Schedule):
         raise TypeError(f"schedule must be a parmslab.scan.Schedule, got {type(schedule).__name__}")
     if schedule.hardware != "rig":
         raise ValueError(f"schedule.hardware must be 'rig' for the controller, got {schedule.hardware!r}")
+    if not (math.isfinite(schedule.vref) and abs(schedule.vref - device_vref) < 1e-9):
+        raise ValueError(f"schedule.vref must be {device_vref} V (the controller's DAC/GPIO full scale), "
+                         f"got {schedule.vref!r}")
+    vref_mv = int(round(device_vref * 1000))
     out = []
     for k, st in enumerate(schedule.steps):
-        w = WireStep.from_step(st, schedule.vref)
-        pv = w.pixel_volts(schedule.vref)
+        w = WireStep.from_step(st, device_vref)
+        if w.dwell_ms > DWELL_MS_MAX:
+            raise ValueError(f"steps[{k}].dwell must be in [0.001, {DWELL_MS_MAX // 1000}] s, got {st.dwell!r}")
+        pv = w.pixel_volts(device_vref)
         bad = np.argwhere(np.isfinite(pv) & ((pv < vmin - 1e-9) | (pv > vmax + 1e-9)))
-        if len(bad) or not w.in_window(int(round(vmin * 1000)), int(round(vmax * 1000)),
-                                       int(round(schedule.vref * 1000))):
-            i, j = (bad[0] if len(bad) else (0, 0))
-            raise ValueError(f"steps[{k}]: pixel ({i}, {j}) would get {pv[i, j]:.3f} V, outside the window "
+        lo_mv, hi_mv = int(round(vmin * 1000)), int(round(vmax * 1000))
+        if not len(bad) and not w.in_window(lo_mv, hi_mv, vref_mv):
+            pc = w.pixel_codes() * vref_mv
+            bad = np.argwhere(np.isfinite(pc) & ((pc < lo_mv * DAC_FULL) | (pc > hi_mv * DAC_FULL)))
+        if len(bad):
+            i, j = bad[0]
+            raise ValueError(f"steps[{k}]: pixel ({i}, {j}) would get {pv[i, j]:.4f} V, outside the window "
                              f"[{vmin}, {vmax}] V")
         out.append(w)
     return out
@@ -485,4 +522,5 @@ def parse_fields(msg: Message, types: dict[str, type]) -> dict:
 
 __all__ = ["PROTOCOL_VERSION", "LINE_MAX", "DAC_FULL", "CODES_PER_VOLT", "ERRORS", "DeviceError", "crc16",
            "encode", "decode", "parse_body", "Message", "Deframer", "WireStep", "mv_to_code", "frame_steps",
-           "volts_to_mv", "frame_args", "schedule_wire_steps", "command", "parse_fields"]
+           "as_volts", "volts_to_mv", "frame_args", "DWELL_MS_MAX",
+           "schedule_wire_steps", "command", "parse_fields"]

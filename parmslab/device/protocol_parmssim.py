@@ -47,7 +47,11 @@ class VirtualController:
     def __init__(self, device, watchdog_ms: int = 500) -> None:
         self.device = device
         self.rows, self.cols = device.geometry.shape
-        self.deframer = Deframer(VIRTUAL_LINE_MAX)
+        # a FRAME of a larger array needs 2 * rows queued steps (room for two, so that repeated
+        # frames stream back to back) and about 6 characters a pixel
+        self.qcap = max(QCAP, 4 * self.rows)
+        self.line_max = max(VIRTUAL_LINE_MAX, 6 * self.rows * self.cols + 64)
+        self.deframer = Deframer(self.line_max)
         self.out = bytearray()
         self.cond = threading.Condition()
         self.queue: deque[WireStep] = deque()
@@ -71,7 +75,7 @@ class VirtualController:
     # ---------------------------------------------------------------- I/O
     def _emit(self, body: str) -> None:
         with self.cond:
-            self.out += encode(body, VIRTUAL_LINE_MAX)
+            self.out += encode(body, self.line_max)
             self.cond.notify_all()
 
     def _emit_evt(self, name: str, *args: object) -> None:
@@ -117,7 +121,7 @@ class VirtualController:
         name = m.name
         if name == "HELLO":
             self._emit(f"{seq} OK HELLO PARMS proto={PROTOCOL_VERSION} fw={FW_VERSION} rows={self.rows} "
-                       f"cols={self.cols} bits=12 vref_mv=5000 qcap={QCAP} mux=0 line={VIRTUAL_LINE_MAX}")
+                       f"cols={self.cols} bits=12 vref_mv=5000 qcap={self.qcap} mux=0 line={self.line_max}")
         elif name == "PING":
             self._emit(f"{seq} OK PING ms={int(time.monotonic() * 1000) % 2**32}")
         elif name == "STATUS":
@@ -139,7 +143,7 @@ class VirtualController:
                 self.counters["window"] += 1
                 self._err(seq, 5, "WINDOW", "pixel voltage outside the window")
                 return
-            if len(self.queue) >= QCAP:
+            if len(self.queue) >= self.qcap:
                 self._err(seq, 9, "FULL", "step queue full")
                 return
             self.queue.append(w)
@@ -158,7 +162,7 @@ class VirtualController:
                 self.counters["window"] += 1
                 self._err(seq, 5, "WINDOW", "pixel voltage outside the window")
                 return
-            if len(self.queue) + 2 * self.rows > QCAP:
+            if len(self.queue) + 2 * self.rows > self.qcap:
                 self._err(seq, 9, "FULL", "step queue full")
                 return
             self.queue.extend(frame_steps(mv, dwell))

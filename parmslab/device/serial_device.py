@@ -7,6 +7,7 @@ the virtual device (``parmssim://?unit=3&timescale=100``).
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 from dataclasses import dataclass, field
@@ -16,8 +17,11 @@ import numpy as np
 import serial
 
 from ..scan import Schedule, Step
-from .protocol import (PROTOCOL_VERSION, Deframer, DeviceError, Message, command, frame_args,
+from .protocol import (PROTOCOL_VERSION, Deframer, DeviceError, Message, as_volts, command, frame_args,
                        frame_steps, schedule_wire_steps, volts_to_mv)
+
+#: The firmware's hard limit of the pixel window (``CFG WINDOW``), V.
+WINDOW_HARD: float = 2.0
 
 #: ``progress(k, n, step)``: step ``k`` of ``n`` (1-based) has started.
 Progress = Callable[[int, int, Optional[Step]], None]
@@ -125,7 +129,8 @@ class SerialDevice:
         firmware's watchdog (default 0.5 s) stays quiet; 0 disables it (the lines
         then float when the watchdog expires).
     window : (float, float)
-        Pixel voltage window checked on the host before sending, V.
+        Pixel voltage window checked on the host before sending, V: finite, within the
+        firmware's hard limit ``[-2, 2]`` V (the firmware checks its own window too).
     open : bool
         Open and handshake immediately.
 
@@ -146,14 +151,12 @@ class SerialDevice:
             raise ValueError(f"retries must be an int in 1..100, got {retries!r}")
         if not (isinstance(keepalive, (int, float)) and 0 <= keepalive <= 60):
             raise ValueError(f"keepalive must be in [0, 60] s, got {keepalive!r}")
-        if not (len(window) == 2 and window[0] < window[1]):
-            raise ValueError(f"window must be (vmin, vmax) V with vmin < vmax, got {window!r}")
+        self.window = self._check_window(window)
         self.url = url
         self.baudrate = int(baudrate)
         self.timeout = float(timeout)
         self.retries = retries
         self.keepalive = float(keepalive)
-        self.window = (float(window[0]), float(window[1]))
         self.info: Optional[DeviceInfo] = None
         self._port: Optional[serial.SerialBase] = None
         self._deframer = Deframer()
@@ -165,6 +168,20 @@ class SerialDevice:
         self._slock = threading.Lock()
         if open:
             self.open()
+
+    @staticmethod
+    def _check_window(window, hard: float = WINDOW_HARD) -> tuple[float, float]:
+        """``(vmin, vmax)`` as floats: finite, ``vmin < vmax``, within the firmware's +-2 V hard limit."""
+        msg = f"window must be (vmin, vmax) V with -{hard:g} <= vmin < vmax <= {hard:g}, got {window!r}"
+        try:
+            lo, hi = (float(v) for v in window)
+        except (TypeError, ValueError):
+            raise ValueError(msg) from None
+        if isinstance(window, (str, bytes)) or any(isinstance(v, (bool, np.bool_)) for v in window):
+            raise ValueError(msg)
+        if not (math.isfinite(lo) and math.isfinite(hi) and -hard <= lo < hi <= hard):
+            raise ValueError(msg)
+        return (lo, hi)
 
     # ------------------------------------------------------------ lifecycle
     def open(self) -> "SerialDevice":
@@ -204,6 +221,8 @@ class SerialDevice:
                     frames += isinstance(m, Message)
                     if isinstance(m, Message) and m.kind == "OK" and m.name == "HELLO" and m.seq == seq:
                         self.info = self._parse_hello(m)
+                        # replies as long as the device's own line limit are read whole
+                        self._deframer.line_max = max(self._deframer.line_max, self.info.line_max)
                         return
         if frames:
             raise DeviceError(f"{self.url} sends PARMS frames but never answered HELLO in {self.retries} "
@@ -225,6 +244,10 @@ class SerialDevice:
                               mux=int(f.get("mux", "0"), 16), line_max=int(f.get("line", "250")))
         except (KeyError, ValueError):
             raise DeviceError(f"{self.url}: malformed HELLO reply {m.body!r}") from None
+        if not (1 <= info.rows <= 256 and 1 <= info.cols <= 256 and info.queue >= 1 and info.vref > 0
+                and info.line_max >= 1):
+            raise DeviceError(f"{self.url}: malformed HELLO reply {m.body!r} (rows, cols 1..256, qcap >= 1, "
+                              f"vref_mv > 0)")
         if proto != PROTOCOL_VERSION:
             raise DeviceError(f"{self.url}: firmware speaks protocol {proto}, this host speaks "
                               f"{PROTOCOL_VERSION}; flash the matching firmware (firmware/)")
@@ -318,7 +341,7 @@ class SerialDevice:
             for k, m in enumerate(msgs):
                 if m.kind == "EVT":
                     self._events.append(m)
-                elif m.seq == seq:
+                elif m.seq == seq and m.kind in ("OK", "ERR"):      # (not an echo of the command)
                     self._inbox = msgs[k + 1:] + self._inbox      # keep what came after the reply
                     if m.kind == "ERR":
                         raise DeviceError(f"device refused {name}: ERR {m.code} {m.name} {' '.join(m.args)}".strip(),
@@ -363,7 +386,12 @@ class SerialDevice:
         if watchdog_ms is not None:
             self.request("CFG", "WDOG", int(watchdog_ms))
         if window is not None:
-            lo, hi = window
+            try:
+                lo, hi = (float(v) for v in window)
+            except (TypeError, ValueError):
+                raise ValueError(f"window must be (vmin, vmax) V, got {window!r}") from None
+            if not (math.isfinite(lo) and math.isfinite(hi)):
+                raise ValueError(f"window must be finite (vmin, vmax) V, got {window!r}")
             self.request("CFG", "WINDOW", int(round(lo * 1000)), int(round(hi * 1000)))
             self.window = (float(lo), float(hi))
         if mux is not None:
@@ -403,26 +431,30 @@ class SerialDevice:
         if not isinstance(schedule, Schedule):
             raise TypeError(f"schedule must be a parmslab.scan.Schedule, got {type(schedule).__name__}")
         self._check_shape(schedule.shape)
-        wires = schedule_wire_steps(schedule, *self.window)
+        wires = schedule_wire_steps(schedule, *self.window, device_vref=self.info.vref)
         if not wires:
             return RunResult(0, 0.0)
-        self.request("CLEAR")
-        self.events()
-        cap = self.info.queue if self.info else 16
-        sent = 0
-        while sent < min(cap, len(wires)):
-            self.request("STEP", *wires[sent].args())
-            sent += 1
-        self.request("RUN")
-        t_limit = timeout if timeout is not None else schedule.duration + 5.0 + len(wires)
-        state = {"sent": sent}
+        try:
+            self.request("CLEAR")
+            self.events()
+            cap = self.info.queue if self.info else 16
+            sent = 0
+            while sent < min(cap, len(wires)):
+                self.request("STEP", *wires[sent].args())
+                sent += 1
+            self.request("RUN")
+            t_limit = timeout if timeout is not None else schedule.duration + 5.0 + len(wires)
+            state = {"sent": sent}
 
-        def feed(done: int) -> None:
-            # queue length now = steps sent - steps started (the events' own counts can be stale)
-            while state["sent"] < len(wires) and state["sent"] - done < cap - 1:
-                self.request("STEP", *wires[state["sent"]].args())
-                state["sent"] += 1
-        return self._wait_run(len(wires), list(schedule.steps), progress, t_limit, feed)
+            def feed(done: int) -> None:
+                # queue length now = steps sent - steps started (the events' own counts can be stale)
+                while state["sent"] < len(wires) and state["sent"] - done < cap - 1:
+                    self.request("STEP", *wires[state["sent"]].args())
+                    state["sent"] += 1
+            return self._wait_run(len(wires), list(schedule.steps), progress, t_limit, feed)
+        except BaseException:
+            self._abort()
+            raise
 
     def frame(self, V, dwell: float = 3.0, progress: Optional[Progress] = None,
               timeout: Optional[float] = None, repeat: int = 1) -> RunResult:
@@ -434,7 +466,7 @@ class SerialDevice:
         ``repeat`` frames run back to back (the paper's PS loops to refresh the
         pixels); further frames are queued while the first ones run.
         """
-        V = np.asarray(V, dtype=float)
+        V = as_volts(V, *self.window)
         self._check_shape(V.shape)
         if not (isinstance(repeat, (int, np.integer)) and 1 <= repeat <= 100000):
             raise ValueError(f"repeat must be an int in 1..100000 frames, got {repeat!r}")
@@ -443,20 +475,24 @@ class SerialDevice:
         per = len(one)
         cap = self.info.queue if self.info else 16
         self.events()
-        self.request("FRAME", *args)
-        state = {"sent": 1, "queued": per}
-        while state["sent"] < repeat and state["queued"] + per <= cap:
+        try:
             self.request("FRAME", *args)
-            state["sent"] += 1
-            state["queued"] += per
-
-        def feed(done: int) -> None:
-            while state["sent"] < repeat and state["sent"] * per - done + per <= cap:
+            state = {"sent": 1, "queued": per}
+            while state["sent"] < repeat and state["queued"] + per <= cap:
                 self.request("FRAME", *args)
                 state["sent"] += 1
-        n = per * repeat
-        t_limit = timeout if timeout is not None else n * dwell + 5.0 + n
-        return self._wait_run(n, one * repeat, progress, t_limit, feed)
+                state["queued"] += per
+
+            def feed(done: int) -> None:
+                while state["sent"] < repeat and state["sent"] * per - done + per <= cap:
+                    self.request("FRAME", *args)
+                    state["sent"] += 1
+            n = per * repeat
+            t_limit = timeout if timeout is not None else n * dwell + 5.0 + n
+            return self._wait_run(n, one * repeat, progress, t_limit, feed)
+        except BaseException:
+            self._abort()
+            raise
 
     def apply(self, V_or_schedule: Union[Schedule, np.ndarray], progress: Optional[Progress] = None,
               dwell: float = 3.0, repeat: int = 1) -> RunResult:
@@ -464,6 +500,16 @@ class SerialDevice:
         if isinstance(V_or_schedule, Schedule):
             return self.run(V_or_schedule, progress=progress)
         return self.frame(V_or_schedule, dwell=dwell, progress=progress, repeat=repeat)
+
+    def _abort(self) -> None:
+        """Best effort after a failed or interrupted run: ``STOP`` (every line floats, the queue
+        is emptied), so that nothing of it keeps running or mixes into the next run."""
+        if self._port is None:
+            return
+        try:
+            self.request("STOP", timeout=min(self.timeout, 1.0))
+        except Exception:
+            pass
 
     def _check_shape(self, shape) -> None:
         if self.info is None:
@@ -517,7 +563,11 @@ class SerialDevice:
                 if m.kind != "EVT":
                     continue          # replies to keepalive pings
                 events.append(m)
+                if m.name in ("STEP", "DONE") and m.args and not m.args[0].isdigit():
+                    raise DeviceError(f"malformed event from {self.url}: {m.body!r}", code=2)
                 if m.name == "STEP":
+                    if not m.args:
+                        raise DeviceError(f"malformed event from {self.url}: {m.body!r}", code=2)
                     done = int(m.args[0])
                     if progress is not None:
                         progress(done, n, steps[done - 1] if 0 < done <= len(steps) else None)

@@ -44,7 +44,7 @@ from numpy.typing import NDArray
 from ..actuator import V_MAX, V_MIN
 from ..geometry import ArrayGeometry
 from ..scan import Schedule
-from .protocol import DeviceError, WireStep, frame_steps, schedule_wire_steps, volts_to_mv
+from .protocol import DeviceError, WireStep, as_volts, frame_steps, schedule_wire_steps, volts_to_mv
 from .stages import (CrossbarPixels, DepthCameraStage, FEMShape, ForwardModelShape, IdealPixels, PlateShape,
                      ShapeModel, ShapeResult, SimpleCamera, Unit, default_shape)
 
@@ -249,6 +249,8 @@ class VirtualDevice:
 
     def idle(self, seconds: float) -> None:
         """Let ``seconds`` (virtual) pass with every line floating (pixels hold and relax)."""
+        from ..checks import real
+        seconds = real("seconds", seconds, "s", 0.0)
         with self._lock:
             self._advance(None, seconds)
 
@@ -283,17 +285,19 @@ class VirtualDevice:
     def run_wire(self, wires: list[WireStep], progress=None, steps_for_progress=None) -> "RunSummary":
         n = len(wires)
         t0 = time.monotonic()
-        for k, w in enumerate(wires, 1):
-            t_step = time.monotonic()
-            self.begin_step(w)
-            if progress is not None:
-                progress(k, n, steps_for_progress[k - 1] if steps_for_progress else w.to_step())
-            dur = w.dwell_ms / 1000.0
-            self.end_step(w, dur)
-            rest = self.wall(dur) - (time.monotonic() - t_step)    # the physics ran inside the dwell
-            if rest > 0:
-                time.sleep(rest)
-        self.float_all()
+        try:
+            for k, w in enumerate(wires, 1):
+                t_step = time.monotonic()
+                self.begin_step(w)
+                if progress is not None:
+                    progress(k, n, steps_for_progress[k - 1] if steps_for_progress else w.to_step())
+                dur = w.dwell_ms / 1000.0
+                self.end_step(w, dur)
+                rest = self.wall(dur) - (time.monotonic() - t_step)    # the physics ran inside the dwell
+                if rest > 0:
+                    time.sleep(rest)
+        finally:
+            self.float_all()          # also when a progress callback raises: every line floats
         return RunSummary(n, time.monotonic() - t0, self.t)
 
     def apply(self, V_or_schedule: Union[Schedule, Array], progress=None, dwell: float = 3.0,
@@ -310,7 +314,7 @@ class VirtualDevice:
                                  f"{self.geometry.shape}")
             wires = schedule_wire_steps(V_or_schedule, V_MIN, V_MAX)
             return self.run_wire(wires, progress, list(V_or_schedule.steps))
-        V = self.geometry.check_voltages(V_or_schedule, V_MIN, V_MAX)
+        V = self.geometry.check_voltages(as_volts(V_or_schedule, V_MIN, V_MAX), V_MIN, V_MAX)
         from ..checks import real
         dwell = real("dwell", dwell, "s", 0.001, 3600)
         if not (isinstance(repeat, (int, np.integer)) and 1 <= repeat <= 100000):
@@ -355,6 +359,8 @@ class VirtualDevice:
 
     def measure_grid(self, n: int = 20, noise: float = 0.1) -> Array:
         """Heights z, mm, on ``geometry.sampling_grid(n)`` with ``noise`` mm of Gaussian noise."""
+        from ..checks import real
+        noise = real("noise", noise, "mm", 0.0)
         X, Y = self.geometry.sampling_grid(n)
         return self.shape().z(X, Y) + noise * self._rng.standard_normal(X.shape)
 
