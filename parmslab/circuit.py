@@ -1071,6 +1071,8 @@ class Crossbar:
         if not isinstance(params, ActuatorParams):
             raise TypeError(f"params must be an ActuatorParams, got {type(params).__name__}")
         self.geometry = geometry
+        if not (isinstance(blockers, (bool, np.bool_)) or (isinstance(blockers, (int, np.integer)) and blockers in (0, 1))):
+            raise TypeError(f"blockers must be a bool (True: polymer blockers in the gaps), got {blockers!r}")
         self.blockers = bool(blockers)
         self.params = params
         self.sheet_resistance = _positive("sheet_resistance (ohm/sq)", sheet_resistance, allow_zero=True)
@@ -1505,6 +1507,10 @@ class Crossbar:
         ``level`` (the interfaces' overpotential at the end of the dwell). With the
         exploratory dead band: ``ion_threshold``. Linear network: 0.
         """
+        if isinstance(dwell, (bool, np.bool_)) or isinstance(level, (bool, np.bool_)):
+            raise TypeError(f"dwell (s) and level (V) must be numbers, got {dwell!r} and {level!r}")
+        dwell = _positive("dwell (s)", dwell)
+        level = _positive("level (V)", level)
         if self.ion_threshold > 0:
             return self.ion_threshold
         if self.charge_transfer is None:
@@ -1513,7 +1519,7 @@ class Crossbar:
         if key not in self._cal:
             from dataclasses import replace as _replace
 
-            g1 = _replace(self.geometry, rows=1, cols=1, pin=min(self.geometry.pin, 1.0))
+            g1 = _replace(self.geometry, rows=1, cols=1, pin=min(self.geometry.pin, 1.0, self.geometry.pitch))  # the pin is not in the circuit
             kw = dict(params=self.params, sheet_resistance=0.0, lateral_conductance=0.0,
                       dac_resistance=self.dac_resistance, gpio_resistance=self.gpio_resistance,
                       isolation=self.isolation, dt=self.dt, quantise=False)
@@ -2442,7 +2448,7 @@ def ps_error_budget(target, crossbar: Optional["Crossbar"] = None, dwell: float 
     sch = progressive(V, dwell, offset=off)
     tr = crossbar.simulate(sch, record="steps")
     d = np.diff(np.concatenate([np.zeros((1, nr, nc)), tr.step_end]), axis=0)
-    g1 = _replace(crossbar.geometry, rows=1, cols=1, pin=min(crossbar.geometry.pin, 1.0))
+    g1 = _replace(crossbar.geometry, rows=1, cols=1, pin=min(crossbar.geometry.pin, 1.0, crossbar.geometry.pitch))
     alone = Crossbar(g1, params=crossbar.params, sheet_resistance=0.0, lateral_conductance=0.0,
                      dac_resistance=crossbar.dac_resistance, gpio_resistance=crossbar.gpio_resistance,
                      isolation=crossbar.isolation, dt=crossbar.dt, quantise=crossbar.quantise,

@@ -31,12 +31,23 @@ DAC_BITS: int = 12
 Level = Optional[float]
 
 
+def _is_real(v: Any) -> bool:
+    """A real number (Python or NumPy scalar, or a 0-d real array); not a bool, a string or a sequence."""
+    if isinstance(v, (bool, np.bool_)):
+        return False
+    if isinstance(v, (int, float, np.integer, np.floating)):
+        return True
+    return isinstance(v, np.ndarray) and v.ndim == 0 and v.dtype.kind in "iuf"
+
+
 def _levels(name: str, values: Iterable[Level]) -> tuple[Level, ...]:
     out: list[Level] = []
     for k, v in enumerate(values):
         if v is None:
             out.append(None)
             continue
+        if not _is_real(v):
+            raise TypeError(f"{name}[{k}] must be a potential in volts or None (floating), got {v!r}")
         try:
             f = float(v)
         except (TypeError, ValueError):
@@ -79,10 +90,9 @@ class Step:
     def __post_init__(self) -> None:
         object.__setattr__(self, "rows", _levels("rows", self.rows))
         object.__setattr__(self, "cols", _levels("cols", self.cols))
-        try:
-            d = float(self.dwell)
-        except (TypeError, ValueError):
-            raise TypeError(f"dwell must be a number of seconds, got {self.dwell!r}") from None
+        if not _is_real(self.dwell):
+            raise TypeError(f"dwell must be a number of seconds (> 0), got {self.dwell!r}")
+        d = float(self.dwell)
         if not math.isfinite(d) or d <= 0:
             raise ValueError(f"dwell must be finite and > 0 s, got {self.dwell!r}")
         object.__setattr__(self, "dwell", d)
@@ -159,6 +169,7 @@ class Schedule:
         object.__setattr__(self, "shape", shape)
         if self.hardware not in ("rig", "ideal"):
             raise ValueError(f"hardware must be 'rig' or 'ideal', got {self.hardware!r}")
+        object.__setattr__(self, "vref", _check_vref(self.vref))
         self.validate()
 
     def validate(self) -> None:
@@ -259,6 +270,12 @@ def check_target(target: Any, limit: float = 1.0, name: str = "target",
         Required shape.
     """
     try:
+        dtype = np.asarray(target).dtype
+    except (TypeError, ValueError):
+        raise TypeError(f"{name} must be a 2-D array of pixel voltages (V)") from None
+    if dtype.kind not in "iufO":      # bool masks, complex numbers, strings, dates: not voltages
+        raise TypeError(f"{name} must be a 2-D array of real pixel voltages (V), got dtype {dtype}")
+    try:
         a = np.array(target, dtype=float)
     except (TypeError, ValueError):
         raise TypeError(f"{name} must be a 2-D array of pixel voltages (V)") from None
@@ -276,20 +293,27 @@ def check_target(target: Any, limit: float = 1.0, name: str = "target",
 
 
 def _check_dwell(dwell: Any, name: str = "dwell") -> float:
-    try:
-        d = float(dwell)
-    except (TypeError, ValueError):
-        raise TypeError(f"{name} must be a number of seconds, got {dwell!r}") from None
+    if not _is_real(dwell):
+        raise TypeError(f"{name} must be a number of seconds (> 0), got {dwell!r}")
+    d = float(dwell)
     if not math.isfinite(d) or d <= 0:
         raise ValueError(f"{name} must be finite and > 0 s, got {dwell!r}")
     return d
 
 
+def _check_vref(vref: Any) -> float:
+    if not _is_real(vref):
+        raise TypeError(f"vref must be a number of volts (> 0 V), got {vref!r}")
+    v = float(vref)
+    if not (math.isfinite(v) and v > 0.0):
+        raise ValueError(f"vref must be finite and > 0 V, got {vref!r}")
+    return v
+
+
 def _check_offset(offset: Any) -> float:
-    try:
-        o = float(offset)
-    except (TypeError, ValueError):
-        raise TypeError(f"offset must be a number of volts, got {offset!r}") from None
+    if not _is_real(offset):
+        raise TypeError(f"offset must be a number of volts in [0, 2] V, got {offset!r}")
+    o = float(offset)
     if not (math.isfinite(o) and 0.0 <= o <= 2.0):
         raise ValueError(f"offset must be in [0, 2] V, got {offset!r}")
     return o
@@ -351,6 +375,8 @@ def progressive(target: Any, dwell: float = PS_DWELL, *, vref: float = VREF, lim
     >>> len(s), s.steps[0].cols, s.steps[2].rows
     (4, (0.5, None), (5.0, None))
     """
+    vref = _check_vref(vref)
+    limit = real("limit", limit, "V", 0.0, lo_open=True)
     V = check_target(target, limit=limit)
     d = _check_dwell(dwell)
     off = _check_offset(offset)
@@ -391,7 +417,8 @@ def direct_passive(target: Any, hardware: str = "ideal", dwell: Optional[float] 
       block is additive: the non-zero pixels are then set exactly and the others
       are left to the network (``meta["exact"] = False``, Demos I, II);
     * else DPA cannot make the target (``meta["possible"] = False``, Demo IV):
-      a best-effort least-squares schedule is returned, or ValueError if ``strict``.
+      a best-effort least-squares schedule is returned (shrunk so that no pixel is driven
+      beyond the largest level asked for), or ValueError if ``strict``.
 
     Parameters
     ----------
@@ -428,6 +455,7 @@ def direct_passive(target: Any, hardware: str = "ideal", dwell: Optional[float] 
     V0 = check_target(target)
     if hardware not in ("ideal", "rig"):
         raise ValueError(f"hardware must be 'ideal' or 'rig', got {hardware!r}")
+    vref = _check_vref(vref)
     off = _check_offset(offset)
     V = np.where(np.abs(V0) > ZERO_TOL, V0 + off * np.sign(V0), 0.0)
     nr, nc = V.shape
@@ -476,6 +504,13 @@ def direct_passive(target: Any, hardware: str = "ideal", dwell: Optional[float] 
             rows_on, cols_on = all_r, all_c
             c = V.mean(axis=0)
             r = -(V - c[None, :]).mean(axis=1)
+            # the fit's pixel voltages c_j - r_i can reach about twice the largest target (e.g. one row and
+            # one column at +1 V, the rest at -1 V: 2.5 V at 8 x 8): shrink it so that no pixel is driven
+            # beyond the largest level asked for (the actuator window plus the overdrive)
+            fit_max = float(np.max(np.abs(c[None, :] - r[:, None])))
+            v_max = float(np.max(np.abs(V)))
+            if fit_max > v_max:
+                r, c = r * (v_max / fit_max), c * (v_max / fit_max)
             if hardware == "ideal":
                 sol = (r, c)
             else:
@@ -616,6 +651,8 @@ def adaptive(target: Any, previous: Any = None, *, crossbar: Any = "default", re
 
     V = check_target(target)
     nr, nc = V.shape
+    vref = _check_vref(vref)
+    area = real("area", area, "mm^2", 0.0, lo_open=True)
     v0 = None
     if previous is None:
         P = np.zeros_like(V)
@@ -636,11 +673,18 @@ def adaptive(target: Any, previous: Any = None, *, crossbar: Any = "default", re
     if isinstance(disturb_tol, bool) or not isinstance(disturb_tol, (int, float)) or not (
             math.isfinite(disturb_tol) and disturb_tol >= 0):
         raise ValueError(f"disturb_tol must be a finite voltage >= 0 V, got {disturb_tol!r}")
-    params = params or ActuatorParams()
+    params = ActuatorParams() if params is None else params
+    if not isinstance(params, ActuatorParams):
+        raise TypeError(f"params must be an ActuatorParams, got {type(params).__name__}")
     if isinstance(crossbar, str):
         if crossbar != "default":
             raise ValueError(f"crossbar must be a Crossbar, 'default' or None, got {crossbar!r}")
         crossbar = _default_crossbar(nr, nc)
+    elif crossbar is not None:
+        if not (callable(getattr(crossbar, "simulate", None)) and hasattr(crossbar, "geometry")):
+            raise TypeError(f"crossbar must be a Crossbar, 'default' or None, got {type(crossbar).__name__}")
+        if tuple(crossbar.geometry.shape) != (nr, nc):
+            raise ValueError(f"crossbar has shape {tuple(crossbar.geometry.shape)}; the target is {nr} x {nc}")
     if offset is None:
         offset = crossbar.level_offset(dmax) if hasattr(crossbar, "level_offset") else 0.0
     off = _check_offset(offset)
@@ -806,6 +850,8 @@ def compensate(target: Any, crossbar: Any, *, dwell: float = PS_DWELL, method: s
     v_limit = real("v_limit", v_limit, "V", 1.0, float(VREF))
     if isinstance(iterations, bool) or not isinstance(iterations, (int, np.integer)) or iterations < 1:
         raise ValueError(f"iterations must be an integer >= 1, got {iterations!r}")
+    dwell = _check_dwell(dwell)
+    tol = real("tol", tol, "V", 0.0)
 
     off = float(crossbar.level_offset(dwell)) if hasattr(crossbar, "level_offset") else 0.0
     # the scan adds the level offset to every drive: an input above VREF - offset would leave the DAC
