@@ -327,6 +327,8 @@ class DepthFrame:
         return self.points @ T[:3, :3].T + T[:3, 3]
 
 
+_CLUTTER_CLEARANCE = 15.0   #: gap between a clutter box and the sheet's footprint, mm
+
 _LABEL_COLOURS = {0: (0.16, 0.14, 0.13), 1: (0.75, 0.75, 0.78), 2: (0.3, 0.3, 0.3),
                   3: (0.62, 0.50, 0.36), 4: (0.2, 0.35, 0.6)}
 
@@ -360,7 +362,7 @@ class DepthCamera:
     magnet_height : float
         Height of the top magnet above the sheet, mm (assumed a 2 mm cube).
     clutter : int
-        Number of clutter boxes on the table.
+        Number of clutter boxes on the table (placed at least 15 mm clear of the sheet).
     min_depth, max_depth : float
         Valid depth range, mm.
     seed : int or None
@@ -461,8 +463,16 @@ class DepthCamera:
             r = rng.uniform(max(hx, hy) + 25, max(hx, hy) + 110)
             a = rng.uniform(0, 2 * np.pi)
             s = rng.uniform(8, 30, 2)
-            meshes.append(_box(r * math.cos(a), 0.6 * r * math.sin(a), -self.mount_height,
-                               s[0], s[1], rng.uniform(5, 45)))
+            cx, cy = r * math.cos(a), 0.6 * r * math.sin(a)
+            # on the table around the sheet, never under or over it: a box reaching into the
+            # sheet's footprint (up to 45 mm tall, the pin stands mount_height above the table)
+            # is imaged as part of the sheet; push it out along its direction to clear the
+            # sheet by _CLUTTER_CLEARANCE
+            t = min(((hx + _CLUTTER_CLEARANCE + s[0] / 2) / abs(cx)) if abs(cx) > 1e-9 else math.inf,
+                    ((hy + _CLUTTER_CLEARANCE + s[1] / 2) / abs(cy)) if abs(cy) > 1e-9 else math.inf)
+            if t > 1.0:
+                cx, cy = t * cx, t * cy
+            meshes.append(_box(cx, cy, -self.mount_height, s[0], s[1], rng.uniform(5, 45)))
         return meshes
 
     def capture(self, surface: Any, geometry: ArrayGeometry | None = None,

@@ -67,8 +67,14 @@ def _o3d_cloud(points: Points):
 def _median_spacing(points: Points, rng: np.random.Generator, k: int = 2000) -> float:
     from scipy.spatial import cKDTree
     sub = points if len(points) <= k else points[rng.choice(len(points), k, replace=False)]
-    d, _ = cKDTree(points).query(sub, k=2)
-    return float(np.median(d[:, 1]))
+    # the nearest *distinct* point: a merged or re-saved scan may hold exact duplicates
+    # (their zero distances made eps 0 and the chain fail)
+    d, _ = cKDTree(points).query(sub, k=min(len(points), 8))
+    d = np.where(d > 0, d, np.inf).min(axis=1)
+    if not np.isfinite(d).any():            # more than 7 copies of each point
+        u = np.unique(points, axis=0)
+        return 0.0 if len(u) < 2 else _median_spacing(u, rng, k)
+    return float(np.median(d[np.isfinite(d)]))
 
 
 def _find_magnet(q: Points, radius: float, magnet_height: float, half: float, centred: bool = False,
@@ -77,7 +83,8 @@ def _find_magnet(q: Points, radius: float, magnet_height: float, half: float, ce
 
     A robust quadratic fit of the sheet around the origin (started without the highest
     10 % of the points, and without the central box when ``centred``; the outlier
-    rejection then keeps the box's sheet points and drops the top), then the top face: the compact group of points standing > 0.75
+    rejection then keeps the box's sheet points, never the magnet's footprint), then
+    the top face: the compact group of points standing > 0.75
     magnet_height above the fit. ``z0`` is the fit at the top's centre, or at the origin
     with ``at_origin``.
     """
@@ -88,8 +95,12 @@ def _find_magnet(q: Points, radius: float, magnet_height: float, half: float, ce
     x, y, z = q[sel].T
     A = np.column_stack([np.ones_like(x), x, y, x * x, x * y, y * y])
     use = z <= np.percentile(z, 90)
+    ring = np.ones(len(x), bool)
     if centred:
         use &= (np.abs(x) > half + 0.75) | (np.abs(y) > half + 0.75)
+        # the magnet's own footprint never holds sheet points: its top, dense and only 1-2
+        # sigma above the sheet under 0.5 mm noise, pulled the pin height up by 1.2 mm
+        ring = (np.abs(x) > half) | (np.abs(y) > half)
     if use.sum() < 12:
         use = np.ones(len(x), bool)
     coef = np.zeros(6)
@@ -97,7 +108,7 @@ def _find_magnet(q: Points, radius: float, magnet_height: float, half: float, ce
         coef, *_ = np.linalg.lstsq(A[use], z[use], rcond=None)
         res = z - A @ coef
         sig = 1.4826 * np.median(np.abs(res[use] - np.median(res[use]))) + 1e-6
-        new = np.abs(res) < max(3 * sig, 0.25 * magnet_height)
+        new = (np.abs(res) < max(3 * sig, 0.25 * magnet_height)) & ring
         if new.sum() < 6 or np.array_equal(new, use):
             break
         use = new
@@ -194,18 +205,24 @@ def _pick_sheet_cluster(Q: Points, labels: NDArray, normal: Array | None, g: Arr
 
 
 def _check_surface(q: Points, rng: np.random.Generator, k: int = 16) -> None:
-    """Refuse a 'sheet' that is not a surface (a cloud of scattered outliers)."""
+    """Refuse a 'sheet' that is not a surface (a cloud of scattered outliers).
+
+    The test is the thickness of neighbourhoods of ``4 k`` points (smallest over middle
+    principal variance): scattered points fill space (> 0.6 at any density), a sheet is
+    thin at that scale even under 1 mm depth noise (< 0.4); ``k`` neighbours, the scale
+    used before, took a 0.4 mm-noise scan of 3.7 points / mm^2 for outliers.
+    """
     from scipy.spatial import cKDTree
     if len(q) < 3 * k:
         raise ValueError(f"only {len(q)} points on the sheet footprint; need >= {3 * k}")
     sub = q[rng.choice(len(q), min(len(q), 400), replace=False)]
-    _, nb = cKDTree(q).query(sub, k=k)
+    _, nb = cKDTree(q).query(sub, k=min(4 * k, len(q)))
     nbh = q[nb] - q[nb].mean(axis=1, keepdims=True)
     ev = np.linalg.eigvalsh(np.einsum("nki,nkj->nij", nbh, nbh))       # ascending
     ratio = float(np.median(ev[:, 0] / np.maximum(ev[:, 1], 1e-300)))
-    if ratio > 0.3:
+    if ratio > 0.45:
         raise ValueError(f"the largest cluster is not a surface (local thickness ratio {ratio:.2f}, "
-                         f"a sheet gives < 0.3): all outliers?")
+                         f"a sheet gives < 0.45): all outliers?")
 
 
 def clean(cloud: CloudLike, geometry: ArrayGeometry | None = None, *,
@@ -299,6 +316,8 @@ def clean(cloud: CloudLike, geometry: ArrayGeometry | None = None, *,
     Q = P[idx]
     e = float(eps) if eps is not None else 4.0 * _median_spacing(Q, rng)
     if not e > 0:
+        if eps is None:
+            raise ValueError(f"the {len(Q)} points coincide (no two distinct points): not a scan of the sheet")
         raise ValueError(f"eps must be > 0 mm, got {e!r}")
     labels = np.asarray(_o3d_cloud(Q).cluster_dbscan(eps=e, min_points=int(min_points)))
     if labels.size == 0 or labels.max() < 0:

@@ -27,9 +27,11 @@ def _read_ply(path: Path) -> PointCloud:
     data = path.read_bytes()
     if not data.startswith(b"ply"):
         raise ValueError(f"{path}: not a PLY file (first line must be 'ply')")
-    end = data.find(b"end_header")
-    if end < 0:
+    # the 'end_header' line (the word may also appear in a comment above it)
+    m = re.search(rb"(?m)^[ \t]*end_header[ \t]*\r?$", data)
+    if m is None:
         raise ValueError(f"{path}: malformed PLY header (no 'end_header')")
+    end = m.start()
     nl = data.find(b"\n", end)
     body_start = len(data) if nl < 0 else nl + 1
     try:
@@ -74,6 +76,8 @@ def _read_ply(path: Path) -> PointCloud:
             raise ValueError(f"{path}: PLY vertex element has no '{c}' property (has {pnames})")
     if any(t is None for _, t in props):
         raise ValueError(f"{path}: PLY vertex element with list properties is not supported")
+    if count == 0:
+        raise ValueError(f"{path}: PLY holds 0 vertices")
     if fmt == "ascii":
         lines = data[body_start:].decode("ascii", errors="replace").split("\n")
         skip = sum(e[1] for e in elements[:vi])
@@ -107,8 +111,8 @@ def _read_ply(path: Path) -> PointCloud:
     colors = None
     if all(c in cols for c in ("red", "green", "blue")):
         colors = np.column_stack([cols["red"], cols["green"], cols["blue"]])
-        if np.dtype(types["red"]).kind in "iu":
-            colors = colors / 255.0
+        if np.dtype(types["red"]).kind in "iu":      # uchar 0-255 (ushort 0-65535)
+            colors = colors / float(np.iinfo(np.dtype(types["red"])).max)
     normals = None
     if all(c in cols for c in ("nx", "ny", "nz")):
         normals = np.column_stack([cols["nx"], cols["ny"], cols["nz"]])

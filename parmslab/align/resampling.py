@@ -161,7 +161,9 @@ def resample(cloud: CloudLike, grid, method: str = "nearest", *,
         ``"nearest"``: z of the cloud point nearest in x-y (the paper's choice);
         ``"linear"``: linear interpolation on the Delaunay triangulation in x-y;
         ``"local"``: least-squares plane through the points within ``radius``
-        (averages the depth noise down).
+        (averages the depth noise down; where the points within ``radius`` are too
+        few or too one-sided for the plane to beat a single point, the plane through
+        the 12 nearest points, or else the nearest point's z).
     max_distance : float or None
         A grid point farther than this from every cloud point (in x-y) has no data,
         mm; default half the grid spacing (1.5 mm for scattered grids), but at least
@@ -201,14 +203,30 @@ def resample(cloud: CloudLike, grid, method: str = "nearest", *,
         if not r > 0:
             raise ValueError(f"radius must be > 0 mm, got {radius!r}")
         z = np.full(len(q), np.nan)
+
+        def plane_at(k, nb):
+            # intercept of the least-squares plane at q[k] and its noise gain w.w (the
+            # intercept is w @ heights): ~1/len(nb) for neighbours all around, > 1 when a
+            # few points bunched on one side make the plane extrapolate; None if degenerate
+            d = p[nb]
+            A = np.column_stack([np.ones(len(nb)), d[:, 0] - q[k, 0], d[:, 1] - q[k, 1]])
+            U, sv, Vt = np.linalg.svd(A, full_matrices=False)
+            if len(sv) < 3 or sv[-1] <= 1e-9 * sv[0]:
+                return None, np.inf
+            w = (Vt[:, 0] / sv) @ U.T
+            return float(w @ d[:, 2]), float(w @ w)
+
         for k, nb in enumerate(tree.query_ball_point(q, r)):
-            if len(nb) >= 3:
-                d = p[nb]
-                A = np.column_stack([np.ones(len(nb)), d[:, 0] - q[k, 0], d[:, 1] - q[k, 1]])
-                sol, _, rank, _ = np.linalg.lstsq(A, d[:, 2], rcond=None)
-                z[k] = sol[0] if rank == 3 else np.median(d[:, 2])
-            elif nb:
-                z[k] = np.mean(p[nb, 2])
+            if missing[k]:
+                continue
+            zk, gain = plane_at(k, nb) if len(nb) >= 3 else (None, np.inf)
+            if zk is None or gain > 1.0:
+                # too few or too one-sided neighbours to beat one point: the plane through the
+                # 12 nearest points, or else the nearest point (gain 1)
+                zk, gain = plane_at(k, np.atleast_1d(tree.query(q[k], k=min(12, len(p)))[1]))
+                if zk is None or gain > 1.0:
+                    zk = p[nn[k], 2]
+            z[k] = zk
         missing |= ~np.isfinite(z)
     else:
         raise ValueError(f"method must be 'nearest', 'linear' or 'local', got {method!r}")

@@ -1,0 +1,145 @@
+"""Sweep-found cases for parmslab.align and parmslab.camera (kept fast and deterministic).
+
+Each test reproduces a bug found by sweeping surfaces, poses, geometries, grid sizes and bad
+inputs beyond the cases of test_align.py / test_camera.py, and fails without its fix.
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+
+from parmslab import ArrayGeometry
+from parmslab.align import compare, resample, to_grid
+from parmslab.camera import CameraPose, DepthCamera
+
+G = ArrayGeometry()
+
+
+def test_local_resample_never_amplifies_the_noise():
+    """method='local' on a fine grid (n = 32: radius 0.87 mm, ~9 points per neighbourhood) of a
+    noisy flat cloud: a grid point whose few neighbours bunch on one side made the least-squares
+    plane extrapolate (errors of 2-18 mm at 0.1 mm noise); the estimate must stay at noise level."""
+    rng = np.random.default_rng(3)
+    sigma = 0.1
+    xy = rng.uniform(-33.0, 33.0, (16000, 2))               # 3.7 points / mm^2, as a D435 at 250 mm
+    P = np.column_stack([xy, 0.2 * xy[:, 0] - 0.1 * xy[:, 1] + rng.normal(0.0, sigma, len(xy))])
+    X, Y = G.sampling_grid(32)
+    h = resample(P, (X, Y), "local")
+    err = h.z - (0.2 * X - 0.1 * Y)
+    ok = ~h.missing
+    assert ok.mean() > 0.99
+    assert np.sqrt(np.mean(err[ok] ** 2)) < sigma            # it averages the noise down ...
+    assert np.abs(err[ok]).max() < 5 * sigma                 # ... and never blows it up
+
+
+def test_clutter_boxes_stay_off_the_sheet():
+    """DepthCamera put clutter boxes (up to 45 mm tall) into the sheet's footprint for some seeds
+    (about 1 in 4 on the default device): imaged as part of the sheet, a 6 x 10 device read 17 mm
+    too high at its corner with no warning."""
+    g6x10 = ArrayGeometry(rows=6, cols=10)
+    for g, seeds in ((G, (3, 6, 10)), (g6x10, (6,))):   # 3, 6, 10: boxes over the sheet before
+        hx, hy = g.half_extent
+        for seed in seeds:
+            f = DepthCamera(width=212, height=120, seed=seed,
+                            pose=CameraPose(tilt=10, distance=220, azimuth=180)).capture(lambda x, y: 0 * x, g)
+            q = f.sheet_points()[f.labels == 4]
+            near = (np.abs(q[:, 0]) < hx + 5) & (np.abs(q[:, 1]) < hy + 5)
+            assert not near.any(), (g.shape, seed)
+    dome = lambda x, y: -7.0 * (x * x + y * y) / 45.0 ** 2
+    f = DepthCamera(seed=6, pose=CameraPose(tilt=10, distance=220, azimuth=180)).capture(dome, g6x10)
+    X, Y = g6x10.sampling_grid(20)
+    c = compare(to_grid(f.points, g6x10, 20, yaw=180.0), dome(X, Y))
+    assert c.max_abs < 2.0, c.summary()
+
+
+def test_local_resample_is_exact_on_a_plane_when_neighbours_are_few():
+    """A plane fit reproduces a plane exactly; grid points with only 1-2 points within the
+    radius took their mean instead (0.13 mm off on a 0.36 slope with a 0.375 mm radius)."""
+    g = ArrayGeometry(rows=3, cols=7, pixel=6, gap=1.5)
+    X, Y = g.sampling_grid(31)
+    xy = np.random.default_rng(0).uniform([-40, -20], [40, 20], (30000, 2))
+    plane = lambda x, y: 0.3 * x - 0.2 * y + 1.0
+    h = resample(np.column_stack([xy, plane(xy[:, 0], xy[:, 1])]), (X, Y), "local")
+    ok = ~h.missing
+    assert ok.mean() > 0.95
+    assert np.abs(h.z[ok] - plane(X, Y)[ok]).max() < 1e-9
+
+
+def _scan(rng, sigma=0.2, n_sheet=16000, mount=30.0):
+    """A raw scan in camera coordinates (sheet, 2 mm magnet, table; looking down from 300 mm,
+    tilted 10 degrees about x) of ``surface``; ``sigma`` mm of noise along z."""
+    hx, hy = G.half_extent
+    xy = rng.uniform([-hx, -hy], [hx, hy], (n_sheet, 2))
+    xy = xy[~((np.abs(xy[:, 0]) < 1) & (np.abs(xy[:, 1]) < 1))]
+    sheet = np.column_stack([xy, surface(xy[:, 0], xy[:, 1])])
+    mag = np.column_stack([rng.uniform(-1, 1, (80, 2)), np.full(80, 2.0)])
+    tb = rng.uniform([-160, -110], [160, 110], (60000, 2))
+    tb = tb[~((np.abs(tb[:, 0]) < hx) & (np.abs(tb[:, 1]) < hy))]
+    P = np.vstack([sheet, mag, np.column_stack([tb, np.full(len(tb), -mount)])])
+    P[:, 2] += rng.normal(0, sigma, len(P))
+    c, s = np.cos(np.radians(10.0)), np.sin(np.radians(10.0))
+    A = np.array([[1, 0, 0], [0, c, -s], [0, s, c]]) @ np.diag([1.0, -1.0, -1.0])
+    return P @ A.T + A @ np.array([15.0, -10.0, -300.0])
+
+
+def surface(x, y):
+    return -7.0 * (x * x + y * y) / 27.0 ** 2 + 2.5 * np.sin(x / 9.0) * np.sin(y / 11.0)
+
+
+def test_duplicated_points_do_not_break_the_chain():
+    """Two copies of a scan (frames merged, vertices repeated): the median point spacing was 0,
+    so DBSCAN's eps was 0 and to_grid failed with 'eps must be > 0 mm, got 0.0'."""
+    P = _scan(np.random.default_rng(1))
+    X, Y = G.sampling_grid(20)
+    one = to_grid(P, G, 20)
+    two = to_grid(np.vstack([P, P]), G, 20)
+    assert two.coverage == 1.0 and compare(two, surface(X, Y)).rmse < 0.3
+    assert compare(two, one).rmse < 0.05
+    with pytest.raises(ValueError, match="coincide"), warnings.catch_warnings():
+        warnings.simplefilter("ignore")                  # "no support plane found ..."
+        to_grid(np.zeros((500, 3)) + [0.0, 0.0, 300.0], G, 20)
+
+
+@pytest.mark.parametrize("sigma", [0.5, 1.0])
+def test_noisy_scan_is_measured_not_called_outliers(sigma):
+    """0.5-1 mm depth noise on a 3.7 points / mm^2 scan: 'the largest cluster is not a surface
+    ... all outliers?' (the thickness was judged over 16 neighbours, ~1 mm across). The noise
+    floor of nearest neighbour is sigma; the local plane fit averages it down."""
+    P = _scan(np.random.default_rng(2), sigma=sigma)
+    X, Y = G.sampling_grid(20)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)      # the 2 mm magnet may drown at 1 mm noise
+        z = to_grid(P, G, 20)
+        zl = to_grid(P, G, 20, method="local")
+    assert z.coverage == 1.0
+    assert compare(z, surface(X, Y)).rmse < 1.3 * sigma + 0.1
+    assert compare(zl, surface(X, Y)).rmse < 0.7 * sigma
+    if sigma < 1.0:
+        return
+    # scattered points are still refused
+    rng = np.random.default_rng(5)
+    with pytest.raises(ValueError, match="not a surface"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        to_grid(rng.uniform([-150, -100, 250], [150, 100, 350], (20000, 3)), G)
+
+
+def test_ply_header_edge_cases(tmp_path):
+    """'end_header' inside a comment ended the header there ('no vertex element'); a 0-vertex
+    file said 'each line needs 3 numbers'; ushort colours came out up to 257 instead of <= 1."""
+    from parmslab.align import read_cloud
+    head = "ply\nformat ascii 1.0\ncomment {c}\nelement vertex {n}\nproperty float x\nproperty float y\nproperty float z\n"
+    p = tmp_path / "comment.ply"
+    p.write_text(head.format(c="written before end_header", n=1) + "end_header\n1 2 3\n")
+    assert np.array_equal(read_cloud(p).points, [[1.0, 2.0, 3.0]])
+    p = tmp_path / "zero.ply"
+    p.write_text(head.format(c="x", n=0) + "end_header\n")
+    with pytest.raises(ValueError, match="0 vertices") as e:
+        read_cloud(p)
+    assert "zero.ply" in str(e.value) and "\n" not in str(e.value)
+    p = tmp_path / "ushort.ply"
+    p.write_text(head.format(c="x", n=1) + "property ushort red\nproperty ushort green\nproperty ushort blue\n"
+                 "end_header\n1 2 3 65535 0 32768\n")
+    assert np.allclose(read_cloud(p).colors, [[1.0, 0.0, 32768 / 65535]])
