@@ -106,51 +106,18 @@ def test_free_plate_uniform_curvature_small_is_spherical():
     assert np.max(np.abs(zx - zd)) < 0.01 * np.max(np.abs(z))
 
 
-def _morley_plate(geometry, V, beta, h):
-    """Linear Kirchhoff plate with the same thermal (natural-curvature) moment: scikit-fem Morley."""
-    from skfem import Basis, BilinearForm, ElementTriMorley, LinearForm, MeshTri, asm, condense, solve
-    from skfem.helpers import ddot, dd, trace
-
-    from parmslab.fem.field import DECAY_LENGTH_BLOCKERS, _bilinear, _fine_field
-
-    ms = sheet_mesh(geometry, h)
-    mesh = MeshTri.init_tensor(ms.xs, ms.ys)
-    basis = Basis(mesh, ElementTriMorley(), intorder=4)
-    D, nu = LAM.bending_stiffness, LAM.nu_eff
-    kpv = LAM.curvature_per_volt(beta)
-    xs, ys, Phi = _fine_field(geometry, DECAY_LENGTH_BLOCKERS, 0.25)
-    Vf = np.asarray(V, float).ravel()
-
-    @BilinearForm
-    def a(u, v, w):
-        return D * ((1 - nu) * ddot(dd(u), dd(v)) + nu * trace(dd(u)) * trace(dd(v)))
-
-    @LinearForm
-    def l(v, w):
-        X, Y = w.x
-        kap = (_bilinear(xs, ys, Phi, X.ravel(), Y.ravel()) @ Vf).reshape(X.shape) * kpv
-        return D * (1 + nu) * kap * trace(dd(v))
-
-    A = asm(a, basis)
-    b = asm(l, basis)
-    half = geometry.pin / 2 + 1e-9
-    pin_nodes = np.nonzero((np.abs(mesh.p[0]) <= half) & (np.abs(mesh.p[1]) <= half))[0]
-    mid = mesh.p[:, mesh.facets].mean(axis=1)
-    pin_facets = np.nonzero((np.abs(mid[0]) <= half) & (np.abs(mid[1]) <= half))[0]
-    fixed = np.concatenate([basis.nodal_dofs[0, pin_nodes], basis.facet_dofs[0, pin_facets]])
-    w = solve(*condense(A, b, D=fixed))
-    return ms, w[basis.nodal_dofs[0]]
-
-
 def test_small_voltage_matches_linear_kirchhoff_plate_morley():
+    from scipy.interpolate import RegularGridInterpolator
+
+    from parmslab.fem.reference import linear_plate_morley
     rng = np.random.default_rng(3)
     V = 1e-4 * rng.choice([-1.0, -0.5, 0.5, 1.0], size=SMALL.shape)
+    V[0, 1], V[1, 0] = 1e-4, -0.5e-4       # not symmetric under x <-> y: a transposed field would fail
     sol = solve_sheet(V, geometry=SMALL, stability=False, options=NewtonOptions(xtol=1e-11))
-    ms, wz = _morley_plate(SMALL, V, 0.0118, 0.375)
-    from parmslab.fem.sheet import interpolate_nodal
+    xs, ys, w = linear_plate_morley(SMALL, V, 0.0118, 0.375)
     X, Y = SMALL.sampling_grid(15)
     z_fem = sol.grid(15)[..., 2]
-    z_ref = interpolate_nodal(ms, wz[:, None], X, Y)[..., 0]
+    z_ref = RegularGridInterpolator((ys, xs), w)(np.column_stack([Y.ravel(), X.ravel()])).reshape(X.shape)
     assert np.max(np.abs(z_fem - z_ref)) < 0.02 * np.max(np.abs(z_ref))
 
 

@@ -74,7 +74,8 @@ class MeshStudy:
 
     Attributes
     ----------
-    h, gap_elements, nodes : per mesh: element size (mm), elements per gap, node count.
+    h, gap_elements, nodes : per mesh: element size (mm), elements per gap, node count (control points
+        for the spline element).
     height_range : per mesh, mm (max - min z over the nodes).
     grid_max, grid_rms : per mesh, the (n, n) sampling-grid z against the finest mesh's, mm.
     seconds, iterations, branch : per mesh (wall time, Newton iterations, load path).
@@ -187,7 +188,7 @@ def mesh_convergence(V, geometry: ArrayGeometry = ArrayGeometry(), levels: Seque
     if idx is None and len(hs) >= 3:
         idx = (len(hs) - 3, len(hs) - 2, len(hs) - 1)
     p, lim = (observed_order([hs[i] for i in idx], [hr[i] for i in idx]) if idx else (float("nan"), float("nan")))
-    return MeshStudy(h=tuple(hs), gap_elements=tuple(ge for _, ge in lv), nodes=tuple(s.mesh.n_nodes for s in sols),
+    return MeshStudy(h=tuple(hs), gap_elements=tuple(ge for _, ge in lv), nodes=tuple(s.mesh.n_nodes if s.state is None else len(s.state) for s in sols),
                      height_range=tuple(hr), grid_max=tuple(float(np.abs(d).max()) for d in dz),
                      grid_rms=tuple(float(np.sqrt(np.mean(d ** 2))) for d in dz), seconds=tuple(secs),
                      iterations=tuple(s.iterations for s in sols), branch=tuple(s.branch for s in sols),

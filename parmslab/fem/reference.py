@@ -302,3 +302,52 @@ def solve_strip_ccx(length: float, width: float, curvature: float, *, h: float =
     tip = np.abs(nodes[:, 0] - length) < 1e-6
     p = nodes[tip] + u[tip]
     return float(p[:, 0].mean()), float(p[:, 2].mean())
+
+
+def linear_plate_morley(geometry: ArrayGeometry, V, beta: float = DEFAULT_BETA, h: float = 0.5,
+                        laminate: Laminate = Laminate()) -> tuple[Array, Array, Array]:
+    """Small-deflection reference: the linear Kirchhoff plate with the same thermal moment,
+    solved by scikit-fem's Morley element (an independent code), the pin patch clamped.
+
+    Returns ``(xs, ys, w)``: the node lines (mm) of the structured triangulation and the
+    deflection ``w`` (len(ys), len(xs)) in mm at its nodes (``w[j, i]`` at ``(xs[i], ys[j])``).
+    """
+    from skfem import Basis, BilinearForm, ElementTriMorley, LinearForm, MeshTri, asm, condense, solve
+    from skfem.helpers import dd, ddot, trace
+
+    from .mesh import sheet_mesh
+
+    ms = sheet_mesh(geometry, h)
+    mesh = MeshTri.init_tensor(ms.xs, ms.ys)
+    basis = Basis(mesh, ElementTriMorley(), intorder=4)
+    D, nu = laminate.bending_stiffness, laminate.nu_eff
+    kpv = laminate.curvature_per_volt(beta)
+    xs, ys, Phi = _fine_field(geometry, DECAY_LENGTH_BLOCKERS, 0.25)
+    Vf = np.asarray(V, float).ravel()
+
+    @BilinearForm
+    def a(u, v, w):
+        return D * ((1 - nu) * ddot(dd(u), dd(v)) + nu * trace(dd(u)) * trace(dd(v)))
+
+    @LinearForm
+    def rhs(v, w):
+        X, Y = w.x
+        kap = (_bilinear(xs, ys, Phi, X.ravel(), Y.ravel()) @ Vf).reshape(X.shape) * kpv
+        return D * (1 + nu) * kap * trace(dd(v))
+
+    A = asm(a, basis)
+    b = asm(rhs, basis)
+    half = geometry.pin / 2 + 1e-9
+    pin_nodes = np.nonzero((np.abs(mesh.p[0]) <= half) & (np.abs(mesh.p[1]) <= half))[0]
+    mid = mesh.p[:, mesh.facets].mean(axis=1)
+    pin_facets = np.nonzero((np.abs(mid[0]) <= half) & (np.abs(mid[1]) <= half))[0]
+    fixed = np.concatenate([basis.nodal_dofs[0, pin_nodes], basis.facet_dofs[0, pin_facets]])
+    w = solve(*condense(A, b, D=fixed))[basis.nodal_dofs[0]]
+    # scikit-fem numbers the tensor mesh's nodes with y fastest: place them by coordinates
+    i = np.searchsorted(ms.xs, mesh.p[0] - 1e-9)
+    j = np.searchsorted(ms.ys, mesh.p[1] - 1e-9)
+    out = np.full((len(ms.ys), len(ms.xs)), np.nan)
+    out[j, i] = w
+    if not np.all(np.isfinite(out)):
+        raise RuntimeError("linear_plate_morley: node lines of scikit-fem's mesh do not match the sheet mesh")
+    return ms.xs, ms.ys, out

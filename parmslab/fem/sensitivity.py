@@ -69,6 +69,9 @@ def sheet_sensitivity(sol: SheetSolution, n: int = 20, *, h: float | None = None
         raise ValueError(f"n must be an integer >= 2 (grid points per side), got {n!r}")
     if component not in ("z", "displacement"):
         raise ValueError(f"component must be 'z' or 'displacement', got {component!r}")
+    if sol.element != "triangle":
+        raise ValueError(f"sheet_sensitivity needs a solution of the triangle shell (element='triangle'), "
+                         f"got element={sol.element!r}")
     g = sol.geometry
     model = sheet_model(g, float(h if h is not None else default_element_size(g)), laminate,
                         bool(blockers), int(gap_elements))

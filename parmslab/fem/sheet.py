@@ -77,6 +77,14 @@ class SheetSolution:
     seconds: float
     beta: float
     events: list[str] = field(default_factory=list)
+    #: the discretisation: "triangle" (the rotation-free triangle shell, the default) or "spline"
+    element: str = "triangle"
+    #: the solver's degrees of freedom when they are not the mesh nodes (the spline's control
+    #: points, (n, 3) mm); None for the triangle shell, whose state is ``deformed``
+    state: Array | None = field(default=None, repr=False)
+    #: exact surface evaluator ``surface(X, Y) -> (..., 3)`` mm for the spline element (None:
+    #: the mesh nodes, bilinearly interpolated)
+    surface: object = field(default=None, repr=False, compare=False)
 
     @property
     def displacement(self) -> Array:
@@ -91,6 +99,8 @@ class SheetSolution:
     def grid(self, n: int = 20) -> Array:
         """Displacement (n, n, 3), mm, at ``geometry.sampling_grid(n)`` (z is ``[..., 2]``)."""
         X, Y = self.geometry.sampling_grid(n)
+        if self.surface is not None:
+            return self.surface(X, Y) - np.stack([X, Y, np.zeros_like(X)], axis=-1)
         return interpolate_nodal(self.mesh, self.displacement, X, Y)
 
     def height_range(self) -> float:
@@ -153,7 +163,7 @@ def solve_sheet(V, geometry: ArrayGeometry = ArrayGeometry(), *, beta: float = D
                 h: float | None = None, laminate: Laminate = Laminate(), blockers: bool = True,
                 initial: SheetSolution | Array | None = None, stability: bool = True,
                 stabilise: bool = False, options: NewtonOptions | None = None,
-                gap_elements: int = 2) -> SheetSolution:
+                gap_elements: int | None = None, element: str = "triangle") -> SheetSolution:
     """Large-deformation equilibrium of the sheet for pixel voltages ``V``.
 
     Parameters
@@ -184,8 +194,15 @@ def solve_sheet(V, geometry: ArrayGeometry = ArrayGeometry(), *, beta: float = D
         If the ramped equilibrium is unstable, descend along its unstable mode
         to a stable one.
     options : NewtonOptions, optional
-    gap_elements : int
-        Minimum number of elements across a gap (default 2).
+    gap_elements : int, optional
+        Minimum number of elements (knot spans for the spline) across each half of a gap
+        (default 2 for the triangle shell, 1 for the spline).
+    element : {"triangle", "spline"}
+        The discretisation of the same shell model: "triangle" (default; the rotation-free
+        triangle shell of :mod:`.shell`, which made the shipped dataset) or "spline" (the
+        quadratic B-spline shell of :mod:`.spline`: second-order convergent, exact clamp;
+        ``mesh``/``deformed`` are then the surface at the default triangle mesh's nodes,
+        ``state`` the control points, and ``grid`` evaluates the spline exactly).
 
     Returns
     -------
@@ -207,20 +224,34 @@ def solve_sheet(V, geometry: ArrayGeometry = ArrayGeometry(), *, beta: float = D
     if h is None:
         h = default_element_size(geometry)
     h = real("h", h, "mm", 0.0, lo_open=True)
-    model = sheet_model(geometry, float(h), laminate, bool(blockers), int(gap_elements))
+    if element not in ("triangle", "spline"):
+        raise ValueError(f"element must be 'triangle' or 'spline', got {element!r}")
+    if gap_elements is None:
+        gap_elements = 1 if element == "spline" else 2
+    if element == "spline":
+        from .spline import spline_model
+        model = spline_model(geometry, float(h), laminate, bool(blockers), int(gap_elements))
+    else:
+        model = sheet_model(geometry, float(h), laminate, bool(blockers), int(gap_elements))
     shell = model.shell
+    n_nodes = shell.n_nodes if element == "spline" else shell.mesh.n_nodes
     b0 = model.natural_curvature(Vc, float(beta))
     stats = SolverStats()
     x0 = None
     branch = "ramp"
     if initial is not None:
+        if isinstance(initial, SheetSolution) and initial.element != element:
+            raise ValueError(f"initial was solved with element={initial.element!r}, this solve uses {element!r}")
         try:
-            x0 = initial.deformed if isinstance(initial, SheetSolution) else np.asarray(initial, float)
+            if isinstance(initial, SheetSolution):
+                x0 = initial.state if initial.state is not None else initial.deformed
+            else:
+                x0 = np.asarray(initial, float)
         except (TypeError, ValueError):
-            raise TypeError(f"initial must be a SheetSolution or an ({shell.mesh.n_nodes}, 3) array of node "
+            raise TypeError(f"initial must be a SheetSolution or an ({n_nodes}, 3) array of node "
                             f"positions in mm, got {type(initial).__name__}") from None
-        if x0.shape != (shell.mesh.n_nodes, 3):
-            raise ValueError(f"initial must have shape ({shell.mesh.n_nodes}, 3) mm, got {x0.shape}")
+        if x0.shape != (n_nodes, 3):
+            raise ValueError(f"initial must have shape ({n_nodes}, 3) mm (the same mesh), got {x0.shape}")
         if not np.all(np.isfinite(x0)):
             raise ValueError("initial contains NaN or inf node positions (mm)")
         branch = "continued"
@@ -249,7 +280,7 @@ def solve_sheet(V, geometry: ArrayGeometry = ArrayGeometry(), *, beta: float = D
         tries = 0
         while stabilise and lam_min < 0 and tries < 4:
             tries += 1
-            d = np.zeros(shell.mesh.n_dof)
+            d = np.zeros(3 * n_nodes)
             d[shell.free] = mode
             d = d.reshape(-1, 3)
             kmax = int(np.argmax(np.abs(d[:, 2])))
@@ -264,7 +295,20 @@ def solve_sheet(V, geometry: ArrayGeometry = ArrayGeometry(), *, beta: float = D
             if "+descent" not in branch:
                 branch += "+descent"
             stats.events.append("left an unstable equilibrium along its lowest mode")
-    return SheetSolution(V=Vc, geometry=geometry, mesh=shell.mesh, reference=shell.reference(), deformed=x,
-                         energy=float(energy), stability=lam_min, branch=branch, load_path=stats.load_path,
-                         converged=True, iterations=stats.iterations, factorizations=stats.factorizations,
-                         seconds=time.perf_counter() - t0, beta=float(beta), events=stats.events)
+    common = dict(V=Vc, geometry=geometry, energy=float(energy), stability=lam_min, branch=branch,
+                  load_path=stats.load_path, converged=True, iterations=stats.iterations,
+                  factorizations=stats.factorizations, beta=float(beta), events=stats.events)
+    if element == "spline":
+        disp = sheet_mesh_cached(geometry)
+        ref = np.column_stack([disp.nodes, np.zeros(disp.n_nodes)])
+        surf = functools.partial(shell.surface, x)
+        return SheetSolution(mesh=disp, reference=ref, deformed=surf(disp.nodes[:, 0], disp.nodes[:, 1]),
+                             seconds=time.perf_counter() - t0, element="spline", state=x, surface=surf, **common)
+    return SheetSolution(mesh=shell.mesh, reference=shell.reference(), deformed=x,
+                         seconds=time.perf_counter() - t0, **common)
+
+
+@functools.lru_cache(maxsize=8)
+def sheet_mesh_cached(geometry: ArrayGeometry, h: float | None = None) -> ShellMesh:
+    """The (cached) triangle mesh of a sheet: where a spline solution shows its surface."""
+    return sheet_mesh(geometry, h)
