@@ -220,9 +220,15 @@ class ArrayGeometry:
             Allowed window, V.
         """
         try:
-            a = np.asarray(V, dtype=float)
+            a0 = np.asarray(V)
+        except (ValueError, TypeError):
+            a0 = None
+        if a0 is not None and a0.dtype.kind == "c":      # NumPy would drop the imaginary part
+            raise TypeError(f"{name} must be real pixel voltages in [{vmin}, {vmax}] V, got complex values")
+        try:
+            a = np.asarray(a0 if a0 is not None else V, dtype=float)
         except (TypeError, ValueError):
-            raise TypeError(f"{name} must be an array of numbers (volts)") from None
+            raise TypeError(f"{name} must be an array of numbers (volts) in [{vmin}, {vmax}] V") from None
         if a.shape == (self.n_pixels,):
             a = a.reshape(self.shape)
         if a.shape != self.shape:
@@ -231,5 +237,6 @@ class ArrayGeometry:
             raise ValueError(f"{name} contains NaN or inf; allowed range [{vmin}, {vmax}] V")
         lo, hi = float(a.min()), float(a.max())
         if lo < vmin - 1e-12 or hi > vmax + 1e-12:
-            raise ValueError(f"{name} must lie in [{vmin}, {vmax}] V, got values in [{lo:.4g}, {hi:.4g}]")
+            # enough digits that a value just outside the window does not print as its edge
+            raise ValueError(f"{name} must lie in [{vmin}, {vmax}] V, got values in [{lo:.10g}, {hi:.10g}]")
         return a

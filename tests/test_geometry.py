@@ -77,3 +77,13 @@ def test_other_sizes_work():
     X, Y = g.sampling_grid(11)
     assert float(X.max()) == pytest.approx(16.0) and float(Y.max()) == pytest.approx(24.0)
     assert g.sample_size == (32.0, 48.0)
+
+
+def test_check_voltages_names_the_window_and_refuses_complex():
+    g = ArrayGeometry()
+    with pytest.raises(ValueError, match=r"got values in \[1.000001, 1.000001\]"):
+        g.check_voltages(np.full(g.shape, 1 + 1e-6))      # not printed as the edge "[1, 1]"
+    with pytest.raises(TypeError, match="complex"):
+        g.check_voltages(np.full(g.shape, 0.5 + 0.1j))    # NumPy would drop the imaginary part
+    with pytest.raises(TypeError, match=r"\[-1.0, 1.0\] V"):
+        g.check_voltages("abc")
