@@ -113,6 +113,12 @@ class DatasetSpec:
     beta: float = DEFAULT_BETA
     h: float | None = None
     blockers: bool = True
+    #: the FEM discretisation (``solve_sheet(element=...)``): "triangle" (data/dataset) or "spline"
+    element: str = "triangle"
+
+    def __post_init__(self) -> None:
+        if self.element not in ("triangle", "spline"):
+            raise ValueError(f"element must be 'triangle' or 'spline', got {self.element!r}")
 
     @property
     def n_chunks(self) -> int:
@@ -125,7 +131,8 @@ class DatasetSpec:
             "n_samples": self.n_samples, "sampler": self.sampler, "seed": self.seed, "chunk": self.chunk,
             "grid": self.grid, "geometry": dataclasses.asdict(self.geometry), "beta": self.beta,
             "h": self.h if self.h is not None else default_element_size(self.geometry),
-            "gap_elements": 2, "blockers": self.blockers,
+            "gap_elements": 1 if self.element == "spline" else 2, "blockers": self.blockers,
+            "element": self.element,
             "laminate": [dataclasses.asdict(L) for L in lam.layers],
             "load_path": "ramped from flat (Newton continuation), see parmslab.fem.solver",
             "test_split": f"sample i is test when i % {TEST_EVERY} == {TEST_EVERY - 1}",
@@ -139,9 +146,10 @@ def _check_manifest(out: Path, spec: DatasetSpec) -> None:
     new = spec.to_json()
     if mf.exists():
         old = json.loads(mf.read_text())
-        for k in ("sampler", "seed", "chunk", "grid", "geometry", "beta", "h", "blockers", "laminate"):
-            if old["spec"].get(k) != new.get(k):
-                raise ValueError(f"{out} holds a dataset with {k}={old['spec'].get(k)!r}; asked {k}={new.get(k)!r}")
+        for k in ("sampler", "seed", "chunk", "grid", "geometry", "beta", "h", "blockers", "laminate", "element"):
+            was = old["spec"].get(k, "triangle" if k == "element" else None)   # (before the key existed)
+            if was != new.get(k):
+                raise ValueError(f"{out} holds a dataset with {k}={was!r}; asked {k}={new.get(k)!r}")
         if new["n_samples"] > old["spec"]["n_samples"]:
             old["spec"]["n_samples"] = new["n_samples"]
         old.setdefault("runs", []).append(_run_info())
@@ -209,7 +217,9 @@ def solve_chunk(spec_json: dict, c: int, out: str, progress=None) -> int:
         t0 = time.perf_counter()
         try:
             s = solve_sheet(V[k], geometry=g, beta=spec_json["beta"], h=spec_json["h"],
-                            blockers=spec_json["blockers"], stability=True)
+                            blockers=spec_json["blockers"], stability=True,
+                            element=spec_json.get("element", "triangle"),
+                            gap_elements=spec_json.get("gap_elements", 2))
             disp[k] = s.grid(ng)
             conv[k] = True
             stab[k] = s.stability
@@ -258,7 +268,7 @@ def solve_chunk(spec_json: dict, c: int, out: str, progress=None) -> int:
 def generate(n_samples: int, sampler: str = "paper", seed: int = 0, workers: int = 1,
              out: str | Path = "data/dataset", chunk: int = 10, scheduler: str | None = None,
              geometry: ArrayGeometry = ArrayGeometry(), beta: float = DEFAULT_BETA, h: float | None = None,
-             max_chunks: int | None = None, progress: bool = True) -> Path:
+             max_chunks: int | None = None, progress: bool = True, element: str = "triangle") -> Path:
     """Generate (or resume) a dataset of FEM solutions.
 
     Parameters
@@ -284,6 +294,9 @@ def generate(n_samples: int, sampler: str = "paper", seed: int = 0, workers: int
         Passed to :func:`parmslab.fem.solve_sheet`.
     max_chunks : int, optional
         Stop after this many new chunks (for bounded runs).
+    element : {"triangle", "spline"}
+        The FEM discretisation (:func:`parmslab.fem.solve_sheet`); recorded in the manifest, and a
+        directory holding the other element's samples is refused.
 
     Returns
     -------
@@ -298,7 +311,8 @@ def generate(n_samples: int, sampler: str = "paper", seed: int = 0, workers: int
     if isinstance(chunk, bool) or not isinstance(chunk, (int, np.integer)) or chunk < 1:
         raise ValueError(f"chunk must be an integer >= 1, got {chunk!r}")
     out = Path(out)
-    spec = DatasetSpec(int(n_samples), sampler, int(seed), int(chunk), 20, geometry, float(beta), h)
+    spec = DatasetSpec(int(n_samples), sampler, int(seed), int(chunk), 20, geometry, float(beta), h,
+                       element=element)
     _check_manifest(out, spec)
     sj = spec.to_json()
     done = set(complete_chunks(out))
@@ -465,11 +479,14 @@ def main(argv: list[str] | None = None) -> int:
     g.add_argument("--out", default="data/dataset")
     g.add_argument("--scheduler", default=None, help="Dask scheduler address (optional)")
     g.add_argument("--max-chunks", type=int, default=None)
+    g.add_argument("--element", default="triangle", choices=("triangle", "spline"),
+                   help="FEM discretisation (default: the triangle shell of data/dataset)")
     i = sub.add_parser("info", help="summarise a dataset")
     i.add_argument("path", nargs="?", default="data/dataset")
     a = ap.parse_args(argv)
     if a.cmd == "generate":
-        generate(a.n, a.sampler, a.seed, a.workers, a.out, a.chunk, a.scheduler, max_chunks=a.max_chunks)
+        generate(a.n, a.sampler, a.seed, a.workers, a.out, a.chunk, a.scheduler, max_chunks=a.max_chunks,
+                 element=a.element)
         return 0
     d = load(a.path)
     rng = np.nanmax(d.z.reshape(len(d), -1), 1) - np.nanmin(d.z.reshape(len(d), -1), 1)

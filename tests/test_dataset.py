@@ -108,3 +108,24 @@ def test_stored_jacobian_matches_fem_differences_and_old_chunks_load_as_nan(tmp_
         fd = ((zp - zm) / (2 * eps)).ravel()
         # int8 storage: 0.4 % of the column's largest entry
         assert np.max(np.abs(d.dzdV[1][:, p] - fd)) < 8e-3 * np.max(np.abs(fd)) + 1e-6
+
+
+def test_a_spline_dataset_records_its_element_and_stores_its_fem(tmp_path):
+    out = tmp_path / "sp"
+    generate(2, seed=4, out=out, chunk=2, geometry=G, progress=False, element="spline")
+    d = load(out, jacobians=True)
+    assert d.spec["element"] == "spline" and d.spec["gap_elements"] == 1
+    from parmslab.fem import sheet_sensitivity, solve_sheet
+    s = solve_sheet(d.V[1], geometry=G, element="spline")
+    assert np.allclose(s.grid(20), d.disp[1], atol=1e-6)
+    assert d.has_jacobian.all()
+    J = sheet_sensitivity(s, 20)
+    assert np.abs(d.dzdV[1] - J).max() <= 0.005 * np.abs(J).max()      # int8-quantised storage
+    with pytest.raises(ValueError, match="element='spline'; asked element='triangle'"):
+        generate(2, seed=4, out=out, chunk=2, geometry=G, progress=False)
+    # a manifest written before the key existed is the triangle shell's
+    man = json.loads((out / "manifest.json").read_text())
+    man["spec"].pop("element")
+    (out / "manifest.json").write_text(json.dumps(man))
+    with pytest.raises(ValueError, match="element='triangle'; asked element='spline'"):
+        generate(2, seed=4, out=out, chunk=2, geometry=G, progress=False, element="spline")

@@ -165,10 +165,32 @@ def test_stability_continuation_and_bad_input():
     with pytest.raises(ValueError, match="initial was solved with element='spline'"):
         solve_sheet(V, geometry=SMALL, initial=s)
     from parmslab.fem import sheet_sensitivity
-    with pytest.raises(ValueError, match="needs a solution of the triangle shell"):
-        sheet_sensitivity(s)
+    with pytest.raises(ValueError, match="control points"):
+        sheet_sensitivity(s, h=1.0)                     # not the solve's spline
     with pytest.raises(ValueError, match="ngauss"):
         spline_model(SMALL, 2.0, ngauss=4)
     with pytest.raises(ValueError, match="strictly increasing"):
         SplineAxis(np.array([0.0, 0.0, 1.0]))
     assert issubclass(FEMConvergenceError, RuntimeError)
+
+
+def test_sensitivity_of_a_spline_solution_matches_central_differences():
+    from parmslab.fem import sheet_sensitivity
+    V = np.array([[0.6, -0.3], [0.2, 0.5]])
+    opts = NewtonOptions(xtol=1e-10)
+    s = solve_sheet(V, geometry=SMALL, h=2.0, element="spline", options=opts)
+    assert s.stability > 0
+    Jd = sheet_sensitivity(s, 6, h=2.0, component="displacement")
+    J = sheet_sensitivity(s, 6, h=2.0)
+    assert Jd.shape == (108, 4) and np.allclose(Jd.reshape(36, 3, 4)[:, 2], J)
+    d = 1e-4
+    for p in range(4):
+        e = np.zeros(4)
+        e[p] = d
+        up = solve_sheet(V + e.reshape(2, 2), geometry=SMALL, h=2.0, element="spline", initial=s,
+                         stability=False, options=opts).grid(6)
+        um = solve_sheet(V - e.reshape(2, 2), geometry=SMALL, h=2.0, element="spline", initial=s,
+                         stability=False, options=opts).grid(6)
+        fd = ((up - um) / (2 * d)).reshape(-1)
+        assert np.abs(fd - Jd[:, p]).max() < 1e-5 * np.abs(Jd[:, p]).max()
+    assert np.abs(J).max() > 0.1

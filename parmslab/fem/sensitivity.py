@@ -37,14 +37,15 @@ __all__ = ["sheet_sensitivity", "FEMForward"]
 
 def sheet_sensitivity(sol: SheetSolution, n: int = 20, *, h: float | None = None,
                       laminate: Laminate = Laminate(), blockers: bool = True,
-                      gap_elements: int = 2, component: str = "z") -> Array:
+                      gap_elements: int | None = None, component: str = "z") -> Array:
     """Jacobian of the sampled surface of an equilibrium with respect to the pixel voltages.
 
     Parameters
     ----------
     sol : SheetSolution
         A converged equilibrium from :func:`~parmslab.fem.solve_sheet` (made with the same
-        ``h``, ``laminate``, ``blockers`` and ``gap_elements`` as given here).
+        ``h``, ``laminate``, ``blockers`` and ``gap_elements`` as given here; either element:
+        the triangle shell or the spline shell, whose default ``gap_elements`` is 1).
     n : int
         Points per side of ``geometry.sampling_grid(n)``, >= 2.
     component : {"z", "displacement"}
@@ -69,18 +70,28 @@ def sheet_sensitivity(sol: SheetSolution, n: int = 20, *, h: float | None = None
         raise ValueError(f"n must be an integer >= 2 (grid points per side), got {n!r}")
     if component not in ("z", "displacement"):
         raise ValueError(f"component must be 'z' or 'displacement', got {component!r}")
-    if sol.element != "triangle":
-        raise ValueError(f"sheet_sensitivity needs a solution of the triangle shell (element='triangle'), "
-                         f"got element={sol.element!r}")
     g = sol.geometry
-    model = sheet_model(g, float(h if h is not None else default_element_size(g)), laminate,
-                        bool(blockers), int(gap_elements))
-    shell = model.shell
-    if shell.mesh.n_nodes != sol.mesh.n_nodes:
-        raise ValueError(f"sol was solved on a mesh of {sol.mesh.n_nodes} nodes, the options given here make "
-                         f"{shell.mesh.n_nodes}: pass the h, gap_elements of the solve")
+    hh = float(h if h is not None else default_element_size(g))
+    if sol.element == "spline":
+        from .spline import spline_model
+        model = spline_model(g, hh, laminate, bool(blockers), int(1 if gap_elements is None else gap_elements))
+        shell = model.shell
+        n_nodes = shell.n_nodes
+        if sol.state is None or sol.state.shape != (n_nodes, 3):
+            raise ValueError(f"sol was solved on a spline of {0 if sol.state is None else len(sol.state)} control "
+                             f"points, the options given here make {n_nodes}: pass the h, gap_elements of the solve")
+        x = sol.state
+    elif sol.element == "triangle":
+        model = sheet_model(g, hh, laminate, bool(blockers), int(2 if gap_elements is None else gap_elements))
+        shell = model.shell
+        n_nodes = shell.mesh.n_nodes
+        if n_nodes != sol.mesh.n_nodes:
+            raise ValueError(f"sol was solved on a mesh of {sol.mesh.n_nodes} nodes, the options given here make "
+                             f"{n_nodes}: pass the h, gap_elements of the solve")
+        x = sol.deformed
+    else:
+        raise ValueError(f"sol.element must be 'triangle' or 'spline', got {sol.element!r}")
     free = shell.free
-    x = sol.deformed
     b0 = model.natural_curvature(sol.V, sol.beta)
     _, _, K = shell.gradient_hessian(x, b0)
     solve = model.factoriser.factor(K)
@@ -92,13 +103,17 @@ def sheet_sensitivity(sol: SheetSolution, n: int = 20, *, h: float | None = None
         e[p] = 1.0
         R[:, p] = (shell.gradient(x, model.natural_curvature(e.reshape(g.shape), sol.beta)) - g0)[free]
     dX = np.asarray(solve(R)).reshape(len(free), k)
-    dx = np.zeros((shell.mesh.n_dof, k))
+    dx = np.zeros((3 * n_nodes, k))
     dx[free] = -dX
-    dx = dx.reshape(shell.mesh.n_nodes, 3, k)
+    dx = dx.reshape(n_nodes, 3, k)
     X, Y = g.sampling_grid(n)
+    if sol.element == "spline":       # the surface is linear in the control points
+        Nx, Ny = shell.ax.basis(X.ravel()), shell.ay.basis(Y.ravel())
+        J = np.einsum("pj,jic,pi->pc", Ny, dx.reshape(shell.ay.nb, shell.ax.nb, 3 * k), Nx).reshape(n * n, 3, k)
+        return J[:, 2, :] if component == "z" else J.reshape(n * n * 3, k)
     if component == "z":
         return interpolate_nodal(sol.mesh, dx[:, 2, :], X, Y).reshape(n * n, k)
-    J = interpolate_nodal(sol.mesh, dx.reshape(shell.mesh.n_nodes, 3 * k), X, Y)
+    J = interpolate_nodal(sol.mesh, dx.reshape(n_nodes, 3 * k), X, Y)
     return J.reshape(n * n, 3, k).reshape(n * n * 3, k)
 
 
