@@ -194,3 +194,13 @@ def test_sensitivity_of_a_spline_solution_matches_central_differences():
         fd = ((up - um) / (2 * d)).reshape(-1)
         assert np.abs(fd - Jd[:, p]).max() < 1e-5 * np.abs(Jd[:, p]).max()
     assert np.abs(J).max() > 0.1
+
+
+def test_fem_forward_with_the_spline_element():
+    from parmslab.fem import FEMForward, sheet_sensitivity
+    g = ArrayGeometry(rows=2, cols=2, margin=0.0)
+    f = FEMForward(g, n=4, element="spline", h=1.5, follow=False)
+    V = np.array([[0.1, -0.05], [0.08, 0.0]])
+    s = solve_sheet(V, geometry=g, h=1.5, element="spline", stability=False)
+    assert np.allclose(f.predict(V), s.grid(4)[..., 2], atol=1e-9)
+    assert np.allclose(f.jacobian(V), sheet_sensitivity(s, 4, h=1.5), atol=1e-9)

@@ -137,7 +137,7 @@ class FEMForward:
         Voltage window of the model, V (within the actuator's [-1, 1]).
     **solve_kw
         Passed to :func:`~parmslab.fem.solve_sheet` (``h``, ``laminate``, ``blockers``,
-        ``gap_elements``...).
+        ``gap_elements``, ``element``...).
 
     ``predict`` costs one nonlinear solve per new pattern (seconds; a few Newton
     iterations when the pattern is close to the last one), ``jacobian`` one more
@@ -164,10 +164,10 @@ class FEMForward:
             raise ValueError(f"n must be an integer >= 2 (grid points per side), got {n!r}")
         if isinstance(cache, bool) or not isinstance(cache, (int, np.integer)) or cache < 1:
             raise ValueError(f"cache must be an integer >= 1 (solutions kept), got {cache!r}")
-        bad = set(solve_kw) - {"h", "laminate", "blockers", "gap_elements", "options"}
+        bad = set(solve_kw) - {"h", "laminate", "blockers", "gap_elements", "options", "element"}
         if bad:
             raise TypeError(f"unknown solve_sheet options {sorted(bad)}; allowed: h, laminate, blockers, "
-                            "gap_elements, options")
+                            "gap_elements, options, element")
         self.geometry, self.n, self.beta, self.follow = g, int(n), float(beta), bool(follow)
         if not (np.isfinite(vmin) and np.isfinite(vmax) and -1.0 <= vmin < vmax <= 1.0):
             raise ValueError(f"need -1 <= vmin < vmax <= 1 (V, the actuator window), got {vmin!r}, {vmax!r}")
