@@ -143,3 +143,65 @@ def test_ply_header_edge_cases(tmp_path):
     p.write_text(head.format(c="x", n=1) + "property ushort red\nproperty ushort green\nproperty ushort blue\n"
                  "end_header\n1 2 3 65535 0 32768\n")
     assert np.allclose(read_cloud(p).colors, [[1.0, 0.0, 32768 / 65535]])
+
+
+# ------------------------------------------------------------------ dense camera outliers
+def _steep(x, y):
+    """An FEM-like bump 30 mm high off the pin (slope 1.4 at the pin, up to 1.7), zero at the pin."""
+    return 30.0 * (np.exp(-((x - 6.0) ** 2 + (y + 4.0) ** 2) / (2 * 11.0 ** 2)) - np.exp(-52.0 / 242.0))
+
+
+def _dome(x, y):
+    from parmslab.targets import dome
+    return dome(8.0)(x, y)
+
+
+def _saddle(x, y):
+    from parmslab.targets import saddle
+    return saddle(6.0)(x, y)
+
+
+@pytest.mark.parametrize("shape,fraction,tilt,bound", [(_dome, 0.1, 15, 0.45), (_saddle, 0.2, 0, 0.45),
+                                                       (_steep, 0.2, 0, 0.7)])
+def test_dense_camera_outliers_are_removed(shape, fraction, tilt, bound):
+    """DepthCamera(outliers=0.1-0.2) (gross depth errors +/- 30 mm along the rays): the haze
+    of outliers above the table set DBSCAN's eps (it joined sheet, clutter and haze in one
+    cluster), the magnet was lost among them and the statistical removal kept those close to
+    the sheet: RMSE 2.3-6.6 mm, max 22-30 mm with full coverage and no warning, or a wrong crop.
+    Now at the noise floor: 1.5 sigma = 0.45 mm for the dome and saddle (0.30 / 0.33 measured);
+    the steep bump, with the pin on a 1.4 slope, pays for the magnet's lost pixels (0.52)."""
+    f = DepthCamera(outliers=fraction, seed=3, pose=CameraPose(tilt=tilt)).capture(shape, G)
+    X, Y = G.sampling_grid(20)
+    z = to_grid(f.points, G, 20)
+    c = compare(z, shape(X, Y))
+    assert z.coverage == 1.0 and z.info.magnet_found
+    assert c.rmse < bound and c.max_abs < 2.5, c.summary()
+
+
+def test_local_surface_stage_leaves_clean_scans_alone():
+    """Outlier-free scans of the steep 30 mm bump and of the letter P (data/targets; strokes 6 mm
+    high, 3.5 mm wide): the local-surface stage drops < 0.5 % of the points and moves the grid
+    by < 0.02 mm RMS (no real shape is cut)."""
+    from pathlib import Path
+    from parmslab.targets import read_stl
+    letter = read_stl(Path(__file__).resolve().parents[1] / "data" / "targets" / "letter_P.stl")
+    X, Y = G.sampling_grid(20)
+    for shape, tilt in ((_steep, 0), (letter, 15)):
+        f = DepthCamera(outliers=0.0, seed=3, pose=CameraPose(tilt=tilt)).capture(shape, G)
+        on = to_grid(f.points, G, 20)
+        off = to_grid(f.points, G, 20, surface_k=None)
+        n = on.info.counts
+        assert n["surface_outliers"] > 0.995 * n["outliers_removed"]
+        assert 0.2 < n["surface_sigma"] < 0.4                     # the camera's 0.30 mm noise
+        assert compare(on, off).rmse < 0.02
+        assert compare(on, shape(X, Y)).rmse < 0.45
+
+
+def test_outliers_too_dense_to_separate_are_an_error():
+    """60 % outliers: the sheet cannot be told from them; the chain returned RMSE 10 mm with
+    full coverage and no warning. Now a one-line error naming the problem."""
+    f = DepthCamera(outliers=0.6, seed=3).capture(_dome, G)
+    with pytest.raises(ValueError, match="too many outliers|not a surface") as e, warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        to_grid(f.points, G, 20)
+    assert "\n" not in str(e.value)

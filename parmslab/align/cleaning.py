@@ -36,7 +36,9 @@ class CleanResult:
     magnet_found : bool
         Whether the centre magnet was located (else the footprint centre was used).
     counts : dict
-        Points kept after each stage (input, support removed, cluster, crop, outliers).
+        Points kept after each stage (input, support removed, cluster, crop, outliers,
+        surface_outliers, sheet), plus ``surface_sigma`` (the noise estimate, mm) and
+        ``surface_unresolved`` (points dropped in neighbourhoods too contaminated to judge).
     """
 
     points: Points
@@ -65,26 +67,182 @@ def _o3d_cloud(points: Points):
 
 
 def _median_spacing(points: Points, rng: np.random.Generator, k: int = 2000) -> float:
+    """Median distance to the nearest distinct point, over the dense part of the cloud.
+
+    The dense part: the points whose 8th neighbour lies within twice the 5th percentile
+    of that distance. On a scan this is every point (the 8th-neighbour distance of a
+    surface sample varies little); a haze of gross outliers (a camera's stereo
+    mismatches, 10-30 % of the pixels spread +/- 30 mm along the rays, outnumbering the
+    sheet above the table) is left out: its spacing made DBSCAN's eps so large that the
+    haze joined the sheet, the table's clutter and everything else in one cluster.
+    """
     from scipy.spatial import cKDTree
     sub = points if len(points) <= k else points[rng.choice(len(points), k, replace=False)]
     # the nearest *distinct* point: a merged or re-saved scan may hold exact duplicates
     # (their zero distances made eps 0 and the chain fail)
-    d, _ = cKDTree(points).query(sub, k=min(len(points), 8))
-    d = np.where(d > 0, d, np.inf).min(axis=1)
-    if not np.isfinite(d).any():            # more than 7 copies of each point
+    dk, _ = cKDTree(points).query(sub, k=min(len(points), 9))
+    d = np.where(dk > 0, dk, np.inf).min(axis=1)
+    if not np.isfinite(d).any():            # more than 8 copies of each point
         u = np.unique(points, axis=0)
         return 0.0 if len(u) < 2 else _median_spacing(u, rng, k)
+    if dk.shape[1] == 9:
+        r8 = dk[:, -1]
+        lo = float(np.percentile(r8, 5))
+        dense = (r8 <= 2.0 * lo) & np.isfinite(d)
+        if lo > 0 and dense.sum() >= 20:
+            return float(np.median(d[dense]))
     return float(np.median(d[np.isfinite(d)]))
+
+
+def _robust_poly(A: Array, Z: Array, n_lin: int = 3, iters: int = 10, floor: float = 1e-3):
+    """Robust least-squares fits of heights, batched: Tukey-biweight IRLS from the median.
+
+    ``A`` (M, K, P) design matrices (columns 1, u, v, u^2, uv, v^2 in scaled local
+    coordinates), ``Z`` (M, K) heights; NaN in ``Z`` marks padding. The first three
+    iterations fit the first ``n_lin`` columns (a plane), the rest all of them. The scale
+    is 1.4826 x the median absolute residual, over all points at first, then over the
+    points the biweight keeps (so gross outliers do not inflate it), never below ``floor``.
+    Returns ``(coef (M, P), residuals (M, K), scale (M,))``.
+    """
+    M, K, P = A.shape
+    valid = np.isfinite(Z)
+    Zf = np.where(valid, Z, 0.0)
+    Zn = np.where(valid, Z, np.nan)
+    coef = np.zeros((M, P))
+    coef[:, 0] = np.nanmedian(Zn, axis=1)
+    r = Zn - coef[:, :1]
+    s = np.maximum(1.4826 * np.nanmedian(np.abs(r), axis=1), floor)
+    ridge = 1e-6 * np.eye(P)
+    for it in range(iters):
+        c = 4.685 * s[:, None]
+        a = np.abs(np.nan_to_num(r, nan=np.inf))
+        w = np.where(a < c, (1.0 - (a / c) ** 2) ** 2, 0.0)
+        p = n_lin if it < 3 else P
+        Ap = A[..., :p]
+        N = np.einsum("mki,mk,mkj->mij", Ap, w, Ap) + ridge[:p, :p] * np.maximum(w.sum(axis=1), 1.0)[:, None, None]
+        b = np.einsum("mki,mk,mk->mi", Ap, w, Zf)
+        sol = np.linalg.solve(N, b[..., None])[..., 0]
+        coef = np.zeros((M, P))
+        coef[:, :p] = sol
+        r = Zn - np.einsum("mki,mi->mk", A, coef)
+        a = np.abs(np.nan_to_num(r, nan=np.inf))
+        if it < 3:
+            s = np.maximum(1.4826 * np.nanmedian(np.abs(r), axis=1), floor)
+        else:
+            keep = a < 4.685 * s[:, None]
+            ak = np.where(keep, a, np.nan)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", RuntimeWarning)     # a row with no point kept
+                sk = 1.4826 * np.nanmedian(ak, axis=1)
+            s = np.maximum(np.where(np.isfinite(sk), sk, s), floor)
+    return coef, r, s
+
+
+def _poly_design(u: Array, v: Array) -> Array:
+    return np.stack([np.ones_like(u), u, v, u * u, u * v, v * v], axis=-1)
+
+
+@dataclass
+class _SurfaceCheck:
+    keep: NDArray[np.bool_]         # points consistent with the local surface
+    residual: Array                 # their height residuals, mm
+    threshold: Array                # the per-point threshold, mm
+    sigma: float                    # the noise estimate (MAD of the residuals), mm
+    unresolved: NDArray[np.bool_]   # points in neighbourhoods too contaminated to judge
+
+
+def _noise_sigma(r: Array, iters: int = 60) -> float:
+    """The noise sigma of residuals ``r`` that may be mostly gross outliers, mm.
+
+    EM fit of a zero-mean Gaussian (the noise) plus a uniform background over the
+    residuals' range (outliers spread +/- 30 mm), started from the 25th percentile of
+    |r| (0.32 sigma for pure noise). A plain MAD is taken over by the outliers once they
+    are half the points (it read 5 mm for 0.3 mm noise at 60 % outliers and let them all
+    through).
+    """
+    r = np.asarray(r, float)
+    a = np.abs(r)
+    W = max(float(np.ptp(r)), 1e-9)
+    sig = max(float(np.percentile(a, 25)) / 0.32, 1e-9)
+    pi = 0.5
+    for _ in range(iters):
+        gauss = pi * np.exp(-0.5 * (a / sig) ** 2) / (sig * math.sqrt(2 * math.pi))
+        w = gauss / (gauss + (1.0 - pi) / W + 1e-300)
+        sw = float(w.sum())
+        if sw <= 0:
+            break
+        pi = min(max(sw / len(a), 1e-6), 1.0 - 1e-9)
+        new = max(math.sqrt(float(np.sum(w * a * a)) / sw), 1e-9)
+        if abs(new - sig) < 1e-6 * sig:
+            sig = new
+            break
+        sig = new
+    return float(sig)
+
+
+def _surface_outliers(q: Points, rng: np.random.Generator, *, k: float = 4.0, neighbors: int = 48,
+                      max_local: float = 0.5, floor: float = 0.2) -> _SurfaceCheck:
+    """Points whose height departs from the local surface (gross depth errors near the sheet).
+
+    Robust quadratic fits of z(x, y) (Tukey-biweight IRLS, started from the median) over
+    the ``neighbors`` nearest points in x-y of centres on a lattice half a neighbourhood
+    radius apart; each point is judged against the fit of its nearest centre. The noise
+    sigma is the width of the residuals' central peak (:func:`_noise_sigma`);
+    a point is an outlier when ``|residual| > k * clip(local scale, sigma, 2.5 sigma)``
+    (at least ``floor`` mm, so that a noise-free scan keeps its points) -- the local
+    scale (the fit's own MAD) grows where the quadratic cannot follow the surface (sharp
+    features), so real shape is not cut. A centre whose fit is wider than 2.5 sigma or
+    whose neighbours are more than ``max_local`` outliers has locked onto outliers: its
+    points are ``unresolved`` (not kept).
+    """
+    from scipy.spatial import cKDTree
+    xy, z = q[:, :2], q[:, 2]
+    n = len(q)
+    K = int(min(neighbors, n))
+    tree = cKDTree(xy)
+    sub = xy if n <= 2000 else xy[rng.choice(n, 2000, replace=False)]
+    dK, _ = tree.query(sub, k=K)
+    rK = float(np.median(np.atleast_2d(dK)[:, -1]))
+    if not rK > 0:
+        rK = 1.0
+    h = rK / 2
+    lo, hi = xy.min(axis=0), xy.max(axis=0)
+    gx = np.arange(lo[0], hi[0] + h, h)
+    gy = np.arange(lo[1], hi[1] + h, h)
+    C = np.stack(np.meshgrid(gx, gy), axis=-1).reshape(-1, 2)
+    dc, _ = tree.query(C, k=1)
+    C = C[dc <= h]
+    _, nb = tree.query(C, k=K)
+    nb = np.atleast_2d(nb).reshape(len(C), K)
+    d = (xy[nb] - C[:, None, :]) / rK
+    A = _poly_design(d[..., 0], d[..., 1])
+    coef, res_c, scale = _robust_poly(A, z[nb])
+    # every point against the fit of its nearest centre
+    _, own = cKDTree(C).query(xy, k=1)
+    dp = (xy - C[own]) / rK
+    r = z - np.einsum("ni,ni->n", _poly_design(dp[:, 0], dp[:, 1]), coef[own])
+    sig = _noise_sigma(r)
+    # the local scale may widen the threshold up to 2.5 x (a quadratic's misfit on the
+    # sharpest clean shapes stays under 2.1 sigma); a fit that is wider than that has
+    # locked onto outliers, as has one that calls most of its neighbours outliers
+    cap = 2.5 * sig
+    thr_c = np.maximum(k * np.clip(scale, sig, cap), floor)
+    frac = np.mean(np.abs(res_c) > thr_c[:, None], axis=1)
+    bad_c = (frac > max_local) | (scale > cap)
+    thr = thr_c[own]
+    keep = np.abs(r) <= thr
+    unresolved = bad_c[own]
+    return _SurfaceCheck(keep & ~unresolved, r, thr, sig, unresolved)
 
 
 def _find_magnet(q: Points, radius: float, magnet_height: float, half: float, centred: bool = False,
                  at_origin: bool = False):
     """Locate the magnet top near the origin of q (sheet-ish frame). Returns (cx, cy, z0, ok).
 
-    A robust quadratic fit of the sheet around the origin (started without the highest
-    10 % of the points, and without the central box when ``centred``; the outlier
+    A robust quadratic fit of the sheet around the origin (a biweight start without the
+    highest 10 % of the points, and without the central box when ``centred``; the outlier
     rejection then keeps the box's sheet points, never the magnet's footprint), then
-    the top face: the compact group of points standing > 0.75
+    the top face: the densest magnet-sized group of points standing 0.75-1.5
     magnet_height above the fit. ``z0`` is the fit at the top's centre, or at the origin
     with ``at_origin``.
     """
@@ -103,22 +261,53 @@ def _find_magnet(q: Points, radius: float, magnet_height: float, half: float, ce
         ring = (np.abs(x) > half) | (np.abs(y) > half)
     if use.sum() < 12:
         use = np.ones(len(x), bool)
-    coef = np.zeros(6)
-    for _ in range(6):
-        coef, *_ = np.linalg.lstsq(A[use], z[use], rcond=None)
-        res = z - A @ coef
-        sig = 1.4826 * np.median(np.abs(res[use] - np.median(res[use]))) + 1e-6
-        new = (np.abs(res) < max(3 * sig, 0.25 * magnet_height)) & ring
-        if new.sum() < 6 or np.array_equal(new, use):
-            break
-        use = new
-    top = res > 0.75 * magnet_height
+
+    def refine(use):
+        coef = np.zeros(6)
+        for _ in range(6):
+            coef, *_ = np.linalg.lstsq(A[use], z[use], rcond=None)
+            res = z - A @ coef
+            sig = 1.4826 * np.median(np.abs(res[use] - np.median(res[use]))) + 1e-6
+            new = (np.abs(res) < max(3 * sig, 0.25 * magnet_height)) & ring
+            if new.sum() < 6 or np.array_equal(new, use):
+                break
+            use = new
+        return coef, res, sig, int(new.sum())
+
+    best = refine(use)
+    # also from a biweight start: gross depth errors (+/- 30 mm, 10-30 % of the points
+    # under a noisy camera) drag the least-squares start off the sheet; the start that
+    # ends with more points on the fit wins (ties: the least-squares one)
+    sc = np.array([1.0, radius, radius, radius ** 2, radius ** 2, radius ** 2])
+    c0 = _robust_poly((A / sc)[None], np.where(use, z, np.nan)[None], floor=1e-6)[0][0] / sc
+    r0 = z - A @ c0
+    s0 = 1.4826 * np.median(np.abs(r0[use])) + 1e-6
+    use0 = (np.abs(r0) < max(3 * s0, 0.25 * magnet_height)) & ring
+    if use0.sum() >= 12:
+        alt = refine(use0)
+        if alt[3] > 1.02 * best[3]:
+            best = alt
+    coef, res, sig, _ = best
+    # the top face: points standing about magnet_height above the fit (a band: gross
+    # outliers far above are not the magnet)
+    top = (res > 0.75 * magnet_height) & (res < magnet_height + max(0.5 * magnet_height, 3 * sig))
     if top.sum() < 2 or at_origin:
         return 0.0, 0.0, float(coef[0]), bool(top.sum() >= 2)
-    # the top face: the compact group of high points (stray outliers dropped)
-    mx, my = np.median(x[top]), np.median(y[top])
-    near = top & (np.abs(x - mx) <= half + 0.75) & (np.abs(y - my) <= half + 0.75)
-    if near.sum() < 2 or near.sum() < 0.5 * top.sum():
+    # the compact group of high points: the densest magnet-sized box of them (stray
+    # outliers in the band dropped); it must hold most of them, or be far denser than
+    # the rest of the band
+    from scipy.spatial import cKDTree
+    b = half + 0.75
+    xt, yt = x[top], y[top]
+    cnt = cKDTree(np.column_stack([xt, yt])).query_ball_point(np.column_stack([xt, yt]), b, p=np.inf,
+                                                               return_length=True)
+    j = int(np.argmax(cnt))
+    box = top & (np.abs(x - xt[j]) <= b) & (np.abs(y - yt[j]) <= b)
+    mx, my = np.median(x[box]), np.median(y[box])
+    near = top & (np.abs(x - mx) <= b) & (np.abs(y - my) <= b)
+    rest = int(top.sum() - near.sum())
+    expected = rest * (2 * b) ** 2 / max(math.pi * radius ** 2 - (2 * b) ** 2, (2 * b) ** 2)
+    if near.sum() < 2 or (near.sum() < 0.5 * top.sum() and near.sum() < 4 + 4 * expected):
         return 0.0, 0.0, float(coef[0]), False
     cx, cy = float(np.mean(x[near])), float(np.mean(y[near]))
     z0 = float(np.array([1, cx, cy, cx * cx, cx * cy, cy * cy]) @ coef)
@@ -230,14 +419,16 @@ def clean(cloud: CloudLike, geometry: ArrayGeometry | None = None, *,
           eps: float | None = None, min_points: int = 8,
           nb_neighbors: int = 20, std_ratio: float = 3.0,
           magnet_height: float = 2.0, yaw: float | str = 0.0, centre: str = "magnet",
+          surface_k: float | None = 4.0, surface_neighbors: int = 48, max_outliers: float = 0.5,
           seed: int | np.random.Generator | None = 0) -> CleanResult:
     """Isolate the sheet in a raw scan and express it in the sheet frame (no hand work).
 
     Stages: RANSAC support plane (the table) removed; the largest DBSCAN cluster above
     it kept (the sheet; clutter and stray points dropped); the sheet frame built (z
     along the table normal, x along the camera x projected on the table, origin at the
-    footprint centre); crop to the sample footprint; statistical outlier removal; the
-    centre magnet located (a step of ``magnet_height`` on the smooth sheet) to put the
+    footprint centre); crop to the sample footprint; statistical outlier removal;
+    removal of points whose height departs from the local surface (gross depth errors
+    close to the sheet, which the statistical stage keeps); the centre magnet located (a step of ``magnet_height`` on the smooth sheet) to put the
     origin exactly at the pin, z = 0 at the sheet surface there; magnet points removed.
     (The crop follows the RANSAC stage because the footprint is defined in the table
     frame.)
@@ -262,6 +453,20 @@ def clean(cloud: CloudLike, geometry: ArrayGeometry | None = None, *,
         DBSCAN core-point count.
     nb_neighbors, std_ratio : int, float
         Statistical outlier removal: neighbours and the allowed mean-distance spread.
+    surface_k : float or None
+        Local-surface outlier removal: a point is dropped when its height departs from
+        a robust (biweight) quadratic fit over its ``surface_neighbors`` nearest points
+        in x-y by more than ``surface_k`` x the noise sigma (the width of the residuals'
+        central peak, so it adapts to the camera noise; widened up to 2.5 x where the
+        quadratic cannot follow sharp shape; at least 0.2 mm). Neighbourhoods where the fit is no better than that, or where outliers
+        outnumber the sheet, are dropped whole: their grid points come out without data
+        (``missing``). Default 4.0; None skips the stage.
+    surface_neighbors : int
+        Neighbourhood of that fit, points (default 48: about 2.5 mm across on a D435
+        scan at 300 mm; the fits sit half a neighbourhood radius apart).
+    max_outliers : float
+        Largest fraction of the sheet points that the local-surface stage may drop
+        (default 0.5); more is an error (too many outliers to separate the sheet).
     magnet_height : float
         Height of the centre magnet above the sheet, mm (assumed 2 mm: the paper's
         2 x 2 mm magnets taken as 2 mm cubes); 0 disables the magnet search.
@@ -288,6 +493,13 @@ def clean(cloud: CloudLike, geometry: ArrayGeometry | None = None, *,
         raise ValueError(f"support must be 'auto', 'ransac' or None, got {support!r}")
     if centre not in ("magnet", "footprint"):
         raise ValueError(f"centre must be 'magnet' or 'footprint', got {centre!r}")
+    if surface_k is not None and not (isinstance(surface_k, (int, float)) and surface_k > 0):
+        raise ValueError(f"surface_k must be > 0 (noise sigmas) or None, got {surface_k!r}")
+    if isinstance(surface_neighbors, bool) or not isinstance(surface_neighbors, (int, np.integer)) \
+            or surface_neighbors < 12:
+        raise ValueError(f"surface_neighbors must be an integer >= 12, got {surface_neighbors!r}")
+    if not (isinstance(max_outliers, (int, float)) and 0 < max_outliers <= 1):
+        raise ValueError(f"max_outliers must be in (0, 1], got {max_outliers!r}")
     pc = _as_cloud(cloud)
     P = pc.points
     counts = {"input": len(P)}
@@ -373,6 +585,20 @@ def clean(cloud: CloudLike, geometry: ArrayGeometry | None = None, *,
         ok = np.asarray(ok, dtype=np.int64)
         idx, q = idx[ok], q[ok]
     counts["outliers_removed"] = len(idx)
+    # 5b. gross depth errors close to the sheet (which 5 leaves): residuals against robust
+    # local quadratic fits, threshold surface_k x the noise (MAD)
+    if surface_k is not None and len(idx) >= 4 * int(surface_neighbors):
+        chk = _surface_outliers(q, rng, k=float(surface_k), neighbors=int(surface_neighbors))
+        gone = 1.0 - float(chk.keep.mean())
+        if gone > max_outliers:
+            raise ValueError(
+                f"{100 * gone:.0f}% of the {len(idx)} sheet points depart from the local surface by more than "
+                f"{surface_k:g} x the {chk.sigma:.2f} mm noise or lie where outliers outnumber the sheet "
+                f"(max_outliers={max_outliers:g}): too many outliers to separate the sheet")
+        idx, q = idx[chk.keep], q[chk.keep]
+        counts["surface_unresolved"] = int(chk.unresolved.sum())
+        counts["surface_sigma"] = chk.sigma
+    counts["surface_outliers"] = len(idx)
     if auto_yaw:     # the sheet's edges from its outline: turn the frame, re-centre, crop
         th = _outline_yaw(q[:, :2])
         c_, s_ = math.cos(math.radians(th)), math.sin(math.radians(th))
