@@ -149,6 +149,14 @@ def element_derivatives(u: Array, b0: Array, area: Array, A: float, D: float, nu
     return e, g, Hu
 
 
+def second_fundamental_form(u: Array) -> Array:
+    """``b_ab = n . r_,ab`` (m, 3) [xx, yy, xy], 1/mm, from element quantities ``u`` (m, 15) as in :func:`_psi`."""
+    f0, f1 = u[:, 0:6:2], u[:, 1:6:2]
+    c = np.cross(f0, f1)
+    n = c / np.linalg.norm(c, axis=1, keepdims=True)
+    return np.einsum("mi,mik->mk", n, u[:, 6:].reshape(-1, 3, 3))
+
+
 def _funcs():
     if not _FUNCS:
         from torch.func import grad, hessian, vmap
@@ -292,11 +300,7 @@ class ShellModel:
 
     def curvature(self, x: Array) -> Array:
         """Second fundamental form of each triangle (m, 3) [b_xx, b_yy, b_xy], 1/mm, at x (n, 3) mm."""
-        u = self._unum(x)
-        f0, f1 = u[:, 0:6:2], u[:, 1:6:2]
-        c = np.cross(f0, f1)
-        n = c / np.linalg.norm(c, axis=1, keepdims=True)
-        return np.einsum("mi,mik->mk", n, u[:, 6:].reshape(-1, 3, 3))
+        return second_fundamental_form(self._unum(x))
 
     def element_energy(self, x: Array, b0: Array) -> Array:
         """Energy of each triangle (m,), N mm, at positions x (n, 3) mm."""

@@ -43,7 +43,7 @@ from ..laminate import Laminate
 from .field import DECAY_LENGTH_BLOCKERS, DECAY_LENGTH_OPEN, _bilinear, _fine_field
 from .linalg import Factoriser
 from .mesh import _axis_nodes
-from .shell import element_derivatives
+from .shell import element_derivatives, second_fundamental_form
 
 Array = NDArray[np.float64]
 
@@ -245,11 +245,7 @@ class SplineShell:
 
     def curvature(self, x: Array) -> Array:
         """Second fundamental form at the Gauss points (m, 3) [b_xx, b_yy, b_xy], 1/mm."""
-        u = self._u(x)
-        f0, f1 = u[:, 0:6:2], u[:, 1:6:2]
-        c = np.cross(f0, f1)
-        n = c / np.linalg.norm(c, axis=1, keepdims=True)
-        return np.einsum("mi,mik->mk", n, u[:, 6:].reshape(-1, 3, 3))
+        return second_fundamental_form(self._u(x))
 
 
 @dataclass
