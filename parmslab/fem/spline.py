@@ -11,9 +11,9 @@ derivatives of the spline, not a stencil fit.
 
 The energy density is integrated with 2 x 2 Gauss points per knot cell (default;
 ``ngauss=3`` is the full rule): the reduced rule relieves the membrane locking of
-quadratic splines at large deflection (measured: the height range at full amplitude
-is 21.24 / 21.91 / 22.09 mm at h = 3 / 1.5 / 0.75 mm with 2 x 2 against 20.20 / 21.61 /
-22.06 with 3 x 3). At each Gauss point the element energy is :func:`.shell.element_derivatives`
+quadratic splines on tight rolls (measured: a strip rolled half a turn at radius 5.7 mm is
+0.62 / 0.13 mm off at h = 1.5 / 1.0 mm with 2 x 2 against 4.4 / 1.3 mm with 3 x 3; at
+h = 0.5 both are within 0.1 mm). At each Gauss point the element energy is :func:`.shell.element_derivatives`
 of the 15 numbers ``[F (3 x 2), r_,ab (3 x 3)]``, linear in the 9 control points of
 the cell, so the Hessian is ``G^T H G`` exactly as in :class:`.shell.ShellModel`.
 
@@ -21,10 +21,10 @@ The centre pin patch is clamped exactly: every control point whose basis functio
 non-zero inside the patch is fixed, so the displacement vanishes on the patch and,
 by C1 continuity, so does its slope at the patch edge.
 
-Status (2026-12-24): an alternative element, ``solve_sheet(V, element="spline")``;
+Status (2026-12-23): an alternative element, ``solve_sheet(V, element="spline")``;
 the default (and the shipped dataset) is still the triangle shell. The NumPy element
-loop here has no compiled kernel yet. See ``docs/benchmarks.md`` (FEM, spline element)
-for its convergence against the triangle shell.
+loop here has no compiled kernel yet. See ``docs/benchmarks.md`` ("the triangle shell against
+the spline shell", from ``benchmarks/element_study.py``).
 """
 
 from __future__ import annotations
