@@ -200,7 +200,7 @@ def solve_sheet(V, geometry: ArrayGeometry = ArrayGeometry(), *, beta: float = D
     element : {"triangle", "spline"}
         The discretisation of the same shell model: "triangle" (default; the rotation-free
         triangle shell of :mod:`.shell`, which made the shipped dataset) or "spline" (the
-        quadratic B-spline shell of :mod:`.spline`: second-order convergent, exact clamp;
+        quadratic B-spline shell of :mod:`.spline`: C1 surface, exact clamp, an independent check;
         ``mesh``/``deformed`` are then the surface at the default triangle mesh's nodes,
         ``state`` the control points, and ``grid`` evaluates the spline exactly).
 
