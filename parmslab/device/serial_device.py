@@ -257,10 +257,7 @@ class SerialDevice:
         """Stop any run (every line floats) and close the port."""
         if self._port is None:
             return
-        try:
-            self.request("STOP", timeout=min(self.timeout, 1.0))
-        except DeviceError:
-            pass
+        self._abort()
         self._close_port()
 
     def _close_port(self) -> None:
