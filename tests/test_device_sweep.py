@@ -173,14 +173,56 @@ def test_larger_virtual_arrays_frame_and_repeat_through_the_protocol(rows, cols)
     g = ArrayGeometry(rows=rows, cols=cols)
     vd = _virtual(g)
     V = np.random.default_rng(rows * cols).uniform(-1, 1, (rows, cols)).round(3)
-    # one frame: back-to-back repeats of these large frames race at timescale=inf (seen once in CI,
-    # 2026-12-23: "did not finish"); left for the device issue, the queue and line limits are the point here
     with SerialDevice(vd.url) as d:
-        assert d.frame(V, dwell=1.0).steps == 2 * rows
+        assert d.frame(V, dwell=1.0, repeat=2).steps == 4 * rows
         assert d.status().floating
     ref = _virtual(g)
     ref.apply(V, dwell=1.0)
+    ref.apply(V, dwell=1.0)
     assert np.allclose(vd.state.pixel, ref.state.pixel, atol=1e-12)
+
+
+# ------------------------------------------------------------ repeated frames on a fast device
+def test_repeated_frames_survive_a_controller_that_drains_between_them(monkeypatch):
+    """A device faster than the host (the virtual one at timescale=inf): each FRAME's run ends
+    (DONE) before the next FRAME arrives, and the next starts a new run numbered from 1. Every
+    line floats in such a gap, as between two rows of a scan, so ``frame(repeat=)`` goes on and
+    counts the gaps; a run that ends inside a frame is still an error."""
+    per = 12
+
+    def reply(m):
+        if m.name == "FRAME":
+            evts = b"".join(encode(f"0 EVT STEP {k} {per - k}") for k in range(1, per + 1))
+            return encode(f"{m.seq} OK FRAME queued={per}") + evts + encode(f"0 EVT DONE {per}")
+        return encode(f"{m.seq} OK {m.name}")
+    d = _fake(monkeypatch, reply)
+    seen = []
+    r = d.frame(np.zeros((6, 6)), dwell=0.01, repeat=5, timeout=5.0, progress=lambda k, n, s: seen.append(k))
+    assert r.steps == 5 * per and r.gaps == 4
+    assert seen == list(range(1, 5 * per + 1))                 # one count across the runs
+
+    def short(m):                                              # a run that stops inside a frame
+        if m.name == "FRAME":
+            return encode(f"{m.seq} OK FRAME queued={per}") + encode("0 EVT STEP 1 11") + encode("0 EVT DONE 1")
+        return encode(f"{m.seq} OK {m.name}")
+    d = _fake(monkeypatch, short)
+    with pytest.raises(DeviceError, match="ran out of steps after 1 of 24"):
+        d.frame(np.zeros((6, 6)), dwell=0.01, repeat=2, timeout=5.0)
+
+
+@pytest.mark.parametrize("rows, cols", [(25, 2), (6, 6)])
+def test_repeated_frames_at_timescale_inf_on_the_virtual_controller(rows, cols):
+    """The race seen in CI (2026-12-23): back-to-back frames on the instant virtual device either
+    join the running run or start the next one (the controller changes its queue and run state
+    under one lock; the host continues across a drain at a frame boundary)."""
+    g = ArrayGeometry(rows=rows, cols=cols)
+    V = np.random.default_rng(rows).uniform(-1, 1, (rows, cols)).round(3)
+    for trial in range(8):
+        vd = _virtual(g)
+        with SerialDevice(vd.url) as d:
+            r = d.frame(V, dwell=1.0, repeat=3, timeout=20.0)
+        assert r.steps == 3 * 2 * rows and 0 <= r.gaps <= 2
+        assert vd.state.relays == 0
 
 
 # ------------------------------------------------------------ garbled replies

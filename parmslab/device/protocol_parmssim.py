@@ -55,6 +55,10 @@ class VirtualController:
         self.out = bytearray()
         self.cond = threading.Condition()
         self.queue: deque[WireStep] = deque()
+        # the queue and ``running`` change together under this lock: a FRAME or RUN that arrives
+        # while the run loop drains either extends that run or starts the next one, never
+        # leaves steps queued with no run (the firmware's loop is single-threaded)
+        self._qlock = threading.RLock()
         self.wdog_ms = int(watchdog_ms)
         self.vmin_mv, self.vmax_mv = -1000, 1000
         self.relay_ms = 10        # accepted and reported; the virtual relays switch instantly
@@ -143,11 +147,12 @@ class VirtualController:
                 self.counters["window"] += 1
                 self._err(seq, 5, "WINDOW", "pixel voltage outside the window")
                 return
-            if len(self.queue) >= self.qcap:
-                self._err(seq, 9, "FULL", "step queue full")
-                return
-            self.queue.append(w)
-            self._emit(f"{seq} OK STEP queued={len(self.queue)}")
+            with self._qlock:
+                if len(self.queue) >= self.qcap:
+                    self._err(seq, 9, "FULL", "step queue full")
+                    return
+                self.queue.append(w)
+                self._emit(f"{seq} OK STEP queued={len(self.queue)}")
         elif name == "FRAME":
             n = self.rows * self.cols
             if len(a) != 1 + n or not all(t.lstrip("-").isdigit() for t in a):
@@ -162,18 +167,21 @@ class VirtualController:
                 self.counters["window"] += 1
                 self._err(seq, 5, "WINDOW", "pixel voltage outside the window")
                 return
-            if len(self.queue) + 2 * self.rows > self.qcap:
-                self._err(seq, 9, "FULL", "step queue full")
-                return
-            self.queue.extend(frame_steps(mv, dwell))
-            self._emit(f"{seq} OK FRAME queued={len(self.queue)}")
-            self._start()
+            steps = frame_steps(mv, dwell)
+            with self._qlock:
+                if len(self.queue) + 2 * self.rows > self.qcap:
+                    self._err(seq, 9, "FULL", "step queue full")
+                    return
+                self.queue.extend(steps)
+                self._emit(f"{seq} OK FRAME queued={len(self.queue)}")
+                self._start()
         elif name == "RUN":
-            if not self.running and not self.queue:
-                self._err(seq, 7, "STATE", "no steps queued")
-                return
-            self._emit(f"{seq} OK RUN queued={len(self.queue)}")
-            self._start()
+            with self._qlock:
+                if not self.running and not self.queue:
+                    self._err(seq, 7, "STATE", "no steps queued")
+                    return
+                self._emit(f"{seq} OK RUN queued={len(self.queue)}")
+                self._start()
         elif name in ("STOP", "CLEAR"):
             self._abort_run()
             self._emit(f"{seq} OK {name}")
@@ -212,6 +220,7 @@ class VirtualController:
 
     # ---------------------------------------------------------------- runs
     def _start(self) -> None:
+        """Start a run unless one is running (called with ``_qlock`` held)."""
         if self.running:
             return
         self.running = True
@@ -225,8 +234,9 @@ class VirtualController:
         t = self._thread
         if t is not None and t is not threading.current_thread():
             t.join(timeout=5.0)
-        self.queue.clear()
-        self._float()
+        with self._qlock:
+            self.queue.clear()
+            self._float()
 
     def _float(self) -> None:
         self.running = False
@@ -237,11 +247,12 @@ class VirtualController:
     def _run_loop(self) -> None:
         dev = self.device
         while not self._abort.is_set():
-            if not self.queue:
-                self._float()
-                self._emit_evt("DONE", self.step_count)
-                return
-            w = self.queue.popleft()
+            with self._qlock:
+                if not self.queue:
+                    self._float()
+                    self._emit_evt("DONE", self.step_count)
+                    return
+                w = self.queue.popleft()
             dev.begin_step(w)
             self.relays, self.gpio = w.relays, w.gpio
             self.step_count += 1
@@ -263,8 +274,9 @@ class VirtualController:
                 t = self._thread
                 if t is not None:
                     t.join(timeout=5.0)
-                self.queue.clear()
-                self._float()
+                with self._qlock:
+                    self.queue.clear()
+                    self._float()
                 self.counters["wdog"] += 1
                 self._emit_evt("WDOG", self.counters["wdog"])
 

@@ -106,6 +106,9 @@ class RunResult:
     steps: int
     seconds: float
     events: list = field(default_factory=list)
+    #: times the controller drained between repeated frames and the next ones started a new run
+    #: (every line floats in the gap, as between the rows of a scan; ``frame(repeat=...)`` only)
+    gaps: int = 0
 
 
 class SerialDevice:
@@ -484,9 +487,24 @@ class SerialDevice:
                 while state["sent"] < repeat and state["sent"] * per - done + per <= cap:
                     self.request("FRAME", *args)
                     state["sent"] += 1
+
+            def restart(done: int) -> bool:
+                # the controller drained between frames (a fast device or a slow host): every
+                # line floats there, as between two rows of a scan, so the next frames start a
+                # new run; a drain inside a frame cannot happen (FRAME queues whole frames)
+                # (frames sent before the drain start that run themselves)
+                if done % per or done >= n:
+                    return False
+                state["gaps"] += 1
+                if done == state["sent"] * per:
+                    feed(done)
+                return True
+            state["gaps"] = 0
             n = per * repeat
             t_limit = timeout if timeout is not None else n * dwell + 5.0 + n
-            return self._wait_run(n, one * repeat, progress, t_limit, feed)
+            res = self._wait_run(n, one * repeat, progress, t_limit, feed, restart)
+            res.gaps = state["gaps"]
+            return res
         except BaseException:
             self._abort()
             raise
@@ -529,23 +547,29 @@ class SerialDevice:
         return getattr(self._port, "device", None)
 
     def _wait_run(self, n: int, steps: list, progress: Optional[Progress], t_limit: float,
-                  feed: Optional[Callable[[int], None]] = None) -> RunResult:
+                  feed: Optional[Callable[[int], None]] = None,
+                  restart: Optional[Callable[[int], bool]] = None) -> RunResult:
         stop = threading.Event()
         ka = None
         if self.keepalive:
             ka = threading.Thread(target=self._keepalive_loop, args=(stop,), daemon=True)
             ka.start()
         try:
-            return self._wait_run_inner(n, steps, progress, t_limit, feed)
+            return self._wait_run_inner(n, steps, progress, t_limit, feed, restart)
         finally:
             stop.set()
             if ka is not None:
                 ka.join(timeout=2.0)
 
     def _wait_run_inner(self, n: int, steps: list, progress: Optional[Progress], t_limit: float,
-                        feed: Optional[Callable[[int], None]]) -> RunResult:
+                        feed: Optional[Callable[[int], None]],
+                        restart: Optional[Callable[[int], bool]] = None) -> RunResult:
+        """Follow a run's events to its DONE. ``restart(k)``, if given, is asked when the controller
+        drained its queue after ``k`` of ``n`` steps: True means the caller queued more (a new run,
+        whose step numbers start again at 1), False that the run really ran out."""
         t0 = time.monotonic()
         done = 0
+        offset = 0                # steps of earlier runs (restarted at a frame boundary)
         events: list[Message] = []
         pending = list(self.events())
         while True:
@@ -565,13 +589,16 @@ class SerialDevice:
                 if m.name == "STEP":
                     if not m.args:
                         raise DeviceError(f"malformed event from {self.url}: {m.body!r}", code=2)
-                    done = int(m.args[0])
+                    done = offset + int(m.args[0])
                     if progress is not None:
                         progress(done, n, steps[done - 1] if 0 < done <= len(steps) else None)
                     if feed is not None:
                         feed(done)
                 elif m.name == "DONE":
-                    k = int(m.args[0]) if m.args else done
+                    k = offset + int(m.args[0]) if m.args else done
+                    if k < n and restart is not None and restart(k):
+                        offset = done = k
+                        continue
                     if k < n:
                         raise DeviceError(f"the controller ran out of steps after {k} of {n} "
                                           f"(host too slow to stream?)")
