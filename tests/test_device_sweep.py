@@ -210,6 +210,21 @@ def test_repeated_frames_survive_a_controller_that_drains_between_them(monkeypat
         d.frame(np.zeros((6, 6)), dwell=0.01, repeat=2, timeout=5.0)
 
 
+def test_a_controller_reset_during_a_run_is_reported_at_once(monkeypatch):
+    """A brown-out or reset mid-run: the firmware boots again (EVT BOOT) with an empty queue and
+    every line floating; the host says so at once instead of waiting for the run's time limit."""
+    def reply(m):
+        if m.name == "FRAME":
+            return (encode(f"{m.seq} OK FRAME queued=12") + encode("0 EVT STEP 1 11") + encode("0 EVT STEP 2 10")
+                    + encode("0 EVT BOOT 1"))
+        return encode(f"{m.seq} OK {m.name}")
+    d = _fake(monkeypatch, reply)
+    t = time.monotonic()
+    with pytest.raises(DeviceError, match=r"restarted \(BOOT\) after 2 of 12 steps"):
+        d.frame(np.zeros((6, 6)), dwell=1.0, timeout=30.0)
+    assert time.monotonic() - t < 10.0
+
+
 @pytest.mark.parametrize("rows, cols", [(25, 2), (6, 6)])
 def test_repeated_frames_at_timescale_inf_on_the_virtual_controller(rows, cols):
     """The race seen in CI (2026-12-23): back-to-back frames on the instant virtual device either

@@ -603,6 +603,9 @@ class SerialDevice:
                         raise DeviceError(f"the controller ran out of steps after {k} of {n} "
                                           f"(host too slow to stream?)")
                     return RunResult(k, time.monotonic() - t0, events)
+                elif m.name == "BOOT":
+                    raise DeviceError(f"the controller restarted (BOOT) after {done} of {n} steps: a reset or "
+                                      "a brown-out; every line floats and its queue is empty")
                 elif m.name == "WDOG":
                     raise DeviceError(f"the controller's watchdog expired after {done} of {n} steps: "
                                       "host silent too long, every line floats")
