@@ -13,9 +13,8 @@ Writes ``docs/benchmarks/fem_elements.md`` (then ``python benchmarks/run.py --as
 * samples 0..n-1 on h = 1.5 and 0.75 mm of both: grid error on halving h, and the two elements'
   0.75 mm solutions against each other;
 * the cost of one Newton iteration at the default h = 1.5 mm: DOFs, Hessian non-zeros, numeric
-  factorisation (PARDISO when present), the element loop (the spline's is NumPy only).
+  factorisation (PARDISO when present), the element loop (compiled for both since 2026-12-23).
 """
-import os
 import sys
 import time
 from pathlib import Path
@@ -66,7 +65,8 @@ def _cost(g, V):
             t = time.perf_counter()
             f.factor(K)
             ts.append(time.perf_counter() - t)
-        loop = "numba kernel" if el == "triangle" and os.environ.get("PARMSLAB_FEM_KERNEL", "numba") != "numpy" else "NumPy"
+        from parmslab.fem.kernel import use_kernel
+        loop = "numba kernel" if use_kernel() else "NumPy"
         rows.append(f"| {el} | {K.shape[0]} | {K.nnz} | {1e3 * min(ts):.1f} | {1e3 * ta:.1f} ({loop}) |")
     return rows
 

@@ -93,3 +93,49 @@ def test_partition_is_disjoint_complete_and_thread_count_independent():
     assert np.abs(d0 - Ka.data).max() < 1e-12 * np.abs(d0).max()
     # symmetric to round-off (the coordinate blocks (p, i) are copied from (i, p))
     assert abs(Ka - Ka.T).max() < 1e-12 * abs(Ka).max()
+
+
+def test_wide_kernel_matches_the_spline_shells_numpy_path(monkeypatch):
+    """The width-9 loop (the spline shell: 3 x 3 control points per Gauss point) gives the NumPy
+    path's energy, gradient and Hessian; the parallel partition over control points is
+    bit-identical on 1 and 2 threads; a mis-sized stencil is refused."""
+    from parmslab.fem import linalg
+    from parmslab.fem.spline import SplineShell
+
+    lam = Laminate()
+    g = ArrayGeometry(rows=3, cols=3, margin=3.0)
+    shell = SplineShell(g, 1.0, lam.membrane_stiffness, lam.bending_stiffness, lam.nu_eff)
+    rng = np.random.default_rng(7)
+    x = shell.reference()
+    X, Y = x[:, 0], x[:, 1]
+    s = 0.05
+    x = np.column_stack([np.sin(s * X) / s, Y * (1 + 0.01 * X), (1 - np.cos(s * X)) / s + 0.02 * X * Y])
+    x += 0.01 * rng.standard_normal(x.shape)
+    b0 = 0.1 * rng.standard_normal((shell.n_points, 3))
+    monkeypatch.setenv("PARMSLAB_FEM_KERNEL", "numba")
+    e1, g1, K1 = shell.gradient_hessian(x, b0)
+    gg1, E1 = shell.gradient(x, b0), shell.energy(x, b0)
+    monkeypatch.setenv("PARMSLAB_FEM_KERNEL", "numpy")
+    e0, g0, K0 = shell.gradient_hessian(x, b0)
+    gg0, E0 = shell.gradient(x, b0), shell.energy(x, b0)
+    assert e1 == pytest.approx(e0, rel=1e-12) and E1 == pytest.approx(E0, rel=1e-12)
+    scale = np.abs(g0).max()
+    assert np.abs(g1 - g0).max() < 1e-11 * scale and np.abs(gg1 - gg0).max() < 1e-11 * scale
+    assert K1.shape == K0.shape
+    assert abs(K1 - K0).max() < 1e-12 * abs(K0).max()
+    assert abs(K1 - K1.T).max() < 1e-12 * abs(K1).max()
+    monkeypatch.setenv("PARMSLAB_FEM_KERNEL", "numba")
+    assert shell._parts[2] == 2                   # the control points split into parallel strips
+    try:
+        out = []
+        for t in (1, 2):
+            linalg.set_threads(t)
+            out.append(shell.gradient_hessian(x, b0))
+    finally:
+        linalg.set_threads(None)
+    (ea, ga, Ka), (eb, gb, Kb) = out
+    assert ea == eb and np.array_equal(ga, gb) and np.array_equal(Ka.data, Kb.data)
+    args = list(shell._kernel_args(x, b0))
+    args[8] = args[8][:-1]                        # pos5 of the wrong length
+    with pytest.raises(ValueError, match="pos5"):
+        kernel.assemble(*args, 2)

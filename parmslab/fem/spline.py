@@ -22,9 +22,12 @@ non-zero inside the patch is fixed, so the displacement vanishes on the patch an
 by C1 continuity, so does its slope at the patch edge.
 
 Status (2026-12-23): an alternative element, ``solve_sheet(V, element="spline")``;
-the default (and the shipped dataset) is still the triangle shell. The NumPy element
-loop here has no compiled kernel yet. See ``docs/benchmarks.md`` ("the triangle shell against
-the spline shell", from ``benchmarks/element_study.py``).
+the default (and the shipped dataset) is still the triangle shell. The element loop is the
+compiled width-9 loop of :mod:`.kernel` when numba is present (36 ms per energy, gradient and
+Hessian on the default sheet at h = 1.5 mm on one core, against 149 ms for the NumPy path
+kept here as the reference). See ``docs/benchmarks.md`` ("the triangle shell against the
+spline shell", ``benchmarks/element_study.py``; time against accuracy,
+``benchmarks/element_cost.py``).
 """
 
 from __future__ import annotations
@@ -40,6 +43,7 @@ from scipy.interpolate import BSpline
 
 from ..geometry import ArrayGeometry
 from ..laminate import Laminate
+from . import kernel as _kernel
 from .field import DECAY_LENGTH_BLOCKERS, DECAY_LENGTH_OPEN, _bilinear, _fine_field
 from .linalg import Factoriser
 from .mesh import _axis_nodes
@@ -214,18 +218,38 @@ class SplineShell:
         return np.bincount((3 * self.stencil[:, :, None] + np.arange(3)).ravel(), ge.reshape(-1),
                            minlength=self.n_dof)
 
+    def _kernel_args(self, x: Array, b0: Array) -> tuple:
+        if not hasattr(self, "_stencilc"):
+            self._stencilc = np.ascontiguousarray(self.stencil, dtype=np.int64)
+            self._Gc = np.ascontiguousarray(self._G, dtype=np.float64)
+            self._wc = np.ascontiguousarray(self.weights, dtype=np.float64)
+            self._posc = np.ascontiguousarray(self._pos, dtype=np.int64)
+            self._parts = _kernel.partition(self._stencilc, self._ref[:, 0])
+        return (np.asarray(x, float), self._stencilc, self._Gc, self._wc, np.asarray(b0, float), self.A, self.D,
+                self.nu, self._posc, self.n_dof, self._nnz)
+
     def energy(self, x: Array, b0: Array) -> float:
         """Total elastic energy, N mm."""
+        if _kernel.use_kernel():
+            return _kernel.assemble(*self._kernel_args(x, b0), 0)[0]
         e, _, _ = element_derivatives(self._u(x), b0, self.weights, self.A, self.D, self.nu, order=0)
         return float(e.sum())
 
     def gradient(self, x: Array, b0: Array) -> Array:
         """Gradient w.r.t. all control-point coordinates (n*3,), N."""
+        if _kernel.use_kernel():
+            return _kernel.assemble(*self._kernel_args(x, b0), 1)[1]
         _, gu, _ = element_derivatives(self._u(x), b0, self.weights, self.A, self.D, self.nu, order=1)
         return self._gather(gu)
 
     def gradient_hessian(self, x: Array, b0: Array) -> tuple[float, Array, sp.csr_matrix]:
-        """Energy (N mm), full gradient (n*3,) N, and the Hessian on the free DOFs (CSR), N/mm."""
+        """Energy (N mm), full gradient (n*3,) N, and the Hessian on the free DOFs (CSR), N/mm.
+
+        The compiled loop of :mod:`.kernel` (width-9 stencils) when numba is present, else NumPy."""
+        if _kernel.use_kernel():
+            e, g, data = _kernel.assemble(*self._kernel_args(x, b0), 2, parts=self._parts)
+            K = sp.csr_matrix((data, self._indices, self._indptr), shape=(self._nfree, self._nfree))
+            return e, g, K
         e, gu, hu = element_derivatives(self._u(x), b0, self.weights, self.A, self.D, self.nu, order=2)
         g = self._gather(gu)
         m = hu.shape[0]
