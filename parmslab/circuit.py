@@ -245,7 +245,8 @@ def separator_lateral_conductance(geometry: ArrayGeometry, sigma: float = ELECTR
     if not (0.0 < porosity <= 1.0):
         raise ValueError(f"porosity must be in (0, 1], got {porosity!r}")
     t = _positive("separator (mm)", separator)
-    return s_ * porosity ** 1.5 * t * geometry.pixel / geometry.gap
+    # a gapless array: the path is taken at least as long as the separator is thick
+    return s_ * porosity ** 1.5 * t * geometry.pixel / max(geometry.gap, t)
 
 
 #: Fraction of the applied voltage the far pixel gets in the paper's Fig. S7.
@@ -378,6 +379,28 @@ CHARGE_TRANSFER: ChargeTransfer = ChargeTransfer(j0=1.0e-7, v_t=round(SPICE_VT, 
 #: Default lateral ionic conductance between 4-neighbour pixels without blockers, S: the wet
 #: separator across the gap (:func:`separator_lateral_conductance` of the default device, not fitted).
 LATERAL_CONDUCTANCE: float = 1.45e-4
+
+
+def default_lateral_conductance(geometry: ArrayGeometry) -> float:
+    """The default lateral conductance of a geometry, S: :data:`LATERAL_CONDUCTANCE` scaled as the
+    wet separator's path (:func:`separator_lateral_conductance`: facing edge ``pixel`` over ``gap``,
+    the gap taken at least as long as the separator is thick), so the paper's device gets the constant
+    exactly and a finer or coarser array its own path. Before 2026-12-23 every geometry got the constant.
+
+    Examples
+    --------
+    >>> default_lateral_conductance(ArrayGeometry()) == LATERAL_CONDUCTANCE
+    True
+    >>> round(default_lateral_conductance(ArrayGeometry(pixel=3.75, gap=0.75)) / LATERAL_CONDUCTANCE, 6)
+    1.0
+    >>> round(default_lateral_conductance(ArrayGeometry(pixel=7.5, gap=3.0)) / LATERAL_CONDUCTANCE, 6)
+    0.5
+    """
+    ref = ArrayGeometry()
+    if geometry.pixel == ref.pixel and geometry.gap == ref.gap:
+        return LATERAL_CONDUCTANCE
+    gap = max(geometry.gap, SEPARATOR_THICKNESS)     # a gapless array: at least the separator's thickness
+    return LATERAL_CONDUCTANCE * (geometry.pixel / gap) / (ref.pixel / ref.gap)
 
 
 # ====================================================================== fast path: sparse LDL^T Newton
@@ -1007,8 +1030,8 @@ class Crossbar:
         Electrode sheet resistance, ohm/sq (fitted to Fig. S7, :data:`SHEET_RESISTANCE`).
     lateral_conductance : float, optional
         Ionic conductance between 4-neighbour pixel electrolytes without blockers, S
-        (default :data:`LATERAL_CONDUCTANCE`, the wet separator across the gap,
-        :func:`separator_lateral_conductance`).
+        (default :func:`default_lateral_conductance` of the geometry: :data:`LATERAL_CONDUCTANCE`
+        for the paper's device, scaled with the facing edge over the gap for others).
     diagonal_ratio : float
         Diagonal-neighbour conductance as a fraction of ``lateral_conductance``.
     blocker_factor : float
@@ -1077,7 +1100,7 @@ class Crossbar:
         self.params = params
         self.sheet_resistance = _positive("sheet_resistance (ohm/sq)", sheet_resistance, allow_zero=True)
         if lateral_conductance is None:
-            lateral_conductance = LATERAL_CONDUCTANCE
+            lateral_conductance = default_lateral_conductance(geometry)
         self.lateral_conductance = _positive("lateral_conductance (S)", lateral_conductance, allow_zero=True)
         self.diagonal_ratio = _positive("diagonal_ratio", diagonal_ratio, allow_zero=True)
         bf = _positive("blocker_factor", blocker_factor, allow_zero=True)
@@ -2684,6 +2707,7 @@ def run_spice(crossbar: Crossbar, schedule: Schedule, v0: Union[None, CrossbarSt
 
 
 __all__ = ["Crossbar", "UncalibratedScheduleWarning", "RedoxGate", "REDOX_GATE", "ChargeTransfer", "CHARGE_TRANSFER", "LATERAL_CONDUCTANCE",
+           "default_lateral_conductance",
            "separator_lateral_conductance", "CrossbarState", "Trace", "IRDrop", "ir_drop_map", "IR_PROTOCOLS", "PAPER_TABLE1", "paper_orderings", "Table1Fit", "table1_fit", "fit_sheet_resistance",
            "AddressingStudy", "table1_study", "error_vs_size", "ErrorBudget", "ps_error_budget", "Diode", "SpiceResult", "to_spice", "run_spice",
            "lateral_conductance_estimate", "SHEET_RESISTANCE", "BLOCKER_FACTOR", "FAR_PIXEL_FRACTION",

@@ -204,3 +204,31 @@ def test_transposed_and_negated_dpa_gives_the_transposed_negated_frame():
         a = xb.simulate(direct_passive(V, offset=0.5, dwell=6.0), record="steps").final
         b = xbT.simulate(direct_passive(-V.T, offset=0.5, dwell=6.0), record="steps").final
         assert np.max(np.abs(b + a.T)) < 1e-5
+
+
+def test_default_lateral_conductance_scales_with_the_geometry():
+    """The lateral ionic path between neighbour pixels is the wet separator across the gap: its
+    default conductance goes with the facing edge over the gap (before 2026-12-23 every geometry
+    got the paper device's 0.145 mS). The paper's device keeps the constant exactly; a gapless
+    array gets a finite value; a wider gap couples the pixels less."""
+    from parmslab.circuit import LATERAL_CONDUCTANCE, default_lateral_conductance, separator_lateral_conductance
+    assert Crossbar(ArrayGeometry()).lateral_conductance == LATERAL_CONDUCTANCE
+    wide, fine = ArrayGeometry(rows=3, cols=3, gap=3.0), ArrayGeometry(rows=3, cols=3, pixel=3.75, gap=0.75)
+    assert Crossbar(wide).lateral_conductance == pytest.approx(LATERAL_CONDUCTANCE / 2, rel=1e-12)
+    assert Crossbar(fine).lateral_conductance == pytest.approx(LATERAL_CONDUCTANCE, rel=1e-12)
+    g0 = ArrayGeometry(rows=3, cols=3, gap=0.0)
+    assert np.isfinite(default_lateral_conductance(g0)) and np.isfinite(separator_lateral_conductance(g0))
+    for g in (wide, fine, g0):   # the same law as the separator's own estimate
+        assert (default_lateral_conductance(g) / separator_lateral_conductance(g)
+                == pytest.approx(LATERAL_CONDUCTANCE / separator_lateral_conductance(ArrayGeometry()), rel=1e-12))
+    assert Crossbar(wide, lateral_conductance=1e-5).lateral_conductance == 1e-5      # an explicit value wins
+    # the physics: one pixel driven by DPA, its floating-row neighbours' crosstalk falls with the gap
+    V = np.zeros((3, 3))
+    V[1, 1] = 1.0
+    neigh = []
+    for gap in (0.75, 3.0):
+        g = ArrayGeometry(rows=3, cols=3, gap=gap)
+        xb = Crossbar(g, blockers=False)
+        fin = xb.simulate(direct_passive(V)).final
+        neigh.append(abs(fin[1, 0]) + abs(fin[1, 2]) + abs(fin[0, 1]) + abs(fin[2, 1]))
+    assert neigh[1] < neigh[0], neigh
