@@ -119,12 +119,13 @@ def _robust_poly(A: Array, Z: Array, n_lin: int = 3, iters: int = 10, floor: flo
         w = np.where(a < c, (1.0 - (a / c) ** 2) ** 2, 0.0)
         p = n_lin if it < 3 else P
         Ap = A[..., :p]
-        N = np.einsum("mki,mk,mkj->mij", Ap, w, Ap) + ridge[:p, :p] * np.maximum(w.sum(axis=1), 1.0)[:, None, None]
-        b = np.einsum("mki,mk,mk->mi", Ap, w, Zf)
-        sol = np.linalg.solve(N, b[..., None])[..., 0]
+        Aw = Ap * w[..., None]                       # (batched matmuls: 3-operand einsums were 2/3 of the time)
+        N = np.matmul(Aw.transpose(0, 2, 1), Ap) + ridge[:p, :p] * np.maximum(w.sum(axis=1), 1.0)[:, None, None]
+        b = np.matmul(Aw.transpose(0, 2, 1), Zf[..., None])
+        sol = np.linalg.solve(N, b)[..., 0]
         coef = np.zeros((M, P))
         coef[:, :p] = sol
-        r = Zn - np.einsum("mki,mi->mk", A, coef)
+        r = Zn - np.matmul(A, coef[..., None])[..., 0]
         a = np.abs(np.nan_to_num(r, nan=np.inf))
         if it < 3:
             s = np.maximum(1.4826 * np.nanmedian(np.abs(r), axis=1), floor)
