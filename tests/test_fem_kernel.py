@@ -35,6 +35,21 @@ def _both(model, x, b0, monkeypatch):
     return a, b
 
 
+def _same_on_1_and_2_threads(model, x, b0):
+    """The assembled energy, gradient and Hessian of ``model`` on 1 and 2 threads: bit-identical."""
+    from parmslab.fem import linalg
+    try:
+        out = []
+        for t in (1, 2):
+            linalg.set_threads(t)
+            out.append(model.gradient_hessian(x, b0))
+    finally:
+        linalg.set_threads(None)
+    (ea, ga, Ka), (eb, gb, Kb) = out
+    assert ea == eb and np.array_equal(ga, gb) and np.array_equal(Ka.data, Kb.data)
+    return ea, ga, Ka
+
+
 @pytest.mark.parametrize("which", ["strip", "sheet"])
 def test_kernel_matches_numpy_path(which, monkeypatch):
     lam = Laminate()
@@ -60,7 +75,6 @@ def test_partition_is_disjoint_complete_and_thread_count_independent():
     """The parallel element loop: every triangle once; groups of a stage share no node; the
     assembled energy, gradient and Hessian are bit-identical on 1 and 2 threads and agree with
     one serial group to round-off."""
-    from parmslab.fem import linalg
 
     model = sheet_model(ArrayGeometry(rows=3, cols=3, margin=3.0)).shell
     st = model.mesh.stencil
@@ -77,15 +91,7 @@ def test_partition_is_disjoint_complete_and_thread_count_independent():
     e1, g1, n1 = kernel.partition(st[:100], model.mesh.nodes[:, 0])
     assert n1 == 1 and np.array_equal(g1, [0, 100])
     x, b0 = _state(model, 5)
-    try:
-        out = []
-        for t in (1, 2):
-            linalg.set_threads(t)
-            out.append(model.gradient_hessian(x, b0))
-    finally:
-        linalg.set_threads(None)
-    (ea, ga, Ka), (eb, gb, Kb) = out
-    assert ea == eb and np.array_equal(ga, gb) and np.array_equal(Ka.data, Kb.data)
+    ea, ga, Ka = _same_on_1_and_2_threads(model, x, b0)
     args = model._kernel_args(x, b0)
     e0, g0, d0 = kernel.assemble(*args, 2)                    # one serial group, element order
     assert e0 == pytest.approx(ea, rel=1e-13)
@@ -99,7 +105,6 @@ def test_wide_kernel_matches_the_spline_shells_numpy_path(monkeypatch):
     """The width-9 loop (the spline shell: 3 x 3 control points per Gauss point) gives the NumPy
     path's energy, gradient and Hessian; the parallel partition over control points is
     bit-identical on 1 and 2 threads; a mis-sized stencil is refused."""
-    from parmslab.fem import linalg
     from parmslab.fem.spline import SplineShell
 
     lam = Laminate()
@@ -126,15 +131,7 @@ def test_wide_kernel_matches_the_spline_shells_numpy_path(monkeypatch):
     assert abs(K1 - K1.T).max() < 1e-12 * abs(K1).max()
     monkeypatch.setenv("PARMSLAB_FEM_KERNEL", "numba")
     assert shell._parts[2] == 2                   # the control points split into parallel strips
-    try:
-        out = []
-        for t in (1, 2):
-            linalg.set_threads(t)
-            out.append(shell.gradient_hessian(x, b0))
-    finally:
-        linalg.set_threads(None)
-    (ea, ga, Ka), (eb, gb, Kb) = out
-    assert ea == eb and np.array_equal(ga, gb) and np.array_equal(Ka.data, Kb.data)
+    _same_on_1_and_2_threads(shell, x, b0)
     args = list(shell._kernel_args(x, b0))
     args[8] = args[8][:-1]                        # pos5 of the wrong length
     with pytest.raises(ValueError, match="pos5"):

@@ -5,7 +5,9 @@ reference, itself checked against ``torch.func`` and finite differences), writte
 loop over triangles that goes from nodal positions to the assembled gradient and the CSR
 values of the Hessian without the (m, 15, 15) and (m, 3, 3, 6, 6) temporaries. On the
 default 6 x 6 sheet (8712 triangles) this is about 8x faster than the NumPy path, and it
-gives the same numbers to rounding (``tests/test_fem_kernel.py``).
+gives the same numbers to rounding (``tests/test_fem_kernel.py``). One source serves the
+triangle shell's six-node stencils and the spline shell's 3 x 3 control points per Gauss
+point (:func:`_make_loop`: each width is compiled with literal loop bounds).
 
 The loop runs in parallel over a fixed partition of the triangles (:func:`partition`: strips
 across x, then the triangles on the cuts), so it scales with ``numba`` threads without locks
@@ -39,482 +41,270 @@ def use_kernel() -> bool:
     return HAVE_NUMBA and os.environ.get("PARMSLAB_FEM_KERNEL", "numba").lower() != "numpy"
 
 
-def _assemble_py(x, stencil, G, area, b0, A, D, nu, pos5, n_dof, nnz, order, g, data, elems):
-    """Energy of the triangles ``elems`` (returned); their gradient is added into ``g`` (length
-    n_dof) and their Hessian into the CSR values ``data``.
-
-    x (n, 3); stencil (m, 6); G (m, 5, 6) with rows [F_.0, F_.1, r_,xx, r_,yy, r_,xy];
-    b0 (m, 3); pos5 (m * 324,) position of entry (i, p, j, l) of each element block in ``data``
-    (length nnz + 1, the last bin collects fixed DOFs). ``order`` 0, 1 or 2.
-    The element block of coordinate pair (p, i) is the transpose of (i, p)'s (the element
-    Hessian is symmetric): only p >= i is computed (a third less work), and those blocks of the
-    assembled matrix are exactly symmetric.
-    """
-    w = np.array([1.0, 1.0, 2.0])
-    Q = np.zeros((3, 3))
-    for k in range(3):
-        Q[k, k] = D * (1.0 - nu) * w[k]
-    Q[0, 0] += D * nu
-    Q[0, 1] += D * nu
-    Q[1, 0] += D * nu
-    Q[1, 1] += D * nu
-    uq = np.empty((5, 3))
-    f0 = np.empty(3)
-    f1 = np.empty(3)
-    H = np.empty((3, 3))
-    c = np.empty(3)
-    n = np.empty(3)
-    K = np.empty(3)
-    M = np.empty(3)
-    ht = np.empty(3)
-    P = np.empty((3, 3))
-    Jc = np.zeros((3, 6))
-    N = np.empty((3, 6))
-    HN = np.empty((3, 6))
-    QH = np.empty((3, 6))
-    gz = np.empty(15)
-    Hz = np.empty((15, 15))
-    Ph = np.empty(3)
-    Scc = np.empty((3, 3))
-    SJ = np.empty((3, 6))
-    Hb = np.empty((5, 5))
-    T = np.empty((5, 6))
-    zq = np.empty((5, 3), dtype=np.int64)   # z index of u-quantity (q, i)
-    for i in range(3):
-        zq[0, i] = i
-        zq[1, i] = 3 + i
-        for k in range(3):
-            zq[2 + k, i] = 6 + 3 * i + k
-    energy = 0.0
-    for t in range(elems.shape[0]):
-        e = elems[t]
-        # element quantities uq[q, i] = sum_j G[q, j] x[stencil[j], i]
-        for q in range(5):
-            for i in range(3):
-                s = 0.0
-                for j in range(6):
-                    s += G[e, q, j] * x[stencil[e, j], i]
-                uq[q, i] = s
-        for i in range(3):
-            f0[i] = uq[0, i]
-            f1[i] = uq[1, i]
-            for k in range(3):
-                H[i, k] = uq[2 + k, i]
-        e00 = 0.5 * (f0[0] * f0[0] + f0[1] * f0[1] + f0[2] * f0[2] - 1.0)
-        e11 = 0.5 * (f1[0] * f1[0] + f1[1] * f1[1] + f1[2] * f1[2] - 1.0)
-        e01 = 0.5 * (f0[0] * f1[0] + f0[1] * f1[1] + f0[2] * f1[2])
-        tr = e00 + e11
-        wm = 0.5 * A * ((1 - nu) * (e00 * e00 + e11 * e11 + 2 * e01 * e01) + nu * tr * tr)
-        c[0] = f0[1] * f1[2] - f0[2] * f1[1]
-        c[1] = f0[2] * f1[0] - f0[0] * f1[2]
-        c[2] = f0[0] * f1[1] - f0[1] * f1[0]
-        r = np.sqrt(c[0] * c[0] + c[1] * c[1] + c[2] * c[2])
-        for i in range(3):
-            n[i] = c[i] / r
-        for k in range(3):
-            K[k] = n[0] * H[0, k] + n[1] * H[1, k] + n[2] * H[2, k] - b0[e, k]
-        trk = K[0] + K[1]
-        wb = 0.5 * D * ((1 - nu) * (K[0] * K[0] + K[1] * K[1] + 2 * K[2] * K[2]) + nu * trk * trk)
-        ar = area[e]
-        energy += ar * (wm + wb)
-        if order == 0:
-            continue
-        # ---------------------------------------------------------------- gradient
-        S00 = A * (e00 + nu * e11)
-        S11 = A * (e11 + nu * e00)
-        S01 = A * (1 - nu) * e01
-        for k in range(3):
-            M[k] = D * (1 - nu) * K[k] * w[k]
-        M[0] += D * nu * trk
-        M[1] += D * nu * trk
-        for i in range(3):
-            ht[i] = H[i, 0] * M[0] + H[i, 1] * M[1] + H[i, 2] * M[2]
-        for i in range(3):
-            for j in range(3):
-                P[i, j] = (1.0 if i == j else 0.0) - n[i] * n[j]
-        # Jc = [-[f1]x, [f0]x]
-        Jc[0, 0] = 0.0
-        Jc[0, 1] = f1[2]
-        Jc[0, 2] = -f1[1]
-        Jc[1, 0] = -f1[2]
-        Jc[1, 1] = 0.0
-        Jc[1, 2] = f1[0]
-        Jc[2, 0] = f1[1]
-        Jc[2, 1] = -f1[0]
-        Jc[2, 2] = 0.0
-        Jc[0, 3] = 0.0
-        Jc[0, 4] = -f0[2]
-        Jc[0, 5] = f0[1]
-        Jc[1, 3] = f0[2]
-        Jc[1, 4] = 0.0
-        Jc[1, 5] = -f0[0]
-        Jc[2, 3] = -f0[1]
-        Jc[2, 4] = f0[0]
-        Jc[2, 5] = 0.0
-        for i in range(3):
-            for a in range(6):
-                N[i, a] = (P[i, 0] * Jc[0, a] + P[i, 1] * Jc[1, a] + P[i, 2] * Jc[2, a]) / r
-        for i in range(3):
-            gz[i] = S00 * f0[i] + S01 * f1[i]
-            gz[3 + i] = S01 * f0[i] + S11 * f1[i]
-        for a in range(6):
-            gz[a] += ht[0] * N[0, a] + ht[1] * N[1, a] + ht[2] * N[2, a]
-        for i in range(3):
-            for k in range(3):
-                gz[6 + 3 * i + k] = M[k] * n[i]
-        for j in range(6):
-            nj = stencil[e, j]
-            for i in range(3):
-                s = 0.0
-                for q in range(5):
-                    s += G[e, q, j] * gz[zq[q, i]]
-                g[3 * nj + i] += ar * s
-        if order == 1:
-            continue
-        # ---------------------------------------------------------------- Hessian (z order)
-        h2 = A * (1 - nu) / 2
-        for i in range(3):
-            for j in range(3):
-                d = 1.0 if i == j else 0.0
-                Hz[i, j] = S00 * d + A * f0[i] * f0[j] + h2 * f1[i] * f1[j]
-                Hz[i, 3 + j] = S01 * d + A * nu * f0[i] * f1[j] + h2 * f1[i] * f0[j]
-                Hz[3 + i, 3 + j] = S11 * d + h2 * f0[i] * f0[j] + A * f1[i] * f1[j]
-        for i in range(3):
-            for j in range(3):
-                Hz[3 + j, i] = Hz[i, 3 + j]
-        for k in range(3):
-            for a in range(6):
-                HN[k, a] = H[0, k] * N[0, a] + H[1, k] * N[1, a] + H[2, k] * N[2, a]
-        for k in range(3):
-            for a in range(6):
-                QH[k, a] = Q[k, 0] * HN[0, a] + Q[k, 1] * HN[1, a] + Q[k, 2] * HN[2, a]
-        hn = ht[0] * n[0] + ht[1] * n[1] + ht[2] * n[2]
-        r2 = r * r
-        for i in range(3):
-            Ph[i] = ht[i] - hn * n[i]
-        for i in range(3):
-            for j in range(3):
-                Scc[i, j] = -(Ph[i] * n[j] + n[i] * Ph[j] + hn * P[i, j]) / r2
-        for i in range(3):
-            for a in range(6):
-                SJ[i, a] = Scc[i, 0] * Jc[0, a] + Scc[i, 1] * Jc[1, a] + Scc[i, 2] * Jc[2, a]
-        for a in range(6):
-            for b in range(6):
-                s = 0.0
-                for k in range(3):
-                    s += HN[k, a] * QH[k, b] + Jc[k, a] * SJ[k, b]
-                Hz[a, b] += s
-        # X = -[gc]x with gc = Ph / r, added to the f0-f1 block and its transpose
-        gc0 = Ph[0] / r
-        gc1 = Ph[1] / r
-        gc2 = Ph[2] / r
-        Hz[0, 4] += gc2
-        Hz[0, 5] += -gc1
-        Hz[1, 3] += -gc2
-        Hz[1, 5] += gc0
-        Hz[2, 3] += gc1
-        Hz[2, 4] += -gc0
-        Hz[4, 0] += gc2
-        Hz[5, 0] += -gc1
-        Hz[3, 1] += -gc2
-        Hz[5, 1] += gc0
-        Hz[3, 2] += gc1
-        Hz[4, 2] += -gc0
-        for i in range(3):
-            for k in range(3):
-                ik = 6 + 3 * i + k
-                for j in range(3):
-                    for l in range(3):
-                        Hz[ik, 6 + 3 * j + l] = n[i] * n[j] * Q[k, l]
-                for a in range(6):
-                    v = M[k] * N[i, a] + n[i] * QH[k, a]
-                    Hz[ik, a] = v
-                    Hz[a, ik] = v
-        # element stiffness per coordinate pair (i, p): K = G^T Hb G, scattered into the CSR values
-        base = e * 324
-        for i in range(3):
-            for p in range(i, 3):
-                for q in range(5):
-                    zi = zq[q, i]
-                    for rr in range(5):
-                        Hb[q, rr] = Hz[zi, zq[rr, p]]
-                for q in range(5):
-                    for ll in range(6):
-                        s = 0.0
-                        for rr in range(5):
-                            s += Hb[q, rr] * G[e, rr, ll]
-                        T[q, ll] = s
-                off = base + (i * 3 + p) * 36
-                offt = base + (p * 3 + i) * 36
-                for j in range(6):
-                    for ll in range(6):
-                        s = 0.0
-                        for q in range(5):
-                            s += G[e, q, j] * T[q, ll]
-                        v = ar * s
-                        data[pos5[off + j * 6 + ll]] += v
-                        if p != i:
-                            data[pos5[offt + ll * 6 + j]] += v
-    return energy
-
-
-def _assemble_wide_py(x, stencil, G, area, b0, A, D, nu, pos5, n_dof, nnz, order, g, data, elems):
-    """:func:`_assemble_py` for any stencil width ``ns = stencil.shape[1]`` (the spline shell's
-    3 x 3 control points per Gauss point): the same formulas, with the stencil loops and the
-    block layout (entry (i, p, j, l) of a point's (3, 3, ns, ns) block at ``9 ns^2 e + ...``)
-    sized at run time. Kept apart from the width-6 loop, whose literal bounds the compiler
-    unrolls (a run-time width there made the triangle shell 27 % slower, measured)."""
-    w = np.array([1.0, 1.0, 2.0])
-    Q = np.zeros((3, 3))
-    for k in range(3):
-        Q[k, k] = D * (1.0 - nu) * w[k]
-    Q[0, 0] += D * nu
-    Q[0, 1] += D * nu
-    Q[1, 0] += D * nu
-    Q[1, 1] += D * nu
-    uq = np.empty((5, 3))
-    f0 = np.empty(3)
-    f1 = np.empty(3)
-    H = np.empty((3, 3))
-    c = np.empty(3)
-    n = np.empty(3)
-    K = np.empty(3)
-    M = np.empty(3)
-    ht = np.empty(3)
-    P = np.empty((3, 3))
-    ns = 9                      # quadratic splines: 3 x 3 control points (a literal: the loops unroll)
+def _make_loop(ns: int):
+    """The element loop for stencils of width ``ns`` (a plain Python function; numba compiles it)."""
     nb = ns * ns
-    Jc = np.zeros((3, 6))
-    N = np.empty((3, 6))
-    HN = np.empty((3, 6))
-    QH = np.empty((3, 6))
-    gz = np.empty(15)
-    Hz = np.empty((15, 15))
-    Ph = np.empty(3)
-    Scc = np.empty((3, 3))
-    SJ = np.empty((3, 6))
-    Hb = np.empty((5, 5))
-    T = np.empty((5, ns))
-    zq = np.empty((5, 3), dtype=np.int64)   # z index of u-quantity (q, i)
-    for i in range(3):
-        zq[0, i] = i
-        zq[1, i] = 3 + i
+
+    def loop(x, stencil, G, area, b0, A, D, nu, pos5, n_dof, nnz, order, g, data, elems):
+        """Energy of the triangles ``elems`` (returned); their gradient is added into ``g`` (length
+        n_dof) and their Hessian into the CSR values ``data``.
+
+        x (n, 3); stencil (m, ns); G (m, 5, ns) with rows [F_.0, F_.1, r_,xx, r_,yy, r_,xy];
+        b0 (m, 3); pos5 (m * 9 ns^2,) position of entry (i, p, j, l) of each element block in ``data``
+        (length nnz + 1, the last bin collects fixed DOFs). ``order`` 0, 1 or 2. ``ns`` is the
+        stencil width: 6 for the triangle shell, 9 for the spline shell's 3 x 3 control points per
+        Gauss point; ``ns`` is a constant of each loop made by :func:`_make_loop` (numba compiles
+        closure variables as constants: the stencil loops get literal bounds, which the compiler
+        unrolls; a run-time width made the triangle shell 27 % slower, measured).
+        The element block of coordinate pair (p, i) is the transpose of (i, p)'s (the element
+        Hessian is symmetric): only p >= i is computed (a third less work), and those blocks of the
+        assembled matrix are exactly symmetric.
+        """
+        w = np.array([1.0, 1.0, 2.0])
+        Q = np.zeros((3, 3))
         for k in range(3):
-            zq[2 + k, i] = 6 + 3 * i + k
-    energy = 0.0
-    for t in range(elems.shape[0]):
-        e = elems[t]
-        # element quantities uq[q, i] = sum_j G[q, j] x[stencil[j], i]
-        for q in range(5):
-            for i in range(3):
-                s = 0.0
-                for j in range(ns):
-                    s += G[e, q, j] * x[stencil[e, j], i]
-                uq[q, i] = s
+            Q[k, k] = D * (1.0 - nu) * w[k]
+        Q[0, 0] += D * nu
+        Q[0, 1] += D * nu
+        Q[1, 0] += D * nu
+        Q[1, 1] += D * nu
+        uq = np.empty((5, 3))
+        f0 = np.empty(3)
+        f1 = np.empty(3)
+        H = np.empty((3, 3))
+        c = np.empty(3)
+        n = np.empty(3)
+        K = np.empty(3)
+        M = np.empty(3)
+        ht = np.empty(3)
+        P = np.empty((3, 3))
+        Jc = np.zeros((3, 6))
+        N = np.empty((3, 6))
+        HN = np.empty((3, 6))
+        QH = np.empty((3, 6))
+        gz = np.empty(15)
+        Hz = np.empty((15, 15))
+        Ph = np.empty(3)
+        Scc = np.empty((3, 3))
+        SJ = np.empty((3, 6))
+        Hb = np.empty((5, 5))
+        T = np.empty((5, ns))
+        zq = np.empty((5, 3), dtype=np.int64)   # z index of u-quantity (q, i)
         for i in range(3):
-            f0[i] = uq[0, i]
-            f1[i] = uq[1, i]
+            zq[0, i] = i
+            zq[1, i] = 3 + i
             for k in range(3):
-                H[i, k] = uq[2 + k, i]
-        e00 = 0.5 * (f0[0] * f0[0] + f0[1] * f0[1] + f0[2] * f0[2] - 1.0)
-        e11 = 0.5 * (f1[0] * f1[0] + f1[1] * f1[1] + f1[2] * f1[2] - 1.0)
-        e01 = 0.5 * (f0[0] * f1[0] + f0[1] * f1[1] + f0[2] * f1[2])
-        tr = e00 + e11
-        wm = 0.5 * A * ((1 - nu) * (e00 * e00 + e11 * e11 + 2 * e01 * e01) + nu * tr * tr)
-        c[0] = f0[1] * f1[2] - f0[2] * f1[1]
-        c[1] = f0[2] * f1[0] - f0[0] * f1[2]
-        c[2] = f0[0] * f1[1] - f0[1] * f1[0]
-        r = np.sqrt(c[0] * c[0] + c[1] * c[1] + c[2] * c[2])
-        for i in range(3):
-            n[i] = c[i] / r
-        for k in range(3):
-            K[k] = n[0] * H[0, k] + n[1] * H[1, k] + n[2] * H[2, k] - b0[e, k]
-        trk = K[0] + K[1]
-        wb = 0.5 * D * ((1 - nu) * (K[0] * K[0] + K[1] * K[1] + 2 * K[2] * K[2]) + nu * trk * trk)
-        ar = area[e]
-        energy += ar * (wm + wb)
-        if order == 0:
-            continue
-        # ---------------------------------------------------------------- gradient
-        S00 = A * (e00 + nu * e11)
-        S11 = A * (e11 + nu * e00)
-        S01 = A * (1 - nu) * e01
-        for k in range(3):
-            M[k] = D * (1 - nu) * K[k] * w[k]
-        M[0] += D * nu * trk
-        M[1] += D * nu * trk
-        for i in range(3):
-            ht[i] = H[i, 0] * M[0] + H[i, 1] * M[1] + H[i, 2] * M[2]
-        for i in range(3):
-            for j in range(3):
-                P[i, j] = (1.0 if i == j else 0.0) - n[i] * n[j]
-        # Jc = [-[f1]x, [f0]x]
-        Jc[0, 0] = 0.0
-        Jc[0, 1] = f1[2]
-        Jc[0, 2] = -f1[1]
-        Jc[1, 0] = -f1[2]
-        Jc[1, 1] = 0.0
-        Jc[1, 2] = f1[0]
-        Jc[2, 0] = f1[1]
-        Jc[2, 1] = -f1[0]
-        Jc[2, 2] = 0.0
-        Jc[0, 3] = 0.0
-        Jc[0, 4] = -f0[2]
-        Jc[0, 5] = f0[1]
-        Jc[1, 3] = f0[2]
-        Jc[1, 4] = 0.0
-        Jc[1, 5] = -f0[0]
-        Jc[2, 3] = -f0[1]
-        Jc[2, 4] = f0[0]
-        Jc[2, 5] = 0.0
-        for i in range(3):
-            for a in range(6):
-                N[i, a] = (P[i, 0] * Jc[0, a] + P[i, 1] * Jc[1, a] + P[i, 2] * Jc[2, a]) / r
-        for i in range(3):
-            gz[i] = S00 * f0[i] + S01 * f1[i]
-            gz[3 + i] = S01 * f0[i] + S11 * f1[i]
-        for a in range(6):
-            gz[a] += ht[0] * N[0, a] + ht[1] * N[1, a] + ht[2] * N[2, a]
-        for i in range(3):
-            for k in range(3):
-                gz[6 + 3 * i + k] = M[k] * n[i]
-        for j in range(ns):
-            nj = stencil[e, j]
+                zq[2 + k, i] = 6 + 3 * i + k
+        energy = 0.0
+        for t in range(elems.shape[0]):
+            e = elems[t]
+            # element quantities uq[q, i] = sum_j G[q, j] x[stencil[j], i]
+            for q in range(5):
+                for i in range(3):
+                    s = 0.0
+                    for j in range(ns):
+                        s += G[e, q, j] * x[stencil[e, j], i]
+                    uq[q, i] = s
             for i in range(3):
-                s = 0.0
-                for q in range(5):
-                    s += G[e, q, j] * gz[zq[q, i]]
-                g[3 * nj + i] += ar * s
-        if order == 1:
-            continue
-        # ---------------------------------------------------------------- Hessian (z order)
-        h2 = A * (1 - nu) / 2
-        for i in range(3):
-            for j in range(3):
-                d = 1.0 if i == j else 0.0
-                Hz[i, j] = S00 * d + A * f0[i] * f0[j] + h2 * f1[i] * f1[j]
-                Hz[i, 3 + j] = S01 * d + A * nu * f0[i] * f1[j] + h2 * f1[i] * f0[j]
-                Hz[3 + i, 3 + j] = S11 * d + h2 * f0[i] * f0[j] + A * f1[i] * f1[j]
-        for i in range(3):
-            for j in range(3):
-                Hz[3 + j, i] = Hz[i, 3 + j]
-        for k in range(3):
-            for a in range(6):
-                HN[k, a] = H[0, k] * N[0, a] + H[1, k] * N[1, a] + H[2, k] * N[2, a]
-        for k in range(3):
-            for a in range(6):
-                QH[k, a] = Q[k, 0] * HN[0, a] + Q[k, 1] * HN[1, a] + Q[k, 2] * HN[2, a]
-        hn = ht[0] * n[0] + ht[1] * n[1] + ht[2] * n[2]
-        r2 = r * r
-        for i in range(3):
-            Ph[i] = ht[i] - hn * n[i]
-        for i in range(3):
-            for j in range(3):
-                Scc[i, j] = -(Ph[i] * n[j] + n[i] * Ph[j] + hn * P[i, j]) / r2
-        for i in range(3):
-            for a in range(6):
-                SJ[i, a] = Scc[i, 0] * Jc[0, a] + Scc[i, 1] * Jc[1, a] + Scc[i, 2] * Jc[2, a]
-        for a in range(6):
-            for b in range(6):
-                s = 0.0
+                f0[i] = uq[0, i]
+                f1[i] = uq[1, i]
                 for k in range(3):
-                    s += HN[k, a] * QH[k, b] + Jc[k, a] * SJ[k, b]
-                Hz[a, b] += s
-        # X = -[gc]x with gc = Ph / r, added to the f0-f1 block and its transpose
-        gc0 = Ph[0] / r
-        gc1 = Ph[1] / r
-        gc2 = Ph[2] / r
-        Hz[0, 4] += gc2
-        Hz[0, 5] += -gc1
-        Hz[1, 3] += -gc2
-        Hz[1, 5] += gc0
-        Hz[2, 3] += gc1
-        Hz[2, 4] += -gc0
-        Hz[4, 0] += gc2
-        Hz[5, 0] += -gc1
-        Hz[3, 1] += -gc2
-        Hz[5, 1] += gc0
-        Hz[3, 2] += gc1
-        Hz[4, 2] += -gc0
-        for i in range(3):
+                    H[i, k] = uq[2 + k, i]
+            e00 = 0.5 * (f0[0] * f0[0] + f0[1] * f0[1] + f0[2] * f0[2] - 1.0)
+            e11 = 0.5 * (f1[0] * f1[0] + f1[1] * f1[1] + f1[2] * f1[2] - 1.0)
+            e01 = 0.5 * (f0[0] * f1[0] + f0[1] * f1[1] + f0[2] * f1[2])
+            tr = e00 + e11
+            wm = 0.5 * A * ((1 - nu) * (e00 * e00 + e11 * e11 + 2 * e01 * e01) + nu * tr * tr)
+            c[0] = f0[1] * f1[2] - f0[2] * f1[1]
+            c[1] = f0[2] * f1[0] - f0[0] * f1[2]
+            c[2] = f0[0] * f1[1] - f0[1] * f1[0]
+            r = np.sqrt(c[0] * c[0] + c[1] * c[1] + c[2] * c[2])
+            for i in range(3):
+                n[i] = c[i] / r
             for k in range(3):
-                ik = 6 + 3 * i + k
+                K[k] = n[0] * H[0, k] + n[1] * H[1, k] + n[2] * H[2, k] - b0[e, k]
+            trk = K[0] + K[1]
+            wb = 0.5 * D * ((1 - nu) * (K[0] * K[0] + K[1] * K[1] + 2 * K[2] * K[2]) + nu * trk * trk)
+            ar = area[e]
+            energy += ar * (wm + wb)
+            if order == 0:
+                continue
+            # ---------------------------------------------------------------- gradient
+            S00 = A * (e00 + nu * e11)
+            S11 = A * (e11 + nu * e00)
+            S01 = A * (1 - nu) * e01
+            for k in range(3):
+                M[k] = D * (1 - nu) * K[k] * w[k]
+            M[0] += D * nu * trk
+            M[1] += D * nu * trk
+            for i in range(3):
+                ht[i] = H[i, 0] * M[0] + H[i, 1] * M[1] + H[i, 2] * M[2]
+            for i in range(3):
                 for j in range(3):
-                    for l in range(3):
-                        Hz[ik, 6 + 3 * j + l] = n[i] * n[j] * Q[k, l]
+                    P[i, j] = (1.0 if i == j else 0.0) - n[i] * n[j]
+            # Jc = [-[f1]x, [f0]x]
+            Jc[0, 0] = 0.0
+            Jc[0, 1] = f1[2]
+            Jc[0, 2] = -f1[1]
+            Jc[1, 0] = -f1[2]
+            Jc[1, 1] = 0.0
+            Jc[1, 2] = f1[0]
+            Jc[2, 0] = f1[1]
+            Jc[2, 1] = -f1[0]
+            Jc[2, 2] = 0.0
+            Jc[0, 3] = 0.0
+            Jc[0, 4] = -f0[2]
+            Jc[0, 5] = f0[1]
+            Jc[1, 3] = f0[2]
+            Jc[1, 4] = 0.0
+            Jc[1, 5] = -f0[0]
+            Jc[2, 3] = -f0[1]
+            Jc[2, 4] = f0[0]
+            Jc[2, 5] = 0.0
+            for i in range(3):
                 for a in range(6):
-                    v = M[k] * N[i, a] + n[i] * QH[k, a]
-                    Hz[ik, a] = v
-                    Hz[a, ik] = v
-        # element stiffness per coordinate pair (i, p): K = G^T Hb G, scattered into the CSR values
-        base = e * 9 * nb
-        for i in range(3):
-            for p in range(i, 3):
-                for q in range(5):
-                    zi = zq[q, i]
-                    for rr in range(5):
-                        Hb[q, rr] = Hz[zi, zq[rr, p]]
-                for q in range(5):
-                    for ll in range(ns):
-                        s = 0.0
+                    N[i, a] = (P[i, 0] * Jc[0, a] + P[i, 1] * Jc[1, a] + P[i, 2] * Jc[2, a]) / r
+            for i in range(3):
+                gz[i] = S00 * f0[i] + S01 * f1[i]
+                gz[3 + i] = S01 * f0[i] + S11 * f1[i]
+            for a in range(6):
+                gz[a] += ht[0] * N[0, a] + ht[1] * N[1, a] + ht[2] * N[2, a]
+            for i in range(3):
+                for k in range(3):
+                    gz[6 + 3 * i + k] = M[k] * n[i]
+            for j in range(ns):
+                nj = stencil[e, j]
+                for i in range(3):
+                    s = 0.0
+                    for q in range(5):
+                        s += G[e, q, j] * gz[zq[q, i]]
+                    g[3 * nj + i] += ar * s
+            if order == 1:
+                continue
+            # ---------------------------------------------------------------- Hessian (z order)
+            h2 = A * (1 - nu) / 2
+            for i in range(3):
+                for j in range(3):
+                    d = 1.0 if i == j else 0.0
+                    Hz[i, j] = S00 * d + A * f0[i] * f0[j] + h2 * f1[i] * f1[j]
+                    Hz[i, 3 + j] = S01 * d + A * nu * f0[i] * f1[j] + h2 * f1[i] * f0[j]
+                    Hz[3 + i, 3 + j] = S11 * d + h2 * f0[i] * f0[j] + A * f1[i] * f1[j]
+            for i in range(3):
+                for j in range(3):
+                    Hz[3 + j, i] = Hz[i, 3 + j]
+            for k in range(3):
+                for a in range(6):
+                    HN[k, a] = H[0, k] * N[0, a] + H[1, k] * N[1, a] + H[2, k] * N[2, a]
+            for k in range(3):
+                for a in range(6):
+                    QH[k, a] = Q[k, 0] * HN[0, a] + Q[k, 1] * HN[1, a] + Q[k, 2] * HN[2, a]
+            hn = ht[0] * n[0] + ht[1] * n[1] + ht[2] * n[2]
+            r2 = r * r
+            for i in range(3):
+                Ph[i] = ht[i] - hn * n[i]
+            for i in range(3):
+                for j in range(3):
+                    Scc[i, j] = -(Ph[i] * n[j] + n[i] * Ph[j] + hn * P[i, j]) / r2
+            for i in range(3):
+                for a in range(6):
+                    SJ[i, a] = Scc[i, 0] * Jc[0, a] + Scc[i, 1] * Jc[1, a] + Scc[i, 2] * Jc[2, a]
+            for a in range(6):
+                for b in range(6):
+                    s = 0.0
+                    for k in range(3):
+                        s += HN[k, a] * QH[k, b] + Jc[k, a] * SJ[k, b]
+                    Hz[a, b] += s
+            # X = -[gc]x with gc = Ph / r, added to the f0-f1 block and its transpose
+            gc0 = Ph[0] / r
+            gc1 = Ph[1] / r
+            gc2 = Ph[2] / r
+            Hz[0, 4] += gc2
+            Hz[0, 5] += -gc1
+            Hz[1, 3] += -gc2
+            Hz[1, 5] += gc0
+            Hz[2, 3] += gc1
+            Hz[2, 4] += -gc0
+            Hz[4, 0] += gc2
+            Hz[5, 0] += -gc1
+            Hz[3, 1] += -gc2
+            Hz[5, 1] += gc0
+            Hz[3, 2] += gc1
+            Hz[4, 2] += -gc0
+            for i in range(3):
+                for k in range(3):
+                    ik = 6 + 3 * i + k
+                    for j in range(3):
+                        for l in range(3):
+                            Hz[ik, 6 + 3 * j + l] = n[i] * n[j] * Q[k, l]
+                    for a in range(6):
+                        v = M[k] * N[i, a] + n[i] * QH[k, a]
+                        Hz[ik, a] = v
+                        Hz[a, ik] = v
+            # element stiffness per coordinate pair (i, p): K = G^T Hb G, scattered into the CSR values
+            base = e * 9 * nb
+            for i in range(3):
+                for p in range(i, 3):
+                    for q in range(5):
+                        zi = zq[q, i]
                         for rr in range(5):
-                            s += Hb[q, rr] * G[e, rr, ll]
-                        T[q, ll] = s
-                off = base + (i * 3 + p) * nb
-                offt = base + (p * 3 + i) * nb
-                for j in range(ns):
-                    for ll in range(ns):
-                        s = 0.0
-                        for q in range(5):
-                            s += G[e, q, j] * T[q, ll]
-                        v = ar * s
-                        data[pos5[off + j * ns + ll]] += v
-                        if p != i:
-                            data[pos5[offt + ll * ns + j]] += v
-    return energy
+                            Hb[q, rr] = Hz[zi, zq[rr, p]]
+                    for q in range(5):
+                        for ll in range(ns):
+                            s = 0.0
+                            for rr in range(5):
+                                s += Hb[q, rr] * G[e, rr, ll]
+                            T[q, ll] = s
+                    off = base + (i * 3 + p) * nb
+                    offt = base + (p * 3 + i) * nb
+                    for j in range(ns):
+                        for ll in range(ns):
+                            s = 0.0
+                            for q in range(5):
+                                s += G[e, q, j] * T[q, ll]
+                            v = ar * s
+                            data[pos5[off + j * ns + ll]] += v
+                            if p != i:
+                                data[pos5[offt + ll * ns + j]] += v
+        return energy
+
+    loop.__name__ = loop.__qualname__ = f"_assemble_{ns}"       # its own numba cache file
+    return loop
+
+
+#: the element loops, by stencil width: triangles (6 nodes), quadratic splines (3 x 3 control points)
+_LOOPS_PY = {6: _make_loop(6), 9: _make_loop(9)}
+_assemble_py = _LOOPS_PY[6]
 
 
 if HAVE_NUMBA:  # pragma: no branch
-    _assemble_nb = numba.njit(cache=True, nogil=True, fastmath=False)(_assemble_py)
-    _assemble_wide_nb = numba.njit(cache=True, nogil=True, fastmath=False)(_assemble_wide_py)
+    _LOOPS_NB = {k: numba.njit(cache=True, nogil=True, fastmath=False)(f) for k, f in _LOOPS_PY.items()}
+    _loop6_nb, _loop9_nb = _LOOPS_NB[6], _LOOPS_NB[9]
 
     @numba.njit(cache=True, nogil=True, fastmath=False, parallel=True)
     def _assemble_parts_nb(x, stencil, G, area, b0, A, D, nu, pos5, n_dof, nnz, order, g, data,
                            elems, groups, n_stages):  # pragma: no cover - compiled
         """The element loop over a partition (see :func:`partition`): stage s runs its groups
         concurrently (``prange``), the stages one after another; the energy is summed over the
-        groups in their fixed order."""
+        groups in their fixed order. The loop of the stencil's width (6 or 9) runs each group."""
         n_groups = groups.shape[0] - 1
         per = n_groups // n_stages
+        wide = stencil.shape[1] == 9
         energies = np.zeros(n_groups)
         for s in range(n_stages):
             for k in numba.prange(per):
                 c = s * per + k
-                energies[c] = _assemble_nb(x, stencil, G, area, b0, A, D, nu, pos5, n_dof, nnz, order,
-                                           g, data, elems[groups[c]:groups[c + 1]])
-        total = 0.0
-        for c in range(n_groups):
-            total += energies[c]
-        return total
-
-    @numba.njit(cache=True, nogil=True, fastmath=False, parallel=True)
-    def _assemble_wide_parts_nb(x, stencil, G, area, b0, A, D, nu, pos5, n_dof, nnz, order, g, data,
-                                elems, groups, n_stages):  # pragma: no cover - compiled
-        """:func:`_assemble_parts_nb` for :func:`_assemble_wide_py` (any stencil width)."""
-        n_groups = groups.shape[0] - 1
-        per = n_groups // n_stages
-        energies = np.zeros(n_groups)
-        for s in range(n_stages):
-            for k in numba.prange(per):
-                c = s * per + k
-                energies[c] = _assemble_wide_nb(x, stencil, G, area, b0, A, D, nu, pos5, n_dof, nnz, order,
-                                                g, data, elems[groups[c]:groups[c + 1]])
+                el = elems[groups[c]:groups[c + 1]]
+                if wide:
+                    energies[c] = _loop9_nb(x, stencil, G, area, b0, A, D, nu, pos5, n_dof, nnz, order, g, data, el)
+                else:
+                    energies[c] = _loop6_nb(x, stencil, G, area, b0, A, D, nu, pos5, n_dof, nnz, order, g, data, el)
         total = 0.0
         for c in range(n_groups):
             total += energies[c]
         return total
 else:  # pragma: no cover
-    _assemble_nb = _assemble_parts_nb = _assemble_wide_nb = _assemble_wide_parts_nb = None
+    _LOOPS_NB = {}
+    _assemble_parts_nb = None
 
 
 def partition(stencil, x_nodes, n_strips: int = 4):
@@ -570,14 +360,14 @@ def assemble(x, stencil, G, area, b0, A, D, nu, pos5, n_dof, nnz, order, compile
         parts = (np.arange(stencil.shape[0], dtype=np.int64), np.array([0, stencil.shape[0]], dtype=np.int64), 1)
     elems, groups, n_stages = parts
     args = (x, stencil, G, area, b0, float(A), float(D), float(nu), pos5, n_dof, nnz, order, g, data)
-    wide = stencil.shape[1] != 6
-    if wide and (G.shape[1:] != (5, stencil.shape[1]) or len(pos5) != 9 * stencil.shape[1] ** 2 * stencil.shape[0]):
-        raise ValueError(f"G must be (m, 5, {stencil.shape[1]}) and pos5 of length 9 ns^2 m for a stencil of "
-                         f"width {stencil.shape[1]}, got G {G.shape} and pos5 of length {len(pos5)}")
-    if compiled and _assemble_parts_nb is not None:
-        one, parallel = (_assemble_wide_nb, _assemble_wide_parts_nb) if wide else (_assemble_nb, _assemble_parts_nb)
+    ns = int(stencil.shape[1])
+    if ns not in (6, 9) or G.shape[1:] != (5, ns) or len(pos5) != 9 * ns * ns * stencil.shape[0]:
+        raise ValueError(f"the element loop takes stencils of width 6 (triangles) or 9 (quadratic splines) "
+                         f"with G (m, 5, width) and pos5 of length 9 width^2 m; got width {ns}, G {G.shape} "
+                         f"and pos5 of length {len(pos5)}")
+    if compiled and _LOOPS_NB:
         if len(groups) == 2:              # one group: no parallel region at all
-            e = one(*args, elems)
+            e = _LOOPS_NB[ns](*args, elems)
         else:
             if threads is None:
                 from .linalg import threads as _threads
@@ -585,9 +375,9 @@ def assemble(x, stencil, G, area, b0, A, D, nu, pos5, n_dof, nnz, order, compile
             nt = max(1, min(int(threads), numba.config.NUMBA_NUM_THREADS))
             if numba.get_num_threads() != nt:
                 numba.set_num_threads(nt)
-            e = parallel(*args, elems, groups, n_stages)
+            e = _assemble_parts_nb(*args, elems, groups, n_stages)
     else:
-        loop = _assemble_wide_py if wide else _assemble_py
+        loop = _LOOPS_PY[ns]
         e = 0.0
         for c in range(len(groups) - 1):
             e += loop(*args, elems[groups[c]:groups[c + 1]])
