@@ -477,7 +477,7 @@ class SerialDevice:
         self.events()
         try:
             self.request("FRAME", *args)
-            state = {"sent": 1, "queued": per}
+            state = {"sent": 1, "queued": per, "gaps": 0}
             while state["sent"] < repeat and state["queued"] + per <= cap:
                 self.request("FRAME", *args)
                 state["sent"] += 1
@@ -490,16 +490,15 @@ class SerialDevice:
 
             def restart(done: int) -> bool:
                 # the controller drained between frames (a fast device or a slow host): every
-                # line floats there, as between two rows of a scan, so the next frames start a
-                # new run; a drain inside a frame cannot happen (FRAME queues whole frames)
-                # (frames sent before the drain start that run themselves)
+                # line floats there, as between two rows of a scan, and the next frames start a
+                # new run (frames already sent start it themselves; otherwise feed sends them).
+                # FRAME queues whole frames, so a drain inside a frame is a real error.
                 if done % per or done >= n:
                     return False
                 state["gaps"] += 1
                 if done == state["sent"] * per:
                     feed(done)
                 return True
-            state["gaps"] = 0
             n = per * repeat
             t_limit = timeout if timeout is not None else n * dwell + 5.0 + n
             res = self._wait_run(n, one * repeat, progress, t_limit, feed, restart)

@@ -273,7 +273,6 @@ def _make_loop(ns: int):
 
 #: the element loops, by stencil width: triangles (6 nodes), quadratic splines (3 x 3 control points)
 _LOOPS_PY = {6: _make_loop(6), 9: _make_loop(9)}
-_assemble_py = _LOOPS_PY[6]
 
 
 if HAVE_NUMBA:  # pragma: no branch
