@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from parmslab import ArrayGeometry
-from parmslab.align import compare, resample, to_grid
+from parmslab.align import clean, compare, resample, to_grid
 from parmslab.camera import CameraPose, DepthCamera
 
 G = ArrayGeometry()
@@ -205,3 +205,23 @@ def test_outliers_too_dense_to_separate_are_an_error():
         warnings.simplefilter("ignore", UserWarning)
         to_grid(f.points, G, 20)
     assert "\n" not in str(e.value)
+
+
+@pytest.mark.parametrize("shape", [_dome, _saddle])
+def test_pin_is_located_to_a_fraction_of_a_camera_pixel(shape):
+    """The magnet's 2 x 2 mm top is a handful of 0.7 mm camera pixels (fewer under outliers;
+    side-wall pixels join them at a tilt), so the mean of its pixels put the pin 0.23 mm off
+    on average and up to 0.49 mm (dome and saddle, tilt 0 and 15 degrees, 0 and 20 %
+    outliers, 4 seeds). The sheet's pixels around the magnet bound its footprint: now 0.07
+    / 0.10 mm on average, at most 0.16 / 0.21 mm (truth: the frame's camera_to_sheet)."""
+    errs = []
+    for tilt in (0, 15):
+        for fraction in (0.0, 0.2):
+            for seed in (3, 4, 5, 6):
+                f = DepthCamera(outliers=fraction, seed=seed, pose=CameraPose(tilt=tilt)).capture(shape, G)
+                r = clean(f.points, G)
+                T = f.camera_to_sheet
+                pin = r.to_sheet((np.linalg.inv(T[:3, :3]) @ -T[:3, 3])[None])[0]   # true pin, found frame
+                errs.append(float(np.hypot(pin[0], pin[1])))
+                assert abs(pin[2]) < 0.2
+    assert np.mean(errs) < 0.13 and np.max(errs) < 0.25, np.round(errs, 2)

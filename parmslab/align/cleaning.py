@@ -236,21 +236,13 @@ def _surface_outliers(q: Points, rng: np.random.Generator, *, k: float = 4.0, ne
     return _SurfaceCheck(keep & ~unresolved, r, thr, sig, unresolved)
 
 
-def _find_magnet(q: Points, radius: float, magnet_height: float, half: float, centred: bool = False,
-                 at_origin: bool = False):
-    """Locate the magnet top near the origin of q (sheet-ish frame). Returns (cx, cy, z0, ok).
-
-    A robust quadratic fit of the sheet around the origin (a biweight start without the
-    highest 10 % of the points, and without the central box when ``centred``; the outlier
-    rejection then keeps the box's sheet points, never the magnet's footprint), then
-    the top face: the densest magnet-sized group of points standing 0.75-1.5
-    magnet_height above the fit. ``z0`` is the fit at the top's centre, or at the origin
-    with ``at_origin``.
-    """
+def _sheet_fit(q: Points, radius: float, magnet_height: float, half: float, centred: bool = False):
+    """The robust quadratic fit of the sheet within ``radius`` of the origin of q (see
+    :func:`_find_magnet`). Returns (x, y, z, coef, res, sig), or None with < 12 points."""
     r2 = q[:, 0] ** 2 + q[:, 1] ** 2
     sel = r2 <= radius ** 2
     if sel.sum() < 12:
-        return 0.0, 0.0, (float(np.median(q[sel, 2])) if sel.any() else 0.0), False
+        return None
     x, y, z = q[sel].T
     A = np.column_stack([np.ones_like(x), x, y, x * x, x * y, y * y])
     use = z <= np.percentile(z, 90)
@@ -289,6 +281,25 @@ def _find_magnet(q: Points, radius: float, magnet_height: float, half: float, ce
         if alt[3] > 1.02 * best[3]:
             best = alt
     coef, res, sig, _ = best
+    return x, y, z, coef, res, sig
+
+
+def _find_magnet(q: Points, radius: float, magnet_height: float, half: float, centred: bool = False,
+                 at_origin: bool = False):
+    """Locate the magnet top near the origin of q (sheet-ish frame). Returns (cx, cy, z0, ok).
+
+    A robust quadratic fit of the sheet around the origin (a biweight start without the
+    highest 10 % of the points, and without the central box when ``centred``; the outlier
+    rejection then keeps the box's sheet points, never the magnet's footprint), then
+    the top face: the densest magnet-sized group of points standing 0.75-1.5
+    magnet_height above the fit. ``z0`` is the fit at the top's centre, or at the origin
+    with ``at_origin``.
+    """
+    fit = _sheet_fit(q, radius, magnet_height, half, centred)
+    if fit is None:
+        sel = q[:, 0] ** 2 + q[:, 1] ** 2 <= radius ** 2
+        return 0.0, 0.0, (float(np.median(q[sel, 2])) if sel.any() else 0.0), False
+    x, y, z, coef, res, sig = fit
     # the top face: points standing about magnet_height above the fit (a band: gross
     # outliers far above are not the magnet)
     top = (res > 0.75 * magnet_height) & (res < magnet_height + max(0.5 * magnet_height, 3 * sig))
@@ -313,6 +324,53 @@ def _find_magnet(q: Points, radius: float, magnet_height: float, half: float, ce
     cx, cy = float(np.mean(x[near])), float(np.mean(y[near]))
     z0 = float(np.array([1, cx, cy, cx * cx, cx * cy, cy * cy]) @ coef)
     return cx, cy, z0, True
+
+
+def _pin_by_occupancy(q: Points, magnet_height: float, half: float, step: float = 0.04,
+                      edge: float = 0.1):
+    """Correct the magnet's x-y (taken at the origin of q, the mean of its top-face pixels) by
+    the pixels around it. Returns (dx, dy, ok).
+
+    A depth camera sees the 2 x 2 mm top through a handful of pixels (4-9 at 0.7 mm pitch;
+    1-2 of them left under 40 % outliers), so their mean can be a pixel off when some are
+    lost, and on a sheet sloping 1.4 at the pin a pixel of x-y is 1 mm of z. The sheet's own
+    pixels bound the footprint from outside (no sheet is seen under the magnet). The squares
+    that hold the most top-face pixels and the fewest sheet-level ones (more than ``edge``
+    inside their side: a sheet pixel at the very edge is allowed) form a plateau of centres:
+    the origin if it is on it, else the plateau's point nearest to it.
+
+    Measured (``DepthCamera``, 8 seeds, tilt 0 and 15 degrees, three FEM sheets): the pin's
+    mean x-y error 0.21 -> 0.08 mm without outliers, 0.32 -> 0.15 mm with 20 % of them, 0.62
+    -> 0.52 mm with 40 %; on an 8 mm dome 0.19 -> 0.06 mm (seen at 15 degrees the top's mean
+    takes in side-wall pixels: 0.36 -> 0.06 mm).
+    """
+    fit = _sheet_fit(q, max(6.0, half + 4.0), magnet_height, half, centred=True)
+    if fit is None:
+        return 0.0, 0.0, False
+    x, y, z, coef, res, sig = fit
+    if sig > 0.25 * magnet_height:     # noise blurs the top into the sheet: no pixel evidence
+        return 0.0, 0.0, False
+    top = (res > 0.75 * magnet_height) & (res < magnet_height + max(0.5 * magnet_height, 3 * sig))
+    low = np.abs(res) < min(max(3 * sig, 0.25 * magnet_height), 0.5 * magnet_height)
+    w = half + 1.0                                   # centres searched within +/- w
+    c = np.arange(-w, w + step / 2, step)
+    c -= c[np.argmin(np.abs(c))]                     # the origin on the search grid
+    near = (np.abs(x) <= w + half + edge) & (np.abs(y) <= w + half + edge)
+    t, lo = top & near, low & near
+    if not t.any():
+        return 0.0, 0.0, False
+
+    def inside(sel, h):
+        ix = (np.abs(x[sel][:, None] - c[None, :]) <= h).astype(float)      # (P, G)
+        iy = (np.abs(y[sel][:, None] - c[None, :]) <= h).astype(float)
+        return ix.T @ iy                                                     # (Gx, Gy)
+
+    score = inside(t, half) - inside(lo, half - edge)
+    best = score.max()
+    i, j = np.nonzero(score >= best - 1e-9)
+    d = c[i] ** 2 + c[j] ** 2
+    k = d <= d.min() + 1e-12
+    return float(c[i][k].mean()), float(c[j][k].mean()), True
 
 
 def _support_plane(P: Points, thr: float, g: ArrayGeometry, rng: np.random.Generator):
@@ -633,8 +691,12 @@ def clean(cloud: CloudLike, geometry: ArrayGeometry | None = None, *,
             dx, dy, _, found2 = _find_magnet(q2, max(6.0, 3 * g.pin), magnet_height, half, centred=True)
             if found2:
                 cx, cy = cx + dx, cy + dy
+            # sub-pixel: the square that fits the top-face and sheet pixels best
+            dx, dy, ok = _pin_by_occupancy(qa - np.array([cx, cy, 0.0]), magnet_height, half)
+            if ok:
+                cx, cy = cx + dx, cy + dy
             q2 = qa - np.array([cx, cy, 0.0])
-            _, _, z0, _ = _find_magnet(q2, half + 4.0, magnet_height, half, centred=True)
+            _, _, z0, _ = _find_magnet(q2, half + 4.0, magnet_height, half, centred=True, at_origin=True)
     if not found:
         if centre == "magnet" and magnet_height > 0:
             warnings.warn("centre magnet not found: the pin is taken at the footprint centre", stacklevel=2)
