@@ -532,9 +532,11 @@ def test_pin_grid_point_is_zero_by_definition():
 
 
 def test_pin_height_without_a_recognised_magnet_leaves_the_magnet_top_out():
-    """A noise-free scan whose densely sampled magnet top is not recognised as one: the pin height
-    then comes from a fit of the sheet around the footprint centre that must not include the top
-    (it lifted every height by 1.3 mm before 2026-12-20)."""
+    """A noise-free scan whose densely sampled magnet top is not recognised as one by the top-face
+    search (``centre="footprint"`` takes that path now that the default finds this magnet by
+    its hole in the sheet): the pin height then comes from a fit of the sheet around the
+    footprint centre that must not include the top (it lifted every height by 1.3 mm before
+    2026-12-20)."""
     xs = np.arange(-33.0, 33.0 + 1e-9, 0.6)
     X, Y = np.meshgrid(xs, xs)
     sheet = np.column_stack([X.ravel(), Y.ravel(), (-6.0 * (X ** 2 + Y ** 2) / (2 * 27.0 ** 2)).ravel()])
@@ -547,11 +549,15 @@ def test_pin_height_without_a_recognised_magnet_leaves_the_magnet_top_out():
     table = np.column_stack([TX.ravel(), TY.ravel(), np.full(TX.size, -30.0)])
     table = table[~((np.abs(table[:, 0]) <= 33) & (np.abs(table[:, 1]) <= 33))]
     P = np.vstack([sheet, top, table]) @ np.diag([1.0, -1.0, -1.0]).T + [10.0, -5.0, 300.0]
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        res = clean(P, G)
-        z = to_grid(P, G, 20)
     Xg, Yg = G.sampling_grid(20)
     want = -6.0 * (Xg ** 2 + Yg ** 2) / (2 * 27.0 ** 2)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        res = clean(P, G, centre="footprint")
+        z = to_grid(P, G, 20, centre="footprint")
     assert not res.magnet_found
     assert abs(float(np.nanmean(np.asarray(z) - want))) < 0.1
+    # since 2026-12-24 the default finds this magnet by the hole it leaves in the sheet
+    res = clean(P, G)
+    assert res.magnet_found
+    assert abs(float(np.nanmean(np.asarray(to_grid(P, G, 20)) - want))) < 0.1

@@ -327,7 +327,7 @@ def _find_magnet(q: Points, radius: float, magnet_height: float, half: float, ce
 
 
 def _pin_by_occupancy(q: Points, magnet_height: float, half: float, step: float = 0.04,
-                      edge: float = 0.1):
+                      edge: float = 0.1, window: float = 1.0):
     """Correct the magnet's x-y (taken at the origin of q, the mean of its top-face pixels) by
     the pixels around it. Returns (dx, dy, ok).
 
@@ -337,7 +337,12 @@ def _pin_by_occupancy(q: Points, magnet_height: float, half: float, step: float 
     pixels bound the footprint from outside (no sheet is seen under the magnet). The squares
     that hold the most top-face pixels and the fewest sheet-level ones (more than ``edge``
     inside their side: a sheet pixel at the very edge is allowed) form a plateau of centres:
-    the origin if it is on it, else the plateau's point nearest to it.
+    the origin if it is on it, else the plateau's point nearest to it. ``ok`` is False
+    unless that square holds top-face pixels and at most a third as many sheet-level ones
+    (a group of outliers floating over the sheet has the sheet's pixels under it; the magnet
+    hides them, but for a side-wall or edge pixel at a tilt).
+    Centres are searched within ``window`` of the origin. ``ok`` is None where the pixels say
+    nothing: too few of them, or noise that blurs the top into the sheet.
 
     Measured (``DepthCamera``, 8 seeds, tilt 0 and 15 degrees, three FEM sheets): the pin's
     mean x-y error 0.21 -> 0.08 mm without outliers, 0.32 -> 0.15 mm with 20 % of them, 0.62
@@ -346,13 +351,13 @@ def _pin_by_occupancy(q: Points, magnet_height: float, half: float, step: float 
     """
     fit = _sheet_fit(q, max(6.0, half + 4.0), magnet_height, half, centred=True)
     if fit is None:
-        return 0.0, 0.0, False
+        return 0.0, 0.0, None
     x, y, z, coef, res, sig = fit
     if sig > 0.25 * magnet_height:     # noise blurs the top into the sheet: no pixel evidence
-        return 0.0, 0.0, False
+        return 0.0, 0.0, None
     top = (res > 0.75 * magnet_height) & (res < magnet_height + max(0.5 * magnet_height, 3 * sig))
     low = np.abs(res) < min(max(3 * sig, 0.25 * magnet_height), 0.5 * magnet_height)
-    w = half + 1.0                                   # centres searched within +/- w
+    w = float(window)                                # centres searched within +/- w
     c = np.arange(-w, w + step / 2, step)
     c -= c[np.argmin(np.abs(c))]                     # the origin on the search grid
     near = (np.abs(x) <= w + half + edge) & (np.abs(y) <= w + half + edge)
@@ -365,12 +370,15 @@ def _pin_by_occupancy(q: Points, magnet_height: float, half: float, step: float 
         iy = (np.abs(y[sel][:, None] - c[None, :]) <= h).astype(float)
         return ix.T @ iy                                                     # (Gx, Gy)
 
-    score = inside(t, half) - inside(lo, half - edge)
+    n_top, n_low = inside(t, half), inside(lo, half - edge)
+    score = n_top - n_low
     best = score.max()
     i, j = np.nonzero(score >= best - 1e-9)
     d = c[i] ** 2 + c[j] ** 2
-    k = d <= d.min() + 1e-12
-    return float(c[i][k].mean()), float(c[j][k].mean()), True
+    k = np.flatnonzero(d <= d.min() + 1e-12)
+    nt, nl = n_top[i[k], j[k]].min(), n_low[i[k], j[k]].max()
+    ok = bool(nt >= 1 and nl <= nt / 3)
+    return float(c[i[k]].mean()), float(c[j[k]].mean()), ok
 
 
 def _support_plane(P: Points, thr: float, g: ArrayGeometry, rng: np.random.Generator):
@@ -691,10 +699,19 @@ def clean(cloud: CloudLike, geometry: ArrayGeometry | None = None, *,
             dx, dy, _, found2 = _find_magnet(q2, max(6.0, 3 * g.pin), magnet_height, half, centred=True)
             if found2:
                 cx, cy = cx + dx, cy + dy
-            # sub-pixel: the square that fits the top-face and sheet pixels best
+            # sub-pixel: the square that fits the top-face and sheet pixels best; a group of
+            # outliers over the sheet (sheet pixels under it) is not the magnet
             dx, dy, ok = _pin_by_occupancy(qa - np.array([cx, cy, 0.0]), magnet_height, half)
             if ok:
                 cx, cy = cx + dx, cy + dy
+            elif ok is False:   # the hole the magnet makes in the sheet, near the footprint centre
+                hx_, hy_, ok = _pin_by_occupancy(qa, magnet_height, half, window=3.0)
+                if ok:
+                    cx, cy = hx_, hy_
+        else:       # a magnet seen through one or two pixels: the hole it makes in the sheet
+            cx, cy, ok = _pin_by_occupancy(qa, magnet_height, half, window=3.0)
+            found = bool(ok)
+        if found:
             q2 = qa - np.array([cx, cy, 0.0])
             _, _, z0, _ = _find_magnet(q2, half + 4.0, magnet_height, half, centred=True, at_origin=True)
     if not found:
