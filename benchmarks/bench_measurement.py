@@ -116,7 +116,11 @@ def run() -> str:
             "(`resample(method=\"local\")` averages it down), plus the pin's x-y error times the sheet's slope. "
             "The pin: the magnet's top is 4-9 camera pixels; its x-y comes from the squares that hold its top "
             "pixels and none of the sheet's (`align.cleaning._pin_by_occupancy`), and a candidate with the "
-            "sheet's pixels under it is a haze of outliers, not the magnet.", "",
+            "sheet's pixels under it is a haze of outliers, not the magnet. Under heavy outliers a magnet "
+            "seen through fewer than two top pixels counts as not found (the pin then at the footprint "
+            "centre, with a warning): a single stray point over a gap in the sheet's pixels looks the same, "
+            "and on scans without a magnet it put the pin up to 5.6 mm off "
+            "(`tests/test_align_sweep.py::test_no_magnet_in_view_is_not_invented_from_outliers`).", "",
             "Before that (commit ea861b7, 2026-12-23: the pin at the mean of the top-face pixels; same script, "
             "same scans): pin x-y error mean 0.156 / 0.191 / 0.259 / 0.269 / 0.420 mm at 0 / 10 / 20 / 30 / 40 % "
             "outliers (max 1.43 mm), magnet found in 30 of 36 runs at 40 %, grid RMSE mean 0.302 / 0.309 / 0.318 "

@@ -231,7 +231,7 @@ def test_pin_under_heavy_outliers_on_fem_sheets():
     """40 % camera outliers on two FEM sheets of the dataset (tilt 0 and 15 degrees, 4 seeds):
     one or two of the magnet's pixels survive, and a group of outliers over the sheet passed
     for it (3.7 mm off; mean 0.53 mm). A magnet hides the sheet under it, a haze does not:
-    now 0.23 mm on average, at most 0.62 mm."""
+    now 0.24 mm on average, at most 0.62 mm."""
     import h5py
     from pathlib import Path
     with h5py.File(Path(__file__).resolve().parents[1] / "data" / "dataset" / "chunk_00000.h5") as h:
@@ -248,3 +248,26 @@ def test_pin_under_heavy_outliers_on_fem_sheets():
                 pin = r.to_sheet((np.linalg.inv(T[:3, :3]) @ -T[:3, 3])[None])[0]
                 errs.append(float(np.hypot(pin[0], pin[1])))
     assert np.mean(errs) < 0.35 and np.max(errs) < 1.0, np.round(errs, 2)
+
+
+def test_no_magnet_in_view_is_not_invented_from_outliers():
+    """A scan without the centre magnet (``DepthCamera(magnet_height=0)``), cleaned with the
+    default magnet search, 40 % outliers: a group of outliers or one stray point over a gap
+    in the sheet's pixels is not a magnet (taking them for one put the pin up to 5.6 mm
+    off). The pin falls back to the footprint centre, < 1 mm off."""
+    import h5py
+    from pathlib import Path
+    with h5py.File(Path(__file__).resolve().parents[1] / "data" / "dataset" / "chunk_00000.h5") as h:
+        sheets = h["disp"][:2]
+    errs = []
+    for u in sheets:
+        for tilt in (0, 15):
+            for seed in (3, 4, 5, 6):
+                f = DepthCamera(outliers=0.4, seed=seed, magnet_height=0.0, pose=CameraPose(tilt=tilt)).capture(u, G)
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore", UserWarning)
+                    r = clean(f.points, G)
+                T = f.camera_to_sheet
+                pin = r.to_sheet((np.linalg.inv(T[:3, :3]) @ -T[:3, 3])[None])[0]
+                errs.append(float(np.hypot(pin[0], pin[1])))
+    assert np.max(errs) < 1.0, np.round(errs, 2)

@@ -327,27 +327,28 @@ def _find_magnet(q: Points, radius: float, magnet_height: float, half: float, ce
 
 
 def _pin_by_occupancy(q: Points, magnet_height: float, half: float, step: float = 0.04,
-                      edge: float = 0.1, window: float = 1.0):
+                      edge: float = 0.1, window: float = 1.0, min_top: int = 1):
     """Correct the magnet's x-y (taken at the origin of q, the mean of its top-face pixels) by
     the pixels around it. Returns (dx, dy, ok).
 
     A depth camera sees the 2 x 2 mm top through a handful of pixels (4-9 at 0.7 mm pitch;
     1-2 of them left under 40 % outliers), so their mean can be a pixel off when some are
-    lost, and on a sheet sloping 1.4 at the pin a pixel of x-y is 1 mm of z. The sheet's own
-    pixels bound the footprint from outside (no sheet is seen under the magnet). The squares
-    that hold the most top-face pixels and the fewest sheet-level ones (more than ``edge``
-    inside their side: a sheet pixel at the very edge is allowed) form a plateau of centres:
-    the origin if it is on it, else the plateau's point nearest to it. ``ok`` is False
-    unless that square holds top-face pixels and at most a third as many sheet-level ones
-    (a group of outliers floating over the sheet has the sheet's pixels under it; the magnet
-    hides them, but for a side-wall or edge pixel at a tilt).
-    Centres are searched within ``window`` of the origin. ``ok`` is None where the pixels say
-    nothing: too few of them, or noise that blurs the top into the sheet.
+    lost or side-wall pixels join them at a tilt, and on a sheet sloping 1.4 at the pin a
+    pixel of x-y is 1 mm of z. The sheet's own pixels bound the footprint from outside (no
+    sheet is seen under the magnet). The squares that hold the most top-face pixels and the
+    fewest sheet-level ones (more than ``edge`` inside their side: a sheet pixel at the very
+    edge is allowed) form a plateau of centres, searched within ``window`` of the origin:
+    the origin if it is on it, else the plateau's point nearest to it.
 
-    Measured (``DepthCamera``, 8 seeds, tilt 0 and 15 degrees, three FEM sheets): the pin's
-    mean x-y error 0.21 -> 0.08 mm without outliers, 0.32 -> 0.15 mm with 20 % of them, 0.62
-    -> 0.52 mm with 40 %; on an 8 mm dome 0.19 -> 0.06 mm (seen at 15 degrees the top's mean
-    takes in side-wall pixels: 0.36 -> 0.06 mm).
+    ``ok`` is False unless that square holds at least ``min_top`` top-face pixels and at most
+    a third as many sheet-level ones: a group of outliers floating over the sheet has the
+    sheet's pixels under it, the magnet hides them (but for a side-wall or edge pixel at a
+    tilt). ``ok`` is None where the pixels say nothing: too few of them, or noise that
+    blurs the top into the sheet.
+
+    Measured (``benchmarks/bench_measurement.py``: ``DepthCamera``, three FEM sheets, tilts
+    0-30 degrees, 4 seeds): the pin's mean x-y error 0.16 -> 0.07 mm without outliers,
+    0.26 -> 0.13 mm with 20 % and 0.42 -> 0.27 mm with 40 % of the pixels as outliers.
     """
     fit = _sheet_fit(q, max(6.0, half + 4.0), magnet_height, half, centred=True)
     if fit is None:
@@ -377,7 +378,7 @@ def _pin_by_occupancy(q: Points, magnet_height: float, half: float, step: float 
     d = c[i] ** 2 + c[j] ** 2
     k = np.flatnonzero(d <= d.min() + 1e-12)
     nt, nl = n_top[i[k], j[k]].min(), n_low[i[k], j[k]].max()
-    ok = bool(nt >= 1 and nl <= nt / 3)
+    ok = bool(nt >= min_top and nl <= nt / 3)
     return float(c[i[k]].mean()), float(c[j[k]].mean()), ok
 
 
@@ -705,11 +706,12 @@ def clean(cloud: CloudLike, geometry: ArrayGeometry | None = None, *,
             if ok:
                 cx, cy = cx + dx, cy + dy
             elif ok is False:   # the hole the magnet makes in the sheet, near the footprint centre
-                hx_, hy_, ok = _pin_by_occupancy(qa, magnet_height, half, window=3.0)
+                hx_, hy_, ok = _pin_by_occupancy(qa, magnet_height, half, window=3.0, min_top=2)
                 if ok:
                     cx, cy = hx_, hy_
-        else:       # a magnet seen through one or two pixels: the hole it makes in the sheet
-            cx, cy, ok = _pin_by_occupancy(qa, magnet_height, half, window=3.0)
+                found = bool(ok)
+        else:       # a magnet seen through two pixels: the hole it makes in the sheet
+            cx, cy, ok = _pin_by_occupancy(qa, magnet_height, half, window=3.0, min_top=2)
             found = bool(ok)
         if found:
             q2 = qa - np.array([cx, cy, 0.0])
