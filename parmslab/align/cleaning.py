@@ -496,8 +496,11 @@ def clean(cloud: CloudLike, geometry: ArrayGeometry | None = None, *,
     along the table normal, x along the camera x projected on the table, origin at the
     footprint centre); crop to the sample footprint; statistical outlier removal;
     removal of points whose height departs from the local surface (gross depth errors
-    close to the sheet, which the statistical stage keeps); the centre magnet located (a step of ``magnet_height`` on the smooth sheet) to put the
-    origin exactly at the pin, z = 0 at the sheet surface there; magnet points removed.
+    close to the sheet, which the statistical stage keeps); the centre magnet located (a step of
+    ``magnet_height`` on the smooth sheet; its x-y refined to a fraction of a camera pixel by
+    the sheet's pixels around it, which it hides; a group of outliers with the sheet's pixels
+    under it is not taken for it) to put the origin exactly at the pin, z = 0 at the sheet
+    surface there; magnet points removed.
     (The crop follows the RANSAC stage because the footprint is defined in the table
     frame.)
 
