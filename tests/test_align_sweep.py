@@ -212,7 +212,7 @@ def test_pin_is_located_to_a_fraction_of_a_camera_pixel(shape):
     """The magnet's 2 x 2 mm top is a handful of 0.7 mm camera pixels (fewer under outliers;
     side-wall pixels join them at a tilt), so the mean of its pixels put the pin 0.23 mm off
     on average and up to 0.49 mm (dome and saddle, tilt 0 and 15 degrees, 0 and 20 %
-    outliers, 4 seeds). The sheet's pixels around the magnet bound its footprint: now 0.07
+    outliers, 4 seeds). The sheet's pixels around the magnet bound its footprint: now 0.06
     / 0.10 mm on average, at most 0.16 / 0.21 mm (truth: the frame's camera_to_sheet)."""
     errs = []
     for tilt in (0, 15):
@@ -231,7 +231,7 @@ def test_pin_under_heavy_outliers_on_fem_sheets():
     """40 % camera outliers on two FEM sheets of the dataset (tilt 0 and 15 degrees, 4 seeds):
     one or two of the magnet's pixels survive, and a group of outliers over the sheet passed
     for it (3.7 mm off; mean 0.53 mm). A magnet hides the sheet under it, a haze does not:
-    now 0.24 mm on average, at most 0.62 mm."""
+    now 0.23 mm on average, at most 0.62 mm."""
     import h5py
     from pathlib import Path
     with h5py.File(Path(__file__).resolve().parents[1] / "data" / "dataset" / "chunk_00000.h5") as h:

@@ -337,8 +337,10 @@ def _pin_by_occupancy(q: Points, magnet_height: float, half: float, step: float 
     pixel of x-y is 1 mm of z. The sheet's own pixels bound the footprint from outside (no
     sheet is seen under the magnet). The squares that hold the most top-face pixels and the
     fewest sheet-level ones (more than ``edge`` inside their side: a sheet pixel at the very
-    edge is allowed) form a plateau of centres, searched within ``window`` of the origin:
-    the origin if it is on it, else the plateau's point nearest to it.
+    edge is allowed) form a plateau of centres, searched within ``window`` of the origin; the
+    estimate is the plateau's point nearest to the mean of the top pixels in it. Top pixels
+    must be level with the others (the magnet sits on the flat pin patch): a flying pixel at
+    its edge lies lower.
 
     ``ok`` is False unless that square holds at least ``min_top`` top-face pixels and at most
     a third as many sheet-level ones: a group of outliers floating over the sheet has the
@@ -348,7 +350,7 @@ def _pin_by_occupancy(q: Points, magnet_height: float, half: float, step: float 
 
     Measured (``benchmarks/bench_measurement.py``: ``DepthCamera``, three FEM sheets, tilts
     0-30 degrees, 4 seeds): the pin's mean x-y error 0.16 -> 0.07 mm without outliers,
-    0.26 -> 0.13 mm with 20 % and 0.42 -> 0.27 mm with 40 % of the pixels as outliers.
+    0.26 -> 0.13 mm with 20 % and 0.42 -> 0.26 mm with 40 % of the pixels as outliers.
     """
     fit = _sheet_fit(q, max(6.0, half + 4.0), magnet_height, half, centred=True)
     if fit is None:
@@ -357,6 +359,9 @@ def _pin_by_occupancy(q: Points, magnet_height: float, half: float, step: float 
     if sig > 0.25 * magnet_height:     # noise blurs the top into the sheet: no pixel evidence
         return 0.0, 0.0, None
     top = (res > 0.75 * magnet_height) & (res < magnet_height + max(0.5 * magnet_height, 3 * sig))
+    if top.any():   # the top face is level (the magnet sits on the flat pin patch): a flying
+        # pixel at its edge, or a stray point, is lower or higher than the rest of it
+        top &= np.abs(z - np.median(z[top])) < max(3 * sig, 0.25 * magnet_height)
     low = np.abs(res) < min(max(3 * sig, 0.25 * magnet_height), 0.5 * magnet_height)
     w = float(window)                                # centres searched within +/- w
     c = np.arange(-w, w + step / 2, step)
@@ -377,6 +382,13 @@ def _pin_by_occupancy(q: Points, magnet_height: float, half: float, step: float 
     i, j = np.nonzero(score >= best - 1e-9)
     d = c[i] ** 2 + c[j] ** 2
     k = np.flatnonzero(d <= d.min() + 1e-12)
+    # the reference: the mean of the top pixels in that square (the origin's mean may have
+    # counted pixels the level test dropped); the plateau's point nearest to it
+    sx, sy = float(c[i[k]].mean()), float(c[j[k]].mean())
+    inn = t & (np.abs(x - sx) <= half) & (np.abs(y - sy) <= half)
+    if inn.any():
+        d = (c[i] - x[inn].mean()) ** 2 + (c[j] - y[inn].mean()) ** 2
+        k = np.flatnonzero(d <= d.min() + 1e-12)
     nt, nl = n_top[i[k], j[k]].min(), n_low[i[k], j[k]].max()
     ok = bool(nt >= min_top and nl <= nt / 3)
     return float(c[i[k]].mean()), float(c[j[k]].mean()), ok
