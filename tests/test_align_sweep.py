@@ -207,6 +207,33 @@ def test_outliers_too_dense_to_separate_are_an_error():
     assert "\n" not in str(e.value)
 
 
+
+def _pin_errors(shapes, fractions, **camera) -> tuple[list[float], list[float]]:
+    """x-y distance and |z| of the true pin (the frame's camera_to_sheet) from the pin ``clean``
+    found, mm, over the shapes, outlier fractions, tilts 0 and 15 degrees and seeds 3-6."""
+    errs, dz = [], []
+    for shape in shapes:
+        for tilt in (0, 15):
+            for fraction in fractions:
+                for seed in (3, 4, 5, 6):
+                    f = DepthCamera(outliers=fraction, seed=seed, pose=CameraPose(tilt=tilt), **camera).capture(shape, G)
+                    with warnings.catch_warnings():
+                        warnings.simplefilter("ignore", UserWarning)       # "centre magnet not found"
+                        r = clean(f.points, G)
+                    T = f.camera_to_sheet
+                    pin = r.to_sheet((np.linalg.inv(T[:3, :3]) @ -T[:3, 3])[None])[0]
+                    errs.append(float(np.hypot(pin[0], pin[1])))
+                    dz.append(abs(float(pin[2])))
+    return errs, dz
+
+
+def _fem_sheets(k: int = 2):
+    import h5py
+    from pathlib import Path
+    with h5py.File(Path(__file__).resolve().parents[1] / "data" / "dataset" / "chunk_00000.h5") as h:
+        return list(h["disp"][:k])
+
+
 @pytest.mark.parametrize("shape", [_dome, _saddle])
 def test_pin_is_located_to_a_fraction_of_a_camera_pixel(shape):
     """The magnet's 2 x 2 mm top is a handful of 0.7 mm camera pixels (fewer under outliers;
@@ -214,16 +241,8 @@ def test_pin_is_located_to_a_fraction_of_a_camera_pixel(shape):
     on average and up to 0.49 mm (dome and saddle, tilt 0 and 15 degrees, 0 and 20 %
     outliers, 4 seeds). The sheet's pixels around the magnet bound its footprint: now 0.06
     / 0.10 mm on average, at most 0.16 / 0.21 mm (truth: the frame's camera_to_sheet)."""
-    errs = []
-    for tilt in (0, 15):
-        for fraction in (0.0, 0.2):
-            for seed in (3, 4, 5, 6):
-                f = DepthCamera(outliers=fraction, seed=seed, pose=CameraPose(tilt=tilt)).capture(shape, G)
-                r = clean(f.points, G)
-                T = f.camera_to_sheet
-                pin = r.to_sheet((np.linalg.inv(T[:3, :3]) @ -T[:3, 3])[None])[0]   # true pin, found frame
-                errs.append(float(np.hypot(pin[0], pin[1])))
-                assert abs(pin[2]) < 0.2
+    errs, dz = _pin_errors([shape], (0.0, 0.2))
+    assert max(dz) < 0.2
     assert np.mean(errs) < 0.13 and np.max(errs) < 0.25, np.round(errs, 2)
 
 
@@ -232,21 +251,8 @@ def test_pin_under_heavy_outliers_on_fem_sheets():
     one or two of the magnet's pixels survive, and a group of outliers over the sheet passed
     for it (3.7 mm off; mean 0.53 mm). A magnet hides the sheet under it, a haze does not:
     now 0.23 mm on average, at most 0.62 mm."""
-    import h5py
-    from pathlib import Path
-    with h5py.File(Path(__file__).resolve().parents[1] / "data" / "dataset" / "chunk_00000.h5") as h:
-        sheets = h["disp"][:2]
-    errs = []
-    for u in sheets:
-        for tilt in (0, 15):
-            for seed in (3, 4, 5, 6):
-                f = DepthCamera(outliers=0.4, seed=seed, pose=CameraPose(tilt=tilt)).capture(u, G)
-                with warnings.catch_warnings():
-                    warnings.simplefilter("ignore", UserWarning)
-                    r = clean(f.points, G)
-                T = f.camera_to_sheet
-                pin = r.to_sheet((np.linalg.inv(T[:3, :3]) @ -T[:3, 3])[None])[0]
-                errs.append(float(np.hypot(pin[0], pin[1])))
+    errs, dz = _pin_errors(_fem_sheets(), (0.4,))
+    assert max(dz) < 0.2
     assert np.mean(errs) < 0.35 and np.max(errs) < 1.0, np.round(errs, 2)
 
 
@@ -255,19 +261,5 @@ def test_no_magnet_in_view_is_not_invented_from_outliers():
     default magnet search, 40 % outliers: a group of outliers or one stray point over a gap
     in the sheet's pixels is not a magnet (taking them for one put the pin up to 5.6 mm
     off). The pin falls back to the footprint centre, < 1 mm off."""
-    import h5py
-    from pathlib import Path
-    with h5py.File(Path(__file__).resolve().parents[1] / "data" / "dataset" / "chunk_00000.h5") as h:
-        sheets = h["disp"][:2]
-    errs = []
-    for u in sheets:
-        for tilt in (0, 15):
-            for seed in (3, 4, 5, 6):
-                f = DepthCamera(outliers=0.4, seed=seed, magnet_height=0.0, pose=CameraPose(tilt=tilt)).capture(u, G)
-                with warnings.catch_warnings():
-                    warnings.simplefilter("ignore", UserWarning)
-                    r = clean(f.points, G)
-                T = f.camera_to_sheet
-                pin = r.to_sheet((np.linalg.inv(T[:3, :3]) @ -T[:3, 3])[None])[0]
-                errs.append(float(np.hypot(pin[0], pin[1])))
+    errs, _ = _pin_errors(_fem_sheets(), (0.4,), magnet_height=0.0)
     assert np.max(errs) < 1.0, np.round(errs, 2)
