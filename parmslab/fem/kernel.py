@@ -218,18 +218,9 @@ def _make_loop(ns: int):
             gc0 = Ph[0] / r
             gc1 = Ph[1] / r
             gc2 = Ph[2] / r
-            Hz[0, 4] += gc2
-            Hz[0, 5] += -gc1
-            Hz[1, 3] += -gc2
-            Hz[1, 5] += gc0
-            Hz[2, 3] += gc1
-            Hz[2, 4] += -gc0
-            Hz[4, 0] += gc2
-            Hz[5, 0] += -gc1
-            Hz[3, 1] += -gc2
-            Hz[5, 1] += gc0
-            Hz[3, 2] += gc1
-            Hz[4, 2] += -gc0
+            for r_, c_, v_ in ((0, 4, gc2), (0, 5, -gc1), (1, 3, -gc2), (1, 5, gc0), (2, 3, gc1), (2, 4, -gc0)):
+                Hz[r_, c_] += v_
+                Hz[c_, r_] += v_
             for i in range(3):
                 for k in range(3):
                     ik = 6 + 3 * i + k
