@@ -58,7 +58,8 @@ def sample_voltages(n: int, sampler: str = "paper", seed: int = 0, geometry: Arr
         Number of samples, >= 0.
     sampler : {"paper", "uniform", "sobol"}
         "paper": each pixel drawn from -1, -0.95, ..., 1 (the paper's dataset);
-        "uniform": continuous uniform in [-1, 1]; "sobol": scrambled Sobol points in [-1, 1]^N.
+        "uniform": continuous uniform in [-1, 1]; "sobol": scrambled Sobol points in [-1, 1]^N
+        (sample i is point i of the sequence; a dataset of 2^m samples has its balance properties).
     seed : int
         Seed; sample ``i`` depends only on (sampler, seed, i).
     """
@@ -72,7 +73,13 @@ def sample_voltages(n: int, sampler: str = "paper", seed: int = 0, geometry: Arr
         eng = qmc.Sobol(d=d, scramble=True, seed=seed)
         if start:
             eng.fast_forward(start)
-        u = eng.random(n) if n else np.zeros((0, d))
+        # sample i is point i of one scrambled sequence, drawn a chunk at a time: SciPy warns that
+        # a draw of n != 2^m points is unbalanced, but the balance that matters is the whole
+        # dataset's (a prefix of 2^m points), so the per-draw warning is dropped
+        import warnings
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message="The balance properties of Sobol", category=UserWarning)
+            u = eng.random(n) if n else np.zeros((0, d))
         return (2 * u - 1).reshape(n, *geometry.shape)
     out = np.empty((n, d))
     for k in range(n):
