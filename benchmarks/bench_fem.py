@@ -162,6 +162,9 @@ def _mesh_study(V0, default) -> list[str]:
             "(0.80 mm) as two;",
             "* extra node lines near the pin (on a tensor grid they run across the sheet as slivers) moved the height "
             "range away from the limit (23.15 and 23.45 mm).",
+            "* (2026-12-24) the CST membrane is not it either: the quadratic patch membrane "
+            "(`solve_sheet(membrane=\"patch\")`) moves the height range's change on halving h "
+            "to 0.58 % here but not on every sample (`fem_membrane.md`).",
             "",
             "So the default mesh trades grid accuracy for speed: h = 1.0 mm is about 5x more accurate on the grid and "
             "about 1.8x slower."]

@@ -122,14 +122,26 @@ class DatasetSpec:
     blockers: bool = True
     #: the FEM discretisation (``solve_sheet(element=...)``): "triangle" (data/dataset) or "spline"
     element: str = "triangle"
+    #: the triangle shell's membrane strain (``solve_sheet(membrane=...)``; None: the solver's
+    #: default, :data:`parmslab.fem.shell.DEFAULT_MEMBRANE`); data/dataset was made with "cst"
+    membrane: str | None = None
 
     def __post_init__(self) -> None:
         if self.element not in ("triangle", "spline"):
             raise ValueError(f"element must be 'triangle' or 'spline', got {self.element!r}")
+        from .fem.shell import MEMBRANES
+        if self.membrane is not None and self.membrane not in MEMBRANES:
+            raise ValueError(f"membrane must be one of {MEMBRANES} or None, got {self.membrane!r}")
 
     @property
     def n_chunks(self) -> int:
         return int(math.ceil(self.n_samples / self.chunk))
+
+    def _membrane(self) -> str | None:
+        if self.element == "spline":
+            return None
+        from .fem.shell import DEFAULT_MEMBRANE
+        return self.membrane or DEFAULT_MEMBRANE
 
     def to_json(self) -> dict:
         lam = Laminate()
@@ -139,7 +151,7 @@ class DatasetSpec:
             "grid": self.grid, "geometry": dataclasses.asdict(self.geometry), "beta": self.beta,
             "h": self.h if self.h is not None else default_element_size(self.geometry),
             "gap_elements": 1 if self.element == "spline" else 2, "blockers": self.blockers,
-            "element": self.element,
+            "element": self.element, "membrane": self._membrane(),
             "laminate": [dataclasses.asdict(L) for L in lam.layers],
             "load_path": "ramped from flat (Newton continuation), see parmslab.fem.solver",
             "test_split": f"sample i is test when i % {TEST_EVERY} == {TEST_EVERY - 1}",
@@ -148,13 +160,25 @@ class DatasetSpec:
         }
 
 
+#: what a manifest written before a spec key existed meant by it
+_BEFORE_KEY = {"element": "triangle", "membrane": "cst"}
+
+
+def _before_key(k: str, spec_json: dict):
+    """A key missing from an older spec: the value it had then (no membrane for a spline)."""
+    if k == "membrane" and spec_json.get("element", "triangle") != "triangle":
+        return None
+    return _BEFORE_KEY.get(k)
+
+
 def _check_manifest(out: Path, spec: DatasetSpec) -> None:
     mf = out / "manifest.json"
     new = spec.to_json()
     if mf.exists():
         old = json.loads(mf.read_text())
-        for k in ("sampler", "seed", "chunk", "grid", "geometry", "beta", "h", "blockers", "laminate", "element"):
-            was = old["spec"].get(k, "triangle" if k == "element" else None)   # (before the key existed)
+        for k in ("sampler", "seed", "chunk", "grid", "geometry", "beta", "h", "blockers", "laminate", "element",
+                  "membrane"):
+            was = old["spec"].get(k, _before_key(k, old["spec"]))
             if was != new.get(k):
                 raise ValueError(f"{out} holds a dataset with {k}={was!r}; asked {k}={new.get(k)!r}")
         if new["n_samples"] > old["spec"]["n_samples"]:
@@ -226,7 +250,8 @@ def solve_chunk(spec_json: dict, c: int, out: str, progress=None) -> int:
             s = solve_sheet(V[k], geometry=g, beta=spec_json["beta"], h=spec_json["h"],
                             blockers=spec_json["blockers"], stability=True,
                             element=spec_json.get("element", "triangle"),
-                            gap_elements=spec_json.get("gap_elements", 2))
+                            gap_elements=spec_json.get("gap_elements", 2),
+                            membrane=spec_json.get("membrane", _before_key("membrane", spec_json)))
             disp[k] = s.grid(ng)
             conv[k] = True
             stab[k] = s.stability
@@ -275,7 +300,8 @@ def solve_chunk(spec_json: dict, c: int, out: str, progress=None) -> int:
 def generate(n_samples: int, sampler: str = "paper", seed: int = 0, workers: int = 1,
              out: str | Path = "data/dataset", chunk: int = 10, scheduler: str | None = None,
              geometry: ArrayGeometry = ArrayGeometry(), beta: float = DEFAULT_BETA, h: float | None = None,
-             max_chunks: int | None = None, progress: bool = True, element: str = "triangle") -> Path:
+             max_chunks: int | None = None, progress: bool = True, element: str = "triangle",
+             membrane: str | None = None) -> Path:
     """Generate (or resume) a dataset of FEM solutions.
 
     Parameters
@@ -304,6 +330,9 @@ def generate(n_samples: int, sampler: str = "paper", seed: int = 0, workers: int
     element : {"triangle", "spline"}
         The FEM discretisation (:func:`parmslab.fem.solve_sheet`); recorded in the manifest, and a
         directory holding the other element's samples is refused.
+    membrane : {"cst", "patch"}, optional
+        The triangle shell's membrane strain (default the solver's,
+        :data:`parmslab.fem.shell.DEFAULT_MEMBRANE`); recorded and checked the same way.
 
     Returns
     -------
@@ -319,7 +348,7 @@ def generate(n_samples: int, sampler: str = "paper", seed: int = 0, workers: int
         raise ValueError(f"chunk must be an integer >= 1, got {chunk!r}")
     out = Path(out)
     spec = DatasetSpec(int(n_samples), sampler, int(seed), int(chunk), 20, geometry, float(beta), h,
-                       element=element)
+                       element=element, membrane=membrane)
     _check_manifest(out, spec)
     sj = spec.to_json()
     done = set(complete_chunks(out))
@@ -488,12 +517,14 @@ def main(argv: list[str] | None = None) -> int:
     g.add_argument("--max-chunks", type=int, default=None)
     g.add_argument("--element", default="triangle", choices=("triangle", "spline"),
                    help="FEM discretisation (default: the triangle shell of data/dataset)")
+    g.add_argument("--membrane", default=None, choices=("cst", "patch"),
+                   help="the triangle shell's membrane strain (default: the solver's; data/dataset: cst)")
     i = sub.add_parser("info", help="summarise a dataset")
     i.add_argument("path", nargs="?", default="data/dataset")
     a = ap.parse_args(argv)
     if a.cmd == "generate":
         generate(a.n, a.sampler, a.seed, a.workers, a.out, a.chunk, a.scheduler, max_chunks=a.max_chunks,
-                 element=a.element)
+                 element=a.element, membrane=a.membrane)
         return 0
     d = load(a.path)
     rng = np.nanmax(d.z.reshape(len(d), -1), 1) - np.nanmin(d.z.reshape(len(d), -1), 1)

@@ -129,3 +129,24 @@ def test_a_spline_dataset_records_its_element_and_stores_its_fem(tmp_path):
     (out / "manifest.json").write_text(json.dumps(man))
     with pytest.raises(ValueError, match="element='triangle'; asked element='spline'"):
         generate(2, seed=4, out=out, chunk=2, geometry=G, progress=False, element="spline")
+
+
+def test_a_dataset_records_its_membrane_and_an_old_manifest_means_cst(tmp_path):
+    out = tmp_path / "pm"
+    generate(2, seed=5, out=out, chunk=2, geometry=G, progress=False, membrane="patch")
+    d = load(out)
+    assert d.spec["membrane"] == "patch"
+    from parmslab.fem import solve_sheet
+    s = solve_sheet(d.V[0], geometry=G, membrane="patch")
+    assert np.allclose(s.grid(20), d.disp[0], atol=1e-6)
+    assert not np.allclose(solve_sheet(d.V[0], geometry=G, membrane="cst").grid(20), d.disp[0], atol=1e-3)
+    with pytest.raises(ValueError, match="membrane='patch'; asked membrane='cst'"):
+        generate(2, seed=5, out=out, chunk=2, geometry=G, progress=False, membrane="cst")
+    # data/dataset's manifest predates the key: its samples are the cst membrane's
+    man = json.loads((out / "manifest.json").read_text())
+    man["spec"].pop("membrane")
+    (out / "manifest.json").write_text(json.dumps(man))
+    with pytest.raises(ValueError, match="membrane='cst'; asked membrane='patch'"):
+        generate(2, seed=5, out=out, chunk=2, geometry=G, progress=False, membrane="patch")
+    with pytest.raises(ValueError, match="membrane"):
+        generate(2, out=tmp_path / "bad", geometry=G, progress=False, membrane="linear")

@@ -15,9 +15,9 @@ LAM = Laminate()
 SMALL = ArrayGeometry(rows=2, cols=2, margin=3.0)
 
 
-def _model(h=1.0):
+def _model(h=1.0, membrane="cst"):
     mesh = strip_mesh(8.0, 4.0, h)
-    return ShellModel(mesh, LAM.membrane_stiffness, LAM.bending_stiffness, LAM.nu_eff)
+    return ShellModel(mesh, LAM.membrane_stiffness, LAM.bending_stiffness, LAM.nu_eff, membrane=membrane)
 
 
 def _random_state(model, seed=0):
@@ -31,8 +31,9 @@ def _random_state(model, seed=0):
     return x, b0
 
 
-def test_energy_numpy_matches_torch_and_vanishes_in_natural_state():
-    m = _model()
+@pytest.mark.parametrize("membrane", ["cst", "patch"])
+def test_energy_numpy_matches_torch_and_vanishes_in_natural_state(membrane):
+    m = _model(membrane=membrane)
     x, b0 = _random_state(m)
     assert m.energy(x, b0) == pytest.approx(m.energy_torch(x, b0), rel=1e-12)
     # rigid motion of the flat sheet has zero energy
@@ -41,8 +42,9 @@ def test_energy_numpy_matches_torch_and_vanishes_in_natural_state():
     assert abs(m.energy(xr, np.zeros((m.mesh.n_tris, 3)))) < 1e-20
 
 
-def test_gradient_and_hessian_match_finite_differences():
-    m = _model()
+@pytest.mark.parametrize("membrane", ["cst", "patch"])
+def test_gradient_and_hessian_match_finite_differences(membrane):
+    m = _model(membrane=membrane)
     x, b0 = _random_state(m, 1)
     e, g, K = m.gradient_hessian(x, b0)
     rng = np.random.default_rng(2)
@@ -58,11 +60,12 @@ def test_gradient_and_hessian_match_finite_differences():
     assert abs(K - K.T).max() < 1e-10 * abs(K).max()
 
 
+@pytest.mark.parametrize("membrane", ["cst", "patch"])
 @pytest.mark.parametrize("kl", [np.pi / 2, np.pi, 2 * np.pi])
-def test_strip_rolls_into_exact_arc(kl):
+def test_strip_rolls_into_exact_arc(kl, membrane):
     L = 54.0
     k = kl / L
-    s = solve_strip(L, 4.5, curvature=k, h=1.0)
+    s = solve_strip(L, 4.5, curvature=k, h=1.0, membrane=membrane)
     x_ex, z_ex = np.sin(kl) / k, (1 - np.cos(kl)) / k
     err = np.hypot(s.tip[0] - x_ex, s.tip[1] - z_ex)
     assert err < 0.005 * L
@@ -72,11 +75,12 @@ def test_strip_rolls_into_exact_arc(kl):
     assert np.max(np.abs(r - 1 / k)) < 0.005 * L
 
 
-def test_strip_arc_error_converges_at_second_order():
+@pytest.mark.parametrize("membrane", ["cst", "patch"])
+def test_strip_arc_error_converges_at_second_order(membrane):
     L, k = 54.0, 2 * np.pi / 54.0
     errs = []
     for h in (2.0, 1.0):
-        s = solve_strip(L, 4.0, curvature=k, h=h)
+        s = solve_strip(L, 4.0, curvature=k, h=h, membrane=membrane)
         errs.append(np.hypot(s.tip[0], s.tip[1]))
     rate = np.log2(errs[0] / errs[1])
     assert rate > 1.6
@@ -238,6 +242,37 @@ def test_mesh_convergence_large_deformation_below_one_percent():
     assert abs(a.height_range() - b.height_range()) < 0.01 * b.height_range()
 
 
+def test_patch_membrane_gradient_is_exact_for_quadratics_and_the_cst_is_not():
+    from parmslab.fem.mesh import quadratic_gradient_weights
+    mesh = sheet_mesh(SMALL, 1.5)
+    X, Y = mesh.nodes[:, 0], mesh.nodes[:, 1]
+    f = 0.3 * X**2 - 0.2 * X * Y + 0.1 * Y**2 + 0.5 * X - Y + 2.0
+    w = quadratic_gradient_weights(mesh.nodes, mesh.stencil, mesh.centroid)
+    gp = np.einsum("mak,mk->ma", w, f[mesh.stencil])
+    cx, cy = mesh.centroid[:, 0], mesh.centroid[:, 1]
+    exact = np.column_stack([0.6 * cx - 0.2 * cy + 0.5, -0.2 * cx + 0.2 * cy - 1.0])
+    assert np.abs(gp - exact).max() < 1e-9 * np.abs(exact).max()
+    gc = np.einsum("mka,mk->ma", mesh.grad, f[mesh.tris])     # the triangle's own (linear) gradient
+    assert np.abs(gc - exact).max() > 0.05
+
+
+def test_the_two_membranes_discretise_one_shell():
+    """membrane="patch" and "cst" differ only in the membrane strain's interpolation: at small
+    voltages (pure bending) they give one plate, at large ones they agree on a fine mesh."""
+    small = 1e-3 * np.array([[1.0, -0.6], [0.3, 0.8]])
+    a, b = (solve_sheet(small, geometry=SMALL, stability=False, membrane=m).grid(10)[..., 2] for m in ("patch", "cst"))
+    assert np.abs(a - b).max() < 1e-3 * np.abs(b).max()
+    big = np.array([[1.0, -0.6], [0.3, 0.8]])
+    a, b = (solve_sheet(big, geometry=SMALL, h=0.75, gap_elements=4, stability=False, membrane=m)
+            for m in ("patch", "cst"))
+    assert a.membrane == "patch" and b.membrane == "cst"
+    za, zb = a.grid(10)[..., 2], b.grid(10)[..., 2]
+    assert np.abs(za).max() > 3.0                                  # mm: large rotations
+    assert np.abs(za - zb).max() < 0.03 * np.abs(zb).max()        # measured 1.9 %
+    with pytest.raises(ValueError, match="membrane"):
+        solve_sheet(small, geometry=SMALL, membrane="linear")
+
+
 def test_mesh_convergence_rate_small_deformation():
     g = ArrayGeometry(rows=2, cols=2, margin=1.5)
     V = 1e-4 * np.array([[1.0, -0.6], [0.3, 0.8]])
@@ -325,6 +360,7 @@ def test_bad_initial_shapes_and_a_pin_over_the_whole_sheet_are_refused_clearly()
     (dict(voltage=0.5, beta="a"), TypeError, "beta must be a number"),
     (dict(voltage=0.5, beta=5.0), ValueError, r"beta must be in \[0, 1\]"),
     (dict(voltage=0.1, laminate="x"), TypeError, "laminate must be a parmslab.Laminate"),
+    (dict(voltage=0.1, membrane="linear"), ValueError, "membrane must be one of"),
 ])
 def test_solve_strip_bad_input_names_the_field(kw, err, match):
     with pytest.raises(err, match=match):

@@ -50,13 +50,16 @@ def _same_on_1_and_2_threads(model, x, b0):
     return ea, ga, Ka
 
 
-@pytest.mark.parametrize("which", ["strip", "sheet"])
+@pytest.mark.parametrize("which", ["strip", "sheet", "patch"])
 def test_kernel_matches_numpy_path(which, monkeypatch):
     lam = Laminate()
     if which == "strip":      # clamped end: fixed DOFs go to the dropped bin
         model = ShellModel(strip_mesh(8.0, 4.0, 1.0), lam.membrane_stiffness, lam.bending_stiffness, lam.nu_eff)
-    else:                     # the sheet with its pinned centre patch
+    elif which == "sheet":    # the sheet with its pinned centre patch
         model = sheet_model(ArrayGeometry(rows=2, cols=2, margin=3.0)).shell
+    else:                     # the patch membrane: the membrane gradient on all six stencil nodes
+        model = sheet_model(ArrayGeometry(rows=2, cols=2, margin=3.0), membrane="patch").shell
+        assert np.count_nonzero(model._G[:, 0:2, 3:]) > 0
     x, b0 = _state(model, 3)
     ((e1, g1, K1), gg1, E1), ((e0, g0, K0), gg0, E0) = _both(model, x, b0, monkeypatch)
     assert e1 == pytest.approx(e0, rel=1e-12) and E1 == pytest.approx(E0, rel=1e-12)

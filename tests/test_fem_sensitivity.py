@@ -12,10 +12,12 @@ G = ArrayGeometry(rows=2, cols=2, margin=3.0)
 OPTS = NewtonOptions(xtol=1e-10)
 
 
-@pytest.mark.parametrize("V", [[[0.6, -0.3], [0.2, 0.5]], [[0.02, -0.01], [0.015, 0.0]]])
-def test_sensitivity_matches_central_differences_of_the_fem(V):
+@pytest.mark.parametrize("V, membrane", [([[0.6, -0.3], [0.2, 0.5]], "cst"), ([[0.02, -0.01], [0.015, 0.0]], "cst"),
+                                        ([[0.6, -0.3], [0.2, 0.5]], "patch")])
+def test_sensitivity_matches_central_differences_of_the_fem(V, membrane):
     V = np.array(V)
-    s = solve_sheet(V, geometry=G, stability=True, options=OPTS)
+    s = solve_sheet(V, geometry=G, stability=True, options=OPTS, membrane=membrane)
+    assert s.membrane == membrane          # the Jacobian is taken on the solution's own model
     assert s.stability > 0
     J = sheet_sensitivity(s, 8)
     Jd = sheet_sensitivity(s, 8, component="displacement")
@@ -26,8 +28,8 @@ def test_sensitivity_matches_central_differences_of_the_fem(V):
         e = np.zeros(4)
         e[p] = d
         e = e.reshape(2, 2)
-        up = solve_sheet(V + e, geometry=G, initial=s, stability=False, options=OPTS).grid(8)
-        um = solve_sheet(V - e, geometry=G, initial=s, stability=False, options=OPTS).grid(8)
+        up = solve_sheet(V + e, geometry=G, initial=s, stability=False, options=OPTS, membrane=membrane).grid(8)
+        um = solve_sheet(V - e, geometry=G, initial=s, stability=False, options=OPTS, membrane=membrane).grid(8)
         fd = ((up - um) / (2 * d)).reshape(-1)
         assert np.abs(fd - Jd[:, p]).max() < 1e-5 * np.abs(Jd[:, p]).max()
     assert np.abs(J).max() > 0.1              # mm/V: a real response, not zeros
@@ -58,6 +60,8 @@ def test_bad_input():
         FEMForward(G, vmin=-2.0)
     with pytest.raises(TypeError, match="unknown solve_sheet options"):
         FEMForward(G, stability=True)
+    with pytest.raises(ValueError, match="membrane must be one of"):
+        FEMForward(G, membrane="linear")
     with pytest.raises(ValueError, match="shape"):
         FEMForward(G).predict(np.zeros((3, 3)))
     with pytest.raises(TypeError, match="SheetSolution"):

@@ -113,6 +113,16 @@ def _quadratic_hessian_weights(nodes: Array, stencil: IntArray, centroid: Array)
     return w
 
 
+def quadratic_gradient_weights(nodes: Array, stencil: IntArray, centroid: Array) -> Array:
+    """Weights w (m, 2, 6) with [r_,x, r_,y] at the centroid = w @ r[stencil], from the same
+    quadratic through the six stencil nodes as :func:`_quadratic_hessian_weights` (exact for
+    quadratics; the membrane gradient of ``ShellModel(membrane="patch")``)."""
+    d = nodes[stencil] - centroid[:, None, :]          # (m, 6, 2)
+    s = np.sqrt(np.mean(np.sum(d**2, axis=-1), axis=1))[:, None, None]
+    Minv = np.linalg.inv(_basis(d / s))                # coefficients = Minv @ values
+    return Minv[:, 1:3, :] / s
+
+
 def _stencils(nodes: Array, tris: IntArray) -> IntArray:
     """Six-node stencils: vertices plus the vertex opposite each edge (or a substitute)."""
     m = len(tris)

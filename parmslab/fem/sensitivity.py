@@ -82,7 +82,8 @@ def sheet_sensitivity(sol: SheetSolution, n: int = 20, *, h: float | None = None
                              f"points, the options given here make {n_nodes}: pass the h, gap_elements of the solve")
         x = sol.state
     elif sol.element == "triangle":
-        model = sheet_model(g, hh, laminate, bool(blockers), int(2 if gap_elements is None else gap_elements))
+        model = sheet_model(g, hh, laminate, bool(blockers), int(2 if gap_elements is None else gap_elements),
+                            sol.membrane or "cst")
         shell = model.shell
         n_nodes = shell.mesh.n_nodes
         if n_nodes != sol.mesh.n_nodes:
@@ -137,7 +138,7 @@ class FEMForward:
         Voltage window of the model, V (within the actuator's [-1, 1]).
     **solve_kw
         Passed to :func:`~parmslab.fem.solve_sheet` (``h``, ``laminate``, ``blockers``,
-        ``gap_elements``, ``element``...).
+        ``gap_elements``, ``element``, ``membrane``...).
 
     ``predict`` costs one nonlinear solve per new pattern (seconds; a few Newton
     iterations when the pattern is close to the last one), ``jacobian`` one more
@@ -164,14 +165,17 @@ class FEMForward:
             raise ValueError(f"n must be an integer >= 2 (grid points per side), got {n!r}")
         if isinstance(cache, bool) or not isinstance(cache, (int, np.integer)) or cache < 1:
             raise ValueError(f"cache must be an integer >= 1 (solutions kept), got {cache!r}")
-        bad = set(solve_kw) - {"h", "laminate", "blockers", "gap_elements", "options", "element"}
+        bad = set(solve_kw) - {"h", "laminate", "blockers", "gap_elements", "options", "element", "membrane"}
         if bad:
             raise TypeError(f"unknown solve_sheet options {sorted(bad)}; allowed: h, laminate, blockers, "
-                            "gap_elements, options, element")
+                            "gap_elements, options, element, membrane")
         self.geometry, self.n, self.beta, self.follow = g, int(n), float(beta), bool(follow)
         if not (np.isfinite(vmin) and np.isfinite(vmax) and -1.0 <= vmin < vmax <= 1.0):
             raise ValueError(f"need -1 <= vmin < vmax <= 1 (V, the actuator window), got {vmin!r}, {vmax!r}")
         self.vmin, self.vmax = float(vmin), float(vmax)
+        from .shell import MEMBRANES
+        if solve_kw.get("membrane") not in (None,) + MEMBRANES:
+            raise ValueError(f"membrane must be one of {MEMBRANES}, got {solve_kw['membrane']!r}")
         self._kw = solve_kw
         self._cache: OrderedDict[bytes, SheetSolution] = OrderedDict()
         self._size = int(cache)

@@ -24,7 +24,7 @@ from ..laminate import DEFAULT_BETA, Laminate
 from .field import triangle_field_map
 from .linalg import Factoriser
 from .mesh import ShellMesh, default_element_size, sheet_mesh
-from .shell import ShellModel
+from .shell import DEFAULT_MEMBRANE, MEMBRANES, ShellModel
 from .solver import (FEMConvergenceError, NewtonOptions, SolverStats, _damped_newton, continuation,
                      lowest_mode)
 
@@ -79,6 +79,9 @@ class SheetSolution:
     events: list[str] = field(default_factory=list)
     #: the discretisation: "triangle" (the rotation-free triangle shell, the default) or "spline"
     element: str = "triangle"
+    #: the triangle shell's membrane strain, "cst" or "patch" (:class:`~parmslab.fem.shell.ShellModel`);
+    #: None for the spline
+    membrane: str | None = "cst"
     #: the solver's degrees of freedom when they are not the mesh nodes (the spline's control
     #: points, (n, 3) mm); None for the triangle shell, whose state is ``deformed``
     state: Array | None = field(default=None, repr=False)
@@ -151,10 +154,12 @@ class SheetModel:
 
 @functools.lru_cache(maxsize=16)
 def sheet_model(geometry: ArrayGeometry = ArrayGeometry(), h: float | None = None,
-                laminate: Laminate = Laminate(), blockers: bool = True, gap_elements: int = 2) -> SheetModel:
+                laminate: Laminate = Laminate(), blockers: bool = True, gap_elements: int = 2,
+                membrane: str = "cst") -> SheetModel:
     """Build (and cache) the mesh, stiffness and voltage-field map of a sheet."""
     mesh = sheet_mesh(geometry, h, gap_elements)
-    shell = ShellModel(mesh, laminate.membrane_stiffness, laminate.bending_stiffness, laminate.nu_eff)
+    shell = ShellModel(mesh, laminate.membrane_stiffness, laminate.bending_stiffness, laminate.nu_eff,
+                       membrane=membrane)
     fmap = triangle_field_map(geometry, mesh, blockers=blockers)
     return SheetModel(geometry, laminate, shell, fmap, blockers, Factoriser())
 
@@ -163,7 +168,8 @@ def solve_sheet(V, geometry: ArrayGeometry = ArrayGeometry(), *, beta: float = D
                 h: float | None = None, laminate: Laminate = Laminate(), blockers: bool = True,
                 initial: SheetSolution | Array | None = None, stability: bool = True,
                 stabilise: bool = False, options: NewtonOptions | None = None,
-                gap_elements: int | None = None, element: str = "triangle") -> SheetSolution:
+                gap_elements: int | None = None, element: str = "triangle",
+                membrane: str | None = None) -> SheetSolution:
     """Large-deformation equilibrium of the sheet for pixel voltages ``V``.
 
     Parameters
@@ -203,6 +209,9 @@ def solve_sheet(V, geometry: ArrayGeometry = ArrayGeometry(), *, beta: float = D
         quadratic B-spline shell of :mod:`.spline`: C1 surface, exact clamp, an independent check;
         ``mesh``/``deformed`` are then the surface at the default triangle mesh's nodes,
         ``state`` the control points, and ``grid`` evaluates the spline exactly).
+    membrane : {"cst", "patch"}, optional
+        The triangle shell's membrane strain (:class:`~parmslab.fem.shell.ShellModel`; default
+        :data:`DEFAULT_MEMBRANE`). Not used by the spline.
 
     Returns
     -------
@@ -228,11 +237,15 @@ def solve_sheet(V, geometry: ArrayGeometry = ArrayGeometry(), *, beta: float = D
         raise ValueError(f"element must be 'triangle' or 'spline', got {element!r}")
     if gap_elements is None:
         gap_elements = 1 if element == "spline" else 2
+    if membrane is None:
+        membrane = DEFAULT_MEMBRANE
+    if membrane not in MEMBRANES:
+        raise ValueError(f"membrane must be one of {MEMBRANES}, got {membrane!r}")
     if element == "spline":
         from .spline import spline_model
         model = spline_model(geometry, float(h), laminate, bool(blockers), int(gap_elements))
     else:
-        model = sheet_model(geometry, float(h), laminate, bool(blockers), int(gap_elements))
+        model = sheet_model(geometry, float(h), laminate, bool(blockers), int(gap_elements), membrane)
     shell = model.shell
     n_nodes = shell.n_nodes if element == "spline" else shell.mesh.n_nodes
     b0 = model.natural_curvature(Vc, float(beta))
@@ -303,9 +316,9 @@ def solve_sheet(V, geometry: ArrayGeometry = ArrayGeometry(), *, beta: float = D
         ref = np.column_stack([disp.nodes, np.zeros(disp.n_nodes)])
         surf = functools.partial(shell.surface, x)
         return SheetSolution(mesh=disp, reference=ref, deformed=surf(disp.nodes[:, 0], disp.nodes[:, 1]),
-                             seconds=time.perf_counter() - t0, element="spline", state=x, surface=surf, **common)
+                             membrane=None, seconds=time.perf_counter() - t0, element="spline", state=x, surface=surf, **common)
     return SheetSolution(mesh=shell.mesh, reference=shell.reference(), deformed=x,
-                         seconds=time.perf_counter() - t0, **common)
+                         seconds=time.perf_counter() - t0, membrane=membrane, **common)
 
 
 @functools.lru_cache(maxsize=8)

@@ -29,11 +29,17 @@ import torch
 from numpy.typing import NDArray
 
 from . import kernel as _kernel
-from .mesh import ShellMesh
+from .mesh import ShellMesh, quadratic_gradient_weights
 
 Array = NDArray[np.float64]
 
 _FUNCS: dict = {}
+
+
+#: the membrane strain's source in :class:`ShellModel`
+MEMBRANES = ("cst", "patch")
+#: the membrane of ``solve_sheet`` / ``solve_strip`` when not given (``membrane=None``)
+DEFAULT_MEMBRANE = "cst"
 
 
 def _psi(u: torch.Tensor, b0: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
@@ -184,6 +190,15 @@ class ShellModel:
         Bending stiffness, N mm.
     nu : float
         Poisson ratio.
+    membrane : {"cst", "patch"}
+        Where the membrane strain (and the normal) comes from. "cst": the triangle's own
+        linear interpolation (the constant-strain triangle of the Basic Shell Triangle, which
+        made the shipped dataset). "patch": the gradient at the centroid of the quadratic
+        through the six stencil nodes, the same quadratic the curvature comes from (the
+        one-point EBST of Flores & Onate 2005), a membrane field of one order higher. Both
+        converge to one shell; at the default mesh neither is uniformly closer to the refined
+        one (docs/benchmarks/fem_membrane.md: on 7 random 6 x 6 samples "patch"'s height range
+        changes less on halving h on 4, more on 2), so "cst" stays the default.
 
     The natural curvature ``b0`` (m, 3) [xx, yy, xy] in 1/mm is passed to each call.
 
@@ -200,17 +215,26 @@ class ShellModel:
     A: float
     D: float
     nu: float
+    membrane: str = "cst"
     _B: Array = field(init=False, repr=False)
     _dofs: NDArray[np.int64] = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         msh = self.mesh
         m = msh.n_tris
+        if self.membrane not in MEMBRANES:
+            raise ValueError(f"membrane must be one of {MEMBRANES}, got {self.membrane!r}")
+        # membrane gradient weights (m, 2, 6): d/dx, d/dy of the 6 stencil nodes' positions
+        gw = np.zeros((m, 2, 6))
+        if self.membrane == "cst":
+            gw[:, :, :3] = msh.grad.transpose(0, 2, 1)
+        else:
+            gw[:] = quadratic_gradient_weights(msh.nodes, msh.stencil, msh.centroid)
         B = np.zeros((m, 15, 18))
         for i in range(3):
             for a in range(2):
-                for v in range(3):
-                    B[:, 2 * i + a, 3 * v + i] = msh.grad[:, v, a]
+                for v in range(6):
+                    B[:, 2 * i + a, 3 * v + i] = gw[:, a, v]
             for k in range(3):
                 for j in range(6):
                     B[:, 6 + 3 * i + k, 3 * j + i] = msh.hess[:, k, j]
@@ -218,8 +242,7 @@ class ShellModel:
         # per-component operator: the 5 element quantities of coordinate i
         # (F_i0, F_i1, r_,xx i, r_,yy i, r_,xy i) = G (5 x 6) @ (x_i of the 6 stencil nodes)
         G = np.zeros((m, 5, 6))
-        G[:, 0, :3] = msh.grad[:, :, 0]
-        G[:, 1, :3] = msh.grad[:, :, 1]
+        G[:, 0:2, :] = gw
         G[:, 2:, :] = msh.hess
         self._G = G
         self._Gt = np.ascontiguousarray(G.transpose(0, 2, 1))

@@ -22,7 +22,7 @@ from numpy.typing import NDArray
 from ..checks import real
 from ..laminate import DEFAULT_BETA, Laminate
 from .mesh import ShellMesh, strip_mesh
-from .shell import ShellModel
+from .shell import DEFAULT_MEMBRANE, MEMBRANES, ShellModel
 from .solver import NewtonOptions, continuation
 
 Array = NDArray[np.float64]
@@ -87,7 +87,8 @@ def _check(name: str, v, lo: float = 0.0, strict: bool = True) -> float:
 
 def solve_strip(length: float = 54.0, width: float = 9.0, *, curvature: float | None = None,
                 voltage: float | None = None, beta: float = DEFAULT_BETA, laminate: Laminate = Laminate(),
-                h: float | None = None, options: NewtonOptions | None = None) -> StripSolution:
+                h: float | None = None, options: NewtonOptions | None = None,
+                membrane: str | None = None) -> StripSolution:
     """Bend a strip clamped at x = 0 by a natural curvature or a voltage.
 
     Parameters
@@ -103,6 +104,9 @@ def solve_strip(length: float = 54.0, width: float = 9.0, *, curvature: float | 
     laminate : Laminate
     h : float, optional
         Element size, mm (default min(1, width / 4, length / 20)).
+    membrane : {"cst", "patch"}, optional
+        The shell's membrane strain (:class:`~parmslab.fem.shell.ShellModel`; default
+        :data:`~parmslab.fem.shell.DEFAULT_MEMBRANE`).
 
     Returns
     -------
@@ -130,8 +134,12 @@ def solve_strip(length: float = 54.0, width: float = 9.0, *, curvature: float | 
         beta = real("beta", beta, "1/V", 0.0, 1.0)
         k = float(laminate.natural_curvature(v, beta, mode="plate"))
         kk = np.array([k, k, 0.0])
+    membrane = DEFAULT_MEMBRANE if membrane is None else membrane
+    if membrane not in MEMBRANES:
+        raise ValueError(f"membrane must be one of {MEMBRANES}, got {membrane!r}")
     mesh = strip_mesh(L, W, h)
-    model = ShellModel(mesh, laminate.membrane_stiffness, laminate.bending_stiffness, laminate.nu_eff)
+    model = ShellModel(mesh, laminate.membrane_stiffness, laminate.bending_stiffness, laminate.nu_eff,
+                       membrane=membrane)
     b0 = np.tile(kk, (mesh.n_tris, 1))
     # clamp rows carry no natural curvature (they are held flat)
     b0[mesh.centroid[:, 0] < 0] = 0.0
