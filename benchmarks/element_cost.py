@@ -93,9 +93,9 @@ def main(argv):
             cells.append(f"{r[(el, h)]['sec']:.1f} / {e:.2f}")
         out.append(f"| {k} | " + " | ".join(cells) + f" | {r[('triangle', 1.5)]['branch']} |")
     out += ["", FINDINGS]
-    from benchmarks.run import machine
-    text = "\n".join(out) + f"\n\n_Run {time.strftime('%Y-%m-%d %H:%M')} on: {machine()}_\n"
-    (ROOT / "docs" / "benchmarks" / "fem_elements_cost.md").write_text(text)
+    from benchmarks.run import write_section
+    text = "\n".join(out) + "\n"
+    write_section("fem_elements_cost", text)
     print(text)
 
 

@@ -146,9 +146,8 @@ def main(argv):
             "triangle shell does not, but its height range converges no better on other samples and small "
             "arrays, and its element loop has no compiled kernel yet."]
     text = "\n".join(out) + "\n"
-    from run import machine                  # benchmarks/run.py: the machine line of every page
-    stamp = time.strftime("%Y-%m-%d %H:%M")
-    (ROOT / "docs" / "benchmarks" / "fem_elements.md").write_text(text + f"\n_Run {stamp} on: {machine()}_\n")
+    from run import write_section            # benchmarks/run.py: every page ends with its machine line
+    write_section("fem_elements", text)
     print(text)
 
 

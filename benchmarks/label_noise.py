@@ -71,9 +71,9 @@ def main(argv):
             "and branch choice). So the labels are physics to about R2 0.97 at this mesh, and a forward R2 of 0.995 "
             "on them (the issue's target) asks a model to reproduce the triangle mesh's own error too. The shipped "
             "forward MLP's error (2.4-2.8 mm^2) is still 4x this share: most of it is the model's."]
-    from benchmarks.run import machine
-    text = "\n".join(out) + f"\n\n_Run {time.strftime('%Y-%m-%d %H:%M')} on: {machine()}_\n"
-    (ROOT / "docs" / "benchmarks" / "label_noise.md").write_text(text)
+    from benchmarks.run import write_section
+    text = "\n".join(out) + "\n"
+    write_section("label_noise", text)
     (ROOT / "docs" / "benchmarks" / "label_noise.json").write_text(json.dumps(dict(variance=var, samples=res), indent=1))
     print(text)
 

@@ -127,9 +127,8 @@ def main(argv: list[str]) -> None:
            "1.5 / 0.75 [mm] |",
            "|---|---|---|---|"] + _small_rows() + ["", *FINDINGS]
     text = "\n".join(out) + "\n"
-    from run import machine                  # benchmarks/run.py: the machine line of every page
-    stamp = time.strftime("%Y-%m-%d %H:%M")
-    (ROOT / "docs" / "benchmarks" / "fem_membrane.md").write_text(text + f"\n_Run {stamp} on: {machine()}_\n")
+    from run import write_section            # benchmarks/run.py: every page ends with its machine line
+    write_section("fem_membrane", text)
     print(text)
 
 

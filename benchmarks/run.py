@@ -51,6 +51,14 @@ def machine() -> str:
             f"Python {platform.python_version()}, NumPy {numpy.__version__}, torch {tv}")
 
 
+def write_section(name: str, text: str) -> Path:
+    """Write ``docs/benchmarks/<name>.md``: ``text`` and the line saying when and on which machine."""
+    stamp = _dt.datetime.now().strftime("%Y-%m-%d %H:%M")
+    path = SECTIONS / f"{name}.md"
+    path.write_text(text.rstrip() + "\n" + f"\n_Run {stamp} on: {machine()}_\n")
+    return path
+
+
 def main(argv: list[str]) -> int:
     sys.path.insert(0, str(ROOT))
     SECTIONS.mkdir(parents=True, exist_ok=True)
@@ -67,8 +75,7 @@ def main(argv: list[str]) -> int:
         spec.loader.exec_module(mod)  # type: ignore[union-attr]
         print(f"== {name}", flush=True)
         text = mod.run().rstrip() + "\n"
-        stamp = _dt.datetime.now().strftime("%Y-%m-%d %H:%M")
-        (SECTIONS / f"{name}.md").write_text(text + f"\n_Run {stamp} on: {machine()}_\n")
+        write_section(name, text)
         print(text)
     parts = ["# Benchmarks\n",
              "Figures from `python benchmarks/run.py` (or `make bench`). Each section states when and on "
