@@ -17,6 +17,7 @@ dependencies:
   - trame-vtk>=2.8
   - trame-vuetify>=2.4
   - trame-pyvista>=0.3
+  - anywidget>=0.9
   - pyserial>=3.5
   - h5py>=3.9
   - tqdm>=4.66
