@@ -129,19 +129,16 @@ class DatasetSpec:
     def __post_init__(self) -> None:
         if self.element not in ("triangle", "spline"):
             raise ValueError(f"element must be 'triangle' or 'spline', got {self.element!r}")
-        from .fem.shell import MEMBRANES
-        if self.membrane is not None and self.membrane not in MEMBRANES:
-            raise ValueError(f"membrane must be one of {MEMBRANES} or None, got {self.membrane!r}")
+        from .fem.shell import check_membrane
+        check_membrane(self.membrane)
 
     @property
     def n_chunks(self) -> int:
         return int(math.ceil(self.n_samples / self.chunk))
 
     def _membrane(self) -> str | None:
-        if self.element == "spline":
-            return None
-        from .fem.shell import DEFAULT_MEMBRANE
-        return self.membrane or DEFAULT_MEMBRANE
+        from .fem.shell import check_membrane
+        return None if self.element == "spline" else check_membrane(self.membrane)
 
     def to_json(self) -> dict:
         lam = Laminate()

@@ -103,23 +103,25 @@ def _basis(d: Array) -> Array:
     return np.stack([np.ones_like(x), x, y, 0.5 * x * x, 0.5 * y * y, x * y], axis=-1)
 
 
-def _quadratic_hessian_weights(nodes: Array, stencil: IntArray, centroid: Array) -> Array:
-    """Weights w (m, 3, 6) with [r_xx, r_yy, r_xy] = w @ r[stencil] for quadratics."""
+def _quadratic_fit(nodes: Array, stencil: IntArray, centroid: Array) -> tuple[Array, Array]:
+    """The quadratic through each triangle's six stencil nodes: ``(Minv, s)`` with the coefficients
+    of :func:`_basis` (offsets from the centroid scaled by ``s``) ``= Minv @ values``."""
     d = nodes[stencil] - centroid[:, None, :]          # (m, 6, 2)
     s = np.sqrt(np.mean(np.sum(d**2, axis=-1), axis=1))[:, None, None]
-    M = _basis(d / s)                                  # (m, 6, 6) rows: points
-    Minv = np.linalg.inv(M)                            # coefficients = Minv @ values
-    w = Minv[:, 3:6, :] / s**2
-    return w
+    return np.linalg.inv(_basis(d / s)), s             # M rows: points
+
+
+def _quadratic_hessian_weights(nodes: Array, stencil: IntArray, centroid: Array) -> Array:
+    """Weights w (m, 3, 6) with [r_xx, r_yy, r_xy] = w @ r[stencil] for quadratics."""
+    Minv, s = _quadratic_fit(nodes, stencil, centroid)
+    return Minv[:, 3:6, :] / s**2
 
 
 def quadratic_gradient_weights(nodes: Array, stencil: IntArray, centroid: Array) -> Array:
     """Weights w (m, 2, 6) with [r_,x, r_,y] at the centroid = w @ r[stencil], from the same
-    quadratic through the six stencil nodes as :func:`_quadratic_hessian_weights` (exact for
-    quadratics; the membrane gradient of ``ShellModel(membrane="patch")``)."""
-    d = nodes[stencil] - centroid[:, None, :]          # (m, 6, 2)
-    s = np.sqrt(np.mean(np.sum(d**2, axis=-1), axis=1))[:, None, None]
-    Minv = np.linalg.inv(_basis(d / s))                # coefficients = Minv @ values
+    quadratic as :func:`_quadratic_hessian_weights` (exact for quadratics; the membrane gradient
+    of ``ShellModel(membrane="patch")``)."""
+    Minv, s = _quadratic_fit(nodes, stencil, centroid)
     return Minv[:, 1:3, :] / s
 
 

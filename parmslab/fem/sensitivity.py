@@ -173,9 +173,8 @@ class FEMForward:
         if not (np.isfinite(vmin) and np.isfinite(vmax) and -1.0 <= vmin < vmax <= 1.0):
             raise ValueError(f"need -1 <= vmin < vmax <= 1 (V, the actuator window), got {vmin!r}, {vmax!r}")
         self.vmin, self.vmax = float(vmin), float(vmax)
-        from .shell import MEMBRANES
-        if solve_kw.get("membrane") not in (None,) + MEMBRANES:
-            raise ValueError(f"membrane must be one of {MEMBRANES}, got {solve_kw['membrane']!r}")
+        from .shell import check_membrane
+        check_membrane(solve_kw.get("membrane"))
         self._kw = solve_kw
         self._cache: OrderedDict[bytes, SheetSolution] = OrderedDict()
         self._size = int(cache)

@@ -24,7 +24,7 @@ from ..laminate import DEFAULT_BETA, Laminate
 from .field import triangle_field_map
 from .linalg import Factoriser
 from .mesh import ShellMesh, default_element_size, sheet_mesh
-from .shell import DEFAULT_MEMBRANE, MEMBRANES, ShellModel
+from .shell import ShellModel, check_membrane
 from .solver import (FEMConvergenceError, NewtonOptions, SolverStats, _damped_newton, continuation,
                      lowest_mode)
 
@@ -211,7 +211,7 @@ def solve_sheet(V, geometry: ArrayGeometry = ArrayGeometry(), *, beta: float = D
         ``state`` the control points, and ``grid`` evaluates the spline exactly).
     membrane : {"cst", "patch"}, optional
         The triangle shell's membrane strain (:class:`~parmslab.fem.shell.ShellModel`; default
-        :data:`DEFAULT_MEMBRANE`). Not used by the spline.
+        :data:`~parmslab.fem.shell.DEFAULT_MEMBRANE`). Not used by the spline.
 
     Returns
     -------
@@ -237,10 +237,7 @@ def solve_sheet(V, geometry: ArrayGeometry = ArrayGeometry(), *, beta: float = D
         raise ValueError(f"element must be 'triangle' or 'spline', got {element!r}")
     if gap_elements is None:
         gap_elements = 1 if element == "spline" else 2
-    if membrane is None:
-        membrane = DEFAULT_MEMBRANE
-    if membrane not in MEMBRANES:
-        raise ValueError(f"membrane must be one of {MEMBRANES}, got {membrane!r}")
+    membrane = check_membrane(membrane)
     if element == "spline":
         from .spline import spline_model
         model = spline_model(geometry, float(h), laminate, bool(blockers), int(gap_elements))
@@ -316,7 +313,8 @@ def solve_sheet(V, geometry: ArrayGeometry = ArrayGeometry(), *, beta: float = D
         ref = np.column_stack([disp.nodes, np.zeros(disp.n_nodes)])
         surf = functools.partial(shell.surface, x)
         return SheetSolution(mesh=disp, reference=ref, deformed=surf(disp.nodes[:, 0], disp.nodes[:, 1]),
-                             membrane=None, seconds=time.perf_counter() - t0, element="spline", state=x, surface=surf, **common)
+                             seconds=time.perf_counter() - t0, element="spline", membrane=None, state=x,
+                             surface=surf, **common)
     return SheetSolution(mesh=shell.mesh, reference=shell.reference(), deformed=x,
                          seconds=time.perf_counter() - t0, membrane=membrane, **common)
 

@@ -42,6 +42,15 @@ MEMBRANES = ("cst", "patch")
 DEFAULT_MEMBRANE = "cst"
 
 
+def check_membrane(membrane: str | None) -> str:
+    """``membrane`` checked against :data:`MEMBRANES` (None: :data:`DEFAULT_MEMBRANE`)."""
+    if membrane is None:
+        return DEFAULT_MEMBRANE
+    if membrane not in MEMBRANES:
+        raise ValueError(f"membrane must be one of {MEMBRANES}, got {membrane!r}")
+    return membrane
+
+
 def _psi(u: torch.Tensor, b0: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
     """Element energy from u = [F (3x2) row-major, H (3x3: xx, yy, xy) row-major].
 
@@ -222,8 +231,7 @@ class ShellModel:
     def __post_init__(self) -> None:
         msh = self.mesh
         m = msh.n_tris
-        if self.membrane not in MEMBRANES:
-            raise ValueError(f"membrane must be one of {MEMBRANES}, got {self.membrane!r}")
+        check_membrane(self.membrane)
         # membrane gradient weights (m, 2, 6): d/dx, d/dy of the 6 stencil nodes' positions
         gw = np.zeros((m, 2, 6))
         if self.membrane == "cst":

@@ -22,7 +22,7 @@ from numpy.typing import NDArray
 from ..checks import real
 from ..laminate import DEFAULT_BETA, Laminate
 from .mesh import ShellMesh, strip_mesh
-from .shell import DEFAULT_MEMBRANE, MEMBRANES, ShellModel
+from .shell import ShellModel, check_membrane
 from .solver import NewtonOptions, continuation
 
 Array = NDArray[np.float64]
@@ -134,9 +134,7 @@ def solve_strip(length: float = 54.0, width: float = 9.0, *, curvature: float | 
         beta = real("beta", beta, "1/V", 0.0, 1.0)
         k = float(laminate.natural_curvature(v, beta, mode="plate"))
         kk = np.array([k, k, 0.0])
-    membrane = DEFAULT_MEMBRANE if membrane is None else membrane
-    if membrane not in MEMBRANES:
-        raise ValueError(f"membrane must be one of {MEMBRANES}, got {membrane!r}")
+    membrane = check_membrane(membrane)
     mesh = strip_mesh(L, W, h)
     model = ShellModel(mesh, laminate.membrane_stiffness, laminate.bending_stiffness, laminate.nu_eff,
                        membrane=membrane)
