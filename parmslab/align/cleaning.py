@@ -284,6 +284,12 @@ def _sheet_fit(q: Points, radius: float, magnet_height: float, half: float, cent
     return x, y, z, coef, res, sig
 
 
+def _top_band(res: NDArray[np.float64], magnet_height: float, sig: float) -> NDArray[np.bool_]:
+    """Points standing about ``magnet_height`` above the sheet fit (residuals ``res``, mm; fit
+    scatter ``sig``): the magnet's top face, not gross outliers far above it."""
+    return (res > 0.75 * magnet_height) & (res < magnet_height + max(0.5 * magnet_height, 3 * sig))
+
+
 def _find_magnet(q: Points, radius: float, magnet_height: float, half: float, centred: bool = False,
                  at_origin: bool = False):
     """Locate the magnet top near the origin of q (sheet-ish frame). Returns (cx, cy, z0, ok).
@@ -302,7 +308,7 @@ def _find_magnet(q: Points, radius: float, magnet_height: float, half: float, ce
     x, y, z, coef, res, sig = fit
     # the top face: points standing about magnet_height above the fit (a band: gross
     # outliers far above are not the magnet)
-    top = (res > 0.75 * magnet_height) & (res < magnet_height + max(0.5 * magnet_height, 3 * sig))
+    top = _top_band(res, magnet_height, sig)
     if top.sum() < 2 or at_origin:
         return 0.0, 0.0, float(coef[0]), bool(top.sum() >= 2)
     # the compact group of high points: the densest magnet-sized box of them (stray
@@ -358,7 +364,7 @@ def _pin_by_occupancy(q: Points, magnet_height: float, half: float, step: float 
     x, y, z, coef, res, sig = fit
     if sig > 0.25 * magnet_height:     # noise blurs the top into the sheet: no pixel evidence
         return 0.0, 0.0, None
-    top = (res > 0.75 * magnet_height) & (res < magnet_height + max(0.5 * magnet_height, 3 * sig))
+    top = _top_band(res, magnet_height, sig)
     if top.any():   # the top face is level (the magnet sits on the flat pin patch): a flying
         # pixel at its edge, or a stray point, is lower or higher than the rest of it
         top &= np.abs(z - np.median(z[top])) < max(3 * sig, 0.25 * magnet_height)
