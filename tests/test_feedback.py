@@ -837,3 +837,17 @@ def test_drive_model_bad_input(plate_model):
         DriveModel(plate_model, dev, frames=0)
     with pytest.raises(TypeError, match="model must have predict"):
         DriveModel(object(), dev)
+
+
+def test_closed_loop_demo_takes_recorded_floors_per_target(demo_targets):
+    """A dict of floors: a named target keeps its recorded floor, the others get the device's search."""
+    from parmslab.feedback import achievable, closed_loop_demo
+    model = _mismatched_model(0.9)
+    two = {k: demo_targets[k] for k in ("dome", "ridge")}
+    runs = closed_loop_demo(two, lambda: _device(unit=18), model, n_iter=1, measure="grid",
+                            floor={"dome": 0.123})
+    assert runs["dome"].floor == 0.123
+    searched = achievable(demo_targets["ridge"], _device(unit=18)).rmse
+    assert runs["ridge"].floor == pytest.approx(searched, rel=1e-3)     # the plate device: a convex floor
+    with pytest.raises(ValueError, match="floor names targets that are not given: wave"):
+        closed_loop_demo(two, lambda: _device(unit=18), model, floor={"wave": 1.0})

@@ -287,7 +287,7 @@ def inverse_demo(targets: dict[str, ArrayLike], device: Any, forward_model: Any,
 
 def closed_loop_demo(targets: dict[str, ArrayLike], device: Any, forward_model: Any, *, sequence: bool = False,
                      n_iter: int = 3, measure: Union[str, Callable[[Any], Array]] = "camera",
-                     floor: Union[None, float, str] = "device", **kwargs: Any) -> dict[str, ClosedLoopResult]:
+                     floor: Union[None, float, str, dict] = "device", **kwargs: Any) -> dict[str, ClosedLoopResult]:
     """The closed loop on several targets: each on a fresh device, or as one dynamic sequence.
 
     Parameters
@@ -305,7 +305,11 @@ def closed_loop_demo(targets: dict[str, ArrayLike], device: Any, forward_model: 
         dynamic morph, so the loop carries the device state (``reset=False,
         identify=True`` unless given in ``kwargs``; :func:`closed_loop`'s own default
         resets before every application).
-    n_iter, measure, floor, **kwargs
+    floor : float, "device", None or dict
+        Passed to :func:`closed_loop`; a dict maps target names to their floors (mm; a
+        recorded floor saves the search, 5-15 min per target on the FEM-shaped device),
+        and a target missing from it gets ``"device"``.
+    n_iter, measure, **kwargs
         Passed to :func:`closed_loop`.
 
     Returns
@@ -313,6 +317,11 @@ def closed_loop_demo(targets: dict[str, ArrayLike], device: Any, forward_model: 
     dict
         Name -> :class:`ClosedLoopResult`.
     """
+    if isinstance(floor, dict):
+        unknown = sorted(set(floor) - set(targets))
+        if unknown:
+            raise ValueError(f"floor names targets that are not given: {', '.join(map(str, unknown))} "
+                             f"(targets: {', '.join(map(str, targets))})")
     factory = callable(device) and not hasattr(device, "apply")
     dev = device() if (factory and sequence) else device
     out: dict[str, ClosedLoopResult] = {}
@@ -322,7 +331,8 @@ def closed_loop_demo(targets: dict[str, ArrayLike], device: Any, forward_model: 
         kwargs.setdefault("identify", True)
     for name, t in targets.items():
         d = device() if (factory and not sequence) else dev
-        r = closed_loop(t, d, forward_model, n_iter, measure=measure, floor=floor,
+        fl = floor.get(name, "device") if isinstance(floor, dict) else floor
+        r = closed_loop(t, d, forward_model, n_iter, measure=measure, floor=fl,
                         estimate=est if sequence else None, **kwargs)
         if sequence:
             est = r.estimate
