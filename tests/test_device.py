@@ -603,3 +603,22 @@ def test_reset_restores_an_injected_stage_without_reset_method():
     assert vd.state.pixel.max() > 0.5
     vd.reset()
     assert vd.electrical is el and np.all(vd.state.pixel == 0.0)
+
+
+def test_run_wire_refuses_a_step_outside_the_actuator_window_and_runs_nothing():
+    """The Python wire API checks the window as the firmware does: 5 V across a pixel never reaches it."""
+    from parmslab.device import DeviceError, VirtualDevice, WireStep
+    dev = VirtualDevice(unit=None, timescale=float("inf"), electrical="ideal", shape="plate")
+    ok = WireStep(relays=(1 << 0) | (1 << 6), gpio=0, codes=(819,) + (None,) * 5, dwell_ms=100, rows=6)
+    hot = WireStep(relays=(1 << 0) | (1 << 6), gpio=0, codes=(4095,) + (None,) * 5, dwell_ms=3000, rows=6)
+    rev = WireStep(relays=(1 << 0) | (1 << 6), gpio=1, codes=(0,) + (None,) * 5, dwell_ms=3000, rows=6)
+    assert abs(ok.pixel_volts()[0, 0] - 1.0) < 1e-3
+    for bad in (hot, rev):
+        with pytest.raises(DeviceError, match=r"wires\[1\] would put 5 V across a pixel.*\[-1, 1\] V") as e:
+            dev.run_wire([ok, bad])
+        assert e.value.code == 5
+    assert dev.state.pixel[0, 0] == 0.0 and dev.state.t == 0.0 and dev.state.steps == 0     # nothing ran, not even the legal step
+    dev.run_wire([ok])
+    assert 0.0 < dev.state.pixel[0, 0] <= 1.0
+    with pytest.raises(TypeError, match=r"wires\[0\] must be a WireStep"):
+        dev.run_wire(["STEP 41 0 4095 - - - - - 3000"])

@@ -263,6 +263,8 @@ class VirtualDevice:
 
     # -------------------------------------------------- execution (wire level)
     def begin_step(self, wire: WireStep) -> None:
+        """Drive ``wire`` (the wire-level hook of the firmware model, which has checked the step
+        against its configured window; :meth:`run_wire` checks the actuator's window itself)."""
         with self._lock:
             self._relays = wire.relays
             self._steps += 1
@@ -283,6 +285,21 @@ class VirtualDevice:
 
     # -------------------------------------------------------- Python API
     def run_wire(self, wires: list[WireStep], progress=None, steps_for_progress=None) -> "RunSummary":
+        """Run wire steps (relay masks, DAC codes, dwell). Every step is checked first: a step that
+        would put a pixel outside the actuator's window [V_MIN, V_MAX] V is refused with
+        :class:`DeviceError` (code 5, as the firmware's ``WINDOW``) and nothing is run."""
+        lo_mv, hi_mv = int(round(V_MIN * 1000)), int(round(V_MAX * 1000))
+        for k, w in enumerate(wires):
+            if not isinstance(w, WireStep):
+                raise TypeError(f"wires[{k}] must be a WireStep, got {type(w).__name__}")
+            if w.rows != self.geometry.rows or len(w.codes) != self.geometry.cols:
+                raise ValueError(f"wires[{k}] is for a {w.rows} x {len(w.codes)} array, the device is "
+                                 f"{self.geometry.rows} x {self.geometry.cols}")
+            if not w.in_window(lo_mv, hi_mv):
+                pv = w.pixel_volts()
+                bad = np.nanmax(np.abs(pv)) if np.isfinite(pv).any() else float("nan")
+                raise DeviceError(f"wires[{k}] would put {bad:.4g} V across a pixel, outside the actuator's "
+                                  f"window [{V_MIN:g}, {V_MAX:g}] V: refused, nothing was run", code=5)
         n = len(wires)
         t0 = time.monotonic()
         try:
