@@ -47,3 +47,30 @@ def real(name: str, value: Any, unit: str = "", lo: float | None = None, hi: flo
             rng = f"finite{u}"
         raise ValueError(f"{name} must be {rng}, got {value!r}")
     return v
+
+
+def real_array(name: str, value: Any, unit: str = "") -> np.ndarray:
+    """``value`` as a float array; TypeError naming the field for anything that is not real
+    numbers (strings, None, ragged lists, complex values, whose imaginary part NumPy would
+    drop with only a warning). Shape and range are the caller's to check.
+
+    Examples
+    --------
+    >>> real_array("V", [[0.5, -1]], "V").dtype
+    dtype('float64')
+    >>> real_array("target", np.zeros(4) + 1j, "mm")
+    Traceback (most recent call last):
+    ...
+    TypeError: target must be real numbers (mm), got complex values
+    """
+    u = f" ({unit})" if unit else ""
+    try:
+        a0 = np.asarray(value)
+    except (TypeError, ValueError):
+        a0 = None
+    if a0 is not None and a0.dtype.kind == "c":
+        raise TypeError(f"{name} must be real numbers{u}, got complex values")
+    try:
+        return np.asarray(value if a0 is None else a0, dtype=float)
+    except (TypeError, ValueError):
+        raise TypeError(f"{name} must be an array of numbers{u}") from None

@@ -316,10 +316,8 @@ class InverseVoltages(np.ndarray):
 
 
 def _target_z(target: ArrayLike, n: int) -> Array:
-    try:
-        t = np.asarray(target, dtype=float)
-    except (TypeError, ValueError):
-        raise TypeError("target must be an array of numbers (mm)") from None
+    from .checks import real_array
+    t = real_array("target", target, "mm")
     if t.shape == (n, n, 3):
         t = t[..., 2]
     elif t.shape == (n * n,):
@@ -1241,6 +1239,11 @@ def _inverse(target, method, forward, inverse_model, models_dir, vmin, vmax, nei
     if not isinstance(method, str) or method.lower() not in _METHODS:
         raise ValueError(f"method must be 'mlp' or 'optimise', got {method!r}")
     method = _METHODS[method.lower()]
+    if isinstance(maxiter, bool) or not isinstance(maxiter, (int, np.integer)) or not 1 <= maxiter <= 100000:
+        raise ValueError(f"maxiter must be an int in 1..100000 (optimiser iterations), got {maxiter!r}")
+    if isinstance(ftol, bool) or not (isinstance(ftol, (int, float, np.integer, np.floating))
+                                      and math.isfinite(ftol) and ftol >= 0):
+        raise ValueError(f"ftol must be a finite tolerance >= 0, got {ftol!r}")
     for name, v in (("vmin", vmin), ("vmax", vmax)):
         if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)):
             raise TypeError(f"{name} must be a number of volts, got {type(v).__name__} {v!r}")

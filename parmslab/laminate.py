@@ -238,7 +238,8 @@ class Laminate:
 
     def natural_curvature(self, V, beta: float = DEFAULT_BETA, mode: str = "plate"):
         """Natural curvature for voltage(s) ``V`` (V), 1/mm: linear in V."""
-        return np.asarray(V, dtype=float) * self.curvature_per_volt(beta, mode)
+        from .checks import real_array
+        return real_array("V", V, "V") * self.curvature_per_volt(beta, mode)
 
     def beta_for_curvature(self, kappa_per_volt: float, mode: str = "plate") -> float:
         """The beta (1/V) that gives ``kappa_per_volt`` (1/mm per V)."""

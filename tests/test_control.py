@@ -154,6 +154,8 @@ def test_inverse_bad_input():
         inverse(np.zeros((10, 10)), "optimise", forward=f)
     with pytest.raises(ValueError, match="NaN"):
         inverse(np.full((20, 20), np.nan), "optimise", forward=f)
+    with pytest.raises(TypeError, match=r"target must be real numbers \(mm\), got complex values"):
+        inverse(np.zeros((20, 20)) + 1j, "optimise", forward=f)
     with pytest.raises(ValueError, match="method"):
         inverse(np.zeros((20, 20)), "gradient", forward=f)
     with pytest.raises(ValueError, match="needs an inverse model"):
@@ -162,6 +164,11 @@ def test_inverse_bad_input():
         inverse(np.zeros((20, 20)), "optimise", forward=f, vmin=1, vmax=-1)
     with pytest.raises(ValueError, match="weights"):
         inverse(np.zeros((20, 20)), "optimise", forward=f, weights=np.zeros((20, 20)))
+    for bad in (0, -1, 2.5, True):
+        with pytest.raises(ValueError, match=r"maxiter must be an int in 1..100000"):
+            inverse(np.zeros((20, 20)), "optimise", forward=f, maxiter=bad)
+    with pytest.raises(ValueError, match="ftol must be a finite tolerance >= 0"):
+        inverse(np.zeros((20, 20)), "optimise", forward=f, ftol=float("nan"))
 
 
 def test_optimise_through_any_model_with_predict():

@@ -110,6 +110,9 @@ def test_bad_input_errors(trained, data):
         trained.predict(np.full((6, 6), 2.0))
     with pytest.raises(TypeError):
         trained.predict("volts")
+    for complex_input in (np.zeros((6, 6)) + 1j, torch.zeros(6, 6, dtype=torch.complex64)):
+        with pytest.raises(TypeError, match="must be real numbers, got complex values"):
+            trained.predict(complex_input)
     with pytest.raises(ValueError, match="same number of samples"):
         ForwardMLP(hidden=(8,)).fit(V[:10], Z[:9], progress=False)
     with pytest.raises(ValueError, match="field"):

@@ -127,12 +127,13 @@ def _grid_arrays(grid) -> tuple[Array, Array]:
         return grid.sampling_grid(20)
     if isinstance(grid, (int, np.integer)) and not isinstance(grid, bool):
         return ArrayGeometry().sampling_grid(int(grid))
+    from ..checks import real_array
     if isinstance(grid, tuple) and len(grid) == 2:
-        X, Y = (np.asarray(a, dtype=float) for a in grid)
+        X, Y = (real_array(f"grid {k}", a, "mm") for k, a in zip("XY", grid))
         if X.shape != Y.shape:
             raise ValueError(f"grid X and Y must have the same shape, got {X.shape} and {Y.shape}")
         return X, Y
-    a = np.asarray(grid, dtype=float)
+    a = real_array("grid", grid, "mm")
     if a.ndim >= 2 and a.shape[-1] in (2, 3):
         return a[..., 0], a[..., 1]
     raise ValueError(f"grid must be (X, Y) arrays or an (..., 2) array of x-y points (mm), got shape {a.shape}")

@@ -529,10 +529,8 @@ class SurrogateMLP:
         """Validate and flatten one sample or a batch; return (B, k) and single flag."""
         if isinstance(X, torch.Tensor):
             X = X.detach().cpu().numpy()
-        try:
-            a = np.asarray(X, dtype=float)
-        except (TypeError, ValueError):
-            raise TypeError(f"{what} must be an array of numbers") from None
+        from ..checks import real_array
+        a = real_array(what, X)
         k = int(np.prod(sample_shape))
         if a.shape == sample_shape or a.shape == (k,):
             single, a = True, a.reshape(1, k)
