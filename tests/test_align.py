@@ -182,6 +182,15 @@ def test_empty_and_malformed_clouds():
         to_grid(np.zeros((10, 2)), G)
     with pytest.raises(TypeError):
         to_grid(object(), G)
+    P = np.random.default_rng(0).uniform(-30, 30, (200, 3))
+    for kw, err, msg in ((dict(yaw=np.nan), ValueError, r"yaw must be a finite angle \(degrees\) or 'auto'"),
+                         (dict(yaw=True), ValueError, "yaw must be"),
+                         (dict(seed="x"), TypeError, "seed must be an int >= 0, a numpy Generator or None"),
+                         (dict(seed=-1), TypeError, "seed must be"),
+                         (dict(magnet_height=-1.0), ValueError, r"magnet_height must be a finite height >= 0 mm"),
+                         (dict(magnet_height=np.inf), ValueError, "magnet_height")):
+        with pytest.raises(err, match=msg):
+            to_grid(P, G, **kw)
 
 
 def test_all_outliers_is_an_error():

@@ -214,6 +214,14 @@ def test_bad_input(plate_model):
         closed_loop(t, dev, plate_model, V0=np.full((6, 6), 2.0))
     with pytest.raises(ValueError, match="damping"):
         dls_step(np.ones((3, 1)), np.ones(3), np.zeros((1, 1)), damping=-1.0)
+    n_applied = len(dev.history)
+    for bad in (float("nan"), float("inf"), 0.0, -1.0, 2.5, True, "1"):
+        with pytest.raises(ValueError, match=r"gain must be a fraction of each correction in \(0, 2\]"):
+            closed_loop(t, dev, plate_model, gain=bad)
+    for bad in (float("nan"), -0.1, None):
+        with pytest.raises(ValueError, match="damping must be a finite number >= 0"):
+            closed_loop(t, dev, plate_model, damping=bad)
+    assert len(dev.history) == n_applied          # refused before anything was applied
 
 
 def test_open_loop_linear_model_is_constrained_least_squares(plate_model):

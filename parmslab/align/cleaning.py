@@ -575,7 +575,16 @@ def clean(cloud: CloudLike, geometry: ArrayGeometry | None = None, *,
     CleanResult
     """
     g = geometry or ArrayGeometry()
+    if not (seed is None or isinstance(seed, np.random.Generator)
+            or (isinstance(seed, (int, np.integer)) and not isinstance(seed, bool) and seed >= 0)):
+        raise TypeError(f"seed must be an int >= 0, a numpy Generator or None, got {type(seed).__name__} {seed!r}")
     rng = np.random.default_rng(seed)
+    if not (isinstance(magnet_height, (int, float, np.integer, np.floating)) and not isinstance(magnet_height, bool)
+            and math.isfinite(magnet_height) and magnet_height >= 0):
+        raise ValueError(f"magnet_height must be a finite height >= 0 mm (0: no magnet search), got {magnet_height!r}")
+    if not (isinstance(yaw, str) or (isinstance(yaw, (int, float, np.integer, np.floating))
+                                     and not isinstance(yaw, bool) and math.isfinite(yaw))):
+        raise ValueError(f"yaw must be a finite angle (degrees) or 'auto', got {yaw!r}")
     if not (isinstance(plane_threshold, (int, float)) and plane_threshold > 0):
         raise ValueError(f"plane_threshold must be > 0 mm, got {plane_threshold!r}")
     if support not in ("auto", "ransac", None):

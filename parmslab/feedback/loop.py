@@ -289,6 +289,11 @@ def closed_loop(target: ArrayLike, device: Any, forward_model: Any, n_iter: int 
         raise ValueError(f"settle must be in [0, 1e6] s, got {settle!r}")
     if not (np.isfinite(vmin) and np.isfinite(vmax) and vmin < vmax):
         raise ValueError(f"need finite vmin < vmax (V), got vmin={vmin!r}, vmax={vmax!r}")
+    if isinstance(gain, bool) or not (isinstance(gain, (int, float, np.integer, np.floating)) and 0 < gain <= 2):
+        raise ValueError(f"gain must be a fraction of each correction in (0, 2], got {gain!r}")
+    if isinstance(damping, bool) or not (isinstance(damping, (int, float, np.integer, np.floating))
+                                         and math.isfinite(damping) and damping >= 0):
+        raise ValueError(f"damping must be a finite number >= 0 (lambda / sigma_max), got {damping!r}")
     if estimate is not None and not isinstance(estimate, UnitEstimate):
         raise TypeError(f"estimate must be a UnitEstimate (e.g. result.estimate), got {type(estimate).__name__}")
     g = getattr(device, "geometry", None) or getattr(forward_model, "geometry", None)
