@@ -87,6 +87,20 @@ def test_bad_arguments():
         generate(2, workers=0)
 
 
+@pytest.mark.parametrize("kw,err,msg", [
+    (dict(seed="a"), ValueError, "seed must be an integer >= 0"), (dict(seed=-1), ValueError, "seed must be"),
+    (dict(beta=float("nan")), ValueError, r"beta must be in \[0, 1\] 1/V"), (dict(h=-1.0), ValueError, "h must be > 0 mm"),
+    (dict(max_chunks=-1), ValueError, "max_chunks must be an integer >= 0"),
+    (dict(geometry="6x6"), TypeError, "geometry must be an ArrayGeometry"),
+    (dict(element="quad"), ValueError, "element must be"), (dict(membrane="x"), ValueError, "membrane must be")])
+def test_a_bad_argument_is_refused_before_anything_is_written(tmp_path, kw, err, msg):
+    """A refused call leaves no directory or manifest behind (a later good call must not find one)."""
+    out = tmp_path / "ds"
+    with pytest.raises(err, match=msg):
+        generate(2, out=out, progress=False, **{"geometry": G, **kw})
+    assert not out.exists()
+
+
 def test_stored_jacobian_matches_fem_differences_and_old_chunks_load_as_nan(tmp_path):
     out = tmp_path / "ds"
     generate(4, seed=2, out=out, chunk=2, geometry=G, progress=False)
