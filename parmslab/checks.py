@@ -74,3 +74,38 @@ def real_array(name: str, value: Any, unit: str = "") -> np.ndarray:
         return np.asarray(value if a0 is None else a0, dtype=float)
     except (TypeError, ValueError):
         raise TypeError(f"{name} must be an array of numbers{u}") from None
+
+
+def cli(prog: str):
+    """Decorator for a command line's ``main(argv) -> int``: bad input ends as argparse's own
+    errors do, one line ``prog: error: message`` on stderr and exit status 2, not a traceback.
+
+    Caught: ValueError and TypeError (the package's input checks, which name the field and
+    its range) and OSError (a missing, unreadable or wrong kind of file). Anything else is a
+    bug or a genuine failure and keeps its traceback; ``PARMSLAB_DEBUG=1`` keeps it for these too.
+
+    Examples
+    --------
+    >>> @cli("python -m demo")
+    ... def main(argv=None):
+    ...     raise ValueError("n must be >= 1, got 0")
+    >>> main([])
+    2
+    """
+    import functools
+    import os
+    import sys
+
+    def wrap(main):
+        @functools.wraps(main)
+        def run(argv=None) -> int:
+            try:
+                return main(argv)
+            except (ValueError, TypeError, OSError) as e:
+                if os.environ.get("PARMSLAB_DEBUG"):
+                    raise
+                msg = " ".join(str(e).split()) or type(e).__name__
+                print(f"{prog}: error: {msg}", file=sys.stderr)
+                return 2
+        return run
+    return wrap

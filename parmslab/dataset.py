@@ -38,6 +38,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from . import __version__
+from .checks import cli
 from .geometry import ArrayGeometry
 from .laminate import DEFAULT_BETA, Laminate
 
@@ -512,6 +513,7 @@ def load(path: str | Path = "data/dataset", jacobians: bool = False) -> Dataset:
 
 
 # ------------------------------------------------------------------------ CLI
+@cli("python -m parmslab.dataset")
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m parmslab.dataset", description=__doc__.split("\n")[0])
     sub = ap.add_subparsers(dest="cmd", required=True)

@@ -63,6 +63,7 @@ import numpy as np
 from .actuator import (ActuatorParams, Segment, Strip, drive, float_, ground, protocol_to_text,
                        simulate, write_csv)
 from .fem.calibrate import FEMStrip, StripTable, fem_strip_table
+from .checks import cli
 from .laminate import Laminate
 
 #: Element size of the bench's FEM strip, mm (the calibration's default is 0.5 mm).
@@ -216,6 +217,7 @@ def make_all(out: str | Path = "data/strip", seed: int = 2024, params: ActuatorP
     return out
 
 
+@cli("python -m parmslab.strip_bench")
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m parmslab.strip_bench", description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", default="data/strip", help="output folder (default data/strip)")

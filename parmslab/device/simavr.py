@@ -17,6 +17,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Optional
 
+from ..checks import cli
+
 FIRMWARE_DIR = Path(__file__).resolve().parents[2] / "firmware"
 TOOLS = ("make", "avr-gcc", "avr-g++", "avr-objcopy", "cc")
 
@@ -205,14 +207,18 @@ class SimulatedMCU:
 __all__ = ["SimulatedMCU", "SimEvent", "build_firmware", "relay_timeline", "FIRMWARE_DIR"]
 
 
+@cli("python -m parmslab.device.simavr")
 def main(argv: Optional[list[str]] = None) -> int:
     """``python -m parmslab.device.simavr [--dacs mixed] [--seconds S]``: run the firmware in
     simavr, print its URL and the pin/DAC events until Ctrl-C (or S seconds)."""
     import argparse
-    ap = argparse.ArgumentParser(description=main.__doc__)
+    ap = argparse.ArgumentParser(prog="python -m parmslab.device.simavr",
+                                 description="Run the firmware in simavr; print its URL and its pin/DAC events.")
     ap.add_argument("--dacs", choices=("mux", "mixed"), default="mux")
     ap.add_argument("--seconds", type=float, default=3600.0, help="stop after this long, s")
     a = ap.parse_args(argv)
+    if not a.seconds > 0:           # NaN too; inf runs until Ctrl-C
+        raise ValueError(f"--seconds must be a time > 0 s, got {a.seconds}")
     with SimulatedMCU(dacs=a.dacs, max_seconds=a.seconds + 5) as mcu:
         print(f"PARMS firmware on a simulated ATmega2560: SerialDevice({mcu.url!r})", flush=True)
         k = 0

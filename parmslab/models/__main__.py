@@ -23,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..checks import cli
 from .mlp import SYMMETRIES
 
 PROVISIONAL_BELOW = 5000
@@ -806,6 +807,7 @@ def cmd_evaluate(args) -> int:
     return 0
 
 
+@cli("python -m parmslab.models")
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m parmslab.models", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
