@@ -31,6 +31,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .align import LinearInterpolator, read_cloud, read_mesh, write_mesh
+from .checks import cli
 from .geometry import ArrayGeometry
 
 Array = NDArray[np.float64]
@@ -98,11 +99,6 @@ class Target:
 # =============================================================================
 # shapes
 # =============================================================================
-def _half(geometry: ArrayGeometry | None) -> float:
-    g = geometry or ArrayGeometry()
-    return min(g.active_size) / 2
-
-
 def dome(height: float = 8.0, geometry: ArrayGeometry | None = None) -> Target:
     """Paraboloid cap, centre up: the active area's corners ``height`` mm below the pin.
 
@@ -112,7 +108,8 @@ def dome(height: float = 8.0, geometry: ArrayGeometry | None = None) -> Target:
         Drop from the pin to the active-area corners, mm (negative: a bowl).
     """
     h = _pos("height", height, signed=True)
-    rd2 = 2 * _half(geometry) ** 2
+    ax, ay = (a / 2 for a in (geometry or ArrayGeometry()).active_size)
+    rd2 = ax * ax + ay * ay              # the corners' squared distance (a rectangle too)
     return Target("dome", lambda x, y: -h * (x * x + y * y) / rd2, f"paraboloid dome, {h:g} mm to the corners")
 
 
@@ -127,11 +124,11 @@ def saddle(height: float = 6.0, angle: float = 0.0, geometry: ArrayGeometry | No
         Rotation of the saddle's axes, degrees.
     """
     h = _pos("height", height, signed=True)
-    a = _half(geometry)
+    ax, ay = (a / 2 for a in (geometry or ArrayGeometry()).active_size)
     c, s = math.cos(math.radians(angle)), math.sin(math.radians(angle))
-    t = np.linspace(-a, a, 201)        # |u^2 - v^2| peaks on the active area's boundary
-    bx = np.r_[t, t, np.full_like(t, -a), np.full_like(t, a)]
-    by = np.r_[np.full_like(t, -a), np.full_like(t, a), t, t]
+    tx, ty = np.linspace(-ax, ax, 201), np.linspace(-ay, ay, 201)   # |u^2 - v^2| peaks on the boundary
+    bx = np.r_[tx, tx, np.full_like(ty, -ax), np.full_like(ty, ax)]
+    by = np.r_[np.full_like(tx, -ay), np.full_like(tx, ay), ty, ty]
     peak = float(np.max(np.abs((c * bx + s * by) ** 2 - (-s * bx + c * by) ** 2)))
 
     def f(x, y):
@@ -259,6 +256,8 @@ def strokes(points: Sequence[Sequence[tuple[float, float]]], height: float = 6.0
     lines = [np.asarray(p, float) for p in points]
     if not lines or any(p.ndim != 2 or p.shape[1] != 2 or len(p) < 1 for p in lines):
         raise ValueError("points must be a non-empty sequence of polylines of (x, y) vertices in mm")
+    if not all(np.all(np.isfinite(p)) and np.all(np.abs(p) <= 1000.0) for p in lines):
+        raise ValueError("points: every vertex must be finite and within +-1000 mm of the sheet's centre")
     tree = cKDTree(np.vstack([_polyline([tuple(v) for v in p]) for p in lines]))
 
     def f(x, y):
@@ -428,6 +427,18 @@ def _grid_triangles(ny: int, nx: int) -> NDArray[np.int64]:
     return np.concatenate([np.column_stack([a, b, d]), np.column_stack([a, d, c])])
 
 
+def _stl_grid(g: ArrayGeometry, spacing: float) -> tuple[Array, Array]:
+    """The x and y vertex lines of a target's STL over the whole sample, mm (at most 4e6 vertices)."""
+    sp = _pos("spacing", spacing)
+    hx, hy = g.half_extent
+    nx, ny = (max(2, int(round(min(2 * e / sp, 1e7)))) + 1 for e in (hx, hy))
+    if nx * ny > 4_000_000:
+        need = math.sqrt(4 * hx * hy / 4_000_000)
+        raise ValueError(f"spacing must be >= {need:.3g} mm for this {2 * hx:g} x {2 * hy:g} mm sample "
+                         f"(at most 4e6 vertices), got {spacing!r}")
+    return np.linspace(-hx, hx, nx), np.linspace(-hy, hy, ny)
+
+
 def write_stl(target: Target | HeightFunction, path: str | Path, geometry: ArrayGeometry | None = None,
               spacing: float = 1.5) -> Path:
     """Write a target as a binary STL: a height field over the whole sample.
@@ -444,10 +455,7 @@ def write_stl(target: Target | HeightFunction, path: str | Path, geometry: Array
         Vertex spacing, mm (> 0).
     """
     g = geometry or ArrayGeometry()
-    sp = _pos("spacing", spacing)
-    hx, hy = g.half_extent
-    xs = np.linspace(-hx, hx, max(2, int(round(2 * hx / sp))) + 1)
-    ys = np.linspace(-hy, hy, max(2, int(round(2 * hy / sp))) + 1)
+    xs, ys = _stl_grid(g, spacing)
     X, Y = np.meshgrid(xs, ys)
     t = target if isinstance(target, Target) else Target("target", target)
     Z = np.asarray(t(X, Y), dtype=float)
@@ -468,7 +476,7 @@ def read_stl(path: str | Path) -> Target:
     v, _ = read_mesh(path)
     xy, inv = np.unique(np.round(v[:, :2], 6), axis=0, return_inverse=True)
     if len(xy) != len(v):
-        zr = np.zeros(len(xy))
+        zr = np.full(len(xy), -np.inf)
         np.maximum.at(zr, inv.ravel(), v[:, 2])
         zl = np.full(len(xy), np.inf)
         np.minimum.at(zl, inv.ravel(), v[:, 2])
@@ -509,6 +517,7 @@ def write_all(out: str | Path = "data/targets", geometry: ArrayGeometry | None =
               spacing: float = 1.5) -> list[Path]:
     """Write every target of :func:`all_targets` as STL plus a README to ``out``."""
     g = geometry or ArrayGeometry()
+    _stl_grid(g, spacing)                 # checked before the folder is made
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     paths = []
@@ -541,6 +550,7 @@ def load_all(folder: str | Path = "data/targets", geometry: ArrayGeometry | None
     return {p.stem: sample(p, geometry, n) for p in files}
 
 
+@cli("python -m parmslab.targets")
 def main(argv: Sequence[str] | None = None) -> int:
     """CLI: ``python -m parmslab.targets [--out DIR] [--spacing MM]``."""
     ap = argparse.ArgumentParser(prog="python -m parmslab.targets",

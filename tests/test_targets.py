@@ -142,3 +142,39 @@ def test_target_grid_takes_n_first_as_a_solution_grid_does():
     assert d.grid(20).shape == (20, 20) and np.array_equal(d.grid(7), d.grid(ArrayGeometry(), 7))
     with pytest.raises(TypeError, match="geometry must be an ArrayGeometry"):
         d.grid("6x6")
+
+
+def test_a_height_field_below_zero_reads_back_with_merged_vertices(tmp_path):
+    """Exporters repeat shared vertices a few 1e-7 mm apart: merging them must keep negative heights."""
+    from parmslab.align import write_mesh
+    xs = np.linspace(-33, 33, 12)
+    P = np.array([(x, y, -3.0 + 0.05 * x) for y in xs for x in xs])     # below zero everywhere
+    k = np.arange(len(P)).reshape(12, 12)
+    a, b, c, d = k[:-1, :-1].ravel(), k[:-1, 1:].ravel(), k[1:, :-1].ravel(), k[1:, 1:].ravel()
+    tris = np.concatenate([np.column_stack([a, b, d]), np.column_stack([a, d, c])])
+    V = P[tris].reshape(-1, 3)                                   # one vertex per corner, unshared
+    V[:, 0] += np.random.default_rng(0).uniform(-2e-7, 2e-7, len(V))
+    p = tmp_path / "low.stl"
+    write_mesh(p, V, np.arange(len(V)).reshape(-1, 3))
+    assert np.allclose(T.read_stl(p)(X, Y), 0.05 * X, atol=1e-5)          # z = 0 at the pin
+
+
+@pytest.mark.parametrize("rows,cols", [(2, 3), (3, 5), (6, 6)])
+def test_dome_and_saddle_keep_their_stated_heights_on_rectangular_arrays(rows, cols):
+    g = ArrayGeometry(rows=rows, cols=cols)
+    hx, hy = (a / 2 for a in g.active_size)
+    Xa, Ya = np.meshgrid(np.linspace(-hx, hx, 301), np.linspace(-hy, hy, 301))
+    assert T.dome(8.0, g)(hx, hy) == pytest.approx(-8.0)          # the active area's corners
+    for angle in (0.0, 30.0, 45.0):
+        assert np.abs(T.saddle(6.0, angle, g)(Xa, Ya)).max() == pytest.approx(6.0, rel=1e-3)
+
+
+def test_stl_spacing_and_stroke_extent_are_bounded(tmp_path):
+    with pytest.raises(ValueError, match=r"spacing must be >= 0.033 mm .* \(at most 4e6 vertices\)"):
+        T.write_stl(T.dome(), tmp_path / "d.stl", G, spacing=1e-3)
+    with pytest.raises(ValueError, match="spacing must be >="):
+        T.write_all(tmp_path / "none", G, spacing=1e-6)
+    assert not (tmp_path / "none").exists()                     # refused before the folder was made
+    for bad in ([[(0, 0), (1e9, 0)]], [[(0, 0), (np.nan, 1)]]):
+        with pytest.raises(ValueError, match=r"every vertex must be finite and within \+-1000 mm"):
+            T.strokes(bad)
