@@ -168,7 +168,13 @@ def make_all(out: str | Path = "data/strip", seed: int = 2024, params: ActuatorP
     ``strip`` defaults to :func:`bench_strip` (one FEM continuation, about a minute;
     ``response`` reads a ``fem_strip_response.csv`` written by an earlier run instead).
     """
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ValueError(f"seed must be an integer >= 0, got {seed!r}")
+    if response is not None and not Path(response).is_file():
+        raise FileNotFoundError(f"response: no file {response}")
     out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise FileExistsError(f"out: {out} is a file, not a folder")
     out.mkdir(parents=True, exist_ok=True)
     params = params or ActuatorParams()
     strip = strip or bench_strip(params, response=response)

@@ -59,6 +59,9 @@ def _load(args):
         tr, te = np.flatnonzero(~data.test), np.flatnonzero(data.test)
         data.provenance["split"] = "the dataset's own test flag"
         return data, tr, te
+    if N < 6:
+        raise ValueError(f"{', '.join(map(str, args.data))}: only {N} samples; training needs at least 6 "
+                         f"(4 to train, 2 to test)")
     n_test = args.n_test if args.n_test is not None else min(1000, max(2, N // 5))
     if n_test < 2 or n_test > N - 4:
         raise SystemExit(f"--n-test must be in [2, {N - 4}] for {N} samples (R2 needs 2 test samples, "
@@ -81,6 +84,9 @@ def cmd_train(args) -> int:
     prov = {**data.provenance, "n_test": int(len(te))}
     provisional = len(tr) < PROVISIONAL_BELOW
     src = args.source
+    if src == "FEM" and any("STAND-IN" in str(f.get("attrs", {}).get("solver", "")).upper()
+                            for f in data.provenance.get("files", [])):
+        src = "stand-in (NOT FEM)"         # the files say what made them, whatever --source says
     note = (f"PROVISIONAL: trained on {len(tr)} {src} samples" + (f" (< {PROVISIONAL_BELOW})" if src == "FEM" else "")
             if provisional or src != "FEM" else f"trained on {len(tr)} FEM samples")
     provisional = provisional or src != "FEM"
@@ -542,6 +548,8 @@ def cmd_standin(args) -> int:
     from ..device import PlateShape
     from ..geometry import ArrayGeometry
 
+    if args.n < 1:
+        raise ValueError(f"--n must be >= 1 samples, got {args.n}")
     g = ArrayGeometry()
     X, Y = g.sampling_grid(20)
     ps = PlateShape(m=args.m)
