@@ -547,3 +547,30 @@ def test_surface_view_renders_from_other_threads():
     assert out[0] != ref
     for v in views:
         v.close()
+
+
+def test_panels_work_on_another_geometry_and_keep_the_actuator_window():
+    """A 2 x 3 array: the lab falls back to the plate (no shipped model for it) and opens a 2 x 3
+    virtual device; the slider window cannot leave +-1 V, a NaN slider value is not taken, and a
+    device of another shape is refused when the link opens it."""
+    import warnings
+    from parmslab.device import VirtualDevice
+    from parmslab.widgets import VoltagePanel
+    from parmslab.widgets.link import DeviceLink
+    g = ArrayGeometry(rows=2, cols=3)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)          # "... uses the linear-plate stand-in"
+        p = VoltagePanel(geometry=g, view="none")
+    p.set_pixel(1, 2, 0.4)
+    p.sliders[1][2].value = float("nan")
+    assert p.V[1, 2] == pytest.approx(0.4) and p.sliders[1][2].value == pytest.approx(0.4)
+    assert p.link.open().geometry.shape == (2, 3)
+    for lo, hi in ((-3.0, 3.0), (-1.0, 1.5), (-2.0, 0.5)):
+        with pytest.raises(ValueError, match=r"must lie within the actuator's window \[-1, 1\] V"):
+            VoltagePanel(vmin=lo, vmax=hi, view="none", predictor=p.predictor)
+    link = DeviceLink(lambda url: VirtualDevice(unit=None, timescale=float("inf"), shape="plate"), geometry=g)
+    with pytest.raises(ValueError, match="is a 6 x 6 array, the panel's geometry is 2 x 3"):
+        link.open()
+    for kw, msg in ((dict(url=None), "device url"), (dict(n=-1), "n must be an int in 2..200")):
+        with pytest.raises(ValueError, match=msg):
+            DeviceLink(**kw)

@@ -94,10 +94,11 @@ class PlatePredictor:
 
 
 def lab_predictor(geometry: Optional[ArrayGeometry] = None, n: int = 20):
-    """The panels' default forward model: the shipped MLP, or :class:`PlatePredictor` (with a warning)."""
+    """The panels' default forward model: the shipped MLP, or :class:`PlatePredictor` (with a warning)
+    when there is none, or none for this geometry and grid."""
     try:
         return default_predictor(geometry, n)
-    except FileNotFoundError as e:
+    except (FileNotFoundError, ValueError) as e:     # ValueError: a model of another geometry or grid
         import warnings
         warnings.warn(f"{e}; the lab uses the linear-plate stand-in (PlatePredictor) meanwhile", stacklevel=2)
         return PlatePredictor(geometry, n)
@@ -125,11 +126,13 @@ def default_inverse(target: Surface, method: str = "optimise"):
     return inverse(target, method=method)
 
 
-def default_device_factory(url: str = DEFAULT_URL):
+def default_device_factory(url: str = DEFAULT_URL, geometry: Optional[ArrayGeometry] = None):
     """Open a device: ``"virtual"`` -> a :class:`parmslab.device.VirtualDevice`, else ``SerialDevice(url)``.
 
     Parameters
     ----------
+    geometry : ArrayGeometry, optional
+        The array of the virtual device (default the paper's 6 x 6).
     url : str
         ``"virtual"`` (unit 1, time scaled by ``VIRTUAL_TIMESCALE``; its shape stage
         is the FEM, or under ``PARMSLAB_FAST=1`` the device's fast linear plate), a
@@ -144,7 +147,8 @@ def default_device_factory(url: str = DEFAULT_URL):
     from .. import FAST
     from .. import device as _dev
     if url == "virtual":
-        return _dev.VirtualDevice(unit=1, timescale=VIRTUAL_TIMESCALE, shape="plate" if FAST else "auto")
+        return _dev.VirtualDevice(geometry=geometry, unit=1, timescale=VIRTUAL_TIMESCALE,
+                                  shape="plate" if FAST else "auto")
     return _dev.SerialDevice(url)
 
 

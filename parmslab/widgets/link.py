@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import math
 import threading
 import time
@@ -90,14 +91,20 @@ class DeviceLink:
     def __init__(self, factory: Optional[Callable[[str], Any]] = None, url: str = DEFAULT_URL,
                  measure: Optional[Callable[[Any], Any]] = None, geometry: Optional[ArrayGeometry] = None,
                  n: int = 20, dwell: float = 3.0) -> None:
-        self.factory = factory or default_device_factory
-        self.measure = measure or default_measure
         self.geometry = geometry or ArrayGeometry()
+        if not isinstance(self.geometry, ArrayGeometry):
+            raise TypeError(f"geometry must be an ArrayGeometry, got {type(geometry).__name__}")
+        self.factory = factory or functools.partial(default_device_factory, geometry=self.geometry)
+        self.measure = measure or default_measure
+        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or not 2 <= n <= 200:
+            raise ValueError(f"n must be an int in 2..200 (grid points per side), got {n!r}")
+        if not isinstance(url, str) or not url.strip():
+            raise ValueError(f"device url must be a non-empty string, got {url!r}")
         self.n = int(n)
         if not (isinstance(dwell, (int, float)) and math.isfinite(dwell) and dwell > 0):
             raise ValueError(f"dwell must be finite and > 0 s, got {dwell!r}")
         self.dwell = float(dwell)
-        self._url = url
+        self._url = url.strip()
         self.device = None
         self.frames = 0
         self.last: Optional[FrameResult] = None
@@ -119,7 +126,14 @@ class DeviceLink:
     def open(self):
         """The open device (opened now if needed)."""
         if self.device is None:
-            self.device = self.factory(self._url)
+            dev = self.factory(self._url)
+            shape = getattr(getattr(dev, "geometry", None), "shape", None)
+            if shape is not None and tuple(shape) != self.geometry.shape:
+                if hasattr(dev, "close"):
+                    dev.close()
+                raise ValueError(f"the device at {self._url!r} is a {shape[0]} x {shape[1]} array, the panel's "
+                                 f"geometry is {self.geometry.rows} x {self.geometry.cols}")
+            self.device = dev
         return self.device
 
     @_locked

@@ -10,6 +10,7 @@ from typing import Any, Optional
 import numpy as np
 from numpy.typing import ArrayLike
 
+from ..actuator import V_MAX, V_MIN
 from ..geometry import ArrayGeometry
 from ..plot.widgets import SurfaceView
 from .common import DEFAULT_URL, Surface, Voltages, _digest, _FramePanel, _html_status, _ImagePane, _locked
@@ -79,6 +80,9 @@ class VoltagePanel(_FramePanel):
         self._lock = threading.RLock()
         self.geometry = g = geometry or ArrayGeometry()
         self.vmin, self.vmax = _check_window(vmin, vmax)
+        if self.vmin < V_MIN or self.vmax > V_MAX:
+            raise ValueError(f"the slider window [{vmin!r}, {vmax!r}] V must lie within the actuator's window "
+                             f"[{V_MIN:g}, {V_MAX:g}] V")
         self.neighbour_limit = _check_limit(neighbour_limit)
         if not (isinstance(step, (int, float)) and math.isfinite(step) and 0 < step <= self.vmax - self.vmin):
             raise ValueError(f"step must be in (0, {self.vmax - self.vmin}] V, got {step!r}")
@@ -159,7 +163,15 @@ class VoltagePanel(_FramePanel):
             with self._lock:
                 if self._syncing:
                     return
-                self._V[i, j] = float(change["new"])
+                v = float(change["new"])
+                if not math.isfinite(v):        # ipywidgets' clamping lets NaN through: keep the old value
+                    self._syncing = True
+                    try:
+                        self.sliders[i][j].value = float(self._V[i, j])
+                    finally:
+                        self._syncing = False
+                    return
+                self._V[i, j] = v
                 self._refresh((i, j))
         return cb
 
