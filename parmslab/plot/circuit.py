@@ -28,6 +28,9 @@ def plot_voltage_maps(target, achieved, title: str = "", axes=None):
     """Target, achieved and |error| heat maps of pixel voltages (V), rows along y (origin lower)."""
     target = np.asarray(target, float)
     achieved = np.asarray(achieved, float)
+    if target.ndim != 2 or achieved.shape != target.shape:
+        raise ValueError(f"target and achieved must be (rows, cols) voltage maps of one shape, got "
+                         f"{target.shape} and {achieved.shape}")
     if axes is None:
         fig, axes = plt.subplots(1, 3, figsize=(9, 3))
     else:
@@ -35,7 +38,8 @@ def plot_voltage_maps(target, achieved, title: str = "", axes=None):
     _heat(axes[0], target, "target (V)")
     _heat(axes[1], achieved, "achieved (V)")
     err = np.abs(achieved - target)
-    im = _heat(axes[2], err, f"|error| (V), mean {100 * err.mean():.1f} %", vmax=max(0.2, float(err.max())),
+    im = _heat(axes[2], err, f"|error| (V), mean {100 * np.nanmean(err):.1f} %",
+               vmax=max(0.2, float(np.nanmax(err))) if np.isfinite(err).any() else 0.2,
                cmap="magma_r", fmt="{:.2f}")
     fig.colorbar(im, ax=axes[2], fraction=0.046)
     if title:

@@ -17,8 +17,12 @@ def _ax3d(ax=None):
 
 
 def plot_sheet(sol, ax=None, n: int = 20, title: str | None = None):
-    """Deformed sheet (mm) as a surface coloured by z, from a SheetSolution (or a (n, n, 3) grid + geometry)."""
+    """Deformed sheet (mm) as a surface coloured by z, from a :class:`~parmslab.fem.SheetSolution`
+    (its mesh nodes; ``n`` is not used and kept for compatibility)."""
     import matplotlib.pyplot as plt
+    if not (hasattr(sol, "mesh") and hasattr(sol, "deformed")):
+        raise TypeError(f"sol must be a SheetSolution (solve_sheet's result), got {type(sol).__name__}; "
+                        "for a (n, n) grid of heights use plot_heights")
     ax = _ax3d(ax)
     m = sol.mesh
     nx, ny = len(m.xs), len(m.ys)

@@ -78,12 +78,18 @@ def plot_surface_comparison(reference, predicted, geometry=None, titles=("FEM", 
     """Reference z, predicted z and their difference on the sampling grid (mm, origin lower)."""
     from ..geometry import ArrayGeometry
     g = geometry or ArrayGeometry()
-    reference, predicted = np.asarray(reference), np.asarray(predicted)
+    reference, predicted = np.asarray(reference, float), np.asarray(predicted, float)
+    if reference.ndim != 2 or predicted.shape != reference.shape:
+        raise ValueError(f"reference and predicted must be (n, n) z grids of one shape, got "
+                         f"{reference.shape} and {predicted.shape}")
+    both = np.concatenate([reference.ravel(), predicted.ravel()])
+    if not np.isfinite(both).any():
+        raise ValueError("reference and predicted have no finite heights to plot")
     if axes is None:
         _, a = _fig(1, 3, figsize=(10, 3.2))
         axes = a[0]
     ext = _grid_extent(g)
-    lo, hi = float(min(reference.min(), predicted.min())), float(max(reference.max(), predicted.max()))
+    lo, hi = float(np.nanmin(both)), float(np.nanmax(both))     # NaN: grid points without data
     for ax, z, t in zip(axes[:2], (reference, predicted), titles[:2]):
         im = ax.imshow(z, origin="lower", extent=ext, vmin=lo, vmax=hi, cmap="viridis")
         ax.set_title(t)
@@ -91,9 +97,11 @@ def plot_surface_comparison(reference, predicted, geometry=None, titles=("FEM", 
     axes[0].set_ylabel("y [mm]")
     ax.figure.colorbar(im, ax=list(axes[:2]), label="z [mm]", shrink=0.85)
     err = predicted - reference
-    e = float(np.abs(err).max()) or 1.0
+    e = (float(np.nanmax(np.abs(err))) if np.isfinite(err).any() else 0.0) or 1.0
     im = axes[2].imshow(err, origin="lower", extent=ext, vmin=-e, vmax=e, cmap="RdBu_r")
-    axes[2].set_title(f"{titles[2]} (RMSE {np.sqrt(np.mean(err ** 2)):.3f} mm)")
+    ok = np.isfinite(err)
+    rmse = f"RMSE {np.sqrt(np.mean(err[ok] ** 2)):.3f} mm" if ok.any() else "no common data"
+    axes[2].set_title(f"{titles[2]} ({rmse}" + (f", {int((~ok).sum())} points without data)" if (~ok).any() else ")"))
     axes[2].set_xlabel("x [mm]")
     axes[2].figure.colorbar(im, ax=axes[2], label="dz [mm]", shrink=0.85)
     return axes
