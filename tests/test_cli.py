@@ -27,6 +27,8 @@ def _run(args, cwd):
     (["parmslab.strip_bench", "--response", "missing.csv", "--out", "OUT"], "response: no file missing.csv"),
     (["parmslab.models", "standin", "--n", "0", "--out", "OUT"], "--n must be >= 1 samples"),
     (["parmslab.models", "evaluate", "--data", "OUT", "--models", "OUT"], "error:"),
+    (["parmslab.models", "spread", "--samples", "-1", "--out", "OUT"], "--samples must be >= 1, got -1"),
+    (["parmslab.models", "spread", "--eps", "nan", "--out", "OUT"], "--eps must be a finite voltage step > 0 V"),
     (["parmslab.device.simavr", "--seconds", "-1"], "--seconds must be a time > 0 s"),
 ])
 def test_bad_input_is_one_line_and_exit_status_2_and_writes_nothing(tmp_path, args, msg):

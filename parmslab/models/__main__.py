@@ -478,6 +478,11 @@ def cmd_spread(args) -> int:
     from ..geometry import ArrayGeometry
     from .study import perturbation_spread
 
+    for k, v in (("--samples", args.samples), ("--count", args.count)):
+        if v < 1:
+            raise ValueError(f"{k} must be >= 1, got {v}")
+    if not (np.isfinite(args.eps) and args.eps > 0):
+        raise ValueError(f"--eps must be a finite voltage step > 0 V, got {args.eps}")
     torch.set_num_threads(max(1, args.threads))
     g = ArrayGeometry()
     rng = np.random.default_rng(args.seed)
