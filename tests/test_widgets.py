@@ -574,3 +574,16 @@ def test_panels_work_on_another_geometry_and_keep_the_actuator_window():
     for kw, msg in ((dict(url=None), "device url"), (dict(n=-1), "n must be an int in 2..200")):
         with pytest.raises(ValueError, match=msg):
             DeviceLink(**kw)
+
+
+def test_sketch_refuses_an_inverse_that_answers_outside_the_window(forward):
+    """Round-off beyond +-1 V is clipped; an inverse answering 5 V is an error, not a clipped success."""
+    from parmslab.widgets import TargetSketch
+    for volts, ok in ((1.0 + 1e-9, True), (5.0, False)):
+        s = TargetSketch(G, predictor=forward, inverse=lambda t, m, v=volts: np.full(G.shape, v), view="none")
+        s.choose("dome")
+        if ok:
+            assert s.solve("optimise").V.max() == 1.0
+        else:
+            with pytest.raises(ValueError, match=r"outside the actuator window \[-1, 1\] V \(max \|V\| = 5 V\)"):
+                s.solve("optimise")

@@ -355,6 +355,9 @@ class TargetSketch(_FramePanel):
         t0 = time.perf_counter()
         out = self._inverse(self.target.copy(), m)
         V = np.asarray(getattr(out, "V", out), dtype=float).reshape(self.geometry.shape)
+        if np.any(np.abs(V) > 1.0 + 1e-6):          # round-off is clipped; anything more is the inverse's fault
+            raise ValueError(f"the inverse ({m}) returned voltages outside the actuator window [-1, 1] V "
+                             f"(max |V| = {float(np.nanmax(np.abs(V))):.4g} V): refused")
         V = self.geometry.check_voltages(np.clip(V, -1.0, 1.0))
         reach = np.asarray(self._predict(V), dtype=float).reshape(self.n, self.n)
         err = reach - self.target
