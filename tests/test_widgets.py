@@ -587,3 +587,13 @@ def test_sketch_refuses_an_inverse_that_answers_outside_the_window(forward):
         else:
             with pytest.raises(ValueError, match=r"outside the actuator window \[-1, 1\] V \(max \|V\| = 5 V\)"):
                 s.solve("optimise")
+
+
+def test_a_sequence_that_raises_mid_way_keeps_the_frames_it_sent(sketch):
+    sketch.choose("dome")
+    good = sketch.target.copy()
+    bad = np.full_like(good, np.nan)
+    before = len(sketch.history)
+    with pytest.raises(ValueError):
+        sketch.play_sequence([("one", good), ("two", bad)])
+    assert len(sketch.history) == before + 1 and sketch.history[-1][0] == "one"

@@ -439,15 +439,17 @@ class TargetSketch(_FramePanel):
         if not seq:
             raise ValueError("the sequence is empty: add targets first (Add to sequence)")
         out = []
-        for k, (name, z) in enumerate(seq):
-            self.set_target(z, name=name)
-            oc = self.solve(method)
-            fr = self.actuate()
-            out.append((name, oc, fr))
-            self.seq_label.value = f"playing {k + 1}/{len(seq)}: {html.escape(name)}"
-            if not fr.ok and stop_on_error:
-                break
-        self.history.extend(out)
+        try:
+            for k, (name, z) in enumerate(seq):
+                self.set_target(z, name=name)
+                oc = self.solve(method)
+                fr = self.actuate()
+                out.append((name, oc, fr))
+                self.seq_label.value = f"playing {k + 1}/{len(seq)}: {html.escape(name)}"
+                if not fr.ok and stop_on_error:
+                    break
+        finally:
+            self.history.extend(out)      # the frames already sent stay on record when a step raises
         done = sum(fr.ok for _, _, fr in out)
         self.seq_label.value = f"sequence played: {done}/{len(seq)} frames"
         return out
