@@ -49,6 +49,26 @@ def real(name: str, value: Any, unit: str = "", lo: float | None = None, hi: flo
     return v
 
 
+def integer(name: str, value: Any, lo: int, *, none: bool = False) -> int | None:
+    """``value`` as an int >= ``lo`` (None passes with ``none``); ValueError naming the field
+    for bools, floats, strings and smaller values.
+
+    Examples
+    --------
+    >>> integer("chunk", np.int64(10), 1)
+    10
+    >>> integer("seed", -1, 0)
+    Traceback (most recent call last):
+    ...
+    ValueError: seed must be an integer >= 0, got -1
+    """
+    if none and value is None:
+        return None
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)) or value < lo:
+        raise ValueError(f"{name} must be an integer >= {lo}{' or None' if none else ''}, got {value!r}")
+    return int(value)
+
+
 def real_array(name: str, value: Any, unit: str = "") -> np.ndarray:
     """``value`` as a float array; TypeError naming the field for anything that is not real
     numbers (strings, None, ragged lists, complex values, whose imaginary part NumPy would

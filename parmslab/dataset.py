@@ -38,7 +38,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from . import __version__
-from .checks import cli
+from .checks import cli, integer, real
 from .geometry import ArrayGeometry
 from .laminate import DEFAULT_BETA, Laminate
 
@@ -336,26 +336,19 @@ def generate(n_samples: int, sampler: str = "paper", seed: int = 0, workers: int
     -------
     Path of the dataset directory.
     """
-    if isinstance(n_samples, bool) or not isinstance(n_samples, (int, np.integer)) or n_samples < 1:
-        raise ValueError(f"n_samples must be an integer >= 1, got {n_samples!r}")
+    integer("n_samples", n_samples, 1)
     if sampler not in SAMPLERS:
         raise ValueError(f"sampler must be one of {SAMPLERS}, got {sampler!r}")
-    if isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or workers < 1:
-        raise ValueError(f"workers must be an integer >= 1, got {workers!r}")
-    if isinstance(chunk, bool) or not isinstance(chunk, (int, np.integer)) or chunk < 1:
-        raise ValueError(f"chunk must be an integer >= 1, got {chunk!r}")
+    integer("workers", workers, 1)
+    integer("chunk", chunk, 1)
     # every argument is checked before anything is written (a bad one must not leave a manifest)
-    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-        raise ValueError(f"seed must be an integer >= 0, got {seed!r}")
+    integer("seed", seed, 0)
     if not isinstance(geometry, ArrayGeometry):
         raise TypeError(f"geometry must be an ArrayGeometry, got {type(geometry).__name__} {geometry!r}")
-    from .checks import real
     beta = real("beta", beta, "1/V", 0.0, 1.0)
     if h is not None:
         h = real("h", h, "mm", 0.0, lo_open=True)
-    if max_chunks is not None and (isinstance(max_chunks, bool) or not isinstance(max_chunks, (int, np.integer))
-                                   or max_chunks < 0):
-        raise ValueError(f"max_chunks must be an integer >= 0 or None, got {max_chunks!r}")
+    integer("max_chunks", max_chunks, 0, none=True)
     out = Path(out)
     spec = DatasetSpec(int(n_samples), sampler, int(seed), int(chunk), 20, geometry, float(beta), h,
                        element=element, membrane=membrane)

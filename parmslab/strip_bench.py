@@ -63,7 +63,7 @@ import numpy as np
 from .actuator import (ActuatorParams, Segment, Strip, drive, float_, ground, protocol_to_text,
                        simulate, write_csv)
 from .fem.calibrate import FEMStrip, StripTable, fem_strip_table
-from .checks import cli
+from .checks import cli, integer
 from .laminate import Laminate
 
 #: Element size of the bench's FEM strip, mm (the calibration's default is 0.5 mm).
@@ -168,8 +168,7 @@ def make_all(out: str | Path = "data/strip", seed: int = 2024, params: ActuatorP
     ``strip`` defaults to :func:`bench_strip` (one FEM continuation, about a minute;
     ``response`` reads a ``fem_strip_response.csv`` written by an earlier run instead).
     """
-    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-        raise ValueError(f"seed must be an integer >= 0, got {seed!r}")
+    integer("seed", seed, 0)
     if response is not None and not Path(response).is_file():
         raise FileNotFoundError(f"response: no file {response}")
     out = Path(out)
