@@ -23,6 +23,8 @@ $(STAMP): pyproject.toml
 	# torch first, pinned, so that nothing later resolves a different (CUDA) build
 	$(BIN)/python -m pip install --quiet torch==2.13.0
 	$(BIN)/python -m pip install --quiet -e '.[test]'
+	# on AMD CPUs let MKL's PARDISO use the CPU's AVX2 kernels (needs a C compiler; skipped without)
+	$(BIN)/python -m parmslab.fem.mkl --build
 	touch $(STAMP)
 
 setup: $(STAMP)
@@ -39,6 +41,7 @@ lab: setup
 	$(BIN)/jupyter lab --notebook-dir=notebooks --ip=127.0.0.1 --port=$(PORT) --no-browser $(ROOT_FLAG)
 
 test: setup system-deps
+	@$(BIN)/python -m parmslab.fem.mkl --build
 	PARMSLAB_FAST=1 MPLBACKEND=Agg $(BIN)/python -m pytest tests parmslab notebooks \
 	  --doctest-modules --nbval-lax --timeout=900 -p no:cacheprovider; \
 	rc=$$?; if [ $$rc -eq 5 ]; then echo "pytest: no tests collected (exit 5), treated as success"; rc=0; fi; exit $$rc

@@ -67,6 +67,64 @@ def _backends(m, V) -> list[str]:
             rows.append(f"| {name}, {t_} thread{'s' if t_ > 1 else ''} | {tf * 1e3:.0f} | "
                         f"{(time.perf_counter() - t) / 5 * 1e3:.1f} |")
     linalg.set_threads(None)
+    return rows + _mkl_kernels_rows(nt)
+
+
+_KERNEL_PROBE = r"""
+import json, sys, time, numpy as np
+from parmslab.fem import linalg, mkl_dispatch
+from parmslab.fem.sheet import sheet_model
+from parmslab.dataset import sample_voltages
+from parmslab import ArrayGeometry
+g = ArrayGeometry(); m = sheet_model(g, 1.5); sh = m.shell
+_, _, K = sh.gradient_hessian(sh.reference(), m.natural_curvature(sample_voltages(1, "paper", 123, g)[0], 0.0118))
+out = {}
+for t in sorted({1, int(sys.argv[1])}):
+    linalg.set_threads(t)
+    f = linalg.Factoriser(backend="pardiso")
+    f.factor(K)
+    ts = []
+    for _ in range(15):
+        t0 = time.perf_counter(); f.factor(K); ts.append(time.perf_counter() - t0)
+    out[t] = [float(np.median(ts)), float(min(ts))]
+print(json.dumps({"kernels": mkl_dispatch.kernels(), "status": mkl_dispatch.status()["reason"], "times": out}))
+"""
+
+
+def _mkl_kernels_rows(nt: int) -> list[str]:
+    """PARDISO's factorisation with MKL's kernels for this CPU against its generic ones
+    (``parmslab.fem.mkl_dispatch``), in alternating fresh processes (MKL picks its kernels once)."""
+    import json
+    import subprocess
+    import sys
+
+    from parmslab.fem import linalg, mkl_dispatch
+
+    if not linalg.HAVE_PARDISO or mkl_dispatch.wanted() is not None or mkl_dispatch.library_path() is None:
+        s = mkl_dispatch.status()
+        return ["", f"MKL kernels: {s['kernels']} (dispatch library: {mkl_dispatch.wanted() or s['reason']})."]
+    runs: dict[str, list] = {"1": [], "0": []}
+    for _ in range(3):
+        for flag in ("1", "0"):
+            env = dict(os.environ, PARMSLAB_MKL_DISPATCH=flag)
+            r = subprocess.run([sys.executable, "-c", _KERNEL_PROBE, str(nt)], env=env, capture_output=True,
+                               text=True, check=True)
+            runs[flag].append(json.loads(r.stdout.strip().splitlines()[-1]))
+    rows = ["", "PARDISO's numeric factorisation (the same Hessian) with MKL's kernels for this CPU "
+            "(`parmslab.fem.mkl_dispatch`, the default) and with the generic ones MKL picks on a non-Intel CPU "
+            "(`PARMSLAB_MKL_DISPATCH=0`); 3 alternating fresh processes x 15 factorisations each, "
+            "median of the medians / best [ms]:", "",
+            "| MKL kernels | " + " | ".join(f"{t} thread{'s' if int(t) > 1 else ''}" for t in runs["1"][0]["times"])
+            + " |", "|---|" + "---|" * len(runs["1"][0]["times"])]
+    for flag in ("1", "0"):
+        k = runs[flag][0]["kernels"]
+        cells = []
+        for t in runs[flag][0]["times"]:
+            med = np.median([r["times"][t][0] for r in runs[flag]]) * 1e3
+            best = min(r["times"][t][1] for r in runs[flag]) * 1e3
+            cells.append(f"{med:.0f} / {best:.0f}")
+        rows.append(f"| {k} ({'dispatch library' if flag == '1' else 'MKL generic, PARMSLAB_MKL_DISPATCH=0'}) | "
+                    + " | ".join(cells) + " |")
     return rows
 
 
@@ -170,6 +228,16 @@ def _mesh_study(V0, default) -> list[str]:
             "about 1.8x slower."]
 
 
+def _kernels_note() -> str:
+    from parmslab.fem import linalg, mkl_dispatch
+    if not linalg.HAVE_PARDISO:
+        return ""
+    import scipy.sparse as sp
+    linalg.Factoriser(backend="pardiso").factor(sp.diags([4.0, 5.0]).tocsr())
+    s = mkl_dispatch.status()
+    return f" (MKL kernels: {s['kernels']}; dispatch library: {s['reason']})"
+
+
 def run(n_samples: int = 12, mesh_check: bool = True) -> str:
     from parmslab import ArrayGeometry
     from parmslab.dataset import sample_voltages
@@ -183,7 +251,7 @@ def run(n_samples: int = 12, mesh_check: bool = True) -> str:
     out = ["## FEM", "",
            f"Default mesh: h = 1.5 mm, 2 elements per gap, {m.shell.mesh.n_nodes} nodes, "
            f"{m.shell.mesh.n_tris} triangles, {len(m.shell.free)} free DOFs; sparse factorisation backend: "
-           f"{default_backend()}. The paper's Abaqus: about 30 min per sample. Target: 2 s per sample.", ""]
+           f"{default_backend()}{_kernels_note()}. The paper's Abaqus: about 30 min per sample. Target: 2 s per sample.", ""]
     V = sample_voltages(n_samples, "paper", 123, g)
     from parmslab.fem.linalg import threads
     out += ["### Cost of one Newton iteration (default mesh)", ""] + _backends(m, V[0])

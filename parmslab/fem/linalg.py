@@ -17,7 +17,9 @@ Backends, fastest first (measured on the default 6 x 6 sheet Hessian, 13 224 DOF
 back to the next). PARDISO and the compiled element loop run on :func:`threads` threads
 (default: the cores idle when the FEM is first used; ``PARMSLAB_SOLVER_THREADS`` or
 :func:`set_threads` change it). On the 2-core benchmark machine two threads take the PARDISO
-Cholesky of the default sheet from about 40 ms to 24 ms.
+Cholesky of the default sheet from about 40 ms to 24 ms (Intel). On AMD CPUs MKL uses its
+generic kernels unless :mod:`parmslab.fem.mkl_dispatch` lets it use the CPU's AVX2 ones (its
+library is built by ``make setup``): 64-68 ms against 43-48 ms on one thread (AMD EPYC, Zen 3).
 """
 
 from __future__ import annotations
@@ -38,6 +40,13 @@ except Exception:  # pragma: no cover - depends on the environment
 
 
 def _load_mkl():
+    try:
+        # before MKL loads: on non-Intel CPUs, MKL's kernels for the CPU's instruction set
+        # instead of its generic ones (parmslab.fem.mkl_dispatch; about 1.5x faster PARDISO on AMD)
+        from .mkl_dispatch import enable
+        enable()
+    except Exception:  # pragma: no cover - never let this stop the solver
+        pass
     try:
         import pypardiso  # type: ignore  # noqa: F401  (locates libmkl_rt)
         from pypardiso.pardiso_wrapper import PyPardisoSolver  # type: ignore
