@@ -96,6 +96,37 @@ def real_array(name: str, value: Any, unit: str = "") -> np.ndarray:
         raise TypeError(f"{name} must be an array of numbers{u}") from None
 
 
+def arg_int(lo: int, hi: int | None = None):
+    """An argparse ``type=`` for an integer in [lo, hi] (hi None: no upper limit): a bad value
+    ends as argparse's own one-line error, ``argument --threads: must be >= 1, got -3``.
+
+    Examples
+    --------
+    >>> import argparse
+    >>> p = argparse.ArgumentParser(prog="demo")
+    >>> _ = p.add_argument("--threads", type=arg_int(1), default=1)
+    >>> p.parse_args(["--threads", "2"]).threads
+    2
+    >>> arg_int(1)("0")
+    Traceback (most recent call last):
+    ...
+    argparse.ArgumentTypeError: must be >= 1, got 0
+    """
+    import argparse
+
+    def parse(text: str) -> int:
+        try:
+            v = int(text)
+        except (TypeError, ValueError):
+            raise argparse.ArgumentTypeError(f"must be an integer, got {text!r}") from None
+        if v < lo or (hi is not None and v > hi):
+            raise argparse.ArgumentTypeError(f"must be >= {lo}, got {v}" if hi is None
+                                             else f"must be in [{lo}, {hi}], got {v}")
+        return v
+    parse.__name__ = "int"
+    return parse
+
+
 def cli(prog: str):
     """Decorator for a command line's ``main(argv) -> int``: bad input ends as argparse's own
     errors do, one line ``prog: error: message`` on stderr and exit status 2, not a traceback.

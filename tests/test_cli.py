@@ -30,6 +30,9 @@ def _run(args, cwd):
     (["parmslab.models", "spread", "--samples", "-1", "--out", "OUT"], "--samples must be >= 1, got -1"),
     (["parmslab.models", "spread", "--eps", "nan", "--out", "OUT"], "--eps must be a finite voltage step > 0 V"),
     (["parmslab.device.simavr", "--seconds", "-1"], "--seconds must be a time > 0 s"),
+    (["parmslab.models", "train", "--threads", "-3", "--out", "OUT"], "argument --threads: must be >= 1, got -3"),
+    (["parmslab.models", "spread", "--threads", "0", "--out", "OUT"], "argument --threads: must be >= 1, got 0"),
+    (["parmslab.fem.mkl", "--bogus"], "unrecognized arguments: --bogus"),
 ])
 def test_bad_input_is_one_line_and_exit_status_2_and_writes_nothing(tmp_path, args, msg):
     out = tmp_path / "out"
@@ -37,5 +40,6 @@ def test_bad_input_is_one_line_and_exit_status_2_and_writes_nothing(tmp_path, ar
     assert r.returncode == 2, (r.returncode, r.stderr[-2000:])
     assert "Traceback" not in r.stderr, r.stderr[-2000:]
     line = r.stderr.strip().splitlines()[-1]
-    assert line.startswith(f"python -m {args[0]}: error: ") and msg in line, r.stderr
+    # (argparse's own errors name the sub-command: "python -m parmslab.models train: error: ...")
+    assert line.startswith(f"python -m {args[0]}") and ": error: " in line and msg in line, r.stderr
     assert not out.exists()

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..checks import cli
+from ..checks import arg_int, cli
 from .mlp import SYMMETRIES
 
 PROVISIONAL_BELOW = 5000
@@ -34,7 +34,7 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--n-test", type=int, default=None, help="held-out test samples (default min(1000, N/5))")
     p.add_argument("--seed", type=int, default=0, help="split and training seed")
     p.add_argument("--max-epochs", type=int, default=None, help="epoch limit per model")
-    p.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1: the CPU is shared)")
+    p.add_argument("--threads", type=arg_int(1), default=1, help="torch CPU threads (default 1: the CPU is shared)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.add_argument("--max-files", type=int, default=None,
                    help="use only the first K dataset files (chunks in name order): a fixed training set "
@@ -46,7 +46,7 @@ def _load(args):
 
     from .data import load_fem_data, split_indices
 
-    torch.set_num_threads(max(1, args.threads))
+    torch.set_num_threads(args.threads)
     src = args.data
     if getattr(args, "max_files", None) is not None:
         from .data import fem_files
@@ -483,7 +483,7 @@ def cmd_spread(args) -> int:
             raise ValueError(f"{k} must be >= 1, got {v}")
     if not (np.isfinite(args.eps) and args.eps > 0):
         raise ValueError(f"--eps must be a finite voltage step > 0 V, got {args.eps}")
-    torch.set_num_threads(max(1, args.threads))
+    torch.set_num_threads(args.threads)
     g = ArrayGeometry()
     rng = np.random.default_rng(args.seed)
     levels = np.round(np.arange(-20, 21) / 20, 2)          # the paper's sampler: -1, -0.95, ..., 1
@@ -579,7 +579,7 @@ def _shipped(args, what: str):
 
     from .data import _digest, load_fem_data
 
-    torch.set_num_threads(max(1, args.threads))
+    torch.set_num_threads(args.threads)
     d = Path(args.models)
     mpath = d / "metrics.json"
     res = json.loads(mpath.read_text())
@@ -878,7 +878,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--root", default=".", help="where the dataset paths of metrics.json are relative to")
     p.add_argument("--forward", default="none", choices=SYMMETRIES)
     p.add_argument("--inverse", default="d4", choices=SYMMETRIES)
-    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--threads", type=arg_int(1), default=1)
     p.add_argument("--readme", action=argparse.BooleanOptionalAction, default=True)
     p.set_defaults(func=cmd_rescore)
     p = sub.add_parser("merge", help="grow a shipped model into an ensemble with networks trained separately on "
@@ -891,7 +891,7 @@ def main(argv: list[str] | None = None) -> int:
                    help="the added networks replace the shipped one instead of joining it (e.g. the network "
                         "with the lower validation loss of two trained separately)")
     p.add_argument("--root", default=".", help="where the dataset paths of metrics.json are relative to")
-    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--threads", type=arg_int(1), default=1)
     p.add_argument("--readme", action=argparse.BooleanOptionalAction, default=True)
     p.set_defaults(func=cmd_merge)
     p = sub.add_parser("distill", help="replace the shipped forward model by one network trained on the FEM "
@@ -916,7 +916,7 @@ def main(argv: list[str] | None = None) -> int:
                    help="the student's early-stopping patience, epochs (default 15; the R2 0.891 run: 20)")
     p.add_argument("--max-epochs", type=int, default=None,
                    help="the student's epoch limit (default 80; the R2 0.891 run: 150, best epoch 96)")
-    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--threads", type=arg_int(1), default=1)
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--readme", action=argparse.BooleanOptionalAction, default=True)
     p.set_defaults(func=cmd_distill)
@@ -935,7 +935,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--split-seed", type=int, default=0, help="the early-stopping split's seed")
     p.add_argument("--fem-weight", type=int, default=1,
                    help="repeats of the FEM training rows per epoch (their weight against the design rows)")
-    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--threads", type=arg_int(1), default=1)
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--readme", action=argparse.BooleanOptionalAction, default=True)
     p.set_defaults(func=cmd_design)
@@ -965,7 +965,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--count", type=int, default=3, help="perturbations per pattern")
     p.add_argument("--eps", type=float, default=0.01, help="perturbation per pixel, V")
     p.add_argument("--seed", type=int, default=2024)
-    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--threads", type=arg_int(1), default=1)
     p.add_argument("--out", default="data/models/multistability.json")
     p.set_defaults(func=cmd_spread)
     p = sub.add_parser("identify", help="voltage R2 an ideal inverse reaches at a surface precision "
