@@ -52,6 +52,17 @@ def _pos(name: str, v: Any, allow_zero: bool = False, signed: bool = False) -> f
     return x
 
 
+def _deg(name: str, v: Any) -> float:
+    """A finite angle in degrees."""
+    try:
+        x = float(v)
+    except (TypeError, ValueError):
+        raise TypeError(f"{name} must be a number (degrees), got {v!r}") from None
+    if not math.isfinite(x):
+        raise ValueError(f"{name} must be a finite angle in degrees, got {v!r}")
+    return x
+
+
 @dataclass(frozen=True)
 class Target:
     """A target surface: a height function on the sheet, zero at the pin.
@@ -124,6 +135,7 @@ def saddle(height: float = 6.0, angle: float = 0.0, geometry: ArrayGeometry | No
         Rotation of the saddle's axes, degrees.
     """
     h = _pos("height", height, signed=True)
+    angle = _deg("angle", angle)
     ax, ay = (a / 2 for a in (geometry or ArrayGeometry()).active_size)
     c, s = math.cos(math.radians(angle)), math.sin(math.radians(angle))
     tx, ty = np.linspace(-ax, ax, 201), np.linspace(-ay, ay, 201)   # |u^2 - v^2| peaks on the boundary
@@ -154,6 +166,7 @@ def ridge(height: float = 6.0, width: float = 9.0, angle: float = 0.0, offset: f
     h = _pos("height", height, signed=True)
     w = _pos("width", width)
     off = _pos("offset", offset, signed=True)
+    angle = _deg("angle", angle)
     c, s = math.cos(math.radians(angle)), math.sin(math.radians(angle))
 
     def f(x, y):
@@ -178,6 +191,7 @@ def wave(amplitude: float = 3.0, wavelength: float = 36.0, angle: float = 0.0, p
     """
     a = _pos("amplitude", amplitude, signed=True)
     lam = _pos("wavelength", wavelength)
+    angle, phase = _deg("angle", angle), _deg("phase", phase)
     c, s = math.cos(math.radians(angle)), math.sin(math.radians(angle))
     ph = math.radians(phase)
     return Target("wave", lambda x, y: a * np.cos(2 * np.pi * (c * x + s * y) / lam + ph),

@@ -178,3 +178,15 @@ def test_stl_spacing_and_stroke_extent_are_bounded(tmp_path):
     for bad in ([[(0, 0), (1e9, 0)]], [[(0, 0), (np.nan, 1)]]):
         with pytest.raises(ValueError, match=r"every vertex must be finite and within \+-1000 mm"):
             T.strokes(bad)
+
+
+@pytest.mark.parametrize("make, field", [
+    (lambda v: T.saddle(angle=v), "angle"), (lambda v: T.ridge(angle=v), "angle"),
+    (lambda v: T.wave(angle=v), "angle"), (lambda v: T.wave(phase=v), "phase")])
+def test_angles_must_be_finite_degrees(make, field):
+    for bad in (float("nan"), float("inf")):
+        with pytest.raises(ValueError, match=f"{field} must be a finite angle in degrees"):
+            make(bad)
+    with pytest.raises(TypeError, match=f"{field} must be a number \\(degrees\\)"):
+        make("north")
+    assert np.all(np.isfinite(make(30.0).grid(n=7)))
