@@ -33,3 +33,20 @@ def test_voltage_maps_refuse_broadcasting_and_sheet_plot_wants_a_solution():
     assert "mean 6.0 %" in fig.axes[2].get_title()          # (0.1 + 0.2) / 5 finite pixels
     with pytest.raises(TypeError, match="sol must be a SheetSolution"):
         plot_sheet(np.zeros((10, 10, 3)))
+
+
+def test_relay_timeline_refuses_times_out_of_order_and_masks_of_other_lines():
+    from parmslab.plot.device import plot_relay_timeline
+    ax = plot_relay_timeline([0.0, 0.5, 0.5, 1.0], [1, 1 << 6, 0, 3])    # two changes at one instant are fine
+    assert ax.get_xlim() == pytest.approx((0.0, 1.0 + 1 / 3))
+    with pytest.raises(ValueError, match="non-decreasing"):
+        plot_relay_timeline([0.0, 1.0, 0.5], [1, 2, 4])
+    with pytest.raises(ValueError, match="non-decreasing"):
+        plot_relay_timeline([0.0, float("nan")], [1, 2])
+    with pytest.raises(ValueError, match=r"masks of the 12 lines"):
+        plot_relay_timeline([0.0, 1.0], [1, 1 << 12])
+    with pytest.raises(ValueError, match=r"masks of the 12 lines"):
+        plot_relay_timeline([0.0, 1.0], [1, -1])
+    with pytest.raises(ValueError, match="t_end must be a time after the last relay change"):
+        plot_relay_timeline([0.0, 1.0], [1, 2], t_end=0.5)
+    assert plot_relay_timeline([2.0], [1]).get_xlim() == pytest.approx((2.0, 3.0))

@@ -28,10 +28,17 @@ def plot_relay_timeline(t: Sequence[float], relays: Sequence[int], shape: tuple[
     m = np.asarray(relays, dtype=np.int64)
     if t.shape != m.shape or t.ndim != 1 or len(t) == 0:
         raise ValueError(f"t and relays must be equal-length 1-D sequences, got {t.shape} and {m.shape}")
+    if not np.all(np.isfinite(t)) or np.any(np.diff(t) < 0):
+        raise ValueError("t must be finite, non-decreasing times of the relay changes (s)")
     nr, nc = shape
+    if np.any(m < 0) or np.any(m >> (nr + nc)):
+        raise ValueError(f"relays must be masks of the {nr + nc} lines of a {nr} x {nc} array "
+                         f"(0 <= mask < 2**{nr + nc}), got {int(m.min())}..{int(m.max())}")
     if ax is None:
         _, ax = plt.subplots(figsize=(8, 3.5))
-    end = t_end if t_end is not None else t[-1] + (np.mean(np.diff(t)) if len(t) > 1 else 1.0)
+    end = t_end if t_end is not None else t[-1] + (np.mean(np.diff(t)) if len(t) > 1 and t[-1] > t[0] else 1.0)
+    if not (np.isfinite(end) and end >= t[-1] and end > t[0]):
+        raise ValueError(f"t_end must be a time after the last relay change ({t[-1]:g} s), got {t_end!r}")
     edges = np.append(t, end)
     for line in range(nr + nc):
         on = (m >> line) & 1
