@@ -1049,5 +1049,12 @@ def test_merge_models_refuses_other_architectures(data):
         merge_models([a])
     with pytest.raises(ValueError, match="untrained"):
         merge_models([a, ForwardMLP(hidden=(8,))])
-    c = merge_models([a, merge_models([a, a])])              # ensembles are flattened
+    a1, a2 = (ForwardMLP(hidden=(8,), max_epochs=1, seed=k).fit(V[:64], Z[:64], progress=False) for k in (1, 2))
+    c = merge_models([a, merge_models([a1, a2])])            # ensembles are flattened
     assert c.members == 3 and c.n_parameters == 3 * a.n_parameters
+    with pytest.raises(ValueError, match=r"models\[1\] network 0 is the same network as models\[0\] network 0"):
+        merge_models([a, a])
+    import copy
+    with pytest.raises(ValueError, match=r"models\[1\] network 1 is the same network as models\[0\] network 1"):
+        a3 = ForwardMLP(hidden=(8,), max_epochs=1, seed=3).fit(V[:64], Z[:64], progress=False)
+        merge_models([c, merge_models([a3, copy.deepcopy(a1)])])   # a copy of a network already merged in

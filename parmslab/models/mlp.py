@@ -1051,6 +1051,16 @@ def load_model(path: str | os.PathLike, geometry: ArrayGeometry | None = None,
     return _from_blob(_read_blob(path), path, geometry, n, device)
 
 
+def _fingerprint(net) -> str:
+    """SHA-1 of a network's weights and buffers (its standardisation too)."""
+    import hashlib
+    h = hashlib.sha1()
+    for key, v in sorted(net.state_dict().items()):
+        h.update(key.encode())
+        h.update(v.detach().cpu().contiguous().numpy().tobytes())
+    return h.hexdigest()
+
+
 def merge_models(models: Sequence[SurrogateMLP]) -> SurrogateMLP:
     """One ensemble of trained models of the same kind: the mean of all their networks.
 
@@ -1065,8 +1075,9 @@ def merge_models(models: Sequence[SurrogateMLP]) -> SurrogateMLP:
     Raises
     ------
     ValueError
-        Fewer than two models, an untrained one, or one whose kind, field, grid, layers,
-        trunk, activation, voltage window or geometry differs from the first's (named).
+        Fewer than two models, an untrained one, one whose kind, field, grid, layers,
+        trunk, activation, voltage window or geometry differs from the first's (named), or
+        a network that is already in the ensemble (equal weights: a copy of a file).
 
     Examples
     --------
@@ -1093,10 +1104,16 @@ def merge_models(models: Sequence[SurrogateMLP]) -> SurrogateMLP:
                                  f"{getattr(m0, attr)!r}: only models of one architecture merge")
         if _geom_dict(m.geometry) != _geom_dict(m0.geometry):
             raise ValueError(f"models[{k}] was trained for another geometry than models[0]")
-    nets, info = [], []
+    nets, info, seen = [], [], {}
     for k, m in enumerate(models):
         mod = m.module
         mine = list(mod.members) if isinstance(mod, EnsembleModule) else [mod]
+        for j, net in enumerate(mine):
+            fp = _fingerprint(net)
+            if fp in seen:
+                raise ValueError(f"models[{k}] network {j} is the same network as models[{seen[fp][0]}] network "
+                                 f"{seen[fp][1]} (equal weights): merging a copy only weighs that network twice")
+            seen[fp] = (k, j)
         rec = m.metadata.get("members") if m.members > 1 else None
         if not rec or len(rec) != len(mine):
             h = m.history
