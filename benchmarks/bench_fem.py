@@ -87,8 +87,19 @@ for t in sorted({1, int(sys.argv[1])}):
     for _ in range(15):
         t0 = time.perf_counter(); f.factor(K); ts.append(time.perf_counter() - t0)
     out[t] = [float(np.median(ts)), float(min(ts))]
-print(json.dumps({"kernels": mkl_dispatch.kernels(), "status": mkl_dispatch.status()["reason"], "times": out}))
+solves = []
+if len(sys.argv) > 2:
+    from parmslab.fem import solve_sheet
+    linalg.set_threads(int(sys.argv[1]))
+    V = sample_voltages(12, "paper", 123, g)
+    solve_sheet(V[0] * 0, geometry=g, stability=False)
+    for k in map(int, sys.argv[2].split(",")):
+        t0 = time.perf_counter(); s = solve_sheet(V[k], geometry=g, stability=False)
+        solves.append([time.perf_counter() - t0, s.factorizations])
+print(json.dumps({"kernels": mkl_dispatch.kernels(), "status": mkl_dispatch.status()["reason"], "times": out,
+                  "solves": solves}))
 """
+_KERNEL_SAMPLES = "0,3,4,5"
 
 
 def _mkl_kernels_rows(nt: int) -> list[str]:
@@ -107,8 +118,8 @@ def _mkl_kernels_rows(nt: int) -> list[str]:
     for _ in range(3):
         for flag in ("1", "0"):
             env = dict(os.environ, PARMSLAB_MKL_DISPATCH=flag)
-            r = subprocess.run([sys.executable, "-c", _KERNEL_PROBE, str(nt)], env=env, capture_output=True,
-                               text=True, check=True)
+            r = subprocess.run([sys.executable, "-c", _KERNEL_PROBE, str(nt), _KERNEL_SAMPLES], env=env,
+                               capture_output=True, text=True, check=True)
             runs[flag].append(json.loads(r.stdout.strip().splitlines()[-1]))
     rows = ["", "PARDISO's numeric factorisation (the same Hessian) with MKL's kernels for this CPU "
             "(`parmslab.fem.mkl_dispatch`, the default) and with the generic ones MKL picks on a non-Intel CPU "
@@ -125,6 +136,13 @@ def _mkl_kernels_rows(nt: int) -> list[str]:
             cells.append(f"{med:.0f} / {best:.0f}")
         rows.append(f"| {k} ({'dispatch library' if flag == '1' else 'MKL generic, PARMSLAB_MKL_DISPATCH=0'}) | "
                     + " | ".join(cells) + " |")
+    tot = {f: [sum(x[0] for x in r["solves"]) for r in runs[f]] for f in runs}
+    nfac = sum(x[1] for x in runs["1"][0]["solves"])
+    rows += ["", f"Whole sheet solves, samples {_KERNEL_SAMPLES.replace(',', ', ')} of the table below ({nfac} "
+             f"factorisations in all; {nt} threads, no stability check), in the same alternating processes: "
+             f"{', '.join(f'{t:.1f}' for t in tot['1'])} s with MKL's kernels for this CPU against "
+             f"{', '.join(f'{t:.1f}' for t in tot['0'])} s with the generic ones "
+             f"({min(tot['0']) / min(tot['1']):.2f}x, best against best)."]
     return rows
 
 
