@@ -132,7 +132,8 @@ def cli(prog: str):
     errors do, one line ``prog: error: message`` on stderr and exit status 2, not a traceback.
 
     Caught: ValueError and TypeError (the package's input checks, which name the field and
-    its range) and OSError (a missing, unreadable or wrong kind of file). Anything else is a
+    its range), OSError (a missing, unreadable or wrong kind of file) and ``SystemExit(message)``
+    (a command's own check of its options; Python would print the bare message with status 1). Anything else is a
     bug or a genuine failure and keeps its traceback; ``PARMSLAB_DEBUG=1`` keeps it for these too.
 
     Examples
@@ -141,6 +142,11 @@ def cli(prog: str):
     ... def main(argv=None):
     ...     raise ValueError("n must be >= 1, got 0")
     >>> main([])
+    2
+    >>> @cli("python -m demo")
+    ... def main2(argv=None):
+    ...     raise SystemExit("--patience must be >= 1, got 0")
+    >>> main2([])
     2
     """
     import functools
@@ -152,6 +158,11 @@ def cli(prog: str):
         def run(argv=None) -> int:
             try:
                 return main(argv)
+            except SystemExit as e:
+                if not isinstance(e.code, str) or os.environ.get("PARMSLAB_DEBUG"):
+                    raise         # argparse's own exits (already printed) and exit statuses pass through
+                print(f"{prog}: error: {' '.join(e.code.split())}", file=sys.stderr)
+                return 2
             except (ValueError, TypeError, OSError) as e:
                 if os.environ.get("PARMSLAB_DEBUG"):
                     raise

@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
+import re
 
 import numpy as np
 import pytest
@@ -314,8 +317,9 @@ def test_cli_trains_and_ships_from_hdf5(tmp_path, data):
                  "--jacobian-samples", "50", "--max-epochs", "2", "--patience", "1"]) == 0
     m4 = json.loads((out / "metrics.json").read_text())
     assert 1 <= len(load_model(out / "forward.pt").history.val_loss) <= 2      # the student's epoch limit
-    with pytest.raises(SystemExit, match="--patience must be >= 1"):
-        main(["distill", "--models", str(out), "--synthetic", "100", "--no-progress", "--patience", "0"])
+    with contextlib.redirect_stderr(io.StringIO()) as err:
+        assert main(["distill", "--models", str(out), "--synthetic", "100", "--no-progress", "--patience", "0"]) == 2
+    assert re.search("--patience must be >= 1", err.getvalue()) and "python -m parmslab.models: error: " in err.getvalue()
     lines = [r["command"] for r in m4["rescored"]]
     assert sum(" distill " in f" {c} " for c in lines) == 1 and "--sobolev 1" in lines[-1]
     assert m4["superseded"][0]["command"].endswith("--synthetic 100 --no-progress")
@@ -326,8 +330,9 @@ def test_cli_trains_and_ships_from_hdf5(tmp_path, data):
     args = ["train", "--data", str(tmp_path), "--out", str(out), "--n-test", "50", "--max-epochs", "2",
             "--no-progress", "--augment", "none", "--members", "1", "--sobolev", "1", "--fresh",
             "--sobolev-models", "inverse"]
-    with pytest.raises(SystemExit, match="Jacobian"):
-        main(args)
+    with contextlib.redirect_stderr(io.StringIO()) as err:
+        assert main(args) == 2
+    assert re.search("Jacobian", err.getvalue()) and "python -m parmslab.models: error: " in err.getvalue()
     from parmslab.dataset import _quantise
     J = np.random.default_rng(0).normal(size=(250, 400, 36)).astype(np.float32)
     q, sc = _quantise(J)
@@ -403,8 +408,9 @@ def test_interrupted_study_resumes_to_the_same_points(data, tmp_path):
                               **kw).points) == 4
     # the CLI: --patience checked, the checkpoint next to --out removed once the study is written
     from parmslab.models.__main__ import main
-    with pytest.raises(SystemExit, match="--patience must be >= 1"):
-        main(["study", "--patience", "0", "--data", str(_tiny_h5(tmp_path, V, Z)), "--out", str(tmp_path / "s.json")])
+    with contextlib.redirect_stderr(io.StringIO()) as err:
+        assert main(["study", "--patience", "0", "--data", str(_tiny_h5(tmp_path, V, Z)), "--out", str(tmp_path / "s.json")]) == 2
+    assert re.search("--patience must be >= 1", err.getvalue()) and "python -m parmslab.models: error: " in err.getvalue()
     out = tmp_path / "s.json"
     assert main(["study", "--data", str(_tiny_h5(tmp_path, V, Z)), "--out", str(out), "--sizes", "20",
                  "--fields", "z", "--archs", "ours", "--max-epochs", "1", "--no-progress", "--n-test", "20"]) == 0
@@ -415,10 +421,12 @@ def test_interrupted_study_resumes_to_the_same_points(data, tmp_path):
     (ckd / "points.json").write_text(json.dumps({"fingerprint": "other", "points": []}))
     args = ["study", "--data", str(_tiny_h5(tmp_path, V, Z)), "--out", str(out), "--sizes", "20", "--fields", "z",
             "--archs", "ours", "--max-epochs", "1", "--no-progress", "--n-test", "20"]
-    with pytest.raises(SystemExit, match="another study"):
-        main(args + ["--snapshot"])
-    with pytest.raises(SystemExit, match="cannot be combined with --fresh"):
-        main(args + ["--snapshot", "--fresh"])
+    with contextlib.redirect_stderr(io.StringIO()) as err:
+        assert main(args + ["--snapshot"]) == 2
+    assert re.search("another study", err.getvalue()) and "python -m parmslab.models: error: " in err.getvalue()
+    with contextlib.redirect_stderr(io.StringIO()) as err:
+        assert main(args + ["--snapshot", "--fresh"]) == 2
+    assert re.search("cannot be combined with --fresh", err.getvalue()) and "python -m parmslab.models: error: " in err.getvalue()
     import shutil
     shutil.rmtree(ckd)
     first = []
@@ -954,8 +962,9 @@ def test_identify_cli_reads_the_datasets_jacobians(tmp_path):
     b = identifiability_bound(np.repeat(A[None], 2, 0), V, sigma=[0.01, 0.3])
     np.testing.assert_allclose(r["r2"], b.r2, atol=2e-3)                # int8 storage of J
     assert r["r2"][0] > r["r2"][1] and r["command"].startswith("python -m parmslab.models identify")
-    with pytest.raises(SystemExit, match="--sigma must be > 0"):
-        main(["identify", "--data", str(tmp_path), "--sigma", "0", "--models", "", "--out", ""])
+    with contextlib.redirect_stderr(io.StringIO()) as err:
+        assert main(["identify", "--data", str(tmp_path), "--sigma", "0", "--models", "", "--out", ""]) == 2
+    assert re.search("--sigma must be > 0", err.getvalue()) and "python -m parmslab.models: error: " in err.getvalue()
 
 
 def test_train_finish_flag(data, tmp_path, capsys):
@@ -964,8 +973,9 @@ def test_train_finish_flag(data, tmp_path, capsys):
     src = str(_tiny_h5(tmp_path, V, Z))
     args = ["train", "--data", src, "--out", str(tmp_path / "m"), "--n-test", "20", "--max-epochs", "1",
             "--no-progress", "--augment", "none", "--members", "1"]
-    with pytest.raises(SystemExit, match="cannot go with --fresh"):
-        main(args + ["--finish", "--fresh"])
+    with contextlib.redirect_stderr(io.StringIO()) as err:
+        assert main(args + ["--finish", "--fresh"]) == 2
+    assert re.search("cannot go with --fresh", err.getvalue()) and "python -m parmslab.models: error: " in err.getvalue()
     assert main(args + ["--finish"]) == 0                  # nothing interrupted: trains as usual
     assert "no interrupted network" in capsys.readouterr().out
     assert "--finish" in (tmp_path / "m" / "README.md").read_text()
@@ -1021,8 +1031,9 @@ def test_merge_grows_the_shipped_inverse_into_an_ensemble(data, tmp_path):
     other.mkdir()
     src2 = flagged(other / "other.h5", V[100:], Z[100:])
     assert main(base[:2] + [src2] + base[3:] + ["--out", str(other / "m"), "--no-readme"]) == 0
-    with pytest.raises(SystemExit, match="not trained on this pair's dataset and split"):
-        main(["merge", "--models", str(m), "--add", str(other / "m" / "inverse.pt")])
+    with contextlib.redirect_stderr(io.StringIO()) as err:
+        assert main(["merge", "--models", str(m), "--add", str(other / "m" / "inverse.pt")]) == 2
+    assert re.search("not trained on this pair's dataset and split", err.getvalue()) and "python -m parmslab.models: error: " in err.getvalue()
     # --replace: the added network takes the shipped one's place, and the merge leaves the remake chain
     assert main(["merge", "--models", str(m), "--add", str(m2 / "inverse.pt"), "--replace"]) == 0
     r = load_model(m / "inverse.pt")

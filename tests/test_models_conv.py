@@ -3,7 +3,10 @@ learning, Jacobians, symmetry, save/load, the optimiser, distillation and the CL
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
+import re
 
 import numpy as np
 import pytest
@@ -168,8 +171,9 @@ def test_cli_trains_a_conv_forward(tmp_path, data):
     assert "--only inverse" in (out / "README.md").read_text()
     assert main(args) == 0                                   # a second one replaces the first in the chain
     assert len(json.loads((out / "metrics.json").read_text())["rescored"]) == 2
-    with pytest.raises(SystemExit, match="held-out split"):
-        main([a if a != "20" else "30" for a in args])
+    with contextlib.redirect_stderr(io.StringIO()) as err:
+        assert main([a if a != "20" else "30" for a in args]) == 2
+    assert re.search("held-out split", err.getvalue()) and "python -m parmslab.models: error: " in err.getvalue()
     assert main(["train", "--data", str(tmp_path), "--out", str(out), "--n-test", "20", "--max-epochs", "1",
                  "--no-progress", "--augment", "none", "--members", "1", "--fresh"]) == 0
     assert not (out / "forward_teacher.pt").exists()

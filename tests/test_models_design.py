@@ -3,7 +3,10 @@ design targets) and of the random design targets themselves."""
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
+import re
 
 import numpy as np
 import pytest
@@ -142,8 +145,9 @@ def test_cli_design_fine_tunes_the_shipped_inverse_and_records_it(tmp_path):
     assert m["rescored"][-1]["before"] == m0["evaluation"] and " design " in f" {m['rescored'][-1]['command']} "
     assert m["evaluation"]["inverse_r2"] == pytest.approx(m["rescored"][-1]["after"]["inverse_r2"])
     assert any(p.name.startswith("design_") for p in (out / ".checkpoints" / "design").iterdir())
-    with pytest.raises(SystemExit, match="--targets must be >= 1"):
-        main(["design", "--models", str(out), "--targets", "0", "--no-progress"])
+    with contextlib.redirect_stderr(io.StringIO()) as err:
+        assert main(["design", "--models", str(out), "--targets", "0", "--no-progress"]) == 2
+    assert re.search("--targets must be >= 1", err.getvalue()) and "python -m parmslab.models: error: " in err.getvalue()
 
 
 def test_fem_weight_repeats_the_fem_rows_and_is_checked():
