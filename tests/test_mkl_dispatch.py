@@ -34,15 +34,19 @@ def test_build_without_a_compiler_says_so(tmp_path, monkeypatch):
         md.build(tmp_path / md.LIBNAME)
 
 
-@pytest.mark.parametrize("vendor, flags, env, reason", [
-    ("AuthenticAMD", {"avx2", "fma", "sse2"}, None, None),
-    ("AuthenticAMD", {"avx2", "fma"}, "0", md.REASONS[1]),
-    ("GenuineIntel", {"avx2", "fma"}, None, md.REASONS[3]),
-    ("AuthenticAMD", {"avx", "sse4_2"}, None, md.REASONS[4]),
-    ("HygonGenuine", {"avx2", "fma"}, "1", None),
+@pytest.mark.parametrize("vendor, flags, env, version, reason", [
+    ("AuthenticAMD", {"avx2", "fma", "sse2"}, None, "2026.2.2", None),
+    ("AuthenticAMD", {"avx2", "fma"}, "0", "2026.2.2", md.REASONS[1]),
+    ("GenuineIntel", {"avx2", "fma"}, None, "2026.2.2", md.REASONS[3]),
+    ("AuthenticAMD", {"avx", "sse4_2"}, None, "2026.2.2", md.REASONS[4]),
+    ("HygonGenuine", {"avx2", "fma"}, "1", "2026.2.2", None),
+    ("AuthenticAMD", {"avx2", "fma"}, None, "2031.0.0", md.REASONS[8]),     # an MKL it was not checked on
+    ("AuthenticAMD", {"avx2", "fma"}, None, None, md.REASONS[8]),
+    ("AuthenticAMD", {"avx2", "fma"}, "1", "2031.0.0", None),               # ... unless forced
 ])
-def test_wanted_only_on_non_intel_cpus_with_avx2_and_fma(monkeypatch, vendor, flags, env, reason):
+def test_wanted_only_on_non_intel_cpus_with_avx2_and_fma(monkeypatch, vendor, flags, env, version, reason):
     monkeypatch.setattr(md, "_cpuinfo", lambda: (vendor, flags))
+    monkeypatch.setattr(md, "mkl_version", lambda: version)
     monkeypatch.setattr(md.sys, "platform", "linux")
     monkeypatch.setattr(md.platform, "machine", lambda: "x86_64")
     if env is None:

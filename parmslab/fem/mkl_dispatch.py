@@ -23,8 +23,10 @@ feature bits, so it never runs an instruction the CPU lacks.
 Linux x86-64, on a CPU whose vendor is not GenuineIntel and which reports ``avx2`` and ``fma``,
 and only when the library has been built (``make setup`` builds it, or
 ``python -m parmslab.fem.mkl --build``; it needs a C compiler). Without it
-everything works as before, on the generic kernels. ``PARMSLAB_MKL_DISPATCH=0`` turns it
-off (MKL's own choice). :func:`kernels` says which kernel library MKL loaded.
+everything works as before, on the generic kernels. It is used only with the MKL releases it
+was checked against (``TESTED_MKL``; ``PARMSLAB_MKL_DISPATCH=1`` forces it with another one);
+``PARMSLAB_MKL_DISPATCH=0`` turns it off (MKL's own choice). :func:`kernels` says which kernel
+library MKL loaded.
 
 Examples
 --------
@@ -54,7 +56,11 @@ LIBNAME = "libparmslab_mkl_dispatch.so"
 ENV = "PARMSLAB_MKL_DISPATCH"
 
 REASONS = ("enabled", "disabled by PARMSLAB_MKL_DISPATCH=0", "not Linux x86-64", "Intel CPU (not needed)",
-           "CPU without avx2/fma", "library not built", "MKL already loaded", "failed to load")
+           "CPU without avx2/fma", "library not built", "MKL already loaded", "failed to load",
+           "untested MKL version (PARMSLAB_MKL_DISPATCH=1 forces it)")
+#: MKL releases whose dispatch this was checked against (``mkl_serv_get_cpu_true`` returns the
+#: function ``__detect_real_cpu`` calls): 2026.2.2 (disassembled and measured, 2026-12-24)
+TESTED_MKL = ("2026.",)
 
 _state: dict = {"reason": None, "path": None}
 
@@ -101,9 +107,24 @@ def _mkl_loaded() -> bool:
         return False
 
 
+def mkl_version() -> str | None:
+    """The installed ``mkl`` distribution's version (pip metadata; None when unknown), read
+    without loading MKL."""
+    try:
+        from importlib.metadata import PackageNotFoundError, version
+        return version("mkl")
+    except (ImportError, PackageNotFoundError, ValueError):
+        return None
+
+
 def wanted() -> str | None:
-    """None when this CPU and setting want the library, else the reason not to (one of ``REASONS``)."""
-    if os.environ.get(ENV, "1").strip() == "0":
+    """None when this CPU and setting want the library, else the reason not to (one of ``REASONS``).
+
+    ``PARMSLAB_MKL_DISPATCH`` unset: only with an MKL release listed in ``TESTED_MKL``;
+    ``=1``: with any MKL; ``=0``: never.
+    """
+    setting = os.environ.get(ENV, "").strip()
+    if setting == "0":
         return REASONS[1]
     if sys.platform != "linux" or platform.machine() not in ("x86_64", "AMD64"):
         return REASONS[2]
@@ -112,6 +133,8 @@ def wanted() -> str | None:
         return REASONS[3]
     if not {"avx2", "fma"} <= flags:
         return REASONS[4]
+    if setting != "1" and not (mkl_version() or "").startswith(TESTED_MKL):
+        return REASONS[8]
     return None
 
 
