@@ -31,7 +31,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .align import LinearInterpolator, read_cloud, read_mesh, write_mesh
-from .checks import cli
+from .checks import cli, real
 from .geometry import ArrayGeometry
 
 Array = NDArray[np.float64]
@@ -49,17 +49,6 @@ def _pos(name: str, v: Any, allow_zero: bool = False, signed: bool = False) -> f
     if not math.isfinite(x) or (not signed and (x < 0 or (x == 0 and not allow_zero))):
         rng = "finite" if signed else (">= 0" if allow_zero else "> 0")
         raise ValueError(f"{name} must be {rng} mm, got {v!r}")
-    return x
-
-
-def _deg(name: str, v: Any) -> float:
-    """A finite angle in degrees."""
-    try:
-        x = float(v)
-    except (TypeError, ValueError):
-        raise TypeError(f"{name} must be a number (degrees), got {v!r}") from None
-    if not math.isfinite(x):
-        raise ValueError(f"{name} must be a finite angle in degrees, got {v!r}")
     return x
 
 
@@ -135,7 +124,7 @@ def saddle(height: float = 6.0, angle: float = 0.0, geometry: ArrayGeometry | No
         Rotation of the saddle's axes, degrees.
     """
     h = _pos("height", height, signed=True)
-    angle = _deg("angle", angle)
+    angle = real("angle", angle, "degrees")
     ax, ay = (a / 2 for a in (geometry or ArrayGeometry()).active_size)
     c, s = math.cos(math.radians(angle)), math.sin(math.radians(angle))
     tx, ty = np.linspace(-ax, ax, 201), np.linspace(-ay, ay, 201)   # |u^2 - v^2| peaks on the boundary
@@ -166,7 +155,7 @@ def ridge(height: float = 6.0, width: float = 9.0, angle: float = 0.0, offset: f
     h = _pos("height", height, signed=True)
     w = _pos("width", width)
     off = _pos("offset", offset, signed=True)
-    angle = _deg("angle", angle)
+    angle = real("angle", angle, "degrees")
     c, s = math.cos(math.radians(angle)), math.sin(math.radians(angle))
 
     def f(x, y):
@@ -191,7 +180,7 @@ def wave(amplitude: float = 3.0, wavelength: float = 36.0, angle: float = 0.0, p
     """
     a = _pos("amplitude", amplitude, signed=True)
     lam = _pos("wavelength", wavelength)
-    angle, phase = _deg("angle", angle), _deg("phase", phase)
+    angle, phase = real("angle", angle, "degrees"), real("phase", phase, "degrees")
     c, s = math.cos(math.radians(angle)), math.sin(math.radians(angle))
     ph = math.radians(phase)
     return Target("wave", lambda x, y: a * np.cos(2 * np.pi * (c * x + s * y) / lam + ph),

@@ -185,7 +185,7 @@ def test_stl_spacing_and_stroke_extent_are_bounded(tmp_path):
     (lambda v: T.wave(angle=v), "angle"), (lambda v: T.wave(phase=v), "phase")])
 def test_angles_must_be_finite_degrees(make, field):
     for bad in (float("nan"), float("inf")):
-        with pytest.raises(ValueError, match=f"{field} must be a finite angle in degrees"):
+        with pytest.raises(ValueError, match=f"{field} must be finite degrees"):
             make(bad)
     with pytest.raises(TypeError, match=f"{field} must be a number \\(degrees\\)"):
         make("north")
