@@ -341,6 +341,26 @@ def default_backend() -> str:
     return "superlu"  # pragma: no cover
 
 
+def solver_info() -> str:
+    """One line on how the FEM factorises: the backend, its thread count and, for PARDISO,
+    the MKL kernels it runs (:mod:`parmslab.fem.mkl_dispatch`).
+
+    Examples
+    --------
+    >>> solver_info().split(",")[0] in ("pardiso", "cholmod", "superlu")
+    True
+    """
+    name = default_backend()
+    out = f"{name}, {threads()} thread{'s' if threads() > 1 else ''}"
+    if name == "pardiso":
+        from . import mkl_dispatch
+        if mkl_dispatch.kernels() is None:        # MKL loads its kernels at the first factorisation
+            Factoriser(backend="pardiso").factor(sp.diags([2.0, 3.0]).tocsr())
+        st = mkl_dispatch.status()
+        out += f", MKL kernels {st['kernels']} (dispatch library: {st['reason']})"
+    return out
+
+
 class Factoriser:
     """Factorise a sequence of symmetric matrices with one sparsity pattern.
 
