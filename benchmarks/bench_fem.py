@@ -246,21 +246,11 @@ def _mesh_study(V0, default) -> list[str]:
             "about 1.8x slower."]
 
 
-def _kernels_note() -> str:
-    from parmslab.fem import linalg, mkl_dispatch
-    if not linalg.HAVE_PARDISO:
-        return ""
-    import scipy.sparse as sp
-    linalg.Factoriser(backend="pardiso").factor(sp.diags([4.0, 5.0]).tocsr())
-    s = mkl_dispatch.status()
-    return f" (MKL kernels: {s['kernels']}; dispatch library: {s['reason']})"
-
-
 def run(n_samples: int = 12, mesh_check: bool = True) -> str:
     from parmslab import ArrayGeometry
     from parmslab.dataset import sample_voltages
     from parmslab.fem import calibrate_beta, solve_sheet, solve_strip
-    from parmslab.fem.linalg import default_backend
+    from parmslab.fem.linalg import solver_info
     from parmslab.fem.reference import solve_sheet_ccx, solve_strip_ccx
     from parmslab.fem.sheet import sheet_model
 
@@ -269,7 +259,7 @@ def run(n_samples: int = 12, mesh_check: bool = True) -> str:
     out = ["## FEM", "",
            f"Default mesh: h = 1.5 mm, 2 elements per gap, {m.shell.mesh.n_nodes} nodes, "
            f"{m.shell.mesh.n_tris} triangles, {len(m.shell.free)} free DOFs; sparse factorisation backend: "
-           f"{default_backend()}{_kernels_note()}. The paper's Abaqus: about 30 min per sample. Target: 2 s per sample.", ""]
+           f"{solver_info()}. The paper's Abaqus: about 30 min per sample. Target: 2 s per sample.", ""]
     V = sample_voltages(n_samples, "paper", 123, g)
     from parmslab.fem.linalg import threads
     out += ["### Cost of one Newton iteration (default mesh)", ""] + _backends(m, V[0])

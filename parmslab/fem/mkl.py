@@ -31,11 +31,8 @@ def main(argv: list[str] | None = None) -> int:
         else:
             print(f"mkl_dispatch: present at {md.library_path()}")
         return 0
-    from . import linalg
-    if linalg.HAVE_PARDISO:
-        import numpy as np
-        import scipy.sparse as sp
-        linalg.Factoriser(backend="pardiso").factor(sp.diags([4.0, 5.0, 6.0]).tocsr())(np.ones(3))
+    from .linalg import solver_info
+    solver_info()                                # loads MKL's kernels (PARDISO's first factorisation)
     s = md.status()
     print(f"MKL dispatch library: {s['reason']}" + (f" ({s['path']})" if s["path"] else "")
           + f"; MKL kernels loaded: {s['kernels']}")

@@ -170,7 +170,7 @@ def kernels() -> str | None:
     except OSError:  # pragma: no cover - not Linux
         return None
     for k in ("avx10", "avx512", "avx2", "mc3", "def"):
-        if f"libmkl_{k}.so.3" in names or f"libmkl_{k}.so.2" in names or f"libmkl_{k}.so" in names:
+        if any(n.startswith(f"libmkl_{k}.so") for n in names):
             return k
     return None
 
@@ -178,8 +178,8 @@ def kernels() -> str | None:
 def status() -> dict:
     """Whether the library is active and why ("reason", one of ``REASONS``; None before
     :func:`enable` ran), its path, and the MKL kernels loaded so far."""
-    return {"reason": _state["reason"] if _state["reason"] is not None else None,
-            "active": _state["reason"] == REASONS[0], "path": _state["path"], "kernels": kernels()}
+    return {"reason": _state["reason"], "active": _state["reason"] == REASONS[0], "path": _state["path"],
+            "kernels": kernels()}
 
 
 def build(dest: Path | str | None = None, cc: str | None = None) -> Path:
