@@ -160,17 +160,30 @@ def _reproduces_dataset(path: str = "data/dataset", n: int = 6) -> list[str]:
     ds = load(path)
     geom = ArrayGeometry(**ds.spec["geometry"])
     idx = np.flatnonzero(np.asarray(ds.test, bool))[:n]
-    dz, same, tt = [], 0, []
+    ge = int(ds.spec.get("gap_elements", 2))
+    dz, same, tt, dzd, samed, ttd = [], 0, [], [], 0, []
     for i in idx:
+        label = ds.branch[i].decode() if isinstance(ds.branch[i], bytes) else str(ds.branch[i])
         t = time.perf_counter()
-        s = solve_sheet(ds.V[i], geometry=geom, beta=float(ds.spec["beta"]), stability=False)
+        s = solve_sheet(ds.V[i], geometry=geom, beta=float(ds.spec["beta"]), h=float(ds.spec["h"]),
+                        gap_elements=ge, stability=False)
         tt.append(time.perf_counter() - t)
         dz.append(float(np.abs(s.grid(20)[..., 2] - ds.z[i]).max()))
-        same += s.branch == (ds.branch[i].decode() if isinstance(ds.branch[i], bytes) else str(ds.branch[i]))
+        same += s.branch == label
+        t = time.perf_counter()
+        s = solve_sheet(ds.V[i], geometry=geom, beta=float(ds.spec["beta"]), stability=False)
+        ttd.append(time.perf_counter() - t)
+        dzd.append(float(np.abs(s.grid(20)[..., 2] - ds.z[i]).max()))
+        samed += s.branch == label
+    from parmslab.fem.mesh import DEFAULT_GAP_ELEMENTS
     return ["", f"Re-solving the first {len(idx)} test samples of `{path}` (made by the serial one-thread "
-            f"solver) with this solver: max |dz| on the 20 x 20 grid {max(dz):.1e} mm, same branch label on "
+            f"solver, h = {ds.spec['h']:g} mm, {ge} elements per half gap) with this solver on the dataset's mesh: "
+            f"max |dz| on the 20 x 20 grid {max(dz):.1e} mm, same branch label on "
             f"{same} of {len(idx)}, {np.median(tt):.1f} s median without the stability check "
-            f"(the dataset recorded {np.median(np.asarray(ds.seconds)[idx]):.1f} s for them, under load)."]
+            f"(the dataset recorded {np.median(np.asarray(ds.seconds)[idx]):.1f} s for them, under load). "
+            f"On the default mesh ({DEFAULT_GAP_ELEMENTS} per half gap): max |dz| against the dataset "
+            f"{np.median(dzd):.2f} mm median, {max(dzd):.2f} mm largest, same branch label on {samed} of "
+            f"{len(idx)}, {np.median(ttd):.1f} s median."]
 
 
 def _dataset_stats(path: str = "data/dataset") -> list[str]:
@@ -234,16 +247,17 @@ def _mesh_study(V0, default) -> list[str]:
             "Measured in session 15 beside this table (sample 0, one thread), to find the cause:",
             "* the 0.25 mm strip between the pin edge (1 mm) and the central gap's edge (0.75 mm) is not it: with a "
             "1.5 mm pin (no strip) the max grid error at h = 1.5 is 0.71 mm against 0.78 mm;",
-            "* one element per gap (h = 1.5, 2809 nodes) gives the same height range (22.735 mm) and grid error "
-            "(0.80 mm) as two;",
+            "* one element per half gap (h = 1.5, 2809 nodes) gave the same height range (22.735 mm) and grid error "
+            "(0.80 mm) as two (4489 nodes); it is the default since 2026-12-24 (`fem_gap.md`: 12 samples);",
             "* extra node lines near the pin (on a tensor grid they run across the sheet as slivers) moved the height "
             "range away from the limit (23.15 and 23.45 mm).",
             "* (2026-12-24) the CST membrane is not it either: the quadratic patch membrane "
             "(`solve_sheet(membrane=\"patch\")`) moves the height range's change on halving h "
             "to 0.58 % here but not on every sample (`fem_membrane.md`).",
             "",
-            "So the default mesh trades grid accuracy for speed: h = 1.0 mm is about 5x more accurate on the grid and "
-            "about 1.8x slower."]
+            f"So the default mesh trades grid accuracy for speed: h = {st.h[1]:g} mm is {e[0] / e[1]:.1f}x more "
+            f"accurate on the grid (max error against the finest) and {st.seconds[1] / st.seconds[0]:.1f}x slower "
+            "here (one sample; the default mesh's time from the table above)."]
 
 
 def run(n_samples: int = 12, mesh_check: bool = True) -> str:
@@ -251,13 +265,15 @@ def run(n_samples: int = 12, mesh_check: bool = True) -> str:
     from parmslab.dataset import sample_voltages
     from parmslab.fem import calibrate_beta, solve_sheet, solve_strip
     from parmslab.fem.linalg import solver_info
+    from parmslab.fem.mesh import DEFAULT_GAP_ELEMENTS
     from parmslab.fem.reference import solve_sheet_ccx, solve_strip_ccx
     from parmslab.fem.sheet import sheet_model
 
     g = ArrayGeometry()
     m = sheet_model(g, 1.5)
     out = ["## FEM", "",
-           f"Default mesh: h = 1.5 mm, 2 elements per gap, {m.shell.mesh.n_nodes} nodes, "
+           f"Default mesh: h = 1.5 mm, {DEFAULT_GAP_ELEMENTS} element(s) per half gap (2 before 2026-12-24 and in "
+           f"data/dataset; `fem_gap.md`), {m.shell.mesh.n_nodes} nodes, "
            f"{m.shell.mesh.n_tris} triangles, {len(m.shell.free)} free DOFs; sparse factorisation backend: "
            f"{solver_info()}. The paper's Abaqus: about 30 min per sample. Target: 2 s per sample.", ""]
     V = sample_voltages(n_samples, "paper", 123, g)

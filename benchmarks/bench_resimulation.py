@@ -56,8 +56,16 @@ def run() -> str:
     V_opt = np.stack([inverse(t, "optimise", forward=fwd, inverse_model=inv) for t in T])
     sur = {"mlp": [inverse(t, "mlp", forward=fwd, inverse_model=inv, return_result=True).residual_rmse for t in T],
            "opt": [inverse(t, "optimise", forward=fwd, inverse_model=inv, return_result=True).residual_rmse for t in T]}
+    # the FEM of the models' training data (its mesh from the dataset's manifest; the solver's
+    # default mesh has been coarser in the gaps since 2026-12-24)
+    import functools
+
+    from parmslab.fem import solve_sheet
+    man = ROOT / "data" / "dataset" / "manifest.json"
+    spec = json.loads(man.read_text())["spec"] if man.is_file() else {}
+    solver = functools.partial(solve_sheet, **{k: spec[k] for k in ("h", "gap_elements") if k in spec})
     t0 = time.perf_counter()
-    fem = fem_resimulation(T, {"mlp": V_mlp, "opt": V_opt}, geometry=g)
+    fem = fem_resimulation(T, {"mlp": V_mlp, "opt": V_opt}, geometry=g, solver=solver)
     secs = time.perf_counter() - t0
     rows, ratios = [], []
     for k, name in enumerate(names):
@@ -77,7 +85,7 @@ def run() -> str:
                          f"{np.nanmean(fem['opt'][idx]):.2f} mm")
     out = ["## Inverse through the FEM", "",
            f"Shipped models ({fwd.metadata.get('note', '')}; inverse symmetry `{inv.symmetry}`). Each method's "
-           "voltages re-solved by the FEM from flat (the dataset's ramp); RMSE against the target in mm. "
+           "voltages re-solved by the FEM from flat (the dataset's ramp and mesh); RMSE against the target in mm. "
            "'surrogate' = through the forward MLP, 'FEM' = the FEM re-simulation. Issue 5: the MLP's FEM RMSE "
            "<= 1.10 x the optimised voltages'.", "",
            "| target | MLP, surrogate | MLP, FEM | optimised, surrogate | optimised, FEM | ratio MLP / optimised (FEM) |",

@@ -15,7 +15,7 @@ constrained Hessian) and branch are stored with it.
 CLI::
 
     python -m parmslab.dataset generate --n 6000 --sampler paper --seed 0 \\
-        --workers 1 --chunk 10 --out data/dataset
+        --workers 2 --chunk 10 --gap-elements 2 --out data/dataset   # data/dataset's mesh
     python -m parmslab.dataset info data/dataset
 """
 
@@ -38,7 +38,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from . import __version__
-from .checks import cli, integer, real
+from .checks import arg_int, cli, integer, real
 from .geometry import ArrayGeometry
 from .laminate import DEFAULT_BETA, Laminate
 
@@ -126,12 +126,22 @@ class DatasetSpec:
     #: the triangle shell's membrane strain (``solve_sheet(membrane=...)``; None: the solver's
     #: default, :data:`parmslab.fem.shell.DEFAULT_MEMBRANE`); data/dataset was made with "cst"
     membrane: str | None = None
+    #: elements across each half gap (``solve_sheet(gap_elements=...)``; None: the solver's
+    #: default, :data:`parmslab.fem.mesh.DEFAULT_GAP_ELEMENTS`); data/dataset was made with 2
+    gap_elements: int | None = None
 
     def __post_init__(self) -> None:
         if self.element not in ("triangle", "spline"):
             raise ValueError(f"element must be 'triangle' or 'spline', got {self.element!r}")
         from .fem.shell import check_membrane
         check_membrane(self.membrane)
+        integer("gap_elements", self.gap_elements, 1, none=True)
+
+    def _gap_elements(self) -> int:
+        from .fem.mesh import DEFAULT_GAP_ELEMENTS
+        if self.gap_elements is not None:
+            return int(self.gap_elements)
+        return 1 if self.element == "spline" else DEFAULT_GAP_ELEMENTS
 
     @property
     def n_chunks(self) -> int:
@@ -148,7 +158,7 @@ class DatasetSpec:
             "n_samples": self.n_samples, "sampler": self.sampler, "seed": self.seed, "chunk": self.chunk,
             "grid": self.grid, "geometry": dataclasses.asdict(self.geometry), "beta": self.beta,
             "h": self.h if self.h is not None else default_element_size(self.geometry),
-            "gap_elements": 1 if self.element == "spline" else 2, "blockers": self.blockers,
+            "gap_elements": self._gap_elements(), "blockers": self.blockers,
             "element": self.element, "membrane": self._membrane(),
             "laminate": [dataclasses.asdict(L) for L in lam.layers],
             "load_path": "ramped from flat (Newton continuation), see parmslab.fem.solver",
@@ -166,6 +176,8 @@ def _before_key(k: str, spec_json: dict):
     """A key missing from an older spec: the value it had then (no membrane for a spline)."""
     if k == "membrane" and spec_json.get("element", "triangle") != "triangle":
         return None
+    if k == "gap_elements":     # the solver's default before the key was recorded
+        return 1 if spec_json.get("element", "triangle") == "spline" else 2
     return _BEFORE_KEY.get(k)
 
 
@@ -174,8 +186,8 @@ def _check_manifest(out: Path, spec: DatasetSpec) -> None:
     new = spec.to_json()
     if mf.exists():
         old = json.loads(mf.read_text())
-        for k in ("sampler", "seed", "chunk", "grid", "geometry", "beta", "h", "blockers", "laminate", "element",
-                  "membrane"):
+        for k in ("sampler", "seed", "chunk", "grid", "geometry", "beta", "h", "gap_elements", "blockers",
+                  "laminate", "element", "membrane"):
             was = old["spec"].get(k, _before_key(k, old["spec"]))
             if was != new.get(k):
                 raise ValueError(f"{out} holds a dataset with {k}={was!r}; asked {k}={new.get(k)!r}")
@@ -299,7 +311,7 @@ def generate(n_samples: int, sampler: str = "paper", seed: int = 0, workers: int
              out: str | Path = "data/dataset", chunk: int = 10, scheduler: str | None = None,
              geometry: ArrayGeometry = ArrayGeometry(), beta: float = DEFAULT_BETA, h: float | None = None,
              max_chunks: int | None = None, progress: bool = True, element: str = "triangle",
-             membrane: str | None = None) -> Path:
+             membrane: str | None = None, gap_elements: int | None = None) -> Path:
     """Generate (or resume) a dataset of FEM solutions.
 
     Parameters
@@ -331,6 +343,10 @@ def generate(n_samples: int, sampler: str = "paper", seed: int = 0, workers: int
     membrane : {"cst", "patch"}, optional
         The triangle shell's membrane strain (default the solver's,
         :data:`parmslab.fem.shell.DEFAULT_MEMBRANE`); recorded and checked the same way.
+    gap_elements : int, optional
+        Elements across each half gap (default the solver's,
+        :data:`parmslab.fem.mesh.DEFAULT_GAP_ELEMENTS`; ``data/dataset``: 2); recorded and checked
+        the same way.
 
     Returns
     -------
@@ -349,9 +365,10 @@ def generate(n_samples: int, sampler: str = "paper", seed: int = 0, workers: int
     if h is not None:
         h = real("h", h, "mm", 0.0, lo_open=True)
     integer("max_chunks", max_chunks, 0, none=True)
+    integer("gap_elements", gap_elements, 1, none=True)
     out = Path(out)
     spec = DatasetSpec(int(n_samples), sampler, int(seed), int(chunk), 20, geometry, float(beta), h,
-                       element=element, membrane=membrane)
+                       element=element, membrane=membrane, gap_elements=gap_elements)
     _check_manifest(out, spec)
     sj = spec.to_json()
     done = set(complete_chunks(out))
@@ -523,12 +540,14 @@ def main(argv: list[str] | None = None) -> int:
                    help="FEM discretisation (default: the triangle shell of data/dataset)")
     g.add_argument("--membrane", default=None, choices=("cst", "patch"),
                    help="the triangle shell's membrane strain (default: the solver's; data/dataset: cst)")
+    g.add_argument("--gap-elements", type=arg_int(1), default=None,
+                   help="elements across each half gap (default: the solver's, 1; data/dataset: 2)")
     i = sub.add_parser("info", help="summarise a dataset")
     i.add_argument("path", nargs="?", default="data/dataset")
     a = ap.parse_args(argv)
     if a.cmd == "generate":
         generate(a.n, a.sampler, a.seed, a.workers, a.out, a.chunk, a.scheduler, max_chunks=a.max_chunks,
-                 element=a.element, membrane=a.membrane)
+                 element=a.element, membrane=a.membrane, gap_elements=a.gap_elements)
         return 0
     d = load(a.path)
     rng = np.nanmax(d.z.reshape(len(d), -1), 1) - np.nanmin(d.z.reshape(len(d), -1), 1)

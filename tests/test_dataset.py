@@ -92,7 +92,9 @@ def test_bad_arguments():
     (dict(beta=float("nan")), ValueError, r"beta must be in \[0, 1\] 1/V"), (dict(h=-1.0), ValueError, "h must be > 0 mm"),
     (dict(max_chunks=-1), ValueError, "max_chunks must be an integer >= 0"),
     (dict(geometry="6x6"), TypeError, "geometry must be an ArrayGeometry"),
-    (dict(element="quad"), ValueError, "element must be"), (dict(membrane="x"), ValueError, "membrane must be")])
+    (dict(element="quad"), ValueError, "element must be"), (dict(membrane="x"), ValueError, "membrane must be"),
+    (dict(gap_elements=0), ValueError, "gap_elements must be an integer >= 1"),
+    (dict(gap_elements=1.5), ValueError, "gap_elements must be an integer")])
 def test_a_bad_argument_is_refused_before_anything_is_written(tmp_path, kw, err, msg):
     """A refused call leaves no directory or manifest behind (a later good call must not find one)."""
     out = tmp_path / "ds"
@@ -164,3 +166,30 @@ def test_a_dataset_records_its_membrane_and_an_old_manifest_means_cst(tmp_path):
         generate(2, seed=5, out=out, chunk=2, geometry=G, progress=False, membrane="patch")
     with pytest.raises(ValueError, match="membrane"):
         generate(2, out=tmp_path / "bad", geometry=G, progress=False, membrane="linear")
+
+
+def test_a_dataset_records_its_gap_elements_and_resuming_with_another_mesh_is_refused(tmp_path):
+    """data/dataset was made with 2 elements per half gap, the default is now 1: a resume with the
+    default must not append samples of the other mesh (the spec's check names the key)."""
+    from parmslab.fem import solve_sheet
+    from parmslab.fem.mesh import DEFAULT_GAP_ELEMENTS
+    assert DEFAULT_GAP_ELEMENTS == 1
+    out = tmp_path / "g2"
+    generate(2, seed=6, out=out, chunk=1, geometry=G, progress=False, gap_elements=2, max_chunks=1)
+    d = load(out)
+    assert d.spec["gap_elements"] == 2 and len(d) == 1
+    assert np.allclose(solve_sheet(d.V[0], geometry=G, gap_elements=2).grid(20), d.disp[0], atol=1e-6)
+    with pytest.raises(ValueError, match="gap_elements=2; asked gap_elements=1"):
+        generate(2, seed=6, out=out, chunk=1, geometry=G, progress=False)
+    generate(2, seed=6, out=out, chunk=1, geometry=G, progress=False, gap_elements=2)     # the resume
+    assert len(load(out)) == 2
+    # a manifest from before the key: the solver's default then, 2 for the triangle shell
+    man = json.loads((out / "manifest.json").read_text())
+    man["spec"].pop("gap_elements")
+    (out / "manifest.json").write_text(json.dumps(man))
+    with pytest.raises(ValueError, match="gap_elements=2; asked gap_elements=1"):
+        generate(3, seed=6, out=out, chunk=1, geometry=G, progress=False)
+    # the CLI passes it through and checks it
+    with pytest.raises(SystemExit) as e:
+        main(["generate", "--n", "1", "--out", str(tmp_path / "c"), "--gap-elements", "0"])
+    assert e.value.code == 2

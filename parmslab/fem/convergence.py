@@ -23,8 +23,9 @@ import numpy as np
 from ..geometry import ArrayGeometry
 from .sheet import solve_sheet
 
-#: The default study: the default mesh (h = 1.5 mm, 2 elements per gap) and three finer ones.
-DEFAULT_LEVELS: tuple[tuple[float, int], ...] = ((1.5, 2), (1.0, 2), (0.75, 4), (0.5, 6))
+#: The default study: the default mesh (h = 1.5 mm, 1 element per half gap) and three finer ones,
+#: the elements in the gaps refined with h (before 2026-12-24: ((1.5, 2), (1.0, 2), (0.75, 4), (0.5, 6))).
+DEFAULT_LEVELS: tuple[tuple[float, int], ...] = ((1.5, 1), (1.0, 1), (0.75, 2), (0.5, 3))
 
 
 def observed_order(h: Sequence[float], q: Sequence[float]) -> tuple[float, float]:
@@ -74,7 +75,7 @@ class MeshStudy:
 
     Attributes
     ----------
-    h, gap_elements, nodes : per mesh: element size (mm), elements per gap, node count (control points
+    h, gap_elements, nodes : per mesh: element size (mm), elements per half gap, node count (control points
         for the spline element).
     height_range : per mesh, mm (max - min z over the nodes).
     grid_max, grid_rms : per mesh, the (n, n) sampling-grid z against the finest mesh's, mm.
@@ -120,7 +121,7 @@ class MeshStudy:
 
     def table(self) -> str:
         """Markdown table, one row per mesh."""
-        rows = ["| h [mm] | elements per gap | nodes | height range [mm] | change on halving h | "
+        rows = ["| h [mm] | elements per half gap | nodes | height range [mm] | change on halving h | "
                 "grid z against the finest: max abs [mm] | rms [mm] | time [s] | iterations | branch |",
                 "|---|---|---|---|---|---|---|---|---|---|"]
         last = len(self.h) - 1

@@ -204,6 +204,12 @@ def _grid_mesh(xs: Array, ys: Array) -> tuple[Array, IntArray]:
     return nodes, np.asarray(tris, dtype=np.int64)
 
 
+#: elements across each half of a gap (and across the strip at the pin) in the default mesh.
+#: One, since 2026-12-24: as accurate on the sampling grid as two (the convergence study in
+#: docs/benchmarks/fem.md) and 2.3x faster; ``data/dataset`` was made with two (its manifest)
+DEFAULT_GAP_ELEMENTS: int = 1
+
+
 def default_element_size(geometry: ArrayGeometry) -> float:
     """The default element size, mm: a fifth of a pixel, at most 1.5 mm (see the convergence study)."""
     h = min(1.5, geometry.pixel / 5)
@@ -212,7 +218,7 @@ def default_element_size(geometry: ArrayGeometry) -> float:
     return h
 
 
-def sheet_mesh(geometry: ArrayGeometry, h: float | None = None, gap_elements: int = 2) -> ShellMesh:
+def sheet_mesh(geometry: ArrayGeometry, h: float | None = None, gap_elements: int | None = None) -> ShellMesh:
     """Mesh of the whole sheet (active area and margin) with nodes on pixel and pin edges.
 
     Parameters
@@ -221,14 +227,18 @@ def sheet_mesh(geometry: ArrayGeometry, h: float | None = None, gap_elements: in
     h : float, optional
         Largest element side, mm, > 0, at most half a pixel and twice the gap
         (each gap has at least one element across, nodes on its edges).
-    gap_elements : int
-        At least this many elements across each gap (>= 1; default 2: the
-        curvature changes there, see the convergence study in notebook 03). Default :func:`default_element_size`.
+        Default :func:`default_element_size`.
+    gap_elements : int, optional
+        At least this many elements across each interval no longer than the gap: each half
+        of a gap and the strip between the pin and the central gap (>= 1; default
+        :data:`DEFAULT_GAP_ELEMENTS`; see the convergence study in notebook 03).
     """
     if not isinstance(geometry, ArrayGeometry):
         raise TypeError(f"geometry must be an ArrayGeometry, got {type(geometry).__name__}")
     if h is None:
         h = default_element_size(geometry)
+    if gap_elements is None:
+        gap_elements = DEFAULT_GAP_ELEMENTS
     if isinstance(gap_elements, bool) or not isinstance(gap_elements, (int, np.integer)) or gap_elements < 1:
         raise ValueError(f"gap_elements must be an integer >= 1, got {gap_elements!r}")
     try:

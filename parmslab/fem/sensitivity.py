@@ -26,7 +26,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from ..geometry import ArrayGeometry
 from ..laminate import DEFAULT_BETA, Laminate
-from .mesh import default_element_size
+from .mesh import DEFAULT_GAP_ELEMENTS, default_element_size
 from .sheet import SheetSolution, interpolate_nodal, sheet_model, solve_sheet
 from .solver import FEMConvergenceError
 
@@ -45,7 +45,7 @@ def sheet_sensitivity(sol: SheetSolution, n: int = 20, *, h: float | None = None
     sol : SheetSolution
         A converged equilibrium from :func:`~parmslab.fem.solve_sheet` (made with the same
         ``h``, ``laminate``, ``blockers`` and ``gap_elements`` as given here; either element:
-        the triangle shell or the spline shell, whose default ``gap_elements`` is 1).
+        the triangle shell or the spline shell; ``gap_elements`` defaults to the solver's).
     n : int
         Points per side of ``geometry.sampling_grid(n)``, >= 2.
     component : {"z", "displacement"}
@@ -82,7 +82,7 @@ def sheet_sensitivity(sol: SheetSolution, n: int = 20, *, h: float | None = None
                              f"points, the options given here make {n_nodes}: pass the h, gap_elements of the solve")
         x = sol.state
     elif sol.element == "triangle":
-        model = sheet_model(g, hh, laminate, bool(blockers), int(2 if gap_elements is None else gap_elements),
+        model = sheet_model(g, hh, laminate, bool(blockers), int(DEFAULT_GAP_ELEMENTS if gap_elements is None else gap_elements),
                             sol.membrane or "cst")
         shell = model.shell
         n_nodes = shell.mesh.n_nodes

@@ -23,7 +23,7 @@ from ..geometry import ArrayGeometry
 from ..laminate import DEFAULT_BETA, Laminate
 from .field import triangle_field_map
 from .linalg import Factoriser
-from .mesh import ShellMesh, default_element_size, sheet_mesh
+from .mesh import DEFAULT_GAP_ELEMENTS, ShellMesh, default_element_size, sheet_mesh
 from .shell import ShellModel, check_membrane
 from .solver import (FEMConvergenceError, NewtonOptions, SolverStats, _damped_newton, continuation,
                      lowest_mode)
@@ -154,7 +154,7 @@ class SheetModel:
 
 @functools.lru_cache(maxsize=16)
 def sheet_model(geometry: ArrayGeometry = ArrayGeometry(), h: float | None = None,
-                laminate: Laminate = Laminate(), blockers: bool = True, gap_elements: int = 2,
+                laminate: Laminate = Laminate(), blockers: bool = True, gap_elements: int = DEFAULT_GAP_ELEMENTS,
                 membrane: str = "cst") -> SheetModel:
     """Build (and cache) the mesh, stiffness and voltage-field map of a sheet."""
     mesh = sheet_mesh(geometry, h, gap_elements)
@@ -202,7 +202,8 @@ def solve_sheet(V, geometry: ArrayGeometry = ArrayGeometry(), *, beta: float = D
     options : NewtonOptions, optional
     gap_elements : int, optional
         Minimum number of elements (knot spans for the spline) across each half of a gap
-        (default 2 for the triangle shell, 1 for the spline).
+        (default :data:`~parmslab.fem.mesh.DEFAULT_GAP_ELEMENTS` = 1 for the triangle shell
+        since 2026-12-24, 2 before and in ``data/dataset``; 1 for the spline).
     element : {"triangle", "spline"}
         The discretisation of the same shell model: "triangle" (default; the rotation-free
         triangle shell of :mod:`.shell`, which made the shipped dataset) or "spline" (the
@@ -236,7 +237,7 @@ def solve_sheet(V, geometry: ArrayGeometry = ArrayGeometry(), *, beta: float = D
     if element not in ("triangle", "spline"):
         raise ValueError(f"element must be 'triangle' or 'spline', got {element!r}")
     if gap_elements is None:
-        gap_elements = 1 if element == "spline" else 2
+        gap_elements = 1 if element == "spline" else DEFAULT_GAP_ELEMENTS
     membrane = check_membrane(membrane)
     if element == "spline":
         from .spline import spline_model
