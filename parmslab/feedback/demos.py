@@ -134,7 +134,7 @@ def _plate():
 def reference_surface(V: ArrayLike, geometry: Any = None, n: int = 20, *, kind: str = "fem") -> Array:
     """The simulated surface for voltages ``V``: (n, n) heights z, mm, on ``sampling_grid(n)``.
 
-    ``kind="fem"``: :func:`parmslab.fem.solve_sheet` ramped from flat (seconds per call: 3-20 s
+    ``kind="fem"``: :func:`parmslab.fem.solve_sheet` ramped from flat (seconds per call: 1.5-10 s
     on 2 cores, ``docs/benchmarks.md``), the FEM's own frame (pinned centre, z = 0 there,
     which is also the frame of ``align.to_grid(..., level="table")``); ``kind="plate"``:
     the fast linear :class:`~parmslab.device.PlateShape` (the stand-in under
