@@ -325,8 +325,8 @@ def generate(n_samples: int, sampler: str = "paper", seed: int = 0, workers: int
         spawned process whose FEM runs on one thread (:func:`parmslab.fem.linalg.set_threads`);
         with one, the FEM uses :func:`~parmslab.fem.linalg.threads` (the idle cores). On the
         2-core machine two single-threaded workers should give the higher throughput (from the
-        per-iteration costs in ``docs/benchmarks.md``: two iterations per 54 ms against one per
-        32 ms on two threads; not measured as a whole run).
+        per-iteration costs in ``docs/benchmarks.md``, default mesh: two iterations per 36 ms against one per
+        22 ms on two threads; not measured as a whole run).
     out : path
         Dataset directory (created; resumed if it already holds this dataset).
     chunk : int
