@@ -205,8 +205,9 @@ def _grid_mesh(xs: Array, ys: Array) -> tuple[Array, IntArray]:
 
 
 #: elements across each half of a gap (and across the strip at the pin) in the default mesh.
-#: One, since 2026-12-24: as accurate on the sampling grid as two (the convergence study in
-#: docs/benchmarks/fem.md) and 2.3x faster; ``data/dataset`` was made with two (its manifest)
+#: One, since 2026-12-24: as accurate on the sampling grid as two and 1.7x faster at the median
+#: (``benchmarks/gap_study.py``, docs/benchmarks/fem_gap.md: 12 random samples against a finer
+#: mesh); ``data/dataset`` was made with two (its manifest records it)
 DEFAULT_GAP_ELEMENTS: int = 1
 
 
