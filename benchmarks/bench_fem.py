@@ -4,8 +4,11 @@ from __future__ import annotations
 
 import os
 import time
+from pathlib import Path
 
 import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def _rigid_residual(X, Y, d):
@@ -294,6 +297,13 @@ def run(n_samples: int = 12, mesh_check: bool = True) -> str:
         out.append(f"| {k} | {secs[-1]:.1f} | {s.iterations} | {s.factorizations} | "
                    f"{len(s.load_path) - 1} | {s.height_range():.2f} | {s.stability:.3g} | {s.branch} |")
     secs = np.asarray(secs)
+    # the per-sample times for the models benchmark's Table S3 row (it cites them, not re-solves them)
+    import json
+    from datetime import datetime, timezone
+    (ROOT / "docs" / "benchmarks" / "fem_samples.json").write_text(json.dumps(
+        {"seconds": [round(float(t), 3) for t in secs], "threads": threads(), "samples": "paper sampler, seed 123",
+         "mesh": f"the default mesh (h = 1.5 mm, {DEFAULT_GAP_ELEMENTS} element(s) per half gap)",
+         "date": datetime.now(timezone.utc).strftime("%Y-%m-%d")}, indent=1) + "\n")
     its = np.array([s.iterations for s in sols])
     nsnap = sum("snap" in s.branch for s in sols)
     out += ["", f"Wall time per sample over these {n_samples}: median {np.median(secs):.1f} s, mean "

@@ -153,21 +153,12 @@ def run() -> str:
                             "and mesh, 2 workers under load)")
         except Exception as exc:  # pragma: no cover
             fem_line = f"dataset unreadable ({exc})"
-    # today's solver on the default mesh: the samples of the FEM benchmark (docs/benchmarks/fem.md)
-    from parmslab import ArrayGeometry as _G
-    from parmslab.dataset import sample_voltages
-    from parmslab.fem import solve_sheet
-    from parmslab.fem.linalg import threads
-    gf = _G()
-    Vf = sample_voltages(12, "paper", 123, gf)
-    solve_sheet(np.zeros(gf.shape), geometry=gf, stability=False)          # compile / load the kernels
-    tf = []
-    for v in Vf:
-        t0 = time.perf_counter()
-        solve_sheet(v, geometry=gf)
-        tf.append(time.perf_counter() - t0)
-    fem_line = (f"{np.median(tf):.1f} s median per sample today ({len(tf)} samples of the FEM benchmark, default "
-                f"mesh, {threads()} threads, as in `fem.md`); " + fem_line)
+    # today's solver: the per-sample times the FEM benchmark wrote (benchmarks/bench_fem.py)
+    fj = ROOT / "docs" / "benchmarks" / "fem_samples.json"
+    if fj.is_file():
+        fs = json.loads(fj.read_text())
+        fem_line = (f"{np.median(fs['seconds']):.1f} s median per sample today ({len(fs['seconds'])} samples, "
+                    f"{fs['mesh']}, {fs['threads']} threads; `fem.md`, {fs['date']}); " + fem_line)
 
     out = ["## Models", "",
            f"Surrogates: {src}. Torch {torch.__version__}, 1 thread, CPU. Latency = one `predict` call "

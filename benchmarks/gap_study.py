@@ -42,7 +42,6 @@ def run(n: int = 12) -> str:
     for k, v in enumerate(V):
         r = {m: _solve(v, g, *m) for m in MESHES}
         ref = r[MESHES[-1]]
-        cells = []
         for m in MESHES[:2]:
             ge = m[1]
             d = r[m]["z"] - ref["z"]

@@ -138,10 +138,8 @@ class DatasetSpec:
         integer("gap_elements", self.gap_elements, 1, none=True)
 
     def _gap_elements(self) -> int:
-        from .fem.mesh import DEFAULT_GAP_ELEMENTS
-        if self.gap_elements is not None:
-            return int(self.gap_elements)
-        return 1 if self.element == "spline" else DEFAULT_GAP_ELEMENTS
+        from .fem.sheet import default_gap_elements
+        return int(self.gap_elements) if self.gap_elements is not None else default_gap_elements(self.element)
 
     @property
     def n_chunks(self) -> int:
@@ -254,13 +252,14 @@ def solve_chunk(spec_json: dict, c: int, out: str, progress=None) -> int:
     load = np.zeros(m)
     dzdV = np.full((m, ng * ng, g.rows * g.cols), np.nan, dtype=np.float32)
     branch = []
+    ge = spec_json.get("gap_elements", _before_key("gap_elements", spec_json))
     for k in range(m):
         t0 = time.perf_counter()
         try:
             s = solve_sheet(V[k], geometry=g, beta=spec_json["beta"], h=spec_json["h"],
                             blockers=spec_json["blockers"], stability=True,
                             element=spec_json.get("element", "triangle"),
-                            gap_elements=spec_json.get("gap_elements", 2),
+                            gap_elements=ge,
                             membrane=spec_json.get("membrane", _before_key("membrane", spec_json)))
             disp[k] = s.grid(ng)
             conv[k] = True
@@ -271,7 +270,7 @@ def solve_chunk(spec_json: dict, c: int, out: str, progress=None) -> int:
             branch.append(s.branch)
             try:   # exact dz/dV on the sample's branch (implicit function theorem): one factorisation
                 dzdV[k] = sheet_sensitivity(s, n=ng, h=spec_json["h"], blockers=spec_json["blockers"],
-                                            gap_elements=spec_json.get("gap_elements", 2), component="z")
+                                            gap_elements=ge, component="z")
             except Exception:   # pragma: no cover - singular at a limit point: left NaN
                 pass
         except FEMConvergenceError as e:
@@ -365,7 +364,6 @@ def generate(n_samples: int, sampler: str = "paper", seed: int = 0, workers: int
     if h is not None:
         h = real("h", h, "mm", 0.0, lo_open=True)
     integer("max_chunks", max_chunks, 0, none=True)
-    integer("gap_elements", gap_elements, 1, none=True)
     out = Path(out)
     spec = DatasetSpec(int(n_samples), sampler, int(seed), int(chunk), 20, geometry, float(beta), h,
                        element=element, membrane=membrane, gap_elements=gap_elements)

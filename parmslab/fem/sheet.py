@@ -164,6 +164,12 @@ def sheet_model(geometry: ArrayGeometry = ArrayGeometry(), h: float | None = Non
     return SheetModel(geometry, laminate, shell, fmap, blockers, Factoriser())
 
 
+def default_gap_elements(element: str = "triangle") -> int:
+    """Elements (knot spans) across each half gap when ``solve_sheet(gap_elements=None)``:
+    :data:`~parmslab.fem.mesh.DEFAULT_GAP_ELEMENTS` for the triangle shell, 1 for the spline."""
+    return 1 if element == "spline" else DEFAULT_GAP_ELEMENTS
+
+
 def solve_sheet(V, geometry: ArrayGeometry = ArrayGeometry(), *, beta: float = DEFAULT_BETA,
                 h: float | None = None, laminate: Laminate = Laminate(), blockers: bool = True,
                 initial: SheetSolution | Array | None = None, stability: bool = True,
@@ -237,7 +243,7 @@ def solve_sheet(V, geometry: ArrayGeometry = ArrayGeometry(), *, beta: float = D
     if element not in ("triangle", "spline"):
         raise ValueError(f"element must be 'triangle' or 'spline', got {element!r}")
     if gap_elements is None:
-        gap_elements = 1 if element == "spline" else DEFAULT_GAP_ELEMENTS
+        gap_elements = default_gap_elements(element)
     membrane = check_membrane(membrane)
     if element == "spline":
         from .spline import spline_model
