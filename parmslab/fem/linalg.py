@@ -1,7 +1,9 @@
 """Sparse factorisation with symbolic-analysis reuse.
 
-Backends, fastest first (measured on the default 6 x 6 sheet Hessian, 13 224 DOFs,
-731 880 non-zeros, one thread; see ``docs/benchmarks.md``):
+Backends, fastest first (measured on the 6 x 6 sheet Hessian of the mesh with 2 elements per
+half gap, the default until 2026-12-24: 13 224 DOFs, 731 880 non-zeros, one thread; the default
+mesh now has 8 352 DOFs, PARDISO Cholesky 24 ms on one thread and 14 ms on two on the AMD EPYC
+benchmark machine; see ``docs/benchmarks.md``):
 
 * **PARDISO** (Intel MKL through the optional ``pypardiso`` package, ``pip install
   parmslab[fast]``): symmetric *indefinite* LDL^T with Bunch-Kaufman pivoting
