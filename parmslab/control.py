@@ -131,7 +131,9 @@ def project_voltages(V: ArrayLike, vmin: float = -1.0, vmax: float = 1.0,
     The feasible set is the box ``[vmin, vmax]`` intersected with
     ``|V_a - V_b| <= neighbour_limit - margin`` for edge-adjacent pixels. It is the
     intersection of five sets with closed-form projections (the box, and four sets
-    of disjoint neighbour pairs); Dykstra's algorithm converges to the projection.
+    of disjoint neighbour pairs). Each infeasible row is solved exactly as a least-distance
+    problem (non-negative least squares); Dykstra's algorithm over the five sets is the
+    fallback for a row the exact solve leaves infeasible by round-off.
     """
     a = np.array(V, dtype=float)
     if a.ndim not in (2, 3) or not np.all(np.isfinite(a)):
@@ -150,6 +152,39 @@ def project_voltages(V: ArrayLike, vmin: float = -1.0, vmax: float = 1.0,
     if (x.min() >= vmin and x.max() <= vmax
             and np.abs(x[:, all_pairs[:, 0]] - x[:, all_pairs[:, 1]]).max(initial=0.0) <= L):
         return x.reshape(a.shape)                    # feasible: its own projection
+    # exact: each infeasible row is a least-distance problem, solved by non-negative least
+    # squares (:func:`_ldp_qp`; 0.1-0.3 ms for 6 x 6 against 1-4 ms for Dykstra's iteration
+    # to 1e-10); a row it leaves infeasible beyond ``tol`` (round-off) goes on to Dykstra below
+    A = _constraint_matrix(shape, True)
+    h = np.concatenate([np.full(x.shape[1], vmax), np.full(x.shape[1], -vmin),
+                        np.full(len(all_pairs), L), np.full(len(all_pairs), L)])
+    x = x.copy()
+    todo = []
+    I = np.eye(x.shape[1])
+    for i, row in enumerate(x):
+        slack = h - A @ row
+        if slack.min() >= 0.0:
+            continue
+        # constraint generation: the projection onto the violated constraints alone, then onto
+        # those and any its answer violates, ...; once an answer satisfies all it is the projection
+        rows = slack < 0
+        cand = None
+        for _ in range(8):
+            d = _ldp_qp(I, np.zeros(row.size), A[rows], slack[rows])
+            new = slack - A @ d < -tol
+            if not np.any(new & ~rows):
+                cand = np.clip(row + d, vmin, vmax)
+                break
+            rows |= new
+        if cand is not None and np.max(A @ cand - h) <= tol:
+            x[i] = cand
+        else:
+            todo.append(i)
+    if not todo:
+        return x.reshape(a.shape)
+    done = np.setdiff1d(np.arange(x.shape[0]), todo)
+    x_done = x[done]
+    x = x[todo]
     sets = _pair_sets(shape)
 
     def proj_pairs(y, pairs):
@@ -173,8 +208,9 @@ def project_voltages(V: ArrayLike, vmin: float = -1.0, vmax: float = 1.0,
         feasible = steps.max() <= L + tol and x.min() >= vmin - tol and x.max() <= vmax + tol
         if feasible and np.abs(x - x_prev).max() <= tol:
             break
-    x = np.clip(x, vmin, vmax)
-    return x.reshape(a.shape)
+    out = np.empty((len(done) + len(todo), x.shape[1]))
+    out[done], out[todo] = x_done, np.clip(x, vmin, vmax)
+    return out.reshape(a.shape)
 
 
 # ======================================================================== models
@@ -423,6 +459,16 @@ def _activate(kind: str, z: Array, second: bool = False):
     return a, d1, d2
 
 
+class _Tape(list):
+    """A forward pass's activation derivatives (the list, in layer order), with the activations'
+    inputs in ``z``: :meth:`_NumpyMLP.group_pass` at the same input reuses them instead of
+    repeating the value pass."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.z: list = []
+
+
 class _NumpyMLP:
     """A StandardisedMLP's weights as NumPy arrays: value, gradient and Jacobian
     without torch's per-call overhead (a single 36-voltage sample is dominated by it).
@@ -464,7 +510,7 @@ class _NumpyMLP:
     def forward(self, x: Array, keep: bool = False):
         """Output for one input (n_in,) or a batch (B, n_in)."""
         a = ((x - self.xm) / self.xs).astype(np.float32)
-        tape = []
+        tape = _Tape()
         for kind, W, b in self.layers:
             if kind == "lin":
                 if a.ndim == 1:
@@ -476,6 +522,8 @@ class _NumpyMLP:
                 else:
                     a = a @ W.T + b
             else:
+                if keep:
+                    tape.z.append(a)
                 a, d, _ = _activate(kind, a)
                 if keep:
                     tape.append(d)
@@ -556,10 +604,122 @@ class _NumpyMLP:
                 adj = adj * d1
         return J, H
 
-    def jac_curv(self, x: Array, c: Array) -> tuple[Array, Array]:
-        """``(dy/dx, d^2 (c . y)/dx^2)`` at one input (see :meth:`jac_curv_batch`)."""
+    def jac_curv(self, x: Array, c: Array, tape: list | None = None) -> tuple[Array, Array]:
+        """``(dy/dx, d^2 (c . y)/dx^2)`` at one input (see :meth:`jac_curv_batch`; ``tape``: a
+        ``forward(x, keep=True)`` tape at this ``x``, reused)."""
+        if self.plain:
+            act = getattr(self, "_identity", None)
+            if act is None:
+                act = self._identity = _GroupAction.identity(self.xs.size, self.ys.size)
+            return self.group_pass(x, act, c, tape=tape)
         J, H = self.jac_curv_batch(np.asarray(x, float)[None], np.asarray(c, float)[None])
         return J[0], H[0]
+
+    @property
+    def plain(self) -> bool:
+        """Linear layers first and last (the form :meth:`group_pass` takes)."""
+        return bool(self.layers) and self.layers[0][0] == "lin" and self.layers[-1][0] == "lin"
+
+    def group_pass(self, x: Array, act: "_GroupAction", c: Array | None = None,
+                   tape: "_Tape | None" = None) -> tuple[Array, Array | None]:
+        """The group average ``f_s(x) = mean_g g^-1 f(g x)``'s Jacobian (n_out, n_in) at ``x``
+        and, with output weights ``c`` (n_out,), ``H = d^2 (c . f_s)/dx^2`` (else None), in one
+        forward-mode pass over the G images.
+
+        The same quantities as :meth:`jac_curv_batch` followed by the group's permutations,
+        computed in the order that costs least: the first layer's tangents are taken in ``x``'s
+        own coordinates (``W diag(1/x_std) A_g``, cached per group), so every later tangent is
+        ``d z_l(g x)/dx`` and needs no permutation back; the curvature of all images and
+        layers is one ``(n_in, width * G) x (width * G, n_in)`` product per activation; and
+        when the group acts on the outputs by one sign per element (the reversal ``V -> -V``)
+        the images' tangents are summed *before* the output layer, which then costs one
+        ``(n_out, width) x (width, n_in)`` product instead of G. ``tape``: a
+        ``forward(g x, keep=True)`` tape of these images (the group's, in its order), whose
+        activation inputs replace the value pass. Measured on the shipped forward model
+        (3 x 512 SiLU, ``sign`` group, one BLAS thread): 2.5 -> 1.6 ms with ``c``.
+        """
+        G, k = act.isg.shape
+        zs = None if tape is None else getattr(tape, "z", None)
+        if zs is not None:
+            zs = [np.atleast_2d(z) for z in zs]
+            if len(zs) != sum(kind != "lin" for kind, _, _ in self.layers) or zs[0].shape[0] != G:
+                zs = None
+        if zs is None:
+            X = act.isg * np.asarray(x, float)[act.ii]                       # (G, n_in): g x
+            a = ((X - self.xm) / self.xs).astype(np.float32)
+        T = None                                                              # (width, G, n_in)
+        saved = []
+        for kind, W, b in self.layers[:-1]:
+            if kind == "lin":
+                if zs is None:
+                    a = a @ W.T + b
+                T = act.first_tangents(self, W) if T is None else \
+                    (W @ T.reshape(T.shape[0], -1)).reshape(W.shape[0], G, k)
+            else:
+                if zs is not None:
+                    a = zs[len(saved)]
+                a, d1, d2 = _activate(kind, a, second=c is not None)
+                saved.append((T, d1, d2))
+                T = d1.T[:, :, None] * T
+        Wl = self.layers[-1][1]                                               # the output layer
+        if act.uniform:
+            Ts = np.tensordot(act.out_scale.astype(np.float32), np.transpose(T, (1, 0, 2)), axes=1)   # (width, k)
+            J = self.ys[:, None] * (Wl @ Ts).astype(np.float64)
+        else:
+            Jg = (Wl @ T.reshape(T.shape[0], -1)).reshape(Wl.shape[0], G, k).astype(np.float64)
+            Jg *= self.ys[:, None, None]
+            J = sum((act.osg[g][:, None] * Jg[:, g, :])[act.oi[g]] for g in range(G)) / G
+        if c is None:
+            return J, None
+        C = act.osg * np.asarray(c, float)[act.oidx] / G                     # c . f_s = sum_g C[g] . f(g x)
+        adj = (C * self.ys).astype(np.float32)                               # (G, n_out)
+        H = np.zeros((k, k))
+        li = len(saved)
+        for kind, W, _ in reversed(self.layers):
+            if kind == "lin":
+                adj = adj @ W
+            else:
+                li -= 1
+                Tl, d1, d2 = saved[li]
+                if d2 is not None:
+                    T2 = Tl.reshape(-1, k)                                   # (width * G, n_in)
+                    H += T2.T @ ((d2 * adj).T.reshape(-1, 1) * T2)
+                adj = adj * d1
+        return J, H
+
+
+class _GroupAction:
+    """A symmetry group's signed permutations of the inputs and outputs, as :class:`_NumpyMLP.group_pass`
+    uses them (the identity group: ``_GroupAction.identity(n_in, n_out)``)."""
+
+    def __init__(self, ii, isg, oidx, osg) -> None:
+        self.ii, self.isg = np.asarray(ii), np.asarray(isg, float)
+        self.ji = np.argsort(self.ii, axis=1)
+        self.oidx, self.osg = np.asarray(oidx), np.asarray(osg, float)
+        self.oi = np.argsort(self.oidx, axis=1)
+        G, n_out = self.osg.shape
+        # every image maps the outputs to themselves with one sign: its Jacobian is that sign times the
+        # network's, so the images can be summed before the output layer
+        self.uniform = bool(np.all(self.oidx == np.arange(n_out)) and np.all(self.osg == self.osg[:, :1]))
+        self.out_scale = self.osg[:, 0] / G
+        self._first = {}
+
+    @classmethod
+    def identity(cls, n_in: int, n_out: int) -> "_GroupAction":
+        return cls(np.arange(n_in)[None], np.ones((1, n_in)), np.arange(n_out)[None], np.ones((1, n_out)))
+
+    def first_tangents(self, net: "_NumpyMLP", W: Array) -> Array:
+        """``d z_1(g x)/dx`` of the first linear layer (width, G, n_in), cached per weight array."""
+        key = id(W)
+        hit = self._first.get(key)
+        if hit is not None and hit[0] is W:
+            return hit[1]
+        W1 = W / net.xs.astype(np.float32)[None, :]                          # d z_1 / d(g x)
+        T = np.stack([(W1 * self.isg[g].astype(np.float32)[None, :])[:, self.ji[g]]
+                      for g in range(self.isg.shape[0])], axis=1)
+        T = np.ascontiguousarray(T)
+        self._first = {key: (W, T)}
+        return T
 
 
 class _NumpyEnsemble(_NumpyMLP):
@@ -594,6 +754,7 @@ class _NumpySymmetric(_NumpyMLP):
         self.ji = module.in_inv.numpy()
         self.oi, self.osg = module.out_inv.numpy(), module.out_sign.double().numpy()
         self.oidx = module.out_idx.numpy()
+        self.act = _GroupAction(self.ii, self.isg, self.oidx, self.osg)
 
     def forward(self, x: Array, keep: bool = False):
         X = self.isg * np.asarray(x, float)[self.ii]                 # (G, n_in): g x
@@ -606,17 +767,27 @@ class _NumpySymmetric(_NumpyMLP):
         Gx = self.net.vjp(tape, Gy) * self.isg                      # (G, n_in)
         return np.take_along_axis(Gx, self.ji, axis=1).sum(axis=0) / len(self.ii)
 
-    def jacobian(self, x: Array) -> Array:
-        net = self.net
-        if type(net) is not _NumpyMLP or not net.layers or net.layers[0][0] != "lin":
-            return self.sym.jacobian(net.jacobian, x)
-        # the G images' Jacobians in one pass: (width, G * n_in) products instead of G (width, n_in)
-        X = self.isg * np.asarray(x, float)[self.ii]                 # (G, n_in): g x
-        M, _ = net._tangent_pass(X)                                  # (G, n_out, n_in)
-        return self.sym.average_jacobians(M)
+    @property
+    def _fast(self) -> bool:
+        return type(self.net) is _NumpyMLP and self.net.plain
 
-    def jac_curv(self, x: Array, c: Array) -> tuple[Array, Array]:
-        """The group average's Jacobian and ``d^2 (c . y)/dx^2`` (the images in one batch)."""
+    def jacobian(self, x: Array, tape: list | None = None) -> Array:
+        """d y / d x, (n_out, n_in); ``tape``: a ``forward(x, keep=True)`` tape at this ``x`` (reused)."""
+        net = self.net
+        if not self._fast:
+            return self.sym.jacobian(net.jacobian, x)
+        return net.group_pass(x, self.act, tape=tape)[0]
+
+    def jac_curv(self, x: Array, c: Array, tape: list | None = None) -> tuple[Array, Array]:
+        """The group average's Jacobian and ``d^2 (c . y)/dx^2`` (the images in one pass,
+        :meth:`_NumpyMLP.group_pass`; ``tape`` as in :meth:`jacobian`)."""
+        if self._fast:
+            return self.net.group_pass(x, self.act, c, tape=tape)
+        return self.jac_curv_images(x, c)
+
+    def jac_curv_images(self, x: Array, c: Array) -> tuple[Array, Array]:
+        """As :meth:`jac_curv`, image by image in the images' coordinates, then the group's
+        permutations (the reference form; the path of ensembles)."""
         G = len(self.ii)
         X = self.isg * np.asarray(x, float)[self.ii]                 # (G, n_in): g x
         C = self.osg * np.asarray(c, float)[self.oidx] / G           # c . y = sum_g C[g] . f(g x)
@@ -661,18 +832,23 @@ class _NumpyObjective(_Objective):
     def resid(self, x: Array) -> Array:
         self.calls += 1
         x = np.array(x, float)
-        if type(self.net) is _NumpyMLP:    # keep the tape: the Jacobian at an accepted step reuses it
+        if type(self.net) in (_NumpyMLP, _NumpySymmetric):
+            # keep the tape: the Jacobian at an accepted step reuses it
             y, tape = self.net.forward(x, keep=True)
             self._tape = (x, tape)
         else:
             y, _ = self.net.forward(x)
         return self._residual(y)[0]
 
+    def _tape_at(self, x: Array):
+        cached = getattr(self, "_tape", None)
+        return cached[1] if cached is not None and np.array_equal(cached[0], x) else None
+
     def rjac(self, x: Array) -> Array:
         x = np.asarray(x, float)
-        cached = getattr(self, "_tape", None)
-        if cached is not None and np.array_equal(cached[0], x):
-            return self._centre(self.net.jacobian(x, tape=cached[1]))
+        tape = self._tape_at(x)
+        if tape is not None:
+            return self._centre(self.net.jacobian(x, tape=tape))
         return self._centre(self.net.jacobian(x))
 
     def rjac_curv(self, x: Array, r: Array) -> tuple[Array, Array]:
@@ -681,7 +857,9 @@ class _NumpyObjective(_Objective):
         residual there). With a free offset ``sum_i w_i r_i = 0``, so the offset's own second
         derivative drops out and the network's outputs' Hessians are all that is needed."""
         x = np.asarray(x, float)
-        J, H = self.net.jac_curv(x, (2.0 / r.size) * self.w * np.asarray(r, float))
+        c = (2.0 / r.size) * self.w * np.asarray(r, float)
+        tape = self._tape_at(x)
+        J, H = self.net.jac_curv(x, c) if tape is None else self.net.jac_curv(x, c, tape=tape)
         return self._centre(J), 0.5 * (H + H.T)
 
     def evaluate(self, x: Array) -> tuple[Array, float, float]:
@@ -759,6 +937,12 @@ _POOLS: list = []
 #: "gn" uses the NumPy networks' exact residual curvature (NL2SOL's model switch); False:
 #: the structured secant estimate of Dennis, Gay and Welsch (the solver before 2026-12-22)
 _EXACT = True
+#: ``_solve_gn`` also stops when one full step (the model's own minimiser, not shortened by the
+#: trust region) lowered the RMSE by at most this many ``atol`` (0: off, the solver before
+#: 2026-12-25). Measured on 86 targets through the shipped pair (40 held-out FEM surfaces, 20
+#: random design targets, 10 reachable ones, the 6 library targets): 8.1 -> 6.7 Jacobians per
+#: target, final surrogate RMSE +0.002 mm on average, +0.020 mm at most
+_STEP_ATOL = 1.0
 #: ``inverse(method="optimise")``'s default pull towards the inverse MLP's answer, mm^2 per V^2
 #: (see ``prior`` there)
 PRIOR = 0.3
@@ -818,7 +1002,9 @@ def _slsqp_whitened(obj: "_Objective", module, x0: Array, w: Array, lo: float, h
 
 
 def _ldp_qp(H: Array, g: Array, A: Array, b: Array) -> Array:
-    """``argmin 0.5 d^T H d + g^T d`` subject to ``A d <= b`` (``b >= 0``: ``d = 0`` is feasible).
+    """``argmin 0.5 d^T H d + g^T d`` subject to ``A d <= b`` (the solver's steps have ``b >= 0``,
+    ``d = 0`` feasible; :func:`project_voltages` passes violated rows, ``b < 0``). An infeasible
+    set gives ``d = 0``.
 
     ``H`` symmetric positive definite. With ``H = L L^T`` and ``u = L^T d + L^-1 g`` it is the
     least-distance problem ``min |u|`` s.t. ``(-A L^-T) u >= -(b + A H^-1 g)``, solved by
@@ -861,7 +1047,10 @@ def _solve_gn(resid, jac, x0: Array, w: Array, lo: float, hi: float, neighbour_l
     the surrogate's own error), or when the weighted RMSE ``sqrt(f)`` is at most ``atol`` (a
     target made to that tolerance; also checked at ``x0``), or when those steps together lowered
     the RMSE by less than ``atol`` (measured 2026-12-23 on 40 held-out FEM surfaces through the
-    shipped pair: 13.5 -> 9.0 Jacobians per target, final RMSE 0.210 -> 0.213 mm).
+    shipped pair: 13.5 -> 9.0 Jacobians per target, final RMSE 0.210 -> 0.213 mm), or when a
+    single full step (one the trust region did not shorten) lowered it by at most ``atol``
+    (``_STEP_ATOL``; the steps of a converging Gauss-Newton iteration shrink, so what is left
+    is of that order: the Jacobian that would confirm it is not computed).
 
     ``curv(x, r) -> (J, S)``, when given, returns the Jacobian together with the *exact*
     residual-curvature term ``S = sum_i (2/n) w_i r_i d^2 r_i/dx^2`` (the NumPy networks
@@ -969,6 +1158,7 @@ def _solve_gn(resid, jac, x0: Array, w: Array, lo: float, hi: float, neighbour_l
             delta = min(2.0 * delta, hi - lo)
         if fn < f:
             small = f - fn <= max(ftol, rtol * f) and inside
+            tiny = _STEP_ATOL and inside and atol > 0 and math.sqrt(f) - math.sqrt(fn) <= _STEP_ATOL * atol
             x, r, f, fs, J = x + dx, rn, fn, fsn, None
             hist.append(f)
             if fs <= atol2:
@@ -976,6 +1166,9 @@ def _solve_gn(resid, jac, x0: Array, w: Array, lo: float, hi: float, neighbour_l
                 break
             if small:
                 ok, msg = True, "converged (relative decrease below rtol)"
+                break
+            if tiny:
+                ok, msg = True, "converged (a full step lowered the RMSE by less than atol)"
                 break
             m, wt = window
             if len(hist) > m and hist[-1 - m] - f <= wt * hist[-1 - m]:
@@ -1093,7 +1286,9 @@ def inverse(
         the shipped forward model: median 24.4 -> 16.6 ms, max 82 -> 57 ms). The solver also stops
         when its last 3 accepted steps together lowered the RMSE by less than ``atol`` (held-out
         FEM surfaces, which the surrogate cannot make exactly: 13.5 -> 9.0 Jacobians, final RMSE
-        +0.003 mm on average). 0: run to ``ftol``.
+        +0.003 mm on average), and since 2026-12-25 when one step that the trust region did not
+        shorten lowered it by at most ``atol`` (86 targets: 8.1 -> 6.7 Jacobians, final RMSE
+        +0.002 mm on average, +0.020 mm at most). 0: run to ``ftol``.
     prior : float, optional
         Weight of a pull towards the warm start, mm^2 per V^2: ``"optimise"`` minimises
         ``mean(w (surface - target)^2) + prior * mean((V - V_warm)^2)`` (``solver="gn"`` only).
@@ -1305,7 +1500,8 @@ def _inverse(target, method, forward, inverse_model, models_dir, vmin, vmax, nei
     else:
         module = _objective_module(forward, group)
         obj = _Objective(module, t, w, free_offset)
-    _, rmse0, _ = obj.evaluate(V0.ravel())
+    ev0 = obj.evaluate(V0.ravel())
+    rmse0 = ev0[1]
 
     x, it, ok, msg = V0.ravel(), 0, True, "inverse MLP (projected onto the constraints)"
     info = {}
@@ -1326,10 +1522,11 @@ def _inverse(target, method, forward, inverse_model, models_dir, vmin, vmax, nei
         if neighbour_limit is not None and np.abs(_difference_matrix(g.shape) @ xs).max(initial=0.0) \
                 > neighbour_limit - margin + 1e-9:
             xs = proj(xs.reshape(g.shape)).ravel()
-        if obj.fun(xs) <= obj.fun(x):
-            x = xs
+        ev = obj.evaluate(xs)
+        if ev[1] <= rmse0:                     # the surface RMSE (the objective without the prior)
+            x, ev0 = xs, ev
     V = x.reshape(g.shape)
-    surf, rmse, off = obj.evaluate(x)
+    surf, rmse, off = ev0
     rep = check_constraints(V, lo, hi, neighbour_limit)
     result = InverseResult(V=V, surface=surf.reshape(n, n) + 0.0, target=t, residual_rmse=rmse, offset=off,
                            constraints=rep, method=method, warm_start_rmse=rmse0, iterations=it,

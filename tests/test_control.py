@@ -64,6 +64,79 @@ def test_projection_is_feasible_and_euclidean():
     assert np.allclose(ok, np.clip(V[0], -0.3, 0.3))    # feasible input is unchanged
 
 
+def test_exact_projection_matches_the_dykstra_fallback(monkeypatch):
+    """The exact least-distance solve (constraint generation over NNLS) and Dykstra's
+    iteration (its fallback, forced here) give the same projection, batch or single; where
+    they differ, the exact one is the nearer (Dykstra's stopping rule can end up to about
+    the margin, 1e-3 V, early on a hard case: sample 0 here, checked against SLSQP)."""
+    import parmslab.control as C
+
+    rng = np.random.default_rng(31)
+    V = np.concatenate([rng.uniform(-2, 2, (6, 6, 6)), rng.uniform(-1.1, 1.1, (6, 6, 6))])
+    exact = project_voltages(V)
+    single = np.stack([project_voltages(v, vmin=-0.8, vmax=0.9, neighbour_limit=0.5) for v in V])
+    monkeypatch.setattr(C, "_ldp_qp", lambda H, g, A, b: np.full(H.shape[0], np.nan))
+    dyk = project_voltages(V)
+    dyk_single = np.stack([project_voltages(v, vmin=-0.8, vmax=0.9, neighbour_limit=0.5) for v in V])
+    for a, b in ((exact, dyk), (single, dyk_single)):
+        da = np.linalg.norm((a - V).reshape(len(V), -1), axis=1)
+        db = np.linalg.norm((b - V).reshape(len(V), -1), axis=1)
+        assert np.all(da <= db + 1e-9) and np.all(db - da < 1e-3 * da + 1e-12)
+        assert np.median(np.abs(a - b).reshape(len(V), -1).max(axis=1)) < 1e-6
+    for p in exact:
+        assert check_constraints(p).satisfied
+    for p in single:
+        assert p.min() >= -0.8 and p.max() <= 0.9 and steps(p).max() <= 0.5 - 1e-3 + 1e-9
+
+
+@pytest.mark.parametrize("group", ["none", "sign", "mirror", "d4", "d4+sign"])
+def test_group_pass_matches_the_image_by_image_reference(group):
+    """The one-pass group Jacobian and curvature (tangents in x's coordinates, images summed
+    before the output layer where the group acts on the outputs by one sign) equal the image
+    by image reference, with and without the forward pass's tape."""
+    from parmslab.control import _numpy_net, _NumpySymmetric
+
+    f = ForwardMLP(hidden=(40, 24), activation="silu", seed=33, device="cpu")
+    with torch.no_grad():
+        f.module.y_std.fill_(3.0)
+    f.history = None
+    net = _numpy_net(f, group)
+    rng = np.random.default_rng(34)
+    x, c = rng.uniform(-0.8, 0.8, 36), rng.normal(size=400)
+    if isinstance(net, _NumpySymmetric):
+        J0, H0 = net.jac_curv_images(x, c)
+        assert net.act.uniform == (group == "sign")
+    else:
+        J0, H0 = net.jac_curv_batch(x[None], c[None])
+        J0, H0 = J0[0], H0[0]
+    _, tape = net.forward(x, keep=True)
+    for kw in ({}, {"tape": tape}):
+        J, H = net.jac_curv(x, c, **kw)
+        assert np.abs(J - J0).max() < 1e-5 * np.abs(J0).max()
+        assert np.abs(H - H0).max() < 1e-5 * np.abs(H0).max()
+        assert np.abs(net.jacobian(x, **kw) - J0).max() < 1e-5 * np.abs(J0).max()
+
+
+def test_one_small_full_step_stops_the_gauss_newton_solver(monkeypatch):
+    """With ``atol`` the solver stops after a full step that lowered the RMSE by at most atol:
+    fewer Jacobians, and a final RMSE within a few atol of running on (``_STEP_ATOL = 0``)."""
+    import parmslab.control as C
+
+    f = random_forward(35)
+    rng = np.random.default_rng(36)
+    X, Y = G.sampling_grid(20)
+    targets = [f.predict(project_voltages(rng.uniform(-0.9, 0.9, (6, 6)))) + 0.3 * np.sin(X / 9.0),
+               np.where(X > 0, 3.0, -1.0), f.predict(project_voltages(rng.uniform(-0.9, 0.9, (6, 6))))]
+    on = [inverse(t, "optimise", forward=f, warm_start="zeros", atol=0.02, return_result=True) for t in targets]
+    monkeypatch.setattr(C, "_STEP_ATOL", 0.0)
+    off = [inverse(t, "optimise", forward=f, warm_start="zeros", atol=0.02, return_result=True) for t in targets]
+    assert sum(r.info["jacobians"] for r in on) < sum(r.info["jacobians"] for r in off)
+    assert any("a full step lowered the RMSE" in r.message for r in on)
+    assert not any("a full step lowered the RMSE" in r.message for r in off)
+    for a, b in zip(on, off):
+        assert a.constraints.satisfied and a.residual_rmse <= b.residual_rmse + 3 * 0.02
+
+
 def test_jacobian_matches_finite_differences():
     f = random_forward(1)
     m = f.torch_module()
