@@ -93,11 +93,17 @@ def run() -> str:
         pass
     from parmslab.control import _objective_group
 
-    def timed(t, **kw):
+    def timed(t, repeat=5, **kw):
+        """The result and the median wall and CPU times of ``repeat`` calls (after one to warm caches):
+        single calls on this shared VM vary by 20-30 %."""
         inverse(t, "optimise", forward=fwd, inverse_model=inv, **kw)        # warm caches
-        t0, c0 = time.perf_counter(), time.process_time()
-        r = inverse(t, "optimise", forward=fwd, inverse_model=inv, return_result=True, **kw)
-        return r, time.perf_counter() - t0, time.process_time() - c0
+        walls, cpus = [], []
+        for _ in range(repeat):
+            t0, c0 = time.perf_counter(), time.process_time()
+            r = inverse(t, "optimise", forward=fwd, inverse_model=inv, return_result=True, **kw)
+            walls.append(time.perf_counter() - t0)
+            cpus.append(time.process_time() - c0)
+        return r, float(np.median(walls)), float(np.median(cpus))
 
     opt_rows, times, cpu = [], [], []
     for name, t in targets.items():
@@ -116,19 +122,33 @@ def run() -> str:
     variants = [(s, g, e, {}) for s, g, e in variants]
     variants.insert(1, ("gn", default_group, True, {"prior": 0.0}))               # the surrogate's own optimum
     variants.insert(2, ("gn", default_group, True, {"atol": 0.0, "prior": 0.0}))  # the solver before 2026-12-23
-    variants.insert(3, ("gn", default_group, False, {"atol": 0.0, "prior": 0.0}))  # the secant model (before 12-22)
-    for solver, group, exact, kw in variants:
+    variants.insert(1, ("gn", default_group, True, {"step_atol": 0.0}))          # without the one-step rule
+    variants.insert(4, ("gn", default_group, False, {"atol": 0.0, "prior": 0.0}))  # the secant model (before 12-22)
+    def run_variant(t, solver, group, exact, kw):
         _control._EXACT = exact
+        call = {k: v for k, v in kw.items() if k != "step_atol"}
+        if "step_atol" in kw:
+            _control._STEP_ATOL = kw["step_atol"]
         try:
-            res = [timed(t, solver=solver, symmetry=group, **kw) for t in targets.values()]
+            return timed(t, solver=solver, symmetry=group, **call)
         finally:
             _control._EXACT = True
+            _control._STEP_ATOL = 1.0
+    # round-robin: each target through every variant in turn, so that the slow spells of this
+    # shared VM (the same code measured 15 and 26 ms median in consecutive runs) fall on all of them
+    by_variant = [[] for _ in variants]
+    for t in targets.values():
+        for j, v in enumerate(variants):
+            by_variant[j].append(run_variant(t, *v))
+    for (solver, group, exact, kw), res in zip(variants, by_variant):
         ct = np.array([c for _, _, c in res])
         lib = [r.residual_rmse for (r, _, _), k in zip(res, targets) if not k.startswith(("reachable", "FEM"))]
         rch = [r.residual_rmse for (r, _, _), k in zip(res, targets) if k.startswith("reachable")]
         tag = " (default)" if (solver, group, exact, kw) == ("gn", default_group, True, {}) else ""
         if kw == {"prior": 0.0}:
             tag = ", `prior=0` (the surrogate's own optimum)"
+        elif "step_atol" in kw:
+            tag = ", without the one-step stop (`_STEP_ATOL = 0`: the solver before 2026-12-24)"
         elif "atol" in kw:
             tag = ", `atol=0, prior=0` (the solver before 2026-12-23)"
         if not exact:
@@ -170,7 +190,7 @@ def run() -> str:
            "### Inverse control: `inverse(target, method=...)`", "",
            "Surface RMSE against the target through the forward surrogate, mm (the shipped targets are "
            "not all reachable: their residual is the best the 6 x 6 sheet can do under the constraints).", "",
-           "| target | MLP RMSE [mm] | optimised RMSE [mm] | iterations | optimise time | constraints |",
+           "| target | MLP RMSE [mm] | optimised RMSE [mm] | iterations | optimise time (median of 5) | constraints |",
            "| --- | ---: | ---: | ---: | ---: | --- |", *opt_rows, "",
            f"Optimise time per target (defaults): median {np.median(times) * 1e3:.1f} ms wall "
            f"({np.median(cpu) * 1e3:.1f} ms CPU), max {np.max(times) * 1e3:.1f} ms wall (goal <= 20 ms). "
@@ -178,7 +198,10 @@ def run() -> str:
                f"{kind} {np.median(v) * 1e3:.1f} / {np.max(v) * 1e3:.1f} ms"
                for kind, v in _by_kind(targets, cpu).items()) + ". "
            f"Load average when measured: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores "
-           "(wall time on a shared machine includes waiting for a core).", "",
+           "(wall time on a shared machine includes waiting for a core; this VM also has slow spells "
+           "of tens of seconds in which the same code runs up to 1.6 x slower on CPU time: the "
+           "variants below are measured in turn per target, and their default row is a second "
+           "measurement of this table).", "",
            "Solvers and objective groups on the same targets (CPU time; mean surrogate RMSE, mm, of the "
            "library targets and of the reachable ones):", "",
            "| variant | median CPU | max CPU | library RMSE | reachable RMSE | FEM test RMSE | median iterations |",
@@ -192,8 +215,14 @@ def run() -> str:
            "inverse MLP's answer (`prior=0.3` mm^2/V^2 from the MLP warm start): the surrogate's own optimum "
            "fits its errors, and the FEM re-simulation of the optimised voltages is better with the pull "
            "(`resimulation.md`; here the pull costs 0.03 mm on the reachable targets, which the surrogate "
-           "itself made). The FEM test surfaces are held-out samples of the dataset: made by the sheet, so "
-           "what is left is the surrogate's own error.", ""]
+           "itself made). Since 2026-12-24 it also stops after one step that the trust region did not "
+           "shorten and that lowered the RMSE by at most `atol` (the row without it: the iterations it "
+           "saves), its Jacobian and residual curvature over the symmetry group are one forward-mode pass "
+           "(tangents in the voltages' own coordinates, the reversal's two images summed before the output "
+           "layer, the residual's forward pass reused: 2.5 -> 1.9 ms per Jacobian), and the warm start is "
+           "projected onto the constraints exactly (a least-distance problem by NNLS, 0.3 ms, instead of "
+           "Dykstra's iteration, 3 ms). The FEM test surfaces are held-out samples of the dataset: made by "
+           "the sheet, so what is left is the surrogate's own error.", ""]
     mfile = mdir / "metrics.json"
     if mfile.is_file():
         m = json.loads(mfile.read_text())

@@ -939,7 +939,7 @@ _POOLS: list = []
 _EXACT = True
 #: ``_solve_gn`` also stops when one full step (the model's own minimiser, not shortened by the
 #: trust region) lowered the RMSE by at most this many ``atol`` (0: off, the solver before
-#: 2026-12-25). Measured on 86 targets through the shipped pair (40 held-out FEM surfaces, 20
+#: 2026-12-24). Measured on 86 targets through the shipped pair (40 held-out FEM surfaces, 20
 #: random design targets, 10 reachable ones, the 6 library targets): 8.1 -> 6.7 Jacobians per
 #: target, final surrogate RMSE +0.002 mm on average, +0.020 mm at most
 _STEP_ATOL = 1.0
@@ -1286,7 +1286,7 @@ def inverse(
         the shipped forward model: median 24.4 -> 16.6 ms, max 82 -> 57 ms). The solver also stops
         when its last 3 accepted steps together lowered the RMSE by less than ``atol`` (held-out
         FEM surfaces, which the surrogate cannot make exactly: 13.5 -> 9.0 Jacobians, final RMSE
-        +0.003 mm on average), and since 2026-12-25 when one step that the trust region did not
+        +0.003 mm on average), and since 2026-12-24 when one step that the trust region did not
         shorten lowered it by at most ``atol`` (86 targets: 8.1 -> 6.7 Jacobians, final RMSE
         +0.002 mm on average, +0.020 mm at most). 0: run to ``ftol``.
     prior : float, optional
