@@ -383,3 +383,21 @@ def test_numpy_scalars_are_numbers():
     assert solve_sheet(np.zeros((2, 2)), geometry=g, beta=np.float32(0.0118), stability=False).converged
     with pytest.raises(TypeError, match="h must be a number"):
         solve_sheet(np.zeros((2, 2)), geometry=g, h="a")
+
+
+def test_mixed_integration_point_newton_reaches_the_same_equilibrium():
+    """``NewtonOptions(mixed=1 | 2)``: the geometric stresses carried as their own variables change
+    the iterates, not the equilibrium (the residual is the exact gradient): a 2 x 2 sheet at large
+    deformation ends on the default solver's shape; the option is a no-op for a model whose
+    Hessian takes no geometric strains (the NumPy element path)."""
+    from parmslab.fem import kernel
+    if not kernel.HAVE_NUMBA:
+        pytest.skip("numba not installed")
+    V = np.array([[0.8, -0.3], [0.5, 0.9]])
+    ref = solve_sheet(V, geometry=SMALL, stability=False)
+    for mixed in (1, 2):
+        s = solve_sheet(V, geometry=SMALL, stability=False, options=NewtonOptions(mixed=mixed))
+        assert s.converged and s.branch == ref.branch
+        assert np.abs(s.deformed - ref.deformed).max() < 1e-5
+        assert s.iterations != ref.iterations or s.factorizations != ref.factorizations   # it did run mixed
+    assert ref.height_range() > 3.0                                                       # large deformation

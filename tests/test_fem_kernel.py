@@ -139,3 +139,62 @@ def test_wide_kernel_matches_the_spline_shells_numpy_path(monkeypatch):
     args[8] = args[8][:-1]                        # pos5 of the wrong length
     with pytest.raises(ValueError, match="pos5"):
         kernel.assemble(*args, 2)
+
+
+def test_linear_strains_are_the_elements_own_at_zero_step_and_first_order_in_it():
+    """``linear_strains(x, 0)`` are the element's Green-Lagrange membrane strains and curvature
+    change (computed here independently from the NumPy quantities); along a step the
+    linearisation error falls as the square of the step."""
+    model = sheet_model(ArrayGeometry(rows=2, cols=2, margin=3.0)).shell
+    x, b0 = _state(model, 11)
+    own = model.linear_strains(x, np.zeros_like(x), b0)
+    u = model._unum(x)                                    # [f0 (3), f1 (3), r_,xx r_,yy r_,xy per coordinate]
+    f0, f1 = u[:, 0:6:2], u[:, 1:6:2]
+    ref = np.column_stack([0.5 * ((f0 * f0).sum(1) - 1), 0.5 * ((f1 * f1).sum(1) - 1), 0.5 * (f0 * f1).sum(1),
+                           model.curvature(x) - b0])
+    assert np.abs(own - ref).max() < 1e-12 * np.abs(ref).max()
+    dx = np.random.default_rng(12).standard_normal(x.shape)
+    err = [np.abs(model.linear_strains(x, h * dx, b0) - model.linear_strains(x + h * dx, 0 * dx, b0)).max()
+           for h in (1e-3, 1e-4)]
+    assert 50 < err[0] / err[1] < 200
+
+
+def test_geometric_strains_change_only_the_geometric_part_of_the_hessian():
+    """With the element's own strains as ``geo`` the Hessian is the exact one; a uniform membrane
+    strain added to them changes it by exactly the membrane geometric stiffness, assembled here
+    independently (sum over triangles of area * S_ab * g_a g_b^T on each coordinate), and leaves
+    the energy and the gradient alone; a bending-only change matters only with ``geo_mode`` 2."""
+    model = sheet_model(ArrayGeometry(rows=2, cols=2, margin=3.0)).shell
+    x, b0 = _state(model, 13)
+    e0, g0, K0 = model.gradient_hessian(x, b0)
+    own = model.linear_strains(x, np.zeros_like(x), b0)
+    for mode in (1, 2):
+        e1, g1, K1 = model.gradient_hessian(x, b0, geo=own, geo_mode=mode)
+        assert e1 == e0 and np.array_equal(g1, g0) and abs(K1 - K0).max() < 1e-12 * abs(K0).max()
+    eps = 1e-3
+    geo = own.copy()
+    geo[:, 0] += eps                                       # e00 + eps on every triangle
+    e1, g1, K1 = model.gradient_hessian(x, b0, geo=geo, geo_mode=1)
+    assert e1 == e0 and np.array_equal(g1, g0)
+    A, nu = model.A, model.nu
+    S00, S11 = A * eps, A * nu * eps                       # the stress of the added strain
+    G = model._G                                            # (m, 5, 6): rows 0, 1 = d f0, d f1 / d x_node
+    st, area = model.mesh.stencil, model.mesh.area
+    n = model.mesh.n_dof
+    Kd = np.zeros((n, n))
+    for e in range(st.shape[0]):
+        blk = area[e] * (S00 * np.outer(G[e, 0], G[e, 0]) + S11 * np.outer(G[e, 1], G[e, 1]))
+        for i in range(3):
+            idx = 3 * st[e] + i
+            Kd[np.ix_(idx, idx)] += blk
+    free = model.free
+    Kd = Kd[np.ix_(free, free)]
+    assert np.abs((K1 - K0).toarray() - Kd).max() < 1e-9 * np.abs(Kd).max()
+    bend = own.copy()
+    bend[:, 3:] += 0.05
+    assert abs(model.gradient_hessian(x, b0, geo=bend, geo_mode=1)[2] - K0).max() < 1e-12 * abs(K0).max()
+    assert abs(model.gradient_hessian(x, b0, geo=bend, geo_mode=2)[2] - K0).max() > 1e-6 * abs(K0).max()
+    with pytest.raises(ValueError, match="geo_mode must be"):
+        model.gradient_hessian(x, b0, geo=own, geo_mode=3)
+    with pytest.raises(ValueError, match="geo must be"):
+        model.gradient_hessian(x, b0, geo=own[:-1], geo_mode=1)

@@ -33,7 +33,7 @@ except Exception:  # pragma: no cover
     numba = None
     HAVE_NUMBA = False
 
-__all__ = ["HAVE_NUMBA", "use_kernel", "assemble", "partition"]
+__all__ = ["HAVE_NUMBA", "use_kernel", "assemble", "partition", "linear_strains"]
 
 
 def use_kernel() -> bool:
@@ -45,7 +45,7 @@ def _make_loop(ns: int):
     """The element loop for stencils of width ``ns`` (a plain Python function; numba compiles it)."""
     nb = ns * ns
 
-    def loop(x, stencil, G, area, b0, A, D, nu, pos5, n_dof, nnz, order, g, data, elems):
+    def loop(x, stencil, G, area, b0, A, D, nu, pos5, n_dof, nnz, order, g, data, elems, geo, geo_mode):
         """Energy of the triangles ``elems`` (returned); their gradient is added into ``g`` (length
         n_dof) and their Hessian into the CSR values ``data``.
 
@@ -59,6 +59,12 @@ def _make_loop(ns: int):
         The element block of coordinate pair (p, i) is the transpose of (i, p)'s (the element
         Hessian is symmetric): only p >= i is computed (a third less work), and those blocks of the
         assembled matrix are exactly symmetric.
+
+        ``geo`` (m, 6) [e00, e11, e01, K0, K1, K2] and ``geo_mode``: the strains whose stresses
+        multiply the second derivatives of the strains in the Hessian (its geometric part), instead
+        of the element's own (the mixed integration point Newton of :mod:`parmslab.fem.solver`):
+        0 none (the exact Hessian), 1 the membrane stresses, 2 the membrane stresses and the
+        bending moments. The energy and the gradient are always the element's own.
         """
         w = np.array([1.0, 1.0, 2.0])
         Q = np.zeros((3, 3))
@@ -76,6 +82,8 @@ def _make_loop(ns: int):
         n = np.empty(3)
         K = np.empty(3)
         M = np.empty(3)
+        Mg = np.empty(3)
+        htg = np.empty(3)
         ht = np.empty(3)
         P = np.empty((3, 3))
         Jc = np.zeros((3, 6))
@@ -183,12 +191,30 @@ def _make_loop(ns: int):
                 continue
             # ---------------------------------------------------------------- Hessian (z order)
             h2 = A * (1 - nu) / 2
+            # the stresses of the geometric part: the element's own, or those of ``geo``
+            G00 = S00
+            G11 = S11
+            G01 = S01
+            for k in range(3):
+                Mg[k] = M[k]
+            if geo_mode >= 1:
+                G00 = A * (geo[e, 0] + nu * geo[e, 1])
+                G11 = A * (geo[e, 1] + nu * geo[e, 0])
+                G01 = A * (1 - nu) * geo[e, 2]
+            if geo_mode >= 2:
+                gtr = geo[e, 3] + geo[e, 4]
+                for k in range(3):
+                    Mg[k] = D * (1 - nu) * geo[e, 3 + k] * w[k]
+                Mg[0] += D * nu * gtr
+                Mg[1] += D * nu * gtr
+            for i in range(3):
+                htg[i] = H[i, 0] * Mg[0] + H[i, 1] * Mg[1] + H[i, 2] * Mg[2]
             for i in range(3):
                 for j in range(3):
                     d = 1.0 if i == j else 0.0
-                    Hz[i, j] = S00 * d + A * f0[i] * f0[j] + h2 * f1[i] * f1[j]
-                    Hz[i, 3 + j] = S01 * d + A * nu * f0[i] * f1[j] + h2 * f1[i] * f0[j]
-                    Hz[3 + i, 3 + j] = S11 * d + h2 * f0[i] * f0[j] + A * f1[i] * f1[j]
+                    Hz[i, j] = G00 * d + A * f0[i] * f0[j] + h2 * f1[i] * f1[j]
+                    Hz[i, 3 + j] = G01 * d + A * nu * f0[i] * f1[j] + h2 * f1[i] * f0[j]
+                    Hz[3 + i, 3 + j] = G11 * d + h2 * f0[i] * f0[j] + A * f1[i] * f1[j]
             for i in range(3):
                 for j in range(3):
                     Hz[3 + j, i] = Hz[i, 3 + j]
@@ -198,10 +224,10 @@ def _make_loop(ns: int):
             for k in range(3):
                 for a in range(6):
                     QH[k, a] = Q[k, 0] * HN[0, a] + Q[k, 1] * HN[1, a] + Q[k, 2] * HN[2, a]
-            hn = ht[0] * n[0] + ht[1] * n[1] + ht[2] * n[2]
+            hn = htg[0] * n[0] + htg[1] * n[1] + htg[2] * n[2]
             r2 = r * r
             for i in range(3):
-                Ph[i] = ht[i] - hn * n[i]
+                Ph[i] = htg[i] - hn * n[i]
             for i in range(3):
                 for j in range(3):
                     Scc[i, j] = -(Ph[i] * n[j] + n[i] * Ph[j] + hn * P[i, j]) / r2
@@ -228,7 +254,7 @@ def _make_loop(ns: int):
                         for l in range(3):
                             Hz[ik, 6 + 3 * j + l] = n[i] * n[j] * Q[k, l]
                     for a in range(6):
-                        v = M[k] * N[i, a] + n[i] * QH[k, a]
+                        v = Mg[k] * N[i, a] + n[i] * QH[k, a]
                         Hz[ik, a] = v
                         Hz[a, ik] = v
             # element stiffness per coordinate pair (i, p): K = G^T Hb G, scattered into the CSR values
@@ -272,7 +298,7 @@ if HAVE_NUMBA:  # pragma: no branch
 
     @numba.njit(cache=True, nogil=True, fastmath=False, parallel=True)
     def _assemble_parts_nb(x, stencil, G, area, b0, A, D, nu, pos5, n_dof, nnz, order, g, data,
-                           elems, groups, n_stages):  # pragma: no cover - compiled
+                           elems, groups, n_stages, geo, geo_mode):  # pragma: no cover - compiled
         """The element loop over a partition (see :func:`partition`): stage s runs its groups
         concurrently (``prange``), the stages one after another; the energy is summed over the
         groups in their fixed order. The loop of the stencil's width (6 or 9) runs each group."""
@@ -285,9 +311,11 @@ if HAVE_NUMBA:  # pragma: no branch
                 c = s * per + k
                 el = elems[groups[c]:groups[c + 1]]
                 if wide:
-                    energies[c] = _loop9_nb(x, stencil, G, area, b0, A, D, nu, pos5, n_dof, nnz, order, g, data, el)
+                    energies[c] = _loop9_nb(x, stencil, G, area, b0, A, D, nu, pos5, n_dof, nnz, order, g, data, el,
+                                            geo, geo_mode)
                 else:
-                    energies[c] = _loop6_nb(x, stencil, G, area, b0, A, D, nu, pos5, n_dof, nnz, order, g, data, el)
+                    energies[c] = _loop6_nb(x, stencil, G, area, b0, A, D, nu, pos5, n_dof, nnz, order, g, data, el,
+                                            geo, geo_mode)
         total = 0.0
         for c in range(n_groups):
             total += energies[c]
@@ -334,8 +362,11 @@ def partition(stencil, x_nodes, n_strips: int = 4):
 
 
 def assemble(x, stencil, G, area, b0, A, D, nu, pos5, n_dof, nnz, order, compiled=True, parts=None,
-             threads=None):
+             threads=None, geo=None, geo_mode=0):
     """Run the element loop; returns (energy, gradient (n_dof,) or None, CSR values (nnz,) or None).
+
+    ``geo`` (m, 6) and ``geo_mode`` (0, 1 or 2): the strains of the Hessian's geometric part
+    (see the loop; :func:`linear_strains` makes them), ignored with ``geo_mode`` 0.
 
     ``parts`` is a :func:`partition` (default: all triangles in one group). The compiled loop runs
     the groups of a stage on ``threads`` threads (default: :func:`parmslab.fem.linalg.threads`;
@@ -349,6 +380,16 @@ def assemble(x, stencil, G, area, b0, A, D, nu, pos5, n_dof, nnz, order, compile
     if parts is None:
         parts = (np.arange(stencil.shape[0], dtype=np.int64), np.array([0, stencil.shape[0]], dtype=np.int64), 1)
     elems, groups, n_stages = parts
+    geo_mode = int(geo_mode)
+    if geo_mode not in (0, 1, 2):
+        raise ValueError(f"geo_mode must be 0 (the exact Hessian), 1 (membrane) or 2 (membrane and bending), "
+                         f"got {geo_mode!r}")
+    if geo_mode:
+        geo = np.ascontiguousarray(geo, dtype=np.float64)
+        if geo.shape != (stencil.shape[0], 6):
+            raise ValueError(f"geo must be (m, 6) strains per element (m = {stencil.shape[0]}), got {geo.shape}")
+    else:
+        geo = np.zeros((1, 6))
     args = (x, stencil, G, area, b0, float(A), float(D), float(nu), pos5, n_dof, nnz, order, g, data)
     ns = int(stencil.shape[1])
     if ns not in (6, 9) or G.shape[1:] != (5, ns) or len(pos5) != 9 * ns * ns * stencil.shape[0]:
@@ -357,7 +398,7 @@ def assemble(x, stencil, G, area, b0, A, D, nu, pos5, n_dof, nnz, order, compile
                          f"and pos5 of length {len(pos5)}")
     if compiled and _LOOPS_NB:
         if len(groups) == 2:              # one group: no parallel region at all
-            e = _LOOPS_NB[ns](*args, elems)
+            e = _LOOPS_NB[ns](*args, elems, geo, geo_mode)
         else:
             if threads is None:
                 from .linalg import threads as _threads
@@ -365,10 +406,73 @@ def assemble(x, stencil, G, area, b0, A, D, nu, pos5, n_dof, nnz, order, compile
             nt = max(1, min(int(threads), numba.config.NUMBA_NUM_THREADS))
             if numba.get_num_threads() != nt:
                 numba.set_num_threads(nt)
-            e = _assemble_parts_nb(*args, elems, groups, n_stages)
+            e = _assemble_parts_nb(*args, elems, groups, n_stages, geo, geo_mode)
     else:
         loop = _LOOPS_PY[ns]
         e = 0.0
         for c in range(len(groups) - 1):
-            e += loop(*args, elems[groups[c]:groups[c + 1]])
+            e += loop(*args, elems[groups[c]:groups[c + 1]], geo, geo_mode)
     return float(e), (g if order >= 1 else None), (data[:nnz] if order >= 2 else None)
+
+
+def _linear_strains(x, dx, stencil, G, b0):
+    """Per element [e00, e11, e01, K0, K1, K2] at ``x`` + ``dx`` to first order in ``dx``: the
+    membrane strains and the curvature change (against ``b0``) linearised at ``x``."""
+    m = stencil.shape[0]
+    ns = stencil.shape[1]
+    out = np.empty((m, 6))
+    uq = np.empty((5, 3))
+    dq = np.empty((5, 3))
+    for e in range(m):
+        for q in range(5):
+            for i in range(3):
+                s = 0.0
+                t = 0.0
+                for j in range(ns):
+                    s += G[e, q, j] * x[stencil[e, j], i]
+                    t += G[e, q, j] * dx[stencil[e, j], i]
+                uq[q, i] = s
+                dq[q, i] = t
+        f00, f01, f02 = uq[0, 0], uq[0, 1], uq[0, 2]
+        f10, f11, f12 = uq[1, 0], uq[1, 1], uq[1, 2]
+        d00, d01, d02 = dq[0, 0], dq[0, 1], dq[0, 2]
+        d10, d11, d12 = dq[1, 0], dq[1, 1], dq[1, 2]
+        out[e, 0] = 0.5 * (f00 * f00 + f01 * f01 + f02 * f02 - 1.0) + f00 * d00 + f01 * d01 + f02 * d02
+        out[e, 1] = 0.5 * (f10 * f10 + f11 * f11 + f12 * f12 - 1.0) + f10 * d10 + f11 * d11 + f12 * d12
+        out[e, 2] = (0.5 * (f00 * f10 + f01 * f11 + f02 * f12)
+                     + 0.5 * (d00 * f10 + d01 * f11 + d02 * f12 + f00 * d10 + f01 * d11 + f02 * d12))
+        c0 = f01 * f12 - f02 * f11
+        c1 = f02 * f10 - f00 * f12
+        c2 = f00 * f11 - f01 * f10
+        dc0 = d01 * f12 - d02 * f11 + f01 * d12 - f02 * d11        # d(f0 x f1) = df0 x f1 + f0 x df1
+        dc1 = d02 * f10 - d00 * f12 + f02 * d10 - f00 * d12
+        dc2 = d00 * f11 - d01 * f10 + f00 * d11 - f01 * d10
+        r = np.sqrt(c0 * c0 + c1 * c1 + c2 * c2)
+        n0 = c0 / r
+        n1 = c1 / r
+        n2 = c2 / r
+        ndc = n0 * dc0 + n1 * dc1 + n2 * dc2
+        dn0 = (dc0 - ndc * n0) / r
+        dn1 = (dc1 - ndc * n1) / r
+        dn2 = (dc2 - ndc * n2) / r
+        for k in range(3):
+            h0, h1, h2 = uq[2 + k, 0], uq[2 + k, 1], uq[2 + k, 2]
+            out[e, 3 + k] = (n0 * h0 + n1 * h1 + n2 * h2 - b0[e, k] + dn0 * h0 + dn1 * h1 + dn2 * h2
+                             + n0 * dq[2 + k, 0] + n1 * dq[2 + k, 1] + n2 * dq[2 + k, 2])
+    return out
+
+
+_linear_strains_nb = numba.njit(cache=True, nogil=True)(_linear_strains) if HAVE_NUMBA else None
+
+
+def linear_strains(x, dx, stencil, G, b0, compiled=True):
+    """The strains of every element at ``x + dx`` to first order in ``dx`` (m, 6): [e00, e11, e01]
+    membrane (Green-Lagrange) and [K0, K1, K2] the curvature change ``n . r_,ab - b0`` (against the
+    natural curvature ``b0``), linearised at ``x``. With ``dx = 0`` they are the element's own. The
+    mixed integration point Newton (:mod:`parmslab.fem.solver`) takes its stresses from them."""
+    args = (np.ascontiguousarray(x, dtype=np.float64), np.ascontiguousarray(dx, dtype=np.float64),
+            np.ascontiguousarray(stencil, dtype=np.int64), np.ascontiguousarray(G, dtype=np.float64),
+            np.ascontiguousarray(b0, dtype=np.float64))
+    if compiled and _linear_strains_nb is not None:
+        return _linear_strains_nb(*args)
+    return _linear_strains(*args)

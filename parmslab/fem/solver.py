@@ -91,16 +91,38 @@ class NewtonOptions:
     #: and the shipped dataset is defined by the full-step path.
     line_search: bool = False
     grow: float = 1.5
+    #: mixed integration point Newton (Magisano, Leonetti and Garcea, IJNME 2017): the stresses
+    #: of the Hessian's geometric part are carried as their own variables, updated from the
+    #: strains linearised along each step (and along the load step's predictor), instead of
+    #: being recomputed from the displacements, whose large rotations put spurious membrane
+    #: stresses into the tangent. It converges to the same equilibria (the residual is the
+    #: exact gradient). 0: off (the default, which made data/dataset); 1: the membrane
+    #: stresses; 2: also the bending moments. Needs the compiled element loop (ignored without).
+    #: Measured 2026-12-24 (``benchmarks/mixed_study.py``, ``docs/benchmarks/fem_mixed.md``; the 12
+    #: benchmark samples and 6 dataset samples): ``mixed=1`` takes 18 % fewer factorisations on
+    #: the benchmark samples (1187-1195 against 1452 in two runs), 10-45 % fewer on most of those
+    #: that stay on the default's path, and reaches the same equilibria there (max 4e-7 mm on
+    #: the grid); but on 2 of
+    #: the 18 its different load steps end on another branch through a snap (3.3 and 8.6 mm away,
+    #: 3x the time). So it is not the default: the ramp's branch is part of what the dataset is.
+    mixed: int = 0
 
 
 def _newton(model: ShellModel, x: Array, b0: Array, opts: NewtonOptions, fac: Factoriser,
-            stats: SolverStats, xtol: float | None = None, return_solve: bool = False):
+            stats: SolverStats, xtol: float | None = None, return_solve: bool = False,
+            x_from: Array | None = None):
     """Newton at fixed load with full steps. Returns (converged, x, iterations, energy)
     (and the last factorised Hessian's solve function with ``return_solve``).
 
     A factorisation is reused (chord steps: one gradient and one solve each) while
     the corrections shrink at least by ``opts.chord_rate`` per step; otherwise the
     Hessian is recomputed and refactorised (a full Newton step).
+
+    With ``opts.mixed`` (and a model whose Hessian takes them) the geometric part of each
+    Hessian uses the stresses of the strains linearised along the steps taken (mixed
+    integration points): at the start those of ``x_from`` linearised to ``x`` (a load step's
+    predictor from the last equilibrium ``x_from``), then after each step ``dx`` those of the
+    present point linearised along it.
     """
     free = model.free
     xtol = opts.xtol if xtol is None else xtol
@@ -109,9 +131,20 @@ def _newton(model: ShellModel, x: Array, b0: Array, opts: NewtonOptions, fac: Fa
     solve = None
     last = math.inf
     chords = 0
+    mixed = int(opts.mixed) if getattr(model, "mixed_hessian", False) else 0
+    lin = None                        # (point, step): the next Hessian's stresses are linearised there
+    if mixed:
+        base = x.copy() if x_from is None else np.asarray(x_from, dtype=float)
+        lin = (base, x - base)
+
+    def hessian():
+        if mixed:
+            geo = model.linear_strains(lin[0], lin[1], b0)
+            return model.gradient_hessian(x, b0, geo=geo, geo_mode=mixed)
+        return model.gradient_hessian(x, b0)
     for it in range(1, opts.max_iter + 1):
         if solve is None:
-            e, g, K = model.gradient_hessian(x, b0)
+            e, g, K = hessian()
             solve = fac.factor(K)
             stats.factorizations += 1
             chords = 0
@@ -128,7 +161,7 @@ def _newton(model: ShellModel, x: Array, b0: Array, opts: NewtonOptions, fac: Fa
         if chords and step > opts.chord_rate * last:
             # the stale factorisation is not good enough: refactorise here
             solve = None
-            e, g, K = model.gradient_hessian(x, b0)
+            e, g, K = hessian()
             solve = fac.factor(K)
             stats.factorizations += 1
             chords = 0
@@ -151,6 +184,10 @@ def _newton(model: ShellModel, x: Array, b0: Array, opts: NewtonOptions, fac: Fa
                 dx = t * dx
                 step *= t
                 solve = None          # refactorise at the new point
+        if mixed:                     # the stresses of the next Hessian: the strains along this step
+            d3 = np.zeros(xf.shape)
+            d3[free] = dx
+            lin = (x.copy(), d3.reshape(x.shape))
         xf[free] += dx
         stats.iterations += 1
         if _DEBUG:
@@ -327,7 +364,8 @@ def continuation(model: ShellModel, b0: Array, x0: Array | None = None,
         tol = opts.xtol if lt >= 1.0 else opts.xtol_path
         if _DEBUG:
             print(f"  load {lt:.4f}")
-        ok, xn, its, e, last_solve = _newton(model, xp, load(lt), opts, fac, stats, tol, return_solve=True)
+        ok, xn, its, e, last_solve = _newton(model, xp, load(lt), opts, fac, stats, tol, return_solve=True,
+                                             x_from=x)
         if ok:
             x_prev, lam_prev = x, lam
             x, lam, energy = xn, lt, e

@@ -242,14 +242,33 @@ class SplineShell:
         _, gu, _ = element_derivatives(self._u(x), b0, self.weights, self.A, self.D, self.nu, order=1)
         return self._gather(gu)
 
-    def gradient_hessian(self, x: Array, b0: Array) -> tuple[float, Array, sp.csr_matrix]:
+    @property
+    def mixed_hessian(self) -> bool:
+        """Whether :meth:`gradient_hessian` takes ``geo`` strains (the compiled loop is in use)."""
+        return _kernel.use_kernel()
+
+    def linear_strains(self, x: Array, dx: Array, b0: Array) -> Array:
+        """Per element [e00, e11, e01, K0, K1, K2] at ``x + dx`` to first order in ``dx``
+        (:func:`parmslab.fem.kernel.linear_strains`; ``dx = 0``: the element's own strains)."""
+        self._kernel_args(x, b0)                 # the contiguous arrays
+        return _kernel.linear_strains(x, dx, self._stencilc, self._Gc, b0)
+
+    def gradient_hessian(self, x: Array, b0: Array, geo: Array | None = None,
+                         geo_mode: int = 0) -> tuple[float, Array, sp.csr_matrix]:
         """Energy (N mm), full gradient (n*3,) N, and the Hessian on the free DOFs (CSR), N/mm.
+
+        ``geo``, ``geo_mode``: the strains whose stresses make the Hessian's geometric part
+        (:func:`parmslab.fem.kernel.assemble`; the compiled loop only, :attr:`mixed_hessian`).
 
         The compiled loop of :mod:`.kernel` (width-9 stencils) when numba is present, else NumPy."""
         if _kernel.use_kernel():
-            e, g, data = _kernel.assemble(*self._kernel_args(x, b0), 2, parts=self._parts)
+            e, g, data = _kernel.assemble(*self._kernel_args(x, b0), 2, parts=self._parts, geo=geo,
+                                          geo_mode=geo_mode)
             K = sp.csr_matrix((data, self._indices, self._indptr), shape=(self._nfree, self._nfree))
             return e, g, K
+        if geo_mode:
+            raise ValueError("geo strains (the mixed integration point Hessian) need the compiled element loop "
+                             "(numba; PARMSLAB_FEM_KERNEL is 'numpy')")
         e, gu, hu = element_derivatives(self._u(x), b0, self.weights, self.A, self.D, self.nu, order=2)
         g = self._gather(gu)
         m = hu.shape[0]
