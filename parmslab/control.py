@@ -587,10 +587,17 @@ class _NumpyMLP:
         exact Hessian costs one backward pass and a few (n_in x width) products more than J.
         """
         X = np.atleast_2d(np.asarray(X, float))
-        G, k = X.shape
         J, saved = self._tangent_pass(X, second=True)
-        adj = (np.asarray(C, float) * self.ys).astype(np.float32)                     # (G, n_out)
-        H = np.zeros((G, k, k))
+        return J, self._curvature(saved, np.asarray(C, float), per_image=True)
+
+    def _curvature(self, saved: list, C: Array, per_image: bool) -> Array:
+        """``sum_l T_l^T diag(s''(z_l) * adj_l) T_l`` from a tangent pass's ``saved`` activations
+        (``(T, s', s'')``, tangents ``T`` (width, G, n_in)) and the output weights ``C`` (G, n_out):
+        per image ``(G, n_in, n_in)`` or summed over the images ``(n_in, n_in)``."""
+        adj = (C * self.ys).astype(np.float32)                                         # (G, n_out)
+        G = adj.shape[0]
+        k = saved[0][0].shape[2] if saved else self.xs.size
+        H = np.zeros((G, k, k)) if per_image else np.zeros((k, k))
         li = len(saved)
         for kind, W, _ in reversed(self.layers):
             if kind == "lin":
@@ -599,10 +606,14 @@ class _NumpyMLP:
                 li -= 1
                 Tl, d1, d2 = saved[li]
                 if d2 is not None:
-                    Tg = np.ascontiguousarray(np.transpose(Tl, (1, 0, 2)))      # (G, width, k)
-                    H += np.matmul(np.transpose(Tg, (0, 2, 1)), (d2 * adj)[:, :, None] * Tg)
+                    if per_image:
+                        Tg = np.ascontiguousarray(np.transpose(Tl, (1, 0, 2)))          # (G, width, k)
+                        H += np.matmul(np.transpose(Tg, (0, 2, 1)), (d2 * adj)[:, :, None] * Tg)
+                    else:
+                        T2 = Tl.reshape(-1, k)                                         # (width * G, k)
+                        H += T2.T @ ((d2 * adj).T.reshape(-1, 1) * T2)
                 adj = adj * d1
-        return J, H
+        return H
 
     def jac_curv(self, x: Array, c: Array, tape: list | None = None) -> tuple[Array, Array]:
         """``(dy/dx, d^2 (c . y)/dx^2)`` at one input (see :meth:`jac_curv_batch`; ``tape``: a
@@ -672,20 +683,7 @@ class _NumpyMLP:
         if c is None:
             return J, None
         C = act.osg * np.asarray(c, float)[act.oidx] / G                     # c . f_s = sum_g C[g] . f(g x)
-        adj = (C * self.ys).astype(np.float32)                               # (G, n_out)
-        H = np.zeros((k, k))
-        li = len(saved)
-        for kind, W, _ in reversed(self.layers):
-            if kind == "lin":
-                adj = adj @ W
-            else:
-                li -= 1
-                Tl, d1, d2 = saved[li]
-                if d2 is not None:
-                    T2 = Tl.reshape(-1, k)                                   # (width * G, n_in)
-                    H += T2.T @ ((d2 * adj).T.reshape(-1, 1) * T2)
-                adj = adj * d1
-        return J, H
+        return J, self._curvature(saved, C, per_image=False)
 
 
 class _GroupAction:

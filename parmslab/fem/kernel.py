@@ -33,7 +33,7 @@ except Exception:  # pragma: no cover
     numba = None
     HAVE_NUMBA = False
 
-__all__ = ["HAVE_NUMBA", "use_kernel", "assemble", "partition", "linear_strains"]
+__all__ = ["HAVE_NUMBA", "use_kernel", "assemble", "partition", "linear_strains", "CompiledShellMixin"]
 
 
 def use_kernel() -> bool:
@@ -476,3 +476,22 @@ def linear_strains(x, dx, stencil, G, b0, compiled=True):
     if compiled and _linear_strains_nb is not None:
         return _linear_strains_nb(*args)
     return _linear_strains(*args)
+
+
+class CompiledShellMixin:
+    """What the mixed integration point Newton needs of a shell whose element loop is this
+    module's (the triangle shell and the spline shell): ``mixed_hessian`` and ``linear_strains``.
+    The shell provides ``_kernel_args(x, b0)`` (the loop's arguments, stencil and G second and
+    third) and ``gradient_hessian(x, b0, geo=None, geo_mode=0)``."""
+
+    @property
+    def mixed_hessian(self) -> bool:
+        """Whether ``gradient_hessian`` takes ``geo`` strains (the compiled loop is in use)."""
+        return use_kernel()
+
+    def linear_strains(self, x, dx, b0):
+        """Per element [e00, e11, e01, K0, K1, K2] at ``x + dx`` to first order in ``dx``
+        (:func:`linear_strains`; ``dx = 0``: the element's own strains)."""
+        args = self._kernel_args(x, b0)
+        return linear_strains(x, dx, args[1], args[2], b0)
+

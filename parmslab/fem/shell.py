@@ -187,7 +187,7 @@ def _funcs():
 
 
 @dataclass
-class ShellModel:
+class ShellModel(_kernel.CompiledShellMixin):
     """Energy of a shell on a :class:`~parmslab.fem.mesh.ShellMesh`.
 
     Parameters
@@ -368,17 +368,6 @@ class ShellModel:
         _, gu, _ = element_derivatives(self._unum(x), np.asarray(b0, float), self.mesh.area,
                                        self.A, self.D, self.nu, order=1)
         return self._element_gradient(gu)
-
-    @property
-    def mixed_hessian(self) -> bool:
-        """Whether :meth:`gradient_hessian` takes ``geo`` strains (the compiled loop is in use)."""
-        return _kernel.use_kernel()
-
-    def linear_strains(self, x: Array, dx: Array, b0: Array) -> Array:
-        """Per element [e00, e11, e01, K0, K1, K2] at ``x + dx`` to first order in ``dx``
-        (:func:`parmslab.fem.kernel.linear_strains`; ``dx = 0``: the element's own strains)."""
-        self._kernel_args(x, b0)                 # the contiguous arrays
-        return _kernel.linear_strains(x, dx, self._stencil64, self._Gc, b0)
 
     def gradient_hessian(self, x: Array, b0: Array, geo: Array | None = None,
                          geo_mode: int = 0) -> tuple[float, Array, sp.csr_matrix]:

@@ -106,7 +106,7 @@ class SplineAxis:
         return np.nan_to_num(self._d[der](x))
 
 
-class SplineShell:
+class SplineShell(_kernel.CompiledShellMixin):
     """Energy of the spline shell of a sheet, with the interface of :class:`.shell.ShellModel`
     that the Newton solver uses (``free``, ``reference``, ``energy``, ``gradient``,
     ``gradient_hessian``). Degrees of freedom: the control points (n, 3), mm."""
@@ -241,17 +241,6 @@ class SplineShell:
             return _kernel.assemble(*self._kernel_args(x, b0), 1)[1]
         _, gu, _ = element_derivatives(self._u(x), b0, self.weights, self.A, self.D, self.nu, order=1)
         return self._gather(gu)
-
-    @property
-    def mixed_hessian(self) -> bool:
-        """Whether :meth:`gradient_hessian` takes ``geo`` strains (the compiled loop is in use)."""
-        return _kernel.use_kernel()
-
-    def linear_strains(self, x: Array, dx: Array, b0: Array) -> Array:
-        """Per element [e00, e11, e01, K0, K1, K2] at ``x + dx`` to first order in ``dx``
-        (:func:`parmslab.fem.kernel.linear_strains`; ``dx = 0``: the element's own strains)."""
-        self._kernel_args(x, b0)                 # the contiguous arrays
-        return _kernel.linear_strains(x, dx, self._stencilc, self._Gc, b0)
 
     def gradient_hessian(self, x: Array, b0: Array, geo: Array | None = None,
                          geo_mode: int = 0) -> tuple[float, Array, sp.csr_matrix]:
