@@ -401,3 +401,6 @@ def test_mixed_integration_point_newton_reaches_the_same_equilibrium():
         assert np.abs(s.deformed - ref.deformed).max() < 1e-5
         assert s.iterations != ref.iterations or s.factorizations != ref.factorizations   # it did run mixed
     assert ref.height_range() > 3.0                                                       # large deformation
+    for bad in (3, -1, True, 1.5):
+        with pytest.raises(ValueError, match="mixed must be 0"):
+            NewtonOptions(mixed=bad)

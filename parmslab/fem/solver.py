@@ -107,6 +107,11 @@ class NewtonOptions:
     #: 3x the time). So it is not the default: the ramp's branch is part of what the dataset is.
     mixed: int = 0
 
+    def __post_init__(self) -> None:
+        if isinstance(self.mixed, bool) or self.mixed not in (0, 1, 2):
+            raise ValueError(f"mixed must be 0 (full Newton), 1 (mixed membrane stresses) or 2 (and bending "
+                             f"moments), got {self.mixed!r}")
+
 
 def _newton(model: ShellModel, x: Array, b0: Array, opts: NewtonOptions, fac: Factoriser,
             stats: SolverStats, xtol: float | None = None, return_solve: bool = False,
