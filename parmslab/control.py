@@ -1029,8 +1029,8 @@ def _ldp_qp(H: Array, g: Array, A: Array, b: Array) -> Array:
 def _solve_gn(resid, jac, x0: Array, w: Array, lo: float, hi: float, neighbour_limit: float | None,
               margin: float, shape: tuple[int, int], maxiter: int, ftol: float,
               rtol: float = 5e-4, window: tuple[int, float] = (3, 1e-2),
-              curv=None, atol: float = 0.0, prior: tuple[float, Array] | None = None
-              ) -> tuple[Array, int, bool, str, int]:
+              curv=None, atol: float = 0.0, prior: tuple[float, Array] | None = None,
+              deadline: float | None = None) -> tuple[Array, int, bool, str, int]:
     """Constrained Gauss-Newton with a trust region, for ``min mean(w r(x)^2)`` under the box
     and the neighbour limit.
 
@@ -1063,6 +1063,8 @@ def _solve_gn(resid, jac, x0: Array, w: Array, lo: float, hi: float, neighbour_l
     Gauss-Newton's.
     ``prior = (lam, xa)`` adds ``lam * mean((x - xa)^2)`` (mm^2 per V^2) to the objective: the
     stopping tests on the objective include it, ``atol`` compares the surface part alone.
+    ``deadline``: a ``time.perf_counter()`` value after which no new iteration starts (the
+    iterate is always the best point so far; the result is then not converged).
     Returns ``(x, iterations, converged, message, jacobians)``.
     """
     k = x0.size
@@ -1087,6 +1089,9 @@ def _solve_gn(resid, jac, x0: Array, w: Array, lo: float, hi: float, neighbour_l
     if fs <= atol2:
         return x, 0, True, f"converged (RMSE at most atol = {atol:g} at the start)", 0
     while it < maxiter:
+        if deadline is not None and it and time.perf_counter() > deadline:
+            msg = "time budget reached (the best voltages so far)"
+            break
         it += 1
         if J is None:
             if curv is not None:
@@ -1183,18 +1188,22 @@ def _solve_gn(resid, jac, x0: Array, w: Array, lo: float, hi: float, neighbour_l
 
 def _solve_slsqp(obj: "_Objective", module, x0: Array, w: Array, lo: float, hi: float,
                  neighbour_limit: float | None, margin: float, shape: tuple[int, int],
-                 maxiter: int, ftol: float, inner: int = 6, atol: float = 0.0) -> tuple[Array, int, bool, str]:
+                 maxiter: int, ftol: float, inner: int = 6, atol: float = 0.0,
+                 deadline: float | None = None) -> tuple[Array, int, bool, str]:
     """Whitened SLSQP restarted from its own result with a fresh Gauss-Newton whitening.
 
     Short inner runs (``inner`` iterations) re-linearise often, so a poor warm start
     far from the optimum costs a few cheap restarts instead of many BFGS updates. Stops
-    between runs once the RMSE is at most ``atol``.
+    between runs once the RMSE is at most ``atol``, or once ``time.perf_counter()`` is past
+    ``deadline`` (the best voltages so far, not converged).
     """
     x, total, ok, msg = x0, 0, False, ""
     f = obj.fun(x0)
     while total < maxiter:
         if f <= atol ** 2:
             return x, total, True, f"converged (RMSE at most atol = {atol:g})"
+        if deadline is not None and total and time.perf_counter() > deadline:
+            return x, total, False, "time budget reached (the best voltages so far)"
         n = min(inner, maxiter - total)
         xn, it, ok, msg = _slsqp_whitened(obj, module, x, w, lo, hi, neighbour_limit, margin, shape, n, ftol)
         total += max(it, 1)
@@ -1231,6 +1240,7 @@ def inverse(
     solver: str = "gn",
     atol: float | None = None,
     prior: float | None = None,
+    budget: float | None = None,
 ):
     """Pixel voltages that make a target surface.
 
@@ -1331,6 +1341,12 @@ def inverse(
         It stops when a step lowers the MSE by less than 0.05 %.
         ``"slsqp"``: SciPy's SLSQP in Gauss-Newton-whitened coordinates, restarted every 6
         iterations (the former default). Measured in ``docs/benchmarks/models.md``.
+    budget : float, optional
+        Wall-time budget of ``"optimise"``, s, counted from the call (warm start included): no
+        new solver iteration starts after it, and the best voltages so far are returned with
+        ``success=False`` and the message "time budget reached". For interactive use (a drawn
+        target under a slider); None (default): no budget. At least one iteration always runs.
+        (The generic path of models without torch, e.g. the plate, runs its fixed iterations.)
 
     Returns
     -------
@@ -1348,10 +1364,14 @@ def inverse(
         raise ValueError(f"prior must be a weight >= 0 (mm^2 per V^2) or None, got {prior!r}")
     if prior and solver != "gn":
         raise ValueError(f"prior > 0 needs solver='gn', got solver={solver!r}")
+    if budget is not None and (isinstance(budget, bool) or not isinstance(budget, (int, float, np.integer, np.floating))
+                               or not (np.isfinite(budget) and budget > 0)):
+        raise ValueError(f"budget must be a time > 0 (s) or None, got {budget!r}")
     with _blas_single_thread(), _torch_single_thread():
         return _inverse(target, method, forward, inverse_model, models_dir, vmin, vmax, neighbour_limit,
                         margin, weights, free_offset, warm_start, maxiter, ftol, return_result, symmetry, solver,
-                        None if atol is None else float(atol), None if prior is None else float(prior))
+                        None if atol is None else float(atol), None if prior is None else float(prior),
+                        None if budget is None else float(budget))
 
 
 _SOLVERS = ("gn", "slsqp")
@@ -1427,8 +1447,9 @@ def _numpy_net(forward, group: str | None = None) -> "_NumpyMLP | None":
 
 def _inverse(target, method, forward, inverse_model, models_dir, vmin, vmax, neighbour_limit, margin,
              weights, free_offset, warm_start, maxiter, ftol, return_result, symmetry=None, solver="gn",
-             atol=None, prior=None):
+             atol=None, prior=None, budget=None):
     t0 = time.perf_counter()
+    deadline = None if budget is None else t0 + budget
     if not isinstance(method, str) or method.lower() not in _METHODS:
         raise ValueError(f"method must be 'mlp' or 'optimise', got {method!r}")
     method = _METHODS[method.lower()]
@@ -1509,12 +1530,13 @@ def _inverse(target, method, forward, inverse_model, models_dir, vmin, vmax, nei
         xs, it, ok, msg, nj = _solve_gn(obj.resid, obj.rjac, V0.ravel(), w.ravel(), lo, hi, neighbour_limit,
                                         margin, g.shape, maxiter, ftol,
                                         curv=getattr(obj, "rjac_curv", None) if _EXACT else None, atol=atol,
-                                        prior=(prior, V0.ravel()) if prior else None)
+                                        prior=(prior, V0.ravel()) if prior else None, deadline=deadline)
         info["jacobians"] = nj
         info["prior"] = float(prior)
     elif method == "optimise":
         xs, it, ok, msg = _solve_slsqp(obj, module, V0.ravel(), w, lo, hi,
-                                       neighbour_limit, margin, g.shape, maxiter, ftol, atol=atol)
+                                       neighbour_limit, margin, g.shape, maxiter, ftol, atol=atol,
+                                       deadline=deadline)
     if method == "optimise":
         xs = np.clip(xs, lo, hi)               # remove round-off infeasibility
         if neighbour_limit is not None and np.abs(_difference_matrix(g.shape) @ xs).max(initial=0.0) \

@@ -137,6 +137,33 @@ def test_one_small_full_step_stops_the_gauss_newton_solver(monkeypatch):
         assert a.constraints.satisfied and a.residual_rmse <= b.residual_rmse + 3 * 0.02
 
 
+@pytest.mark.parametrize("solver", ["gn", "slsqp"])
+def test_a_time_budget_returns_the_best_voltages_so_far(solver):
+    """``budget``: no solver iteration (Gauss-Newton) or inner run (SLSQP) starts after it; the
+    result is feasible, no worse than the warm start and flagged not converged; a generous budget
+    changes nothing; bad budgets are refused. On the shipped pair and the saddle (many iterations)."""
+    from parmslab.control import default_models
+    from parmslab.targets import saddle
+
+    fwd, inv = default_models()
+    if fwd is None or inv is None:
+        pytest.skip("no shipped models")
+    t = saddle().grid(G, 20)
+    kw = dict(forward=fwd, inverse_model=inv, solver=solver, return_result=True)
+    free = inverse(t, "optimise", **kw)
+    tight = inverse(t, "optimise", budget=1e-9, **kw)
+    assert free.iterations > (1 if solver == "gn" else 6)
+    assert tight.iterations == 1 if solver == "gn" else tight.iterations <= 6
+    assert not tight.success and "time budget" in tight.message
+    assert tight.constraints.satisfied and tight.residual_rmse <= tight.warm_start_rmse
+    assert tight.residual_rmse > free.residual_rmse
+    loose = inverse(t, "optimise", budget=60.0, **kw)
+    assert np.array_equal(loose.V, free.V) and loose.success == free.success
+    for bad in (0, -1.0, float("nan"), True, "1"):
+        with pytest.raises(ValueError, match="budget must be a time > 0"):
+            inverse(t, "optimise", forward=fwd, budget=bad)
+
+
 def test_jacobian_matches_finite_differences():
     f = random_forward(1)
     m = f.torch_module()
