@@ -700,23 +700,20 @@ class _GroupAction:
         # network's, so the images can be summed before the output layer
         self.uniform = bool(np.all(self.oidx == np.arange(n_out)) and np.all(self.osg == self.osg[:, :1]))
         self.out_scale = self.osg[:, 0] / G
-        self._first = {}
+        self._first = None
 
     @classmethod
     def identity(cls, n_in: int, n_out: int) -> "_GroupAction":
         return cls(np.arange(n_in)[None], np.ones((1, n_in)), np.arange(n_out)[None], np.ones((1, n_out)))
 
     def first_tangents(self, net: "_NumpyMLP", W: Array) -> Array:
-        """``d z_1(g x)/dx`` of the first linear layer (width, G, n_in), cached per weight array."""
-        key = id(W)
-        hit = self._first.get(key)
-        if hit is not None and hit[0] is W:
-            return hit[1]
+        """``d z_1(g x)/dx`` of the first linear layer (width, G, n_in), cached for the last weight array."""
+        if self._first is not None and self._first[0] is W:
+            return self._first[1]
         W1 = W / net.xs.astype(np.float32)[None, :]                          # d z_1 / d(g x)
-        T = np.stack([(W1 * self.isg[g].astype(np.float32)[None, :])[:, self.ji[g]]
-                      for g in range(self.isg.shape[0])], axis=1)
-        T = np.ascontiguousarray(T)
-        self._first = {key: (W, T)}
+        T = np.ascontiguousarray(np.stack([(W1 * self.isg[g].astype(np.float32)[None, :])[:, self.ji[g]]
+                                           for g in range(self.isg.shape[0])], axis=1))
+        self._first = (W, T)
         return T
 
 
@@ -733,10 +730,10 @@ class _NumpyEnsemble(_NumpyMLP):
     def vjp(self, tape, gy: Array) -> Array:
         return sum(m.vjp(t, gy) for m, t in zip(self.nets, tape)) / len(self.nets)
 
-    def jacobian(self, x: Array) -> Array:
+    def jacobian(self, x: Array, tape: list | None = None) -> Array:
         return sum(m.jacobian(x) for m in self.nets) / len(self.nets)
 
-    def jac_curv(self, x: Array, c: Array) -> tuple[Array, Array]:
+    def jac_curv(self, x: Array, c: Array, tape: list | None = None) -> tuple[Array, Array]:
         out = [m.jac_curv(x, c) for m in self.nets]
         return sum(o[0] for o in out) / len(out), sum(o[1] for o in out) / len(out)
 
@@ -748,11 +745,10 @@ class _NumpySymmetric(_NumpyMLP):
     def __init__(self, net: _NumpyMLP, module) -> None:
         self.net = net
         self.sym = module
-        self.ii, self.isg = module.in_idx.numpy(), module.in_sign.double().numpy()
-        self.ji = module.in_inv.numpy()
-        self.oi, self.osg = module.out_inv.numpy(), module.out_sign.double().numpy()
-        self.oidx = module.out_idx.numpy()
-        self.act = _GroupAction(self.ii, self.isg, self.oidx, self.osg)
+        act = self.act = _GroupAction(module.in_idx.numpy(), module.in_sign.double().numpy(),
+                                      module.out_idx.numpy(), module.out_sign.double().numpy())
+        self.ii, self.isg, self.ji = act.ii, act.isg, act.ji
+        self.oi, self.osg, self.oidx = act.oi, act.osg, act.oidx
 
     def forward(self, x: Array, keep: bool = False):
         X = self.isg * np.asarray(x, float)[self.ii]                 # (G, n_in): g x
@@ -844,10 +840,7 @@ class _NumpyObjective(_Objective):
 
     def rjac(self, x: Array) -> Array:
         x = np.asarray(x, float)
-        tape = self._tape_at(x)
-        if tape is not None:
-            return self._centre(self.net.jacobian(x, tape=tape))
-        return self._centre(self.net.jacobian(x))
+        return self._centre(self.net.jacobian(x, tape=self._tape_at(x)))
 
     def rjac_curv(self, x: Array, r: Array) -> tuple[Array, Array]:
         """The residual's Jacobian (as :meth:`rjac`) and the residual-curvature term
@@ -856,8 +849,7 @@ class _NumpyObjective(_Objective):
         derivative drops out and the network's outputs' Hessians are all that is needed."""
         x = np.asarray(x, float)
         c = (2.0 / r.size) * self.w * np.asarray(r, float)
-        tape = self._tape_at(x)
-        J, H = self.net.jac_curv(x, c) if tape is None else self.net.jac_curv(x, c, tape=tape)
+        J, H = self.net.jac_curv(x, c, tape=self._tape_at(x))
         return self._centre(J), 0.5 * (H + H.T)
 
     def evaluate(self, x: Array) -> tuple[Array, float, float]:
