@@ -16,9 +16,9 @@ torch.set_num_threads(1)
 G = ArrayGeometry()
 
 
-def random_forward(seed: int = 0) -> ForwardMLP:
+def random_forward(seed: int = 0, hidden=(64, 64), activation: str = "tanh") -> ForwardMLP:
     """An untrained forward MLP with random weights: a known smooth nonlinear map V -> z."""
-    f = ForwardMLP(hidden=(64, 64), activation="tanh", seed=seed, device="cpu")
+    f = ForwardMLP(hidden=hidden, activation=activation, seed=seed, device="cpu")
     with torch.no_grad():
         f.module.y_std.fill_(3.0)              # a few mm of relief
     f.history = None
@@ -96,11 +96,7 @@ def test_group_pass_matches_the_image_by_image_reference(group):
     by image reference, with and without the forward pass's tape."""
     from parmslab.control import _numpy_net, _NumpySymmetric
 
-    f = ForwardMLP(hidden=(40, 24), activation="silu", seed=33, device="cpu")
-    with torch.no_grad():
-        f.module.y_std.fill_(3.0)
-    f.history = None
-    net = _numpy_net(f, group)
+    net = _numpy_net(random_forward(33, (40, 24), "silu"), group)
     rng = np.random.default_rng(34)
     x, c = rng.uniform(-0.8, 0.8, 36), rng.normal(size=400)
     if isinstance(net, _NumpySymmetric):
@@ -433,11 +429,7 @@ def test_exact_curvature_term_matches_finite_differences(activation, group):
     finite-difference derivative of the exact gradient J^T c; J is the plain Jacobian."""
     from parmslab.control import _numpy_net
 
-    f = ForwardMLP(hidden=(48, 32), activation=activation, seed=21, device="cpu")
-    with torch.no_grad():
-        f.module.y_std.fill_(3.0)
-    f.history = None
-    net = _numpy_net(f, group)
+    net = _numpy_net(random_forward(21, (48, 32), activation), group)
     rng = np.random.default_rng(22)
     x, c = rng.uniform(-0.8, 0.8, 36), rng.normal(size=400)
     J, H = net.jac_curv(x, c)
