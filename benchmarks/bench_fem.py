@@ -164,12 +164,13 @@ def _reproduces_dataset(path: str = "data/dataset", n: int = 6) -> list[str]:
     geom = ArrayGeometry(**ds.spec["geometry"])
     idx = np.flatnonzero(np.asarray(ds.test, bool))[:n]
     ge = int(ds.spec.get("gap_elements", 2))
+    ls = ds.spec.get("load_steps", "v1")
     dz, same, tt, dzd, samed, ttd = [], 0, [], [], 0, []
     for i in idx:
         label = ds.branch[i].decode() if isinstance(ds.branch[i], bytes) else str(ds.branch[i])
         t = time.perf_counter()
         s = solve_sheet(ds.V[i], geometry=geom, beta=float(ds.spec["beta"]), h=float(ds.spec["h"]),
-                        gap_elements=ge, stability=False)
+                        gap_elements=ge, load_steps=ls, stability=False)
         tt.append(time.perf_counter() - t)
         dz.append(float(np.abs(s.grid(20)[..., 2] - ds.z[i]).max()))
         same += s.branch == label
@@ -179,12 +180,15 @@ def _reproduces_dataset(path: str = "data/dataset", n: int = 6) -> list[str]:
         dzd.append(float(np.abs(s.grid(20)[..., 2] - ds.z[i]).max()))
         samed += s.branch == label
     from parmslab.fem.mesh import DEFAULT_GAP_ELEMENTS
+    from parmslab.fem.solver import DEFAULT_LOAD_STEPS
     return ["", f"Re-solving the first {len(idx)} test samples of `{path}` (made by the serial one-thread "
-            f"solver, h = {ds.spec['h']:g} mm, {ge} elements per half gap) with this solver on the dataset's mesh: "
+            f"solver, h = {ds.spec['h']:g} mm, {ge} elements per half gap, load steps {ls!r}) with this solver on "
+            f"the dataset's mesh and load steps: "
             f"max |dz| on the 20 x 20 grid {max(dz):.1e} mm, same branch label on "
             f"{same} of {len(idx)}, {np.median(tt):.1f} s median without the stability check "
             f"(the dataset recorded {np.median(np.asarray(ds.seconds)[idx]):.1f} s for them, under load). "
-            f"On the default mesh ({DEFAULT_GAP_ELEMENTS} per half gap): max |dz| against the dataset "
+            f"On the default mesh ({DEFAULT_GAP_ELEMENTS} per half gap) and load steps ({DEFAULT_LOAD_STEPS!r}): "
+            f"max |dz| against the dataset "
             f"{np.median(dzd):.2f} mm median, {max(dzd):.2f} mm largest, same branch label on {samed} of "
             f"{len(idx)}, {np.median(ttd):.1f} s median."]
 

@@ -129,6 +129,10 @@ class DatasetSpec:
     #: elements across each half gap (``solve_sheet(gap_elements=...)``; None: the solver's
     #: default, :data:`parmslab.fem.mesh.DEFAULT_GAP_ELEMENTS`); data/dataset was made with 2
     gap_elements: int | None = None
+    #: the continuation's load-stepping schedule (``solve_sheet(load_steps=...)``; None: the
+    #: solver's default, :data:`parmslab.fem.solver.DEFAULT_LOAD_STEPS`); data/dataset was made
+    #: with "v1"
+    load_steps: str | None = None
 
     def __post_init__(self) -> None:
         if self.element not in ("triangle", "spline"):
@@ -136,6 +140,8 @@ class DatasetSpec:
         from .fem.shell import check_membrane
         check_membrane(self.membrane)
         integer("gap_elements", self.gap_elements, 1, none=True)
+        from .fem.solver import check_load_steps
+        check_load_steps(self.load_steps)
 
     def _gap_elements(self) -> int:
         from .fem.sheet import default_gap_elements
@@ -144,6 +150,10 @@ class DatasetSpec:
     @property
     def n_chunks(self) -> int:
         return int(math.ceil(self.n_samples / self.chunk))
+
+    def _load_steps(self) -> str:
+        from .fem.solver import check_load_steps
+        return check_load_steps(self.load_steps)
 
     def _membrane(self) -> str | None:
         from .fem.shell import check_membrane
@@ -157,6 +167,7 @@ class DatasetSpec:
             "grid": self.grid, "geometry": dataclasses.asdict(self.geometry), "beta": self.beta,
             "h": self.h if self.h is not None else default_element_size(self.geometry),
             "gap_elements": self._gap_elements(), "blockers": self.blockers,
+            "load_steps": self._load_steps(),
             "element": self.element, "membrane": self._membrane(),
             "laminate": [dataclasses.asdict(L) for L in lam.layers],
             "load_path": "ramped from flat (Newton continuation), see parmslab.fem.solver",
@@ -167,7 +178,7 @@ class DatasetSpec:
 
 
 #: what a manifest written before a spec key existed meant by it
-_BEFORE_KEY = {"element": "triangle", "membrane": "cst"}
+_BEFORE_KEY = {"element": "triangle", "membrane": "cst", "load_steps": "v1"}
 
 
 def _before_key(k: str, spec_json: dict):
@@ -185,7 +196,7 @@ def _check_manifest(out: Path, spec: DatasetSpec) -> None:
     if mf.exists():
         old = json.loads(mf.read_text())
         for k in ("sampler", "seed", "chunk", "grid", "geometry", "beta", "h", "gap_elements", "blockers",
-                  "laminate", "element", "membrane"):
+                  "laminate", "element", "membrane", "load_steps"):
             was = old["spec"].get(k, _before_key(k, old["spec"]))
             if was != new.get(k):
                 raise ValueError(f"{out} holds a dataset with {k}={was!r}; asked {k}={new.get(k)!r}")
@@ -260,7 +271,8 @@ def solve_chunk(spec_json: dict, c: int, out: str, progress=None) -> int:
                             blockers=spec_json["blockers"], stability=True,
                             element=spec_json.get("element", "triangle"),
                             gap_elements=ge,
-                            membrane=spec_json.get("membrane", _before_key("membrane", spec_json)))
+                            membrane=spec_json.get("membrane", _before_key("membrane", spec_json)),
+                            load_steps=spec_json.get("load_steps", _before_key("load_steps", spec_json)))
             disp[k] = s.grid(ng)
             conv[k] = True
             stab[k] = s.stability
@@ -310,7 +322,8 @@ def generate(n_samples: int, sampler: str = "paper", seed: int = 0, workers: int
              out: str | Path = "data/dataset", chunk: int = 10, scheduler: str | None = None,
              geometry: ArrayGeometry = ArrayGeometry(), beta: float = DEFAULT_BETA, h: float | None = None,
              max_chunks: int | None = None, progress: bool = True, element: str = "triangle",
-             membrane: str | None = None, gap_elements: int | None = None) -> Path:
+             membrane: str | None = None, gap_elements: int | None = None,
+             load_steps: str | None = None) -> Path:
     """Generate (or resume) a dataset of FEM solutions.
 
     Parameters
@@ -346,6 +359,11 @@ def generate(n_samples: int, sampler: str = "paper", seed: int = 0, workers: int
         Elements across each half gap (default the solver's,
         :data:`parmslab.fem.mesh.DEFAULT_GAP_ELEMENTS`; ``data/dataset``: 2); recorded and checked
         the same way.
+    load_steps : {"v1", "v2"}, optional
+        The continuation's load-stepping schedule (default the solver's,
+        :data:`parmslab.fem.solver.DEFAULT_LOAD_STEPS`; ``data/dataset``: "v1"); recorded and
+        checked the same way (on a sample that passes a limit point the load levels can decide
+        the branch).
 
     Returns
     -------
@@ -366,7 +384,7 @@ def generate(n_samples: int, sampler: str = "paper", seed: int = 0, workers: int
     integer("max_chunks", max_chunks, 0, none=True)
     out = Path(out)
     spec = DatasetSpec(int(n_samples), sampler, int(seed), int(chunk), 20, geometry, float(beta), h,
-                       element=element, membrane=membrane, gap_elements=gap_elements)
+                       element=element, membrane=membrane, gap_elements=gap_elements, load_steps=load_steps)
     _check_manifest(out, spec)
     sj = spec.to_json()
     done = set(complete_chunks(out))
@@ -540,12 +558,15 @@ def main(argv: list[str] | None = None) -> int:
                    help="the triangle shell's membrane strain (default: the solver's; data/dataset: cst)")
     g.add_argument("--gap-elements", type=arg_int(1), default=None,
                    help="elements across each half gap (default: the solver's, 1; data/dataset: 2)")
+    g.add_argument("--load-steps", default=None, choices=("v1", "v2"),
+                   help="the continuation's load-stepping schedule (default: the solver's, v2; data/dataset: v1)")
     i = sub.add_parser("info", help="summarise a dataset")
     i.add_argument("path", nargs="?", default="data/dataset")
     a = ap.parse_args(argv)
     if a.cmd == "generate":
         generate(a.n, a.sampler, a.seed, a.workers, a.out, a.chunk, a.scheduler, max_chunks=a.max_chunks,
-                 element=a.element, membrane=a.membrane, gap_elements=a.gap_elements)
+                 element=a.element, membrane=a.membrane, gap_elements=a.gap_elements,
+                 load_steps=a.load_steps)
         return 0
     d = load(a.path)
     rng = np.nanmax(d.z.reshape(len(d), -1), 1) - np.nanmin(d.z.reshape(len(d), -1), 1)

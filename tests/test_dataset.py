@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import h5py
 import numpy as np
@@ -166,6 +167,34 @@ def test_a_dataset_records_its_membrane_and_an_old_manifest_means_cst(tmp_path):
         generate(2, seed=5, out=out, chunk=2, geometry=G, progress=False, membrane="patch")
     with pytest.raises(ValueError, match="membrane"):
         generate(2, out=tmp_path / "bad", geometry=G, progress=False, membrane="linear")
+
+
+def test_a_dataset_records_its_load_steps_and_an_old_manifest_means_v1(tmp_path):
+    """The load-stepping schedule is part of what a dataset is (on a sample that passes a limit point
+    the load levels can decide the branch): recorded, checked on resume, "v1" for a manifest from
+    before the key (data/dataset)."""
+    from parmslab.fem import solve_sheet
+    out = tmp_path / "ls"
+    generate(2, seed=7, out=out, chunk=1, geometry=G, progress=False, load_steps="v1", max_chunks=1)
+    d = load(out)
+    assert d.spec["load_steps"] == "v1"
+    assert np.allclose(solve_sheet(d.V[0], geometry=G, load_steps="v1").grid(20), d.disp[0], atol=1e-9)
+    with pytest.raises(ValueError, match="load_steps='v1'; asked load_steps='v2'"):
+        generate(2, seed=7, out=out, chunk=1, geometry=G, progress=False)
+    generate(2, seed=7, out=out, chunk=1, geometry=G, progress=False, load_steps="v1")      # the resume
+    assert len(load(out)) == 2
+    man = json.loads((out / "manifest.json").read_text())
+    man["spec"].pop("load_steps")
+    (out / "manifest.json").write_text(json.dumps(man))
+    with pytest.raises(ValueError, match="load_steps='v1'; asked load_steps='v2'"):
+        generate(3, seed=7, out=out, chunk=1, geometry=G, progress=False, load_steps="v2")
+    assert json.loads((Path(__file__).parent.parent / "data/dataset/manifest.json").read_text())["spec"].get("load_steps", "v1") == "v1"
+    with pytest.raises(ValueError, match="load_steps must be one of"):
+        generate(1, out=tmp_path / "bad", geometry=G, progress=False, load_steps="fast")
+    assert not (tmp_path / "bad").exists()
+    with pytest.raises(SystemExit) as e:
+        main(["generate", "--n", "1", "--out", str(tmp_path / "c"), "--load-steps", "v9"])
+    assert e.value.code == 2
 
 
 def test_a_dataset_records_its_gap_elements_and_resuming_with_another_mesh_is_refused(tmp_path):

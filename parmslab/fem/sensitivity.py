@@ -165,16 +165,22 @@ class FEMForward:
             raise ValueError(f"n must be an integer >= 2 (grid points per side), got {n!r}")
         if isinstance(cache, bool) or not isinstance(cache, (int, np.integer)) or cache < 1:
             raise ValueError(f"cache must be an integer >= 1 (solutions kept), got {cache!r}")
-        bad = set(solve_kw) - {"h", "laminate", "blockers", "gap_elements", "options", "element", "membrane"}
+        bad = set(solve_kw) - {"h", "laminate", "blockers", "gap_elements", "options", "element", "membrane",
+                               "load_steps"}
         if bad:
             raise TypeError(f"unknown solve_sheet options {sorted(bad)}; allowed: h, laminate, blockers, "
-                            "gap_elements, options, element, membrane")
+                            "gap_elements, options, element, membrane, load_steps")
         self.geometry, self.n, self.beta, self.follow = g, int(n), float(beta), bool(follow)
         if not (np.isfinite(vmin) and np.isfinite(vmax) and -1.0 <= vmin < vmax <= 1.0):
             raise ValueError(f"need -1 <= vmin < vmax <= 1 (V, the actuator window), got {vmin!r}, {vmax!r}")
         self.vmin, self.vmax = float(vmin), float(vmax)
         from .shell import check_membrane
         check_membrane(solve_kw.get("membrane"))
+        if solve_kw.get("load_steps") is not None:
+            from .solver import check_load_steps
+            check_load_steps(solve_kw["load_steps"])
+            if solve_kw.get("options") is not None:
+                raise ValueError("give the load-stepping schedule either as load_steps or in options, not both")
         self._kw = solve_kw
         self._cache: OrderedDict[bytes, SheetSolution] = OrderedDict()
         self._size = int(cache)

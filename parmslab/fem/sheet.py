@@ -175,7 +175,7 @@ def solve_sheet(V, geometry: ArrayGeometry = ArrayGeometry(), *, beta: float = D
                 initial: SheetSolution | Array | None = None, stability: bool = True,
                 stabilise: bool = False, options: NewtonOptions | None = None,
                 gap_elements: int | None = None, element: str = "triangle",
-                membrane: str | None = None) -> SheetSolution:
+                membrane: str | None = None, load_steps: str | None = None) -> SheetSolution:
     """Large-deformation equilibrium of the sheet for pixel voltages ``V``.
 
     Parameters
@@ -219,6 +219,9 @@ def solve_sheet(V, geometry: ArrayGeometry = ArrayGeometry(), *, beta: float = D
     membrane : {"cst", "patch"}, optional
         The triangle shell's membrane strain (:class:`~parmslab.fem.shell.ShellModel`; default
         :data:`~parmslab.fem.shell.DEFAULT_MEMBRANE`). Not used by the spline.
+    load_steps : {"v1", "v2"}, optional
+        The continuation's load-stepping schedule (:data:`~parmslab.fem.solver.LOAD_STEPS`;
+        default ``"v2"`` since 2026-12-24, ``"v1"`` made ``data/dataset``). Not with ``options``.
 
     Returns
     -------
@@ -245,6 +248,10 @@ def solve_sheet(V, geometry: ArrayGeometry = ArrayGeometry(), *, beta: float = D
     if gap_elements is None:
         gap_elements = default_gap_elements(element)
     membrane = check_membrane(membrane)
+    if load_steps is not None:
+        if options is not None:
+            raise ValueError("give the load-stepping schedule either as load_steps or in options, not both")
+        options = NewtonOptions.schedule(load_steps)
     if element == "spline":
         from .spline import spline_model
         model = spline_model(geometry, float(h), laminate, bool(blockers), int(gap_elements))

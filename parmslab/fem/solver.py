@@ -60,6 +60,33 @@ class SolverStats:
     events: list[str] = field(default_factory=list)
 
 
+#: Named load-stepping schedules of the continuation: a dataset records the one that made it
+#: (``DatasetSpec.load_steps``), since on a sample that passes a limit point the load levels a ramp
+#: visits can decide the branch it ends on. The equilibria on a branch are the same to ``xtol``.
+#:
+#: * ``"v1"``: the first increment 0.06, grown by ``grow`` after a step of at most 6 Newton
+#:   iterations, a factorisation reused while the corrections shrink by 0.3 per step (the default
+#:   until 2026-12-24; it made ``data/dataset``);
+#: * ``"v2"``: 0.03, at most 8, and 0.2 (the default since 2026-12-24): fewer failed first
+#:   increments, fewer and longer load steps, and fewer chord steps that stall. Measured on 48
+#:   random samples of the paper's sampler (``benchmarks/load_steps_study.py``,
+#:   ``docs/benchmarks/fem_load_steps.md``).
+LOAD_STEPS: dict[str, dict[str, float]] = {
+    "v1": {"first_step": 0.06, "grow_its": 6, "chord_rate": 0.3},
+    "v2": {"first_step": 0.03, "grow_its": 8, "chord_rate": 0.2},
+}
+DEFAULT_LOAD_STEPS = "v2"
+
+
+def check_load_steps(name: str | None) -> str:
+    """The schedule's name (None: :data:`DEFAULT_LOAD_STEPS`); a one-line error for another."""
+    if name is None:
+        return DEFAULT_LOAD_STEPS
+    if not isinstance(name, str) or name not in LOAD_STEPS:
+        raise ValueError(f"load_steps must be one of {', '.join(map(repr, LOAD_STEPS))}, got {name!r}")
+    return name
+
+
 @dataclass
 class NewtonOptions:
     """Tolerances and step control.
@@ -72,14 +99,26 @@ class NewtonOptions:
         Newton iterations per load step before the step is cut.
     first_step, max_step, min_step : float
         Load increments (fractions of the full load).
+    grow_its, shrink_its : int
+        After a converged load step of at most ``grow_its`` Newton iterations the increment
+        grows by ``grow`` (up to ``max_step``); after one of at least ``shrink_its`` it shrinks
+        by 0.7. The defaults are the schedule ``"v2"`` (:data:`LOAD_STEPS`,
+        :meth:`schedule`).
+
+    Examples
+    --------
+    >>> NewtonOptions.schedule("v1").first_step
+    0.06
+    >>> NewtonOptions.schedule("v1", xtol=1e-9).grow_its
+    6
     """
 
     xtol: float = 1e-6
     rtol: float = 1e-7
     max_iter: int = 25
-    chord_rate: float = 0.3
+    chord_rate: float = 0.2
     xtol_path: float = 1e-4
-    first_step: float = 0.06
+    first_step: float = 0.03
     max_step: float = 0.5
     min_step: float = 1e-3
     blowup: float = 20.0
@@ -91,6 +130,8 @@ class NewtonOptions:
     #: and the shipped dataset is defined by the full-step path.
     line_search: bool = False
     grow: float = 1.5
+    grow_its: int = 8
+    shrink_its: int = 14
     #: mixed integration point Newton (Magisano, Leonetti and Garcea, IJNME 2017): the stresses
     #: of the Hessian's geometric part are carried as their own variables, updated from the
     #: strains linearised along each step (and along the load step's predictor), instead of
@@ -107,7 +148,17 @@ class NewtonOptions:
     #: 3x the time). So it is not the default: the ramp's branch is part of what the dataset is.
     mixed: int = 0
 
+    @classmethod
+    def schedule(cls, name: str | None = None, **kw) -> "NewtonOptions":
+        """The options of the load-stepping schedule ``name`` (:data:`LOAD_STEPS`; None: the
+        default), with ``kw`` overriding any field."""
+        return cls(**{**LOAD_STEPS[check_load_steps(name)], **kw})
+
     def __post_init__(self) -> None:
+        for k in ("grow_its", "shrink_its", "max_iter"):
+            v = getattr(self, k)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
+                raise ValueError(f"{k} must be an integer >= 1, got {v!r}")
         if isinstance(self.mixed, bool) or self.mixed not in (0, 1, 2):
             raise ValueError(f"mixed must be 0 (full Newton), 1 (mixed membrane stresses) or 2 (and bending "
                              f"moments), got {self.mixed!r}")
@@ -382,9 +433,9 @@ def continuation(model: ShellModel, b0: Array, x0: Array | None = None,
             stats.load_path.append(lam)
             if callback is not None:
                 callback(lam, x)
-            if its <= 6:
+            if its <= opts.grow_its:
                 dlam = min(opts.max_step, dlam * opts.grow)
-            elif its >= 14:
+            elif its >= opts.shrink_its:
                 dlam *= 0.7
             continue
         stats.rejected_steps += 1
