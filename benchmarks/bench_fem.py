@@ -274,13 +274,15 @@ def run(n_samples: int = 12, mesh_check: bool = True) -> str:
     from parmslab.fem.linalg import solver_info
     from parmslab.fem.mesh import DEFAULT_GAP_ELEMENTS
     from parmslab.fem.reference import solve_sheet_ccx, solve_strip_ccx
+    from parmslab.fem.solver import DEFAULT_LOAD_STEPS
     from parmslab.fem.sheet import sheet_model
 
     g = ArrayGeometry()
     m = sheet_model(g, 1.5)
     out = ["## FEM", "",
            f"Default mesh: h = 1.5 mm, {DEFAULT_GAP_ELEMENTS} element(s) per half gap (2 before 2026-12-24 and in "
-           f"data/dataset; `fem_gap.md`), {m.shell.mesh.n_nodes} nodes, "
+           f"data/dataset; `fem_gap.md`), load steps {DEFAULT_LOAD_STEPS!r} ('v1' before 2026-12-24 and in "
+           f"data/dataset; `fem_load_steps.md`), {m.shell.mesh.n_nodes} nodes, "
            f"{m.shell.mesh.n_tris} triangles, {len(m.shell.free)} free DOFs; sparse factorisation backend: "
            f"{solver_info()}. The paper's Abaqus: about 30 min per sample. Target: 2 s per sample.", ""]
     V = sample_voltages(n_samples, "paper", 123, g)
@@ -307,6 +309,7 @@ def run(n_samples: int = 12, mesh_check: bool = True) -> str:
     (ROOT / "docs" / "benchmarks" / "fem_samples.json").write_text(json.dumps(
         {"seconds": [round(float(t), 3) for t in secs], "threads": threads(), "samples": "paper sampler, seed 123",
          "mesh": f"the default mesh (h = 1.5 mm, {DEFAULT_GAP_ELEMENTS} element(s) per half gap)",
+         "load_steps": DEFAULT_LOAD_STEPS,
          "date": datetime.now(timezone.utc).strftime("%Y-%m-%d")}, indent=1) + "\n")
     its = np.array([s.iterations for s in sols])
     nsnap = sum("snap" in s.branch for s in sols)

@@ -178,7 +178,8 @@ def run() -> str:
     if fj.is_file():
         fs = json.loads(fj.read_text())
         fem_line = (f"{np.median(fs['seconds']):.1f} s median per sample today ({len(fs['seconds'])} samples, "
-                    f"{fs['mesh']}, {fs['threads']} threads; `fem.md`, {fs['date']}); " + fem_line)
+                    f"{fs['mesh']}, load steps {fs.get('load_steps', 'v1')!r}, {fs['threads']} threads; `fem.md`, "
+                    f"{fs['date']}); " + fem_line)
 
     out = ["## Models", "",
            f"Surrogates: {src}. Torch {torch.__version__}, 1 thread, CPU. Latency = one `predict` call "
