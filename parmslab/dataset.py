@@ -140,8 +140,7 @@ class DatasetSpec:
         from .fem.shell import check_membrane
         check_membrane(self.membrane)
         integer("gap_elements", self.gap_elements, 1, none=True)
-        from .fem.solver import check_load_steps
-        check_load_steps(self.load_steps)
+        self._load_steps()
 
     def _gap_elements(self) -> int:
         from .fem.sheet import default_gap_elements
@@ -558,7 +557,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="the triangle shell's membrane strain (default: the solver's; data/dataset: cst)")
     g.add_argument("--gap-elements", type=arg_int(1), default=None,
                    help="elements across each half gap (default: the solver's, 1; data/dataset: 2)")
-    g.add_argument("--load-steps", default=None, choices=("v1", "v2"),
+    from .fem.solver import LOAD_STEPS
+    g.add_argument("--load-steps", default=None, choices=tuple(LOAD_STEPS),
                    help="the continuation's load-stepping schedule (default: the solver's, v2; data/dataset: v1)")
     i = sub.add_parser("info", help="summarise a dataset")
     i.add_argument("path", nargs="?", default="data/dataset")

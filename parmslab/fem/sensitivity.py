@@ -176,11 +176,8 @@ class FEMForward:
         self.vmin, self.vmax = float(vmin), float(vmax)
         from .shell import check_membrane
         check_membrane(solve_kw.get("membrane"))
-        if solve_kw.get("load_steps") is not None:
-            from .solver import check_load_steps
-            check_load_steps(solve_kw["load_steps"])
-            if solve_kw.get("options") is not None:
-                raise ValueError("give the load-stepping schedule either as load_steps or in options, not both")
+        from .solver import resolve_options
+        resolve_options(solve_kw.get("options"), solve_kw.get("load_steps"))       # checked here, not at a solve
         self._kw = solve_kw
         self._cache: OrderedDict[bytes, SheetSolution] = OrderedDict()
         self._size = int(cache)

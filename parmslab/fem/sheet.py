@@ -26,7 +26,7 @@ from .linalg import Factoriser
 from .mesh import DEFAULT_GAP_ELEMENTS, ShellMesh, default_element_size, sheet_mesh
 from .shell import ShellModel, check_membrane
 from .solver import (FEMConvergenceError, NewtonOptions, SolverStats, _damped_newton, continuation,
-                     lowest_mode)
+                     lowest_mode, resolve_options)
 
 Array = NDArray[np.float64]
 Voltages = NDArray[np.float64]
@@ -248,10 +248,7 @@ def solve_sheet(V, geometry: ArrayGeometry = ArrayGeometry(), *, beta: float = D
     if gap_elements is None:
         gap_elements = default_gap_elements(element)
     membrane = check_membrane(membrane)
-    if load_steps is not None:
-        if options is not None:
-            raise ValueError("give the load-stepping schedule either as load_steps or in options, not both")
-        options = NewtonOptions.schedule(load_steps)
+    options = resolve_options(options, load_steps)
     if element == "spline":
         from .spline import spline_model
         model = spline_model(geometry, float(h), laminate, bool(blockers), int(gap_elements))

@@ -87,6 +87,16 @@ def check_load_steps(name: str | None) -> str:
     return name
 
 
+def resolve_options(options: "NewtonOptions | None", load_steps: str | None) -> "NewtonOptions | None":
+    """The solver options of ``solve_sheet(options=, load_steps=)``: ``options``, or the named
+    schedule's; a one-line error when both are given or the name is unknown."""
+    if load_steps is None:
+        return options
+    if options is not None:
+        raise ValueError("give the load-stepping schedule either as load_steps or in options, not both")
+    return NewtonOptions.schedule(load_steps)
+
+
 @dataclass
 class NewtonOptions:
     """Tolerances and step control.
