@@ -104,15 +104,19 @@ def test_partition_is_disjoint_complete_and_thread_count_independent():
     assert abs(Ka - Ka.T).max() < 1e-12 * abs(Ka).max()
 
 
-def test_wide_kernel_matches_the_spline_shells_numpy_path(monkeypatch):
-    """The width-9 loop (the spline shell: 3 x 3 control points per Gauss point) gives the NumPy
-    path's energy, gradient and Hessian; the parallel partition over control points is
-    bit-identical on 1 and 2 threads; a mis-sized stencil is refused."""
+@pytest.mark.parametrize("ngauss", [2, 3])
+def test_wide_kernel_matches_the_spline_shells_numpy_path(monkeypatch, ngauss):
+    """The width-9 loop (the spline shell: 3 x 3 control points, its ngauss x ngauss Gauss points
+    summed per knot cell before the scatter) gives the NumPy path's energy, gradient and Hessian
+    (per point, then summed per cell); the Hessian is exactly symmetric; the parallel partition over
+    the cells is bit-identical on 1 and 2 threads; a mis-sized stencil is refused."""
     from parmslab.fem.spline import SplineShell
 
     lam = Laminate()
     g = ArrayGeometry(rows=3, cols=3, margin=3.0)
-    shell = SplineShell(g, 1.0, lam.membrane_stiffness, lam.bending_stiffness, lam.nu_eff)
+    shell = SplineShell(g, 1.0, lam.membrane_stiffness, lam.bending_stiffness, lam.nu_eff, ngauss=ngauss)
+    assert shell.cells.shape == (shell.n_points // ngauss**2, ngauss**2)
+    assert np.array_equal(np.sort(shell.cells.ravel()), np.arange(shell.n_points))
     rng = np.random.default_rng(7)
     x = shell.reference()
     X, Y = x[:, 0], x[:, 1]
@@ -131,14 +135,16 @@ def test_wide_kernel_matches_the_spline_shells_numpy_path(monkeypatch):
     assert np.abs(g1 - g0).max() < 1e-11 * scale and np.abs(gg1 - gg0).max() < 1e-11 * scale
     assert K1.shape == K0.shape
     assert abs(K1 - K0).max() < 1e-12 * abs(K0).max()
-    assert abs(K1 - K1.T).max() < 1e-12 * abs(K1).max()
+    assert abs(K1 - K1.T).max() == 0.0            # every block's lower triangle is its upper's mirror
     monkeypatch.setenv("PARMSLAB_FEM_KERNEL", "numba")
     assert shell._parts[2] == 2                   # the control points split into parallel strips
     _same_on_1_and_2_threads(shell, x, b0)
     args = list(shell._kernel_args(x, b0))
     args[8] = args[8][:-1]                        # pos5 of the wrong length
     with pytest.raises(ValueError, match="pos5"):
-        kernel.assemble(*args, 2)
+        kernel.assemble(*args, 2, cells=shell.cells)
+    with pytest.raises(ValueError, match="points per cell"):
+        kernel.assemble(*shell._kernel_args(x, b0), 2, cells=shell.cells[:, :2])
 
 
 def test_linear_strains_are_the_elements_own_at_zero_step_and_first_order_in_it():

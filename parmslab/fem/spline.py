@@ -148,6 +148,13 @@ class SplineShell(_kernel.CompiledShellMixin):
                 G[:, 4, k] = Nx1[IX, a] * Ny1[IY, b]
                 k += 1
         self.stencil, self._G = st, G
+        # the knot cells: the ngauss x ngauss Gauss points of a cell share its 3 x 3 control points
+        ng, npx = int(ngauss), len(ax.points)
+        ncy, ncx = len(ay.points) // ng, npx // ng
+        cy, cx, by, bx = np.meshgrid(np.arange(ncy), np.arange(ncx), np.arange(ng), np.arange(ng), indexing="ij")
+        self.cells = ((cy * ng + by) * npx + cx * ng + bx).reshape(ncy * ncx, ng * ng).astype(np.int64)
+        if np.any(st[self.cells] != st[self.cells[:, :1]]):   # pragma: no cover - a construction invariant
+            raise AssertionError("the Gauss points of a knot cell must share its control points")
         self._Gt = np.ascontiguousarray(G.transpose(0, 2, 1))
         self._ns = ns
         idx5 = np.array([[2 * i, 2 * i + 1, 6 + 3 * i, 7 + 3 * i, 8 + 3 * i] for i in range(3)])
@@ -171,7 +178,7 @@ class SplineShell(_kernel.CompiledShellMixin):
         nfree = int(free.sum())
         gmap = -np.ones(len(free), dtype=np.int64)
         gmap[free] = np.arange(nfree)
-        dofs = (3 * self.stencil[:, :, None] + np.arange(3)[None, None, :]).reshape(-1, nd)
+        dofs = (3 * self.stencil[self.cells[:, 0], :, None] + np.arange(3)[None, None, :]).reshape(-1, nd)
         ld = gmap[dofs]
         r = np.repeat(ld[:, :, None], nd, axis=2).ravel()
         c = np.repeat(ld[:, None, :], nd, axis=1).ravel()
@@ -223,22 +230,23 @@ class SplineShell(_kernel.CompiledShellMixin):
             self._stencilc = np.ascontiguousarray(self.stencil, dtype=np.int64)
             self._Gc = np.ascontiguousarray(self._G, dtype=np.float64)
             self._wc = np.ascontiguousarray(self.weights, dtype=np.float64)
-            self._posc = np.ascontiguousarray(self._pos, dtype=np.int64)
-            self._parts = _kernel.partition(self._stencilc, self._ref[:, 0])
+            # int32 positions when they fit: half the memory traffic of the scatter (measured 5 %)
+            self._posc = np.ascontiguousarray(self._pos, dtype=np.int32 if self._nnz < 2**31 - 1 else np.int64)
+            self._parts = _kernel.partition(self._stencilc[self.cells[:, 0]], self._ref[:, 0])
         return (np.asarray(x, float), self._stencilc, self._Gc, self._wc, np.asarray(b0, float), self.A, self.D,
                 self.nu, self._posc, self.n_dof, self._nnz)
 
     def energy(self, x: Array, b0: Array) -> float:
         """Total elastic energy, N mm."""
         if _kernel.use_kernel():
-            return _kernel.assemble(*self._kernel_args(x, b0), 0)[0]
+            return _kernel.assemble(*self._kernel_args(x, b0), 0, parts=self._parts, cells=self.cells)[0]
         e, _, _ = element_derivatives(self._u(x), b0, self.weights, self.A, self.D, self.nu, order=0)
         return float(e.sum())
 
     def gradient(self, x: Array, b0: Array) -> Array:
         """Gradient w.r.t. all control-point coordinates (n*3,), N."""
         if _kernel.use_kernel():
-            return _kernel.assemble(*self._kernel_args(x, b0), 1)[1]
+            return _kernel.assemble(*self._kernel_args(x, b0), 1, parts=self._parts, cells=self.cells)[1]
         _, gu, _ = element_derivatives(self._u(x), b0, self.weights, self.A, self.D, self.nu, order=1)
         return self._gather(gu)
 
@@ -252,7 +260,7 @@ class SplineShell(_kernel.CompiledShellMixin):
         The compiled loop of :mod:`.kernel` (width-9 stencils) when numba is present, else NumPy."""
         if _kernel.use_kernel():
             e, g, data = _kernel.assemble(*self._kernel_args(x, b0), 2, parts=self._parts, geo=geo,
-                                          geo_mode=geo_mode)
+                                          geo_mode=geo_mode, cells=self.cells)
             K = sp.csr_matrix((data, self._indices, self._indptr), shape=(self._nfree, self._nfree))
             return e, g, K
         if geo_mode:
@@ -263,6 +271,7 @@ class SplineShell(_kernel.CompiledShellMixin):
         m = hu.shape[0]
         Hq = hu.reshape(m, 225)[:, self._hq].reshape(m, 3, 3, 5, 5)
         K5 = np.matmul(np.matmul(self._Gt[:, None, None], Hq), self._G[:, None, None])   # (m, 3, 3, ns, ns)
+        K5 = K5[self.cells].sum(axis=1)                                                    # per knot cell
         data = np.bincount(self._pos, K5.reshape(-1), minlength=self._nnz + 1)[:self._nnz]
         K = sp.csr_matrix((data, self._indices, self._indptr), shape=(self._nfree, self._nfree))
         return float(e.sum()), g, K
