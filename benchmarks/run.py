@@ -25,14 +25,27 @@ SECTIONS = ROOT / "docs" / "benchmarks"
 
 
 def machine() -> str:
+    """One line naming the machine. The CPU's family, model and widest vector unit are part of it:
+    a VM's model name alone ("AMD EPYC") does not say which generation ran the figures (measured
+    2026-12-24: the same name covered a CPU with AVX2 and one with AVX-512 on which PARDISO and the
+    element loops ran 1.5-2.7x faster)."""
     cpu = platform.processor() or platform.machine()
+    info: dict[str, str] = {}
     try:
         for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
+            if ":" in line:
+                k, v = (t.strip() for t in line.split(":", 1))
+                info.setdefault(k, v)
+            if not line.strip() and info:
                 break
     except OSError:
         pass
+    if "model name" in info:
+        cpu = info["model name"]
+        flags = set(info.get("flags", "").split())
+        simd = "AVX-512" if "avx512f" in flags else "AVX2" if "avx2" in flags else "no AVX2"
+        if "cpu family" in info:
+            cpu += f" (family {info['cpu family']} model {info.get('model', '?')}, {simd})"
     mem = ""
     try:
         for line in open("/proc/meminfo"):
@@ -79,7 +92,12 @@ def main(argv: list[str]) -> int:
         print(text)
     parts = ["# Benchmarks\n",
              "Figures from `python benchmarks/run.py` (or `make bench`). Each section states when and on "
-             "which machine it was last run. Speed goals live here, never in timed unit tests.\n"]
+             "which machine it was last run. Speed goals live here, never in timed unit tests.\n",
+             "Sections run on different machines are not comparable. The stamps name the CPU's family and "
+             "vector unit since 2026-12-24; the earlier ones ('AMD EPYC', Linux 6.18) were a CPU with AVX2 "
+             "on which the FEM ran 1.5-2.7x slower than on the AVX-512 one of the later stamps (`fem.md` was "
+             "rerun on both: median 2.4 s against 1.6 s per sample, PARDISO 24 against 9 ms per "
+             "factorisation).\n"]
     for p in sorted(SECTIONS.glob("*.md")):
         parts.append(p.read_text())
     (ROOT / "docs" / "benchmarks.md").write_text("\n".join(parts))
