@@ -260,7 +260,10 @@ def _mesh_study(V0, default) -> list[str]:
             "range away from the limit (23.15 and 23.45 mm).",
             "* (2026-12-24) the CST membrane is not it either: the quadratic patch membrane "
             "(`solve_sheet(membrane=\"patch\")`) moves the height range's change on halving h "
-            "to 0.58 % here but not on every sample (`fem_membrane.md`).",
+            "to 0.58 % here but not on every sample (`fem_membrane.md`);",
+            "* (2026-12-24) nor is the element: the spline shell, whose grid converges 2x faster, meets the criterion "
+            "on 3 of 12 samples at h = 1.5 mm, as the triangle shell does (median changes 1.70 % and 1.45 %; "
+            "`fem_elements.md`).",
             "",
             f"So the default mesh trades grid accuracy for speed: h = {st.h[1]:g} mm is {e[0] / e[1]:.1f}x more "
             f"accurate on the grid (max error against the finest) and {st.seconds[1] / st.seconds[0]:.1f}x slower "

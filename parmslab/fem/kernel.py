@@ -7,7 +7,12 @@ values of the Hessian without the (m, 15, 15) and (m, 3, 3, 6, 6) temporaries. O
 default 6 x 6 sheet (8712 triangles) this is about 8x faster than the NumPy path, and it
 gives the same numbers to rounding (``tests/test_fem_kernel.py``). One source serves the
 triangle shell's six-node stencils and the spline shell's 3 x 3 control points per Gauss
-point (:func:`_make_loop`: each width is compiled with literal loop bounds).
+point (:func:`_make_loop`: each width, and number of points per cell, is compiled with literal
+loop bounds). The spline shell's Gauss points are summed per knot cell (its 2 x 2 points share
+the cell's control points) in local arrays and scattered once per cell: on its default sheet
+(h = 1.5 mm, 10 816 Gauss points in 2 704 cells) the Hessian assembly went from 43 to 26 ms on
+one thread (measured alternately in one process, 2026-12-24, AVX-512 EPYC; 7.5 ms on two
+threads, against 3.5 ms for the triangle shell's default sheet).
 
 The loop runs in parallel over a fixed partition of the triangles (:func:`partition`: strips
 across x, then the triangles on the cuts), so it scales with ``numba`` threads without locks
