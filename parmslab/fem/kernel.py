@@ -46,6 +46,21 @@ def use_kernel() -> bool:
     return HAVE_NUMBA and os.environ.get("PARMSLAB_FEM_KERNEL", "numba").lower() != "numpy"
 
 
+def _moments(D, nu, w, k0, k1, k2, M):
+    """The bending moments of the curvature change ``(k0, k1, k2)`` into ``M`` (3,):
+    ``D [(1 - nu) w_k k_k + nu (k0 + k1) (1, 1, 0)]`` (``w`` = (1, 1, 2): the twist counts twice)."""
+    tr = k0 + k1
+    M[0] = D * (1 - nu) * k0 * w[0]
+    M[1] = D * (1 - nu) * k1 * w[1]
+    M[2] = D * (1 - nu) * k2 * w[2]
+    M[0] += D * nu * tr
+    M[1] += D * nu * tr
+
+
+if HAVE_NUMBA:  # pragma: no branch - inlined into the compiled loops
+    _moments = numba.njit(cache=True, nogil=True, inline="always")(_moments)
+
+
 def _make_loop(ns: int, npe: int = 1):
     """The element loop for stencils of width ``ns`` and ``npe`` integration points per cell
     (a plain Python function; numba compiles it)."""
@@ -172,10 +187,7 @@ def _make_loop(ns: int, npe: int = 1):
                 S00 = A * (e00 + nu * e11)
                 S11 = A * (e11 + nu * e00)
                 S01 = A * (1 - nu) * e01
-                for k in range(3):
-                    M[k] = D * (1 - nu) * K[k] * w[k]
-                M[0] += D * nu * trk
-                M[1] += D * nu * trk
+                _moments(D, nu, w, K[0], K[1], K[2], M)
                 for i in range(3):
                     ht[i] = H[i, 0] * M[0] + H[i, 1] * M[1] + H[i, 2] * M[2]
                 for i in range(3):
@@ -235,11 +247,7 @@ def _make_loop(ns: int, npe: int = 1):
                     G11 = A * (geo[e, 1] + nu * geo[e, 0])
                     G01 = A * (1 - nu) * geo[e, 2]
                 if geo_mode >= 2:
-                    gtr = geo[e, 3] + geo[e, 4]
-                    for k in range(3):
-                        Mg[k] = D * (1 - nu) * geo[e, 3 + k] * w[k]
-                    Mg[0] += D * nu * gtr
-                    Mg[1] += D * nu * gtr
+                    _moments(D, nu, w, geo[e, 3], geo[e, 4], geo[e, 5], Mg)
                 for i in range(3):
                     htg[i] = H[i, 0] * Mg[0] + H[i, 1] * Mg[1] + H[i, 2] * Mg[2]
                 for i in range(3):
