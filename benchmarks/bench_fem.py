@@ -263,7 +263,8 @@ def _mesh_study(V0, default) -> list[str]:
             "to 0.58 % here but not on every sample (`fem_membrane.md`);",
             "* (2026-12-24) nor is the element: the spline shell, whose grid converges 2x faster, meets the criterion "
             "on 3 of 12 samples at h = 1.5 mm, as the triangle shell does (median changes 1.70 % and 1.45 %; "
-            "`fem_elements.md`).",
+            "`fem_elements.md`);",
+            "* (2026-12-24) nor the mesh size alone: at h = 1.0 mm against 0.5 mm (12 samples of seed 123) the change is below 1 % on 5 of 12 (median 1.03 %; 0.38-2.35 % on the samples whose two meshes share a branch, 46 % on sample 6, whose h = 0.5 mm mesh ends on another branch), for 3.0 s per sample at the median (the stability check included; 1.6 s at h = 1.5 mm).",
             "",
             f"So the default mesh trades grid accuracy for speed: h = {st.h[1]:g} mm is {e[0] / e[1]:.1f}x more "
             f"accurate on the grid (max error against the finest) and {st.seconds[1] / st.seconds[0]:.1f}x slower "
