@@ -285,8 +285,8 @@ def run(n_samples: int = 12, mesh_check: bool = True) -> str:
     m = sheet_model(g, 1.5)
     out = ["## FEM", "",
            f"Default mesh: h = 1.5 mm, {DEFAULT_GAP_ELEMENTS} element(s) per half gap (2 before 2026-12-24 and in "
-           f"data/dataset; `fem_gap.md`), load steps {DEFAULT_LOAD_STEPS!r} ('v1' before 2026-12-24 and in "
-           f"data/dataset; `fem_load_steps.md`), {m.shell.mesh.n_nodes} nodes, "
+           f"data/dataset; `fem_gap.md`), load steps {DEFAULT_LOAD_STEPS!r} ('v2' earlier on 2026-12-24, 'v1' "
+           f"before and in data/dataset; `fem_load_steps.md`), {m.shell.mesh.n_nodes} nodes, "
            f"{m.shell.mesh.n_tris} triangles, {len(m.shell.free)} free DOFs; sparse factorisation backend: "
            f"{solver_info()}. The paper's Abaqus: about 30 min per sample. Target: 2 s per sample.", ""]
     V = sample_voltages(n_samples, "paper", 123, g)

@@ -358,7 +358,7 @@ def generate(n_samples: int, sampler: str = "paper", seed: int = 0, workers: int
         Elements across each half gap (default the solver's,
         :data:`parmslab.fem.mesh.DEFAULT_GAP_ELEMENTS`; ``data/dataset``: 2); recorded and checked
         the same way.
-    load_steps : {"v1", "v2"}, optional
+    load_steps : {"v1", "v2", "v3"}, optional
         The continuation's load-stepping schedule (default the solver's,
         :data:`parmslab.fem.solver.DEFAULT_LOAD_STEPS`; ``data/dataset``: "v1"); recorded and
         checked the same way (on a sample that passes a limit point the load levels can decide
@@ -559,7 +559,7 @@ def main(argv: list[str] | None = None) -> int:
                    help="elements across each half gap (default: the solver's, 1; data/dataset: 2)")
     from .fem.solver import LOAD_STEPS
     g.add_argument("--load-steps", default=None, choices=tuple(LOAD_STEPS),
-                   help="the continuation's load-stepping schedule (default: the solver's, v2; data/dataset: v1)")
+                   help="the continuation's load-stepping schedule (default: the solver's, v3; data/dataset: v1)")
     i = sub.add_parser("info", help="summarise a dataset")
     i.add_argument("path", nargs="?", default="data/dataset")
     a = ap.parse_args(argv)

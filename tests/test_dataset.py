@@ -179,7 +179,7 @@ def test_a_dataset_records_its_load_steps_and_an_old_manifest_means_v1(tmp_path)
     d = load(out)
     assert d.spec["load_steps"] == "v1"
     assert np.allclose(solve_sheet(d.V[0], geometry=G, load_steps="v1").grid(20), d.disp[0], atol=1e-9)
-    with pytest.raises(ValueError, match="load_steps='v1'; asked load_steps='v2'"):
+    with pytest.raises(ValueError, match="load_steps='v1'; asked load_steps='v3'"):
         generate(2, seed=7, out=out, chunk=1, geometry=G, progress=False)
     generate(2, seed=7, out=out, chunk=1, geometry=G, progress=False, load_steps="v1")      # the resume
     assert len(load(out)) == 2

@@ -407,24 +407,39 @@ def test_mixed_integration_point_newton_reaches_the_same_equilibrium():
 
 
 def test_the_load_step_schedules_reach_the_same_equilibrium_along_other_load_levels():
-    """``load_steps="v1"`` (which made data/dataset) and ``"v2"`` (the default) ramp through other
-    load levels to the same equilibrium of a 2 x 2 sheet at large deformation; ``v2`` starts with
+    """``load_steps="v1"`` (which made data/dataset) and ``"v3"`` (the default) ramp through other
+    load levels to the same equilibrium of a 2 x 2 sheet at large deformation; ``v3`` starts with
     the smaller increment. Bad names and a schedule given twice are refused in one line."""
     from parmslab.fem.solver import DEFAULT_LOAD_STEPS, LOAD_STEPS
-    assert DEFAULT_LOAD_STEPS == "v2" and NewtonOptions() == NewtonOptions.schedule("v2")
+    assert DEFAULT_LOAD_STEPS == "v3" and NewtonOptions() == NewtonOptions.schedule("v3")
+    assert all(NewtonOptions.schedule(k).min_step == v["min_step"] for k, v in LOAD_STEPS.items())
     V = np.array([[0.8, -0.3], [0.5, 0.9]])
     a = solve_sheet(V, geometry=SMALL, stability=False, load_steps="v1")
     b = solve_sheet(V, geometry=SMALL, stability=False)
     assert a.height_range() > 3.0 and a.branch == b.branch == "ramp"
     assert np.abs(a.deformed - b.deformed).max() < 1e-5
     assert a.load_path[1] == pytest.approx(LOAD_STEPS["v1"]["first_step"])
-    assert b.load_path[1] == pytest.approx(LOAD_STEPS["v2"]["first_step"])
+    assert b.load_path[1] == pytest.approx(LOAD_STEPS["v3"]["first_step"])
     c = solve_sheet(V, geometry=SMALL, stability=False, options=NewtonOptions.schedule("v1"))
     assert c.load_path == a.load_path
-    with pytest.raises(ValueError, match="load_steps must be one of 'v1', 'v2', got 'v3'"):
-        solve_sheet(V, geometry=SMALL, load_steps="v3")
+    with pytest.raises(ValueError, match="load_steps must be one of 'v1', 'v2', 'v3', got 'v9'"):
+        solve_sheet(V, geometry=SMALL, load_steps="v9")
     with pytest.raises(ValueError, match="either as load_steps or in options"):
         solve_sheet(V, geometry=SMALL, load_steps="v1", options=NewtonOptions())
     for bad in (0, 2.5, True):
         with pytest.raises(ValueError, match="grow_its must be an integer >= 1"):
             NewtonOptions(grow_its=bad)
+
+
+def test_v3_passes_a_limit_point_to_v2s_equilibrium_with_fewer_factorisations():
+    """On a random 6 x 6 pattern that snaps through on the ramp (sample 2 of the paper sampler,
+    seed 123), ``v3`` (the limit point detected at an increment of 0.005) ends on ``v2``'s branch
+    and equilibrium, after fewer halvings of the failing increments (measured: 131 against 162
+    factorisations; 12 % fewer over 48 random samples, docs/benchmarks/fem_load_steps.md)."""
+    from parmslab.dataset import sample_voltages
+    V = sample_voltages(3, "paper", 123)[2]
+    a = solve_sheet(V, stability=False, load_steps="v2")
+    b = solve_sheet(V, stability=False)
+    assert "snap" in a.branch and "snap" in b.branch
+    assert np.abs(a.grid(20) - b.grid(20)).max() < 1e-4
+    assert b.factorizations < 0.9 * a.factorizations

@@ -219,9 +219,9 @@ def solve_sheet(V, geometry: ArrayGeometry = ArrayGeometry(), *, beta: float = D
     membrane : {"cst", "patch"}, optional
         The triangle shell's membrane strain (:class:`~parmslab.fem.shell.ShellModel`; default
         :data:`~parmslab.fem.shell.DEFAULT_MEMBRANE`). Not used by the spline.
-    load_steps : {"v1", "v2"}, optional
+    load_steps : {"v1", "v2", "v3"}, optional
         The continuation's load-stepping schedule (:data:`~parmslab.fem.solver.LOAD_STEPS`;
-        default ``"v2"`` since 2026-12-24, ``"v1"`` made ``data/dataset``). Not with ``options``.
+        default ``"v3"``, before it ``"v2"``; ``"v1"`` made ``data/dataset``). Not with ``options``.
 
     Returns
     -------

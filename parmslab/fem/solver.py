@@ -67,15 +67,25 @@ class SolverStats:
 #: * ``"v1"``: the first increment 0.06, grown by ``grow`` after a step of at most 6 Newton
 #:   iterations, a factorisation reused while the corrections shrink by 0.3 per step (the default
 #:   until 2026-12-24; it made ``data/dataset``);
-#: * ``"v2"``: 0.03, at most 8, and 0.2 (the default since 2026-12-24): fewer failed first
+#: * ``"v2"``: 0.03, at most 8, and 0.2 (the default on 2026-12-24): fewer failed first
 #:   increments, fewer and longer load steps, and fewer chord steps that stall. Measured on 48
 #:   random samples of the paper's sampler (``benchmarks/load_steps_study.py``,
-#:   ``docs/benchmarks/fem_load_steps.md``).
+#:   ``docs/benchmarks/fem_load_steps.md``);
+#: * ``"v3"``: v2 with the limit point detected at an increment of 0.005 instead of 0.001 (the
+#:   default since 2026-12-24, session 27): the increments that fail at a limit point are halved
+#:   two or three times fewer before the damped Newton passes it. The same 48 samples: 12 % fewer
+#:   factorisations (4918 against 5582), all of it on the samples that snap (10-31 % there); the
+#:   same branch as v2 and the same branch labels on all 48. 0.008 saved 2 % more but called two
+#:   samples' hard load steps snaps (a damped Newton where v2 needs none).
+#:
+#: Each schedule names its ``min_step`` too, so that a change of :class:`NewtonOptions`'s defaults
+#: never moves a named schedule.
 LOAD_STEPS: dict[str, dict[str, float]] = {
-    "v1": {"first_step": 0.06, "grow_its": 6, "chord_rate": 0.3},
-    "v2": {"first_step": 0.03, "grow_its": 8, "chord_rate": 0.2},
+    "v1": {"first_step": 0.06, "grow_its": 6, "chord_rate": 0.3, "min_step": 1e-3},
+    "v2": {"first_step": 0.03, "grow_its": 8, "chord_rate": 0.2, "min_step": 1e-3},
+    "v3": {"first_step": 0.03, "grow_its": 8, "chord_rate": 0.2, "min_step": 5e-3},
 }
-DEFAULT_LOAD_STEPS = "v2"
+DEFAULT_LOAD_STEPS = "v3"
 
 
 def check_load_steps(name: str | None) -> str:
@@ -108,11 +118,12 @@ class NewtonOptions:
     max_iter : int
         Newton iterations per load step before the step is cut.
     first_step, max_step, min_step : float
-        Load increments (fractions of the full load).
+        Load increments (fractions of the full load). An increment that has to be halved below
+        ``min_step`` marks a limit point: the damped Newton passes it (with ``allow_snap``).
     grow_its, shrink_its : int
         After a converged load step of at most ``grow_its`` Newton iterations the increment
         grows by ``grow`` (up to ``max_step``); after one of at least ``shrink_its`` it shrinks
-        by 0.7. The defaults are the schedule ``"v2"`` (:data:`LOAD_STEPS`,
+        by 0.7. The defaults are the schedule ``"v3"`` (:data:`LOAD_STEPS`,
         :meth:`schedule`).
 
     Examples
@@ -130,7 +141,7 @@ class NewtonOptions:
     xtol_path: float = 1e-4
     first_step: float = 0.03
     max_step: float = 0.5
-    min_step: float = 1e-3
+    min_step: float = 5e-3
     blowup: float = 20.0
     allow_snap: bool = True
     predictor: str = "tangent"
