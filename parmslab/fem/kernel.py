@@ -74,9 +74,10 @@ def _make_loop(ns: int, npe: int = 1):
         Gauss point of the spline shell); a cell is a set of ``npe`` points with one stencil
         (``cellpts`` (n_cells, npe) their indices: a triangle is its own cell, a knot cell of the
         spline shell holds its 2 x 2 or 3 x 3 Gauss points). The cell's gradient and Hessian are
-        summed in local arrays over its points and scattered once: the scatter into ``data``,
-        half of the spline shell's assembly time per point, is done once per cell (measured: 36 ms
-        -> 18 ms on one thread for the default spline sheet, 4 points per cell).
+        summed in local arrays over its points and scattered once per cell (the scatter was half
+        of the spline shell's assembly time when it was done per point; figures in the module
+        docstring). With one point per cell (``npe`` 1, the triangle shell) the point's blocks are
+        scattered directly, as before cells existed, and give the same bits.
 
         x (n, 3); stencil (m, ns) per point (all the points of a cell have the same);
         G (m, 5, ns) with rows [F_.0, F_.1, r_,xx, r_,yy, r_,xy]; area (m,) the integration
@@ -89,8 +90,10 @@ def _make_loop(ns: int, npe: int = 1):
         unrolls; a run-time width made the triangle shell 27 % slower, measured).
         The element block of coordinate pair (p, i) is the transpose of (i, p)'s (the element
         Hessian is symmetric): only p >= i is computed (a third less work), and those blocks of the
-        assembled matrix are exactly symmetric; so are the diagonal blocks (i, i), of which only
-        the upper triangle is computed.
+        assembled matrix are exactly symmetric. With several points per cell the diagonal blocks
+        (i, i) are summed in full (the rows vectorise; computing only their upper triangle was
+        slower, measured) and their upper triangle is scattered to both halves, so they are exactly
+        symmetric too.
 
         ``geo`` (m, 6) [e00, e11, e01, K0, K1, K2] and ``geo_mode``: the strains whose stresses
         multiply the second derivatives of the strains in the Hessian (its geometric part), instead
@@ -131,7 +134,7 @@ def _make_loop(ns: int, npe: int = 1):
         T = np.empty((5, ns))
         zq = np.empty((5, 3), dtype=np.int64)   # z index of u-quantity (q, i)
         gl = np.zeros((ns, 3))                  # the cell's gradient
-        Kc = np.zeros((9, ns, ns))              # the cell's Hessian blocks (i, p), p >= i
+        Kc = np.zeros((9, ns, ns))              # the cell's Hessian blocks (i, p), p >= i (index 3 i + p)
         for i in range(3):
             zq[0, i] = i
             zq[1, i] = 3 + i

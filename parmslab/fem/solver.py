@@ -74,7 +74,7 @@ class SolverStats:
 #: * ``"v3"``: v2 with the limit point detected at an increment of 0.005 instead of 0.001 (the
 #:   default since 2026-12-24, session 27): the increments that fail at a limit point are halved
 #:   two or three times fewer before the damped Newton passes it. The same 48 samples: 12 % fewer
-#:   factorisations (4918 against 5582), all of it on the samples that snap (10-31 % there); the
+#:   factorisations (4911 against 5579), all of it on the samples that snap (10-31 % there); the
 #:   same branch as v2 and the same branch labels on all 48. 0.008 saved 2 % more but called two
 #:   samples' hard load steps snaps (a damped Newton where v2 needs none).
 #:

@@ -25,8 +25,8 @@ Status (2026-12-24): an alternative element, ``solve_sheet(V, element="spline")`
 the default (and the shipped dataset) is still the triangle shell. The element loop is the
 compiled width-9 loop of :mod:`.kernel` when numba is present, over the knot cells (``cells``:
 the Gauss points of a cell are summed before the scatter; 26 ms per energy, gradient and Hessian
-on the default sheet at h = 1.5 mm on one core of the AVX-512 machine, 43 ms per Gauss point
-before; the NumPy path is kept here as the reference). See ``docs/benchmarks.md`` ("the triangle
+on the default sheet at h = 1.5 mm on one core of the AVX-512 machine, against 43 ms when each
+Gauss point was scattered; the NumPy path is kept here as the reference). See ``docs/benchmarks.md`` ("the triangle
 shell against the spline shell", ``benchmarks/element_study.py``; time against accuracy,
 ``benchmarks/element_cost.py``).
 """
